@@ -1,0 +1,22 @@
+//! RGB-D cameras for pleura: the `pleura-capture/1` replay format, the replay
+//! driver that plays recorded captures, and the [`RgbdSource`] trait that the
+//! real RealSense driver will implement too.
+//!
+//! This crate knows files, pixels and JSON; it knows nothing of the method.
+//! It depends on `image`, `serde`, `nalgebra` and `thiserror` only, so it
+//! builds on a machine without librealsense. See `README.md` in this folder.
+
+pub mod error;
+pub mod format;
+pub mod frame;
+pub mod replay;
+pub mod source;
+
+pub use error::{CaptureError, Problem};
+pub use format::{
+    CameraMeta, CaptureMeta, DistortionModel, IntrinsicsMeta, KeypointsFile, Posture, TruthFile,
+    TruthTarget, FORMAT_V1,
+};
+pub use frame::{ColorImage, DepthImage};
+pub use replay::{read_capture, write_capture, Capture, View};
+pub use source::{ReplaySource, RgbdSource, SourceState};

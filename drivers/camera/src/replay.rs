@@ -1,0 +1,228 @@
+//! Reading and writing capture folders (`pleura-capture/1`).
+
+use std::path::{Path, PathBuf};
+
+use image::{DynamicImage, ImageEncoder};
+
+use crate::error::{CaptureError, Problem};
+use crate::format::{
+    parse_capture_meta, parse_keypoints, parse_truth, CameraMeta, CaptureMeta, KeypointsFile, TruthFile,
+};
+use crate::frame::{ColorImage, DepthImage};
+
+/// One camera's frames and metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct View {
+    pub meta: CameraMeta,
+    pub color: ColorImage,
+    pub depth: DepthImage,
+}
+
+/// A whole capture: all cameras at one instant, plus the optional files.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Capture {
+    /// Folder it was read from (empty for captures made in memory).
+    pub dir: PathBuf,
+    pub meta: CaptureMeta,
+    pub views: Vec<View>,
+    pub keypoints: Option<KeypointsFile>,
+    pub truth: Option<TruthFile>,
+}
+
+fn read_text(path: &Path) -> Result<String, CaptureError> {
+    std::fs::read_to_string(path).map_err(|e| {
+        let problem = if e.kind() == std::io::ErrorKind::NotFound {
+            Problem::MissingFile
+        } else {
+            Problem::Io(e.to_string())
+        };
+        CaptureError::new(path, "", problem)
+    })
+}
+
+fn read_optional_text(path: &Path) -> Result<Option<String>, CaptureError> {
+    match std::fs::read_to_string(path) {
+        Ok(t) => Ok(Some(t)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(CaptureError::new(path, "", Problem::Io(e.to_string()))),
+    }
+}
+
+fn open_image(path: &Path) -> Result<DynamicImage, CaptureError> {
+    if !path.exists() {
+        return Err(CaptureError::new(path, "", Problem::MissingFile));
+    }
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| CaptureError::new(path, "", Problem::Io(e.to_string())))?
+        .with_guessed_format()
+        .map_err(|e| CaptureError::new(path, "", Problem::Io(e.to_string())))?;
+    reader
+        .decode()
+        .map_err(|e| CaptureError::new(path, "", Problem::Decode(e.to_string())))
+}
+
+fn check_size(path: &Path, w: u32, h: u32, ew: u32, eh: u32) -> Result<(), CaptureError> {
+    if (w, h) == (ew, eh) {
+        Ok(())
+    } else {
+        Err(CaptureError::new(
+            path,
+            "",
+            Problem::WrongSize {
+                expected_w: ew,
+                expected_h: eh,
+                found_w: w,
+                found_h: h,
+            },
+        ))
+    }
+}
+
+fn color_type_name(img: &DynamicImage) -> String {
+    format!("{:?}", img.color())
+}
+
+/// Read a colour image; it must be 8-bit RGB of the given size.
+pub fn read_color(path: &Path, width: u32, height: u32) -> Result<ColorImage, CaptureError> {
+    let img = open_image(path)?;
+    let DynamicImage::ImageRgb8(rgb) = img else {
+        return Err(CaptureError::new(
+            path,
+            "",
+            Problem::WrongPixelFormat {
+                expected: "8-bit RGB".into(),
+                found: color_type_name(&img),
+            },
+        ));
+    };
+    check_size(path, rgb.width(), rgb.height(), width, height)?;
+    Ok(ColorImage {
+        width: rgb.width(),
+        height: rgb.height(),
+        rgb: rgb.into_raw(),
+    })
+}
+
+/// Read a depth image; it must be 16-bit single-channel of the given size.
+pub fn read_depth(path: &Path, width: u32, height: u32, scale_m: f64) -> Result<DepthImage, CaptureError> {
+    let img = open_image(path)?;
+    let DynamicImage::ImageLuma16(d) = img else {
+        return Err(CaptureError::new(
+            path,
+            "",
+            Problem::WrongPixelFormat {
+                expected: "16-bit single channel".into(),
+                found: color_type_name(&img),
+            },
+        ));
+    };
+    check_size(path, d.width(), d.height(), width, height)?;
+    Ok(DepthImage {
+        width: d.width(),
+        height: d.height(),
+        raw: d.into_raw(),
+        scale_m,
+    })
+}
+
+/// Read and validate a capture folder. Optional files (`keypoints.json`,
+/// `truth.json`) are `None` when absent and an error when malformed.
+pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
+    if !dir.is_dir() {
+        return Err(CaptureError::new(dir, "", Problem::Invalid("not a capture folder".into())));
+    }
+    let meta_path = dir.join("capture.json");
+    let meta = parse_capture_meta(&read_text(&meta_path)?, &meta_path)?;
+    let mut views = Vec::with_capacity(meta.cameras.len());
+    for cam in &meta.cameras {
+        let color = read_color(
+            &dir.join(&cam.color),
+            cam.color_intrinsics.width,
+            cam.color_intrinsics.height,
+        )?;
+        let depth = read_depth(
+            &dir.join(&cam.depth),
+            cam.depth_intrinsics.width,
+            cam.depth_intrinsics.height,
+            cam.depth_scale_m,
+        )?;
+        views.push(View {
+            meta: cam.clone(),
+            color,
+            depth,
+        });
+    }
+    let names: Vec<String> = meta.cameras.iter().map(|c| c.name.clone()).collect();
+    let kp_path = dir.join("keypoints.json");
+    let keypoints = read_optional_text(&kp_path)?
+        .map(|t| parse_keypoints(&t, &kp_path, &names))
+        .transpose()?;
+    let truth_path = dir.join("truth.json");
+    let truth = read_optional_text(&truth_path)?
+        .map(|t| parse_truth(&t, &truth_path))
+        .transpose()?;
+    Ok(Capture {
+        dir: dir.to_path_buf(),
+        meta,
+        views,
+        keypoints,
+        truth,
+    })
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> CaptureError {
+    CaptureError::new(path, "", Problem::Io(e.to_string()))
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<(), CaptureError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| write_err(path, e))?;
+    std::fs::write(path, text + "\n").map_err(|e| write_err(path, e))
+}
+
+/// Encode an RGB image as PNG bytes.
+pub fn encode_png_rgb(img: &ColorImage) -> Result<Vec<u8>, image::ImageError> {
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out).write_image(
+        &img.rgb,
+        img.width,
+        img.height,
+        image::ExtendedColorType::Rgb8,
+    )?;
+    Ok(out)
+}
+
+/// Write a capture folder. Colour files are written as PNG whatever their
+/// name's extension says, unless the name ends in `.jpg`/`.jpeg`.
+pub fn write_capture(dir: &Path, capture: &Capture) -> Result<(), CaptureError> {
+    std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
+    write_json(&dir.join("capture.json"), &capture.meta)?;
+    for view in &capture.views {
+        let cpath = dir.join(&view.meta.color);
+        let lower = view.meta.color.to_ascii_lowercase();
+        if lower.ends_with(".jpg") || lower.ends_with(".jpeg") {
+            let buf = image::RgbImage::from_raw(view.color.width, view.color.height, view.color.rgb.clone())
+                .ok_or_else(|| write_err(&cpath, "colour buffer size does not match its dimensions"))?;
+            buf.save_with_format(&cpath, image::ImageFormat::Jpeg)
+                .map_err(|e| write_err(&cpath, e))?;
+        } else {
+            let bytes = encode_png_rgb(&view.color).map_err(|e| write_err(&cpath, e))?;
+            std::fs::write(&cpath, bytes).map_err(|e| write_err(&cpath, e))?;
+        }
+        let dpath = dir.join(&view.meta.depth);
+        let buf = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+            view.depth.width,
+            view.depth.height,
+            view.depth.raw.clone(),
+        )
+        .ok_or_else(|| write_err(&dpath, "depth buffer size does not match its dimensions"))?;
+        buf.save_with_format(&dpath, image::ImageFormat::Png)
+            .map_err(|e| write_err(&dpath, e))?;
+    }
+    if let Some(kp) = &capture.keypoints {
+        write_json(&dir.join("keypoints.json"), kp)?;
+    }
+    if let Some(t) = &capture.truth {
+        write_json(&dir.join("truth.json"), t)?;
+    }
+    Ok(())
+}

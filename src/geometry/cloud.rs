@@ -1,0 +1,190 @@
+//! Point-cloud operations: voxel down-sampling, PCA normals, orientation.
+
+use std::collections::HashMap;
+
+use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
+
+use super::kdtree::KdTree;
+
+/// Where the down-sampling grid is anchored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GridAnchor {
+    /// Open3D `voxel_down_sample`: the cloud's min bound − half a voxel. The
+    /// grid then moves with whatever the cloud contains (the whole room).
+    MinBound,
+    /// A fixed lattice at integer multiples of the voxel size in the base
+    /// frame: the same voxels whatever the extent of the cloud, so a region
+    /// of interest down-samples exactly like the full scene.
+    Lattice,
+}
+
+/// Average the points falling into each voxel. Output order is by voxel
+/// index (deterministic).
+#[must_use]
+pub fn voxel_down_sample(points: &[Point3<f64>], voxel_m: f64, anchor: GridAnchor) -> Vec<Point3<f64>> {
+    if points.is_empty() {
+        return Vec::new();
+    }
+    let origin = match anchor {
+        GridAnchor::MinBound => {
+            let mut m = Vector3::repeat(f64::INFINITY);
+            for p in points {
+                m = m.inf(&p.coords);
+            }
+            m - Vector3::repeat(voxel_m * 0.5)
+        }
+        GridAnchor::Lattice => Vector3::zeros(),
+    };
+    let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32)> = HashMap::with_capacity(points.len() / 16 + 1);
+    for p in points {
+        let r = (p.coords - origin) / voxel_m;
+        let key = [r.x.floor() as i64, r.y.floor() as i64, r.z.floor() as i64];
+        let e = acc.entry(key).or_insert((Vector3::zeros(), 0));
+        e.0 += p.coords;
+        e.1 += 1;
+    }
+    let mut cells: Vec<([i64; 3], Vector3<f64>, u32)> = acc.into_iter().map(|(k, (s, n))| (k, s, n)).collect();
+    cells.sort_unstable_by_key(|c| c.0);
+    cells
+        .into_iter()
+        .map(|(_, s, n)| Point3::from(s / f64::from(n)))
+        .collect()
+}
+
+/// Unit normal of the best-fit plane (eigenvector of the smallest
+/// eigenvalue of the neighbourhood covariance); `None` for fewer than 3
+/// points or a degenerate neighbourhood.
+#[must_use]
+pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
+    if points.len() < 3 {
+        return None;
+    }
+    let n = points.len() as f64;
+    let mean = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let mut cov = Matrix3::zeros();
+    for p in points {
+        let d = p.coords - mean;
+        cov += d * d.transpose();
+    }
+    cov /= n;
+    if cov.amax() == 0.0 || !cov.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let eig = SymmetricEigen::new(cov);
+    let (imin, _) = eig
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .fold((0, f64::INFINITY), |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) });
+    let v = eig.eigenvectors.column(imin).into_owned();
+    let norm = v.norm();
+    (norm > 0.0).then(|| v / norm)
+}
+
+/// PCA normals over the `max_nn` nearest neighbours within `radius_m`
+/// (Open3D `KDTreeSearchParamHybrid`). Unoriented: the sign is whatever
+/// the eigen-solver returns; orient them afterwards. Points whose
+/// neighbourhood is degenerate get `None`.
+#[must_use]
+pub fn estimate_normals(points: &[Point3<f64>], radius_m: f64, max_nn: usize, threads: usize) -> Vec<Option<Vector3<f64>>> {
+    let tree = KdTree::new(points.iter().map(|p| [p.x, p.y, p.z]).collect());
+    let threads = threads.max(1);
+    let chunk = points.len().div_ceil(threads).max(1);
+    let mut out = Vec::with_capacity(points.len());
+    std::thread::scope(|s| {
+        let handles: Vec<_> = points
+            .chunks(chunk)
+            .map(|part| {
+                let tree = &tree;
+                std::thread::Builder::new()
+                    .name("normals".into())
+                    .spawn_scoped(s, move || {
+                        let mut buf = Vec::with_capacity(max_nn);
+                        part.iter()
+                            .map(|p| {
+                                buf.clear();
+                                buf.extend(
+                                    tree.knn_within(&[p.x, p.y, p.z], max_nn, radius_m)
+                                        .iter()
+                                        .map(|n| points[n.index]),
+                                );
+                                pca_normal(&buf)
+                            })
+                            .collect::<Vec<_>>()
+                    })
+                    .expect("spawning a scoped thread")
+            })
+            .collect();
+        for h in handles {
+            out.extend(h.join().unwrap_or_default());
+        }
+    });
+    out
+}
+
+/// Flip `n` so that it points towards the nearest of `viewpoints` from `p`.
+#[must_use]
+pub fn orient_towards_nearest(p: &Point3<f64>, n: &Vector3<f64>, viewpoints: &[Point3<f64>]) -> Vector3<f64> {
+    let Some(v) = viewpoints
+        .iter()
+        .min_by(|a, b| (*a - p).norm_squared().total_cmp(&(*b - p).norm_squared()))
+    else {
+        return *n;
+    };
+    if n.dot(&(v - p)) < 0.0 {
+        -n
+    } else {
+        *n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn down_sample_averages_per_voxel() {
+        let pts = vec![
+            Point3::new(0.001, 0.001, 0.001),
+            Point3::new(0.003, 0.005, 0.007),
+            Point3::new(0.015, 0.0, 0.0),
+        ];
+        let out = voxel_down_sample(&pts, 0.01, GridAnchor::Lattice);
+        assert_eq!(out.len(), 2);
+        assert!((out[0] - Point3::new(0.002, 0.003, 0.004)).norm() < 1e-15);
+    }
+
+    #[test]
+    fn min_bound_anchor_follows_the_cloud() {
+        // Open3D semantics: the first point sits half a voxel inside its cell.
+        let pts = vec![Point3::new(0.004, 0.0, 0.0), Point3::new(0.0085, 0.0, 0.0)];
+        assert_eq!(voxel_down_sample(&pts, 0.01, GridAnchor::MinBound).len(), 1);
+        assert_eq!(voxel_down_sample(&pts, 0.01, GridAnchor::Lattice).len(), 1);
+        let pts = vec![Point3::new(0.004, 0.0, 0.0), Point3::new(0.0095, 0.0, 0.0)];
+        assert_eq!(voxel_down_sample(&pts, 0.01, GridAnchor::MinBound).len(), 2);
+    }
+
+    #[test]
+    fn normals_of_a_tilted_plane() {
+        let n = Vector3::new(0.3, -0.2, 1.0).normalize();
+        let (u, v) = (Vector3::new(1.0, 0.0, -0.3), Vector3::new(0.0, 1.0, 0.2));
+        let mut pts = Vec::new();
+        for i in 0..30 {
+            for j in 0..30 {
+                pts.push(Point3::from(u * (i as f64 * 0.01) + v * (j as f64 * 0.01)));
+            }
+        }
+        let normals = estimate_normals(&pts, 0.1, 30, 2);
+        for (p, m) in pts.iter().zip(&normals) {
+            let m = orient_towards_nearest(p, &m.expect("planar"), &[Point3::new(0.0, 0.0, 5.0)]);
+            assert!(m.dot(&n) > (1.0f64).to_radians().cos(), "{m} vs {n}");
+        }
+    }
+
+    #[test]
+    fn degenerate_neighbourhoods_have_no_normal() {
+        assert!(pca_normal(&[Point3::origin(), Point3::new(1.0, 0.0, 0.0)]).is_none());
+        assert!(pca_normal(&[Point3::origin(); 5]).is_none());
+    }
+}

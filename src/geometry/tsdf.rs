@@ -1,0 +1,500 @@
+//! Truncated signed distance fusion of depth maps on a sparse block grid.
+//!
+//! The arithmetic follows Open3D's legacy `ScalableTSDFVolume` (the
+//! reference's fusion) step for step, in the same `f32` precision, so that
+//! `paper` mode reproduces the reference's surface: blocks of 16³ voxels
+//! are allocated around stride-4 depth samples (± `sdf_trunc`), a block is
+//! integrated with a view only if that view touched it, the signed distance
+//! is measured along the ray (depth difference × the pixel's ray-length
+//! multiplier), truncated at `sdf_trunc` in front and skipped beyond
+//! `-sdf_trunc` behind, and weights count observations. Surface points are
+//! the zero crossings between face-adjacent voxels whose |tsdf| < 0.98.
+//!
+//! `integrate` may be restricted to an XY region of interest: only blocks
+//! touched by depth samples inside it are allocated. A voxel's value does
+//! not depend on which other blocks exist, so inside the region the surface
+//! is identical to the full volume's.
+
+use std::collections::{HashMap, HashSet};
+
+use nalgebra::{Matrix4, Point3, Vector3};
+
+use super::camera::{Distortion, PinholeCamera};
+
+/// Fusion parameters (defaults are the reference's).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TsdfParams {
+    /// Voxel edge, metres (reference: 1/512 m).
+    pub voxel_m: f64,
+    /// Truncation distance, metres (reference: 0.04 m).
+    pub sdf_trunc_m: f64,
+    /// Depth beyond this is ignored, metres (reference: 4 m).
+    pub depth_trunc_m: f64,
+    /// Voxels per block edge (reference: 16).
+    pub block_resolution: usize,
+    /// Pixel stride of the samples that decide which blocks exist (reference: 4).
+    pub depth_sampling_stride: usize,
+}
+
+impl Default for TsdfParams {
+    fn default() -> Self {
+        Self {
+            voxel_m: 1.0 / 512.0,
+            sdf_trunc_m: 0.04,
+            depth_trunc_m: 4.0,
+            block_resolution: 16,
+            depth_sampling_stride: 4,
+        }
+    }
+}
+
+/// One depth map to fuse.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthFrame<'a> {
+    /// Intrinsics of the depth image.
+    pub camera: PinholeCamera,
+    /// Extrinsic: base frame to this depth image's camera frame.
+    pub camera_from_base: Matrix4<f64>,
+    /// Raw depth, row-major, `camera.width × camera.height`; 0 = no data.
+    pub raw: &'a [u16],
+    /// Metres per raw unit.
+    pub scale_m: f64,
+}
+
+/// An axis-aligned box in the base XY plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct XyBox {
+    pub min: [f64; 2],
+    pub max: [f64; 2],
+}
+
+impl XyBox {
+    #[must_use]
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        x >= self.min[0] && x <= self.max[0] && y >= self.min[1] && y <= self.max[1]
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    tsdf: Vec<f32>,
+    weight: Vec<f32>,
+}
+
+/// A sparse TSDF volume.
+#[derive(Debug, Clone)]
+pub struct Tsdf {
+    params: TsdfParams,
+    unit_m: f64,
+    map: HashMap<[i32; 3], usize>,
+    keys: Vec<[i32; 3]>,
+    blocks: Vec<Block>,
+}
+
+/// What went wrong fusing a frame.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TsdfError {
+    #[error("depth buffer has {got} pixels, the camera is {w}x{h}")]
+    SizeMismatch { got: usize, w: u32, h: u32 },
+    #[error("extrinsic is singular")]
+    SingularExtrinsic,
+    #[error("invalid parameters: {0}")]
+    Params(String),
+}
+
+impl TsdfParams {
+    pub fn validate(&self) -> Result<(), TsdfError> {
+        let ok = self.voxel_m.is_finite()
+            && self.voxel_m > 1e-4
+            && self.sdf_trunc_m.is_finite()
+            && self.sdf_trunc_m > self.voxel_m
+            && self.depth_trunc_m > 0.0
+            && (2..=64).contains(&self.block_resolution)
+            && (1..=64).contains(&self.depth_sampling_stride);
+        if ok {
+            Ok(())
+        } else {
+            Err(TsdfError::Params(format!("{self:?}")))
+        }
+    }
+}
+
+impl Tsdf {
+    pub fn new(params: TsdfParams) -> Result<Self, TsdfError> {
+        params.validate()?;
+        Ok(Self {
+            params,
+            unit_m: params.voxel_m * params.block_resolution as f64,
+            map: HashMap::new(),
+            keys: Vec::new(),
+            blocks: Vec::new(),
+        })
+    }
+
+    #[must_use]
+    pub fn params(&self) -> &TsdfParams {
+        &self.params
+    }
+
+    /// Number of allocated blocks.
+    #[must_use]
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Bytes held by voxel data.
+    #[must_use]
+    pub fn memory_bytes(&self) -> usize {
+        let r = self.params.block_resolution;
+        self.blocks.len() * r * r * r * 8
+    }
+
+    fn locate(&self, p: &Point3<f64>) -> [i32; 3] {
+        [
+            (p.x / self.unit_m).floor() as i32,
+            (p.y / self.unit_m).floor() as i32,
+            (p.z / self.unit_m).floor() as i32,
+        ]
+    }
+
+    fn open_block(&mut self, key: [i32; 3]) -> usize {
+        if let Some(&i) = self.map.get(&key) {
+            return i;
+        }
+        let n = self.params.block_resolution.pow(3);
+        let i = self.blocks.len();
+        self.blocks.push(Block {
+            tsdf: vec![0.0; n],
+            weight: vec![0.0; n],
+        });
+        self.keys.push(key);
+        self.map.insert(key, i);
+        i
+    }
+
+    /// Fuse one depth map. With `roi`, only blocks near depth samples whose
+    /// base-frame XY lies in the box are allocated. `threads` ≥ 1.
+    pub fn integrate(&mut self, frame: &DepthFrame<'_>, roi: Option<&XyBox>, threads: usize) -> Result<(), TsdfError> {
+        let (w, h) = (frame.camera.width as usize, frame.camera.height as usize);
+        if frame.raw.len() != w * h {
+            return Err(TsdfError::SizeMismatch {
+                got: frame.raw.len(),
+                w: frame.camera.width,
+                h: frame.camera.height,
+            });
+        }
+        let base_from_camera = frame.camera_from_base.try_inverse().ok_or(TsdfError::SingularExtrinsic)?;
+        // Depth in metres as Open3D's float image, truncated.
+        let trunc = self.params.depth_trunc_m as f32;
+        let depth: Vec<f32> = frame
+            .raw
+            .iter()
+            .map(|&r| {
+                let d = (f64::from(r) * frame.scale_m) as f32;
+                if d >= trunc {
+                    0.0
+                } else {
+                    d
+                }
+            })
+            .collect();
+        let cam = &frame.camera;
+        let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+        let (ifx, ify) = (1.0 / fx, 1.0 / fy);
+        let xx: Vec<f32> = (0..w).map(|u| (u as f32 - cx) * ifx).collect();
+        let yy: Vec<f32> = (0..h).map(|v| (v as f32 - cy) * ify).collect();
+        let mult: Vec<f32> = (0..w * h)
+            .map(|i| (1.0 + xx[i % w] * xx[i % w] + yy[i / w] * yy[i / w]).sqrt())
+            .collect();
+
+        // Blocks this view touches.
+        let t = self.params.sdf_trunc_m;
+        let stride = self.params.depth_sampling_stride;
+        let mut touched: HashSet<[i32; 3]> = HashSet::new();
+        for v in (0..h).step_by(stride) {
+            for u in (0..w).step_by(stride) {
+                let d = depth[v * w + u];
+                if d <= 0.0 {
+                    continue;
+                }
+                let z = f64::from(d);
+                let pc = nalgebra::Vector4::new((u as f64 - cam.cx) * z / cam.fx, (v as f64 - cam.cy) * z / cam.fy, z, 1.0);
+                let pb = base_from_camera * pc;
+                if let Some(b) = roi {
+                    if !b.contains(pb.x, pb.y) {
+                        continue;
+                    }
+                }
+                let lo = self.locate(&Point3::new(pb.x - t, pb.y - t, pb.z - t));
+                let hi = self.locate(&Point3::new(pb.x + t, pb.y + t, pb.z + t));
+                for bx in lo[0]..=hi[0] {
+                    for by in lo[1]..=hi[1] {
+                        for bz in lo[2]..=hi[2] {
+                            touched.insert([bx, by, bz]);
+                        }
+                    }
+                }
+            }
+        }
+        let mut flags = vec![false; self.blocks.len() + touched.len()];
+        for key in touched {
+            let i = self.open_block(key);
+            flags[i] = true;
+        }
+        let kernel = Kernel {
+            depth: &depth,
+            mult: &mult,
+            w,
+            h,
+            fx,
+            fy,
+            cx,
+            cy,
+            ext: frame.camera_from_base.cast::<f32>(),
+            camera: *cam,
+            voxel: self.params.voxel_m as f32,
+            trunc: self.params.sdf_trunc_m as f32,
+            res: self.params.block_resolution,
+            unit_m: self.unit_m,
+        };
+        let mut work: Vec<(&mut Block, [i32; 3])> = self
+            .blocks
+            .iter_mut()
+            .zip(self.keys.iter().copied())
+            .enumerate()
+            .filter(|(i, _)| flags[*i])
+            .map(|(_, b)| b)
+            .collect();
+        let threads = threads.max(1);
+        let chunk = work.len().div_ceil(threads).max(1);
+        std::thread::scope(|s| {
+            for part in work.chunks_mut(chunk) {
+                let kernel = &kernel;
+                std::thread::Builder::new()
+                    .name("tsdf-integrate".into())
+                    .spawn_scoped(s, move || {
+                        for (block, key) in part.iter_mut() {
+                            kernel.integrate_block(block, *key);
+                        }
+                    })
+                    .expect("spawning a scoped thread");
+            }
+        });
+        Ok(())
+    }
+
+    fn voxel(&self, block: usize, x: usize, y: usize, z: usize) -> (f32, f32) {
+        let r = self.params.block_resolution;
+        let i = (x * r + y) * r + z;
+        (self.blocks[block].tsdf[i], self.blocks[block].weight[i])
+    }
+
+    /// Value and weight at integer voxel (x, y, z) of `key`, with x, y, z in
+    /// 0..=res (res wraps into the next block); (0, 0) where unallocated.
+    fn voxel_across(&self, key: [i32; 3], mut idx: [usize; 3]) -> (f32, f32) {
+        let r = self.params.block_resolution;
+        let mut k = key;
+        for a in 0..3 {
+            if idx[a] >= r {
+                idx[a] -= r;
+                k[a] += 1;
+            }
+        }
+        match self.map.get(&k) {
+            Some(&b) => self.voxel(b, idx[0], idx[1], idx[2]),
+            None => (0.0, 0.0),
+        }
+    }
+
+    /// Zero-crossing surface points (Open3D `ExtractPointCloud`).
+    #[must_use]
+    pub fn extract_points(&self, threads: usize) -> Vec<Point3<f64>> {
+        let n = self.blocks.len();
+        let threads = threads.max(1);
+        let chunk = n.div_ceil(threads).max(1);
+        let mut parts: Vec<Vec<Point3<f64>>> = Vec::new();
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..n)
+                .step_by(chunk)
+                .map(|start| {
+                    std::thread::Builder::new()
+                        .name("tsdf-extract".into())
+                        .spawn_scoped(s, move || {
+                            let mut out = Vec::new();
+                            for b in start..(start + chunk).min(n) {
+                                self.extract_block(b, &mut out);
+                            }
+                            out
+                        })
+                        .expect("spawning a scoped thread")
+                })
+                .collect();
+            for h in handles {
+                parts.push(h.join().unwrap_or_default());
+            }
+        });
+        parts.concat()
+    }
+
+    fn extract_block(&self, b: usize, out: &mut Vec<Point3<f64>>) {
+        let r = self.params.block_resolution;
+        let vl = self.params.voxel_m;
+        let half = vl * 0.5;
+        let key = self.keys[b];
+        let origin = Vector3::new(f64::from(key[0]), f64::from(key[1]), f64::from(key[2])) * self.unit_m;
+        for x in 0..r {
+            for y in 0..r {
+                for z in 0..r {
+                    let (f0, w0) = self.voxel(b, x, y, z);
+                    if !(w0 != 0.0 && f0 < 0.98 && f0 >= -0.98) {
+                        continue;
+                    }
+                    let p0 = Vector3::new(half + vl * x as f64, half + vl * y as f64, half + vl * z as f64) + origin;
+                    for axis in 0..3 {
+                        let mut idx = [x, y, z];
+                        idx[axis] += 1;
+                        let (f1, w1) = if idx[axis] < r {
+                            self.voxel(b, idx[0], idx[1], idx[2])
+                        } else {
+                            self.voxel_across(key, idx)
+                        };
+                        if w1 != 0.0 && f1 < 0.98 && f1 >= -0.98 && f0 * f1 < 0.0 {
+                            let (r0, r1) = (f0.abs(), f1.abs());
+                            let mut p = p0;
+                            let p1 = p0[axis] + vl;
+                            p[axis] = (p0[axis] * f64::from(r1) + p1 * f64::from(r0)) / f64::from(r0 + r1);
+                            out.push(Point3::from(p));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Trilinearly interpolated TSDF at a point (Open3D `GetTSDFAt`); 0 where
+    /// no block is allocated.
+    #[must_use]
+    pub fn tsdf_at(&self, p: &Point3<f64>) -> f64 {
+        let vl = self.params.voxel_m;
+        let r = self.params.block_resolution;
+        let pl = p - Vector3::repeat(0.5 * vl);
+        let key = self.locate(&pl);
+        if !self.map.contains_key(&key) {
+            return 0.0;
+        }
+        let o = Vector3::new(f64::from(key[0]), f64::from(key[1]), f64::from(key[2])) * self.unit_m;
+        let g = (pl - o) / vl;
+        let mut idx0 = [0usize; 3];
+        let mut frac = [0.0; 3];
+        for a in 0..3 {
+            let i = (g[a].floor() as i64).clamp(0, r as i64 - 1);
+            idx0[a] = i as usize;
+            frac[a] = g[a] - i as f64;
+        }
+        let f = |dx: usize, dy: usize, dz: usize| f64::from(self.voxel_across(key, [idx0[0] + dx, idx0[1] + dy, idx0[2] + dz]).0);
+        let [rx, ry, rz] = frac;
+        (1.0 - rx) * ((1.0 - ry) * ((1.0 - rz) * f(0, 0, 0) + rz * f(0, 0, 1)) + ry * ((1.0 - rz) * f(0, 1, 0) + rz * f(0, 1, 1)))
+            + rx * ((1.0 - ry) * ((1.0 - rz) * f(1, 0, 0) + rz * f(1, 0, 1)) + ry * ((1.0 - rz) * f(1, 1, 0) + rz * f(1, 1, 1)))
+    }
+
+    /// TSDF gradient direction at a point (towards free space, i.e. towards
+    /// the cameras that saw it); `None` where the gradient vanishes.
+    #[must_use]
+    pub fn gradient_normal_at(&self, p: &Point3<f64>) -> Option<Vector3<f64>> {
+        let gap = 0.99 * self.params.voxel_m;
+        let mut n = Vector3::zeros();
+        for a in 0..3 {
+            let mut p0 = *p;
+            p0[a] -= gap;
+            let mut p1 = *p;
+            p1[a] += gap;
+            n[a] = self.tsdf_at(&p1) - self.tsdf_at(&p0);
+        }
+        let norm = n.norm();
+        (norm > 0.0 && norm.is_finite()).then(|| n / norm)
+    }
+}
+
+/// Per-frame constants of the voxel update.
+struct Kernel<'a> {
+    depth: &'a [f32],
+    mult: &'a [f32],
+    w: usize,
+    h: usize,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    ext: nalgebra::Matrix4<f32>,
+    camera: PinholeCamera,
+    voxel: f32,
+    trunc: f32,
+    res: usize,
+    unit_m: f64,
+}
+
+impl Kernel<'_> {
+    fn integrate_block(&self, block: &mut Block, key: [i32; 3]) {
+        let r = self.res;
+        let half = self.voxel * 0.5;
+        let origin = [
+            f64::from(key[0]) * self.unit_m,
+            f64::from(key[1]) * self.unit_m,
+            f64::from(key[2]) * self.unit_m,
+        ];
+        let e = &self.ext;
+        let step = [e[(0, 2)] * self.voxel, e[(1, 2)] * self.voxel, e[(2, 2)] * self.voxel];
+        let inv_trunc = 1.0 / self.trunc;
+        let safe_w = self.w as f32 - 0.0001;
+        let safe_h = self.h as f32 - 0.0001;
+        let distorted = self.camera.distortion != Distortion::None;
+        for x in 0..r {
+            for y in 0..r {
+                let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
+                let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
+                let pz = (f64::from(half) + origin[2]) as f32;
+                let mut c = [0f32; 3];
+                for (i, ci) in c.iter_mut().enumerate() {
+                    *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
+                }
+                for z in 0..r {
+                    if z > 0 {
+                        c[0] += step[0];
+                        c[1] += step[1];
+                        c[2] += step[2];
+                    }
+                    if c[2] <= 0.0 {
+                        continue;
+                    }
+                    let (u_f, v_f) = if distorted {
+                        // Rare path: depth streams with lens distortion.
+                        let pt = nalgebra::Point3::new(f64::from(c[0]), f64::from(c[1]), f64::from(c[2]));
+                        match self.camera.project(&pt) {
+                            Some(q) => (q.x as f32 + 0.5, q.y as f32 + 0.5),
+                            None => continue,
+                        }
+                    } else {
+                        (c[0] * self.fx / c[2] + self.cx + 0.5, c[1] * self.fy / c[2] + self.cy + 0.5)
+                    };
+                    if !(u_f >= 0.0001 && u_f < safe_w && v_f >= 0.0001 && v_f < safe_h) {
+                        continue;
+                    }
+                    let (u, v) = (u_f as usize, v_f as usize);
+                    let d = self.depth[v * self.w + u];
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let sdf = (d - c[2]) * self.mult[v * self.w + u];
+                    if sdf > -self.trunc {
+                        let tsdf = (sdf * inv_trunc).min(1.0);
+                        let i = (x * r + y) * r + z;
+                        let wt = block.weight[i];
+                        block.tsdf[i] = (block.tsdf[i] * wt + tsdf) / (wt + 1.0);
+                        block.weight[i] = wt + 1.0;
+                    }
+                }
+            }
+        }
+    }
+}

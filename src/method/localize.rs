@@ -1,0 +1,522 @@
+//! `localize`: one scene in, targets out. See `docs/method.md` for what
+//! each mode does and why.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use nalgebra::{Matrix3, Point2, Point3, Vector3};
+use serde::Serialize;
+
+use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
+use super::options::{LocalizeOptions, Mode};
+use super::surface::{build_surface, depth_poses, Surface, SurfaceStats};
+use super::targets::{front_target, side_target, ModelTrace, SignRule};
+use crate::geometry::rotation::{frame_from_z_and_x_hint, matrix_from_rotvec, rotvec_from_matrix, smallest_rotation};
+use crate::geometry::transform::{origin, transform_point};
+use crate::geometry::triangulate::projection_matrix;
+use crate::geometry::tsdf::{TsdfError, XyBox};
+use crate::scene::{Posture, Scene};
+
+/// Why nothing could be localized at all (per-target refusals are in
+/// [`TargetResult::error`] instead).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LocalizeError {
+    #[error("need at least 2 camera views, the scene has {0}")]
+    TooFewViews(usize),
+    #[error("no keypoints: at least 2 views need COCO-17 keypoints (keypoints.json or a pose model)")]
+    NoKeypoints,
+    #[error("view {view}: {why}")]
+    BadView { view: String, why: String },
+    #[error("invalid options: {0}")]
+    Options(String),
+    #[error("surface fusion failed: {0}")]
+    Fusion(#[from] TsdfError),
+    #[error("the fused surface is empty: no usable depth in any view")]
+    EmptySurface,
+}
+
+/// The ratio-model intermediates, reported for diagnostics.
+#[derive(Debug, Clone, Serialize)]
+pub struct Intermediate {
+    #[serde(rename = "F1_in_base")]
+    pub f1: [f64; 3],
+    #[serde(rename = "F2_in_base")]
+    pub f2: [f64; 3],
+    #[serde(rename = "F3_in_base")]
+    pub f3: [f64; 3],
+    pub t1: [f64; 3],
+    pub t2: [f64; 3],
+}
+
+/// One scan target.
+#[derive(Debug, Clone, Serialize)]
+pub struct TargetResult {
+    /// True when the target may be used (always true in paper mode once it
+    /// could be computed).
+    pub ok: bool,
+    /// Why it was refused.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub ratios: [f64; 2],
+    /// Keypoints the model used.
+    pub inputs: [&'static str; 2],
+    pub position_before_nn: Option<[f64; 3]>,
+    /// Query XY with the z of the nearest surface point.
+    pub position_in_base: Option<[f64; 3]>,
+    /// The nearest surface point itself.
+    pub nn_point_in_base: Option<[f64; 3]>,
+    pub normal_in_base: Option<[f64; 3]>,
+    /// X Y Z RX RY RZ (metres, rotation vector in radians), base frame.
+    pub probe_pose: Option<[f64; 6]>,
+    pub nn_xy_distance_m: Option<f64>,
+    /// Where the target lands in each colour image (x right, y down).
+    pub pixels: BTreeMap<String, [f64; 2]>,
+    pub intermediate: Option<Intermediate>,
+    pub warnings: Vec<String>,
+}
+
+/// The full result.
+#[derive(Debug, Clone, Serialize)]
+pub struct Localization {
+    pub mode: Mode,
+    pub posture: Posture,
+    /// Triangulated keypoints (before the surface update).
+    pub keypoints_in_base: BTreeMap<&'static str, [f64; 3]>,
+    pub keypoints: BTreeMap<&'static str, KeypointResult>,
+    pub targets: BTreeMap<String, TargetResult>,
+    pub surface: SurfaceStats,
+    pub warnings: Vec<String>,
+    pub timing_ms: BTreeMap<String, f64>,
+}
+
+fn arr(p: &Point3<f64>) -> [f64; 3] {
+    [p.x, p.y, p.z]
+}
+
+fn varr(v: &Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+/// Which targets to compute: paper mode always T1, T2, T4 (the reference
+/// computed all three from one capture); default mode by posture, mirrors
+/// included.
+fn target_names(mode: Mode, posture: Posture) -> Vec<&'static str> {
+    match (mode, posture) {
+        (Mode::Paper, _) => vec!["T1", "T2", "T4"],
+        (Mode::Default, Posture::Front) => vec!["T1", "T2", "T1L", "T2L"],
+        (Mode::Default, Posture::Side) => vec!["T4", "T4L"],
+        (Mode::Default, Posture::Unknown) => vec!["T1", "T2", "T4", "T1L", "T2L", "T4L"],
+    }
+}
+
+/// The keypoints a target's model uses: (P1, P2).
+fn target_inputs(name: &str) -> (Joint, Joint) {
+    match name {
+        "T1" | "T2" => (Joint::RightShoulder, Joint::LeftShoulder),
+        "T1L" | "T2L" => (Joint::LeftShoulder, Joint::RightShoulder),
+        "T4" => (Joint::RightShoulder, Joint::RightHip),
+        _ => (Joint::LeftShoulder, Joint::LeftHip),
+    }
+}
+
+fn is_side_model(name: &str) -> bool {
+    name.starts_with("T4")
+}
+
+fn is_left(name: &str) -> bool {
+    name.ends_with('L')
+}
+
+/// Localize the scan targets in one scene.
+pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, LocalizeError> {
+    let t_start = Instant::now();
+    opts.validate().map_err(LocalizeError::Options)?;
+    if scene.views.len() < 2 {
+        return Err(LocalizeError::TooFewViews(scene.views.len()));
+    }
+    if scene.views.iter().filter(|v| v.keypoints.is_some()).count() < 2 {
+        return Err(LocalizeError::NoKeypoints);
+    }
+    let mut warnings = Vec::new();
+    let mut timing = BTreeMap::new();
+    let paper = opts.mode == Mode::Paper;
+
+    // 1. Triangulate the four torso keypoints.
+    let t0 = Instant::now();
+    let mut obs = Vec::new();
+    for v in &scene.views {
+        if v.keypoints.as_ref().is_some_and(|k| k.len() != 17) {
+            return Err(LocalizeError::BadView {
+                view: v.name.clone(),
+                why: "keypoints must have the 17 COCO rows".into(),
+            });
+        }
+        let camera_from_base = v.base_from_color.try_inverse().ok_or_else(|| LocalizeError::BadView {
+            view: v.name.clone(),
+            why: "base_from_color is singular".into(),
+        })?;
+        obs.push(ViewObservation {
+            view: v,
+            projection: projection_matrix(&v.color_camera, &camera_from_base),
+        });
+    }
+    let gate = (!paper).then_some((opts.gates.min_confidence, opts.gates.max_reprojection_px));
+    let mut keypoints: BTreeMap<&'static str, KeypointResult> = Joint::ALL
+        .iter()
+        .map(|&j| (j.name(), triangulate_joint(j, &obs, gate, !paper)))
+        .collect();
+    timing.insert("triangulate".to_owned(), t0.elapsed().as_secs_f64() * 1e3);
+
+    // 2. Fuse the surface (default mode: only the region of interest).
+    let names = target_names(opts.mode, scene.posture);
+    if !paper && scene.posture == Posture::Unknown {
+        warnings.push("posture unknown: computing front and side targets from one capture".to_owned());
+    }
+    let (poses, pose_warnings) = depth_poses(scene, opts.mode);
+    warnings.extend(pose_warnings);
+    let roi = if paper || !opts.surface.use_roi {
+        None
+    } else {
+        let roi = region_of_interest(&keypoints, &names, opts);
+        if roi.is_none() {
+            warnings.push("no reliable keypoint to bound the region of interest: fusing the whole scene".to_owned());
+        }
+        roi
+    };
+    let surface = build_surface(scene, &poses, opts.mode, &opts.surface, roi, opts.threads)?;
+    for (k, v) in &surface.stats.timing_ms {
+        timing.insert(k.clone(), *v);
+    }
+    if surface.points.is_empty() {
+        return Err(LocalizeError::EmptySurface);
+    }
+
+    // 3. Depth-correct the keypoints (planar NN).
+    for kp in keypoints.values_mut() {
+        update_keypoint(kp, &surface, opts);
+    }
+
+    // 4. Targets.
+    let t4 = Instant::now();
+    let viewpoints: Vec<Point3<f64>> = poses.iter().flatten().map(origin).collect();
+    let mut targets = BTreeMap::new();
+    for name in names {
+        let t = compute_target(name, &keypoints, &surface, &viewpoints, scene, opts);
+        targets.insert(name.to_owned(), t);
+    }
+    timing.insert("targets".to_owned(), t4.elapsed().as_secs_f64() * 1e3);
+    timing.insert("total".to_owned(), t_start.elapsed().as_secs_f64() * 1e3);
+
+    let keypoints_in_base = keypoints
+        .iter()
+        .filter_map(|(n, k)| k.triangulated_in_base.map(|p| (*n, p)))
+        .collect();
+    Ok(Localization {
+        mode: opts.mode,
+        posture: scene.posture,
+        keypoints_in_base,
+        keypoints,
+        targets,
+        surface: surface.stats,
+        warnings,
+        timing_ms: timing,
+    })
+}
+
+/// Region of interest (default mode): the XY box around the reliable
+/// keypoints and the targets they predict (from the triangulated, not yet
+/// depth-corrected keypoints), grown by `roi_margin_m`. The margin covers
+/// the normal-estimation radius, so every query and every neighbour of its
+/// nearest point lies inside the box.
+fn region_of_interest(
+    keypoints: &BTreeMap<&'static str, KeypointResult>,
+    names: &[&str],
+    opts: &LocalizeOptions,
+) -> Option<XyBox> {
+    let good = |j: Joint| keypoints.get(j.name()).filter(|k| k.ok).and_then(|k| point(k.triangulated_in_base));
+    let mut xy: Vec<[f64; 2]> = Joint::ALL.iter().filter_map(|&j| good(j)).map(|p| [p.x, p.y]).collect();
+    if xy.is_empty() {
+        return None;
+    }
+    for name in names {
+        let (a, b) = target_inputs(name);
+        let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else { continue };
+        // Either sign of t2: the box must hold the target whichever way it goes.
+        for sign in [1.0, -1.0] {
+            let hint = SignRule::Towards(Vector3::new(sign, sign, 0.0));
+            let m = if is_side_model(name) {
+                side_target(&pa, &pb, r, hint)
+            } else {
+                front_target(&pa, &pb, r, hint)
+            };
+            if let Some(m) = m {
+                xy.push([m.target.x, m.target.y]);
+                let flipped = m.p3 - (m.target - m.p3);
+                xy.push([flipped.x, flipped.y]);
+            }
+        }
+    }
+    let m = opts.surface.roi_margin_m;
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in &xy {
+        for a in 0..2 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    Some(XyBox {
+        min: [lo[0] - m, lo[1] - m],
+        max: [hi[0] + m, hi[1] + m],
+    })
+}
+
+fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOptions) {
+    let Some(p) = point(kp.triangulated_in_base) else { return };
+    let Some(hit) = surface.nearest_xy(&p) else { return };
+    kp.after_nn_in_base = Some([p.x, p.y, hit.point.z]);
+    kp.nn_xy_distance_m = Some(hit.xy_distance_m);
+    let dz = hit.point.z - p.z;
+    kp.depth_correction_m = Some(dz);
+    let g = &opts.gates;
+    let mut problems = Vec::new();
+    if hit.xy_distance_m > g.max_nn_xy_m {
+        problems.push(format!(
+            "nearest surface point is {:.0} mm away in XY (limit {:.0} mm): not on the observed surface",
+            hit.xy_distance_m * 1e3,
+            g.max_nn_xy_m * 1e3
+        ));
+    }
+    if dz.abs() > g.max_depth_correction_m {
+        problems.push(format!(
+            "triangulated point lies {:.0} mm {} the surface (limit {:.0} mm): a faulty detection",
+            dz.abs() * 1e3,
+            if dz > 0.0 { "below" } else { "above" },
+            g.max_depth_correction_m * 1e3
+        ));
+    }
+    if opts.mode == Mode::Default && !problems.is_empty() {
+        kp.ok = false;
+    }
+    kp.problems.extend(problems);
+}
+
+/// The direction from the subject towards the cameras: anterior for a
+/// supine subject seen from above (the cell's design), independent of how
+/// the base frame is oriented.
+fn anterior(at: &Point3<f64>, viewpoints: &[Point3<f64>]) -> Option<Vector3<f64>> {
+    if viewpoints.is_empty() {
+        return None;
+    }
+    let mean = viewpoints.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / viewpoints.len() as f64;
+    let d = mean - at.coords;
+    let n = d.norm();
+    (n > 1e-6).then(|| d / n)
+}
+
+fn refused(name: &str, ratios: [f64; 2], inputs: [&'static str; 2], why: String) -> TargetResult {
+    let _ = name;
+    TargetResult {
+        ok: false,
+        error: Some(why),
+        ratios,
+        inputs,
+        position_before_nn: None,
+        position_in_base: None,
+        nn_point_in_base: None,
+        normal_in_base: None,
+        probe_pose: None,
+        nn_xy_distance_m: None,
+        pixels: BTreeMap::new(),
+        intermediate: None,
+        warnings: Vec::new(),
+    }
+}
+
+fn compute_target(
+    name: &str,
+    keypoints: &BTreeMap<&'static str, KeypointResult>,
+    surface: &Surface,
+    viewpoints: &[Point3<f64>],
+    scene: &Scene,
+    opts: &LocalizeOptions,
+) -> TargetResult {
+    let paper = opts.mode == Mode::Paper;
+    let (ja, jb) = target_inputs(name);
+    let inputs = [ja.name(), jb.name()];
+    let r = opts.ratios.for_target(name).unwrap_or(opts.ratios.t1);
+    let ratios = [r.r1, r.r2];
+    let mut warnings = Vec::new();
+    // Inputs: depth-corrected keypoints that passed the gates.
+    let mut pts = Vec::new();
+    for j in [ja, jb] {
+        let Some(k) = keypoints.get(j.name()) else {
+            return refused(name, ratios, inputs, format!("{} missing", j.name()));
+        };
+        match (k.ok, point(k.after_nn_in_base)) {
+            (true, Some(p)) => pts.push(p),
+            (_, p) => {
+                let why = if k.problems.is_empty() { "not triangulated".to_owned() } else { k.problems.join("; ") };
+                if paper {
+                    if let Some(p) = p {
+                        warnings.push(format!("input {} is unreliable: {why}", j.name()));
+                        pts.push(p);
+                        continue;
+                    }
+                }
+                return refused(name, ratios, inputs, format!("needs {}, which is unusable: {why}", j.name()));
+            }
+        }
+    }
+    if paper {
+        for j in [ja, jb] {
+            if let Some(k) = keypoints.get(j.name()) {
+                if k.ok && !k.problems.is_empty() {
+                    warnings.push(format!("input {} is doubtful: {}", j.name(), k.problems.join("; ")));
+                }
+            }
+        }
+    }
+    let (p1, p2) = (pts[0], pts[1]);
+
+    // Sign of t2 and the cranial direction used for the probe's roll.
+    let (rule, cranial) = if paper {
+        (SignRule::PaperBaseFrame, None)
+    } else {
+        match anatomical_rule(name, &p1, &p2, keypoints, viewpoints) {
+            Ok(v) => v,
+            Err(why) => return refused(name, ratios, inputs, why),
+        }
+    };
+    let model = if is_side_model(name) {
+        side_target(&p1, &p2, r, rule)
+    } else {
+        front_target(&p1, &p2, r, rule)
+    };
+    let Some(m) = model else {
+        return refused(
+            name,
+            ratios,
+            inputs,
+            format!("{} and {} coincide or are vertically aligned", ja.name(), jb.name()),
+        );
+    };
+    place_on_surface(name, &m, ratios, inputs, surface, scene, opts, cranial, warnings)
+}
+
+/// Default mode's t2 direction (caudal for T1/T2, medial for T4) and the
+/// cranial direction, from the keypoints and the camera side only.
+fn anatomical_rule(
+    name: &str,
+    p1: &Point3<f64>,
+    p2: &Point3<f64>,
+    keypoints: &BTreeMap<&'static str, KeypointResult>,
+    viewpoints: &[Point3<f64>],
+) -> Result<(SignRule, Option<Vector3<f64>>), String> {
+    let mid = Point3::from((p1.coords + p2.coords) / 2.0);
+    let a = anterior(&mid, viewpoints).ok_or("no camera pose to tell anterior from posterior")?;
+    let good = |j: Joint| keypoints.get(j.name()).filter(|k| k.ok).and_then(|k| point(k.after_nn_in_base));
+    if is_side_model(name) {
+        // p1 shoulder → p2 hip is caudal; patient's left = anterior × caudal.
+        let caudal = (p2 - p1).normalize();
+        let left = a.cross(&caudal);
+        let medial = if is_left(name) { -left } else { left };
+        Ok((SignRule::Towards(medial), Some(-caudal)))
+    } else {
+        // Patient's left × anterior = caudal (right-handed LPS).
+        let (r_sh, l_sh) = if is_left(name) { (p2, p1) } else { (p1, p2) };
+        let caudal = (l_sh - r_sh).cross(&a);
+        if caudal.norm() < 1e-9 {
+            return Err("shoulder line points at the cameras: cannot tell caudal".into());
+        }
+        let caudal = caudal.normalize();
+        if let (Some(lh), Some(rh)) = (good(Joint::LeftHip), good(Joint::RightHip)) {
+            let hips = Point3::from((lh.coords + rh.coords) / 2.0);
+            if (hips - mid).dot(&caudal) <= 0.0 {
+                return Err("inconsistent keypoints: the hips are not caudal of the shoulders given the left/right labels".into());
+            }
+        }
+        Ok((SignRule::Towards(caudal), Some(-caudal)))
+    }
+}
+
+fn place_on_surface(
+    name: &str,
+    m: &ModelTrace,
+    ratios: [f64; 2],
+    inputs: [&'static str; 2],
+    surface: &Surface,
+    scene: &Scene,
+    opts: &LocalizeOptions,
+    cranial: Option<Vector3<f64>>,
+    mut warnings: Vec<String>,
+) -> TargetResult {
+    let paper = opts.mode == Mode::Paper;
+    let mut t = refused(name, ratios, inputs, String::new());
+    t.error = None;
+    t.position_before_nn = Some(arr(&m.target));
+    t.intermediate = Some(Intermediate {
+        f1: arr(&m.p1),
+        f2: arr(&m.p2),
+        f3: arr(&m.p3),
+        t1: varr(&m.t1),
+        t2: varr(&m.t2),
+    });
+    let Some(hit) = surface.nearest_xy(&m.target) else {
+        t.error = Some("no surface".into());
+        return t;
+    };
+    let pos = Point3::new(m.target.x, m.target.y, hit.point.z);
+    t.position_in_base = Some(arr(&pos));
+    t.nn_point_in_base = Some(arr(&hit.point));
+    t.normal_in_base = Some(varr(&hit.normal));
+    t.nn_xy_distance_m = Some(hit.xy_distance_m);
+    let mut problems = Vec::new();
+    if hit.xy_distance_m > opts.gates.max_nn_xy_m {
+        problems.push(format!(
+            "nearest surface point is {:.0} mm away in XY (limit {:.0} mm): the target is outside the observed surface",
+            hit.xy_distance_m * 1e3,
+            opts.gates.max_nn_xy_m * 1e3
+        ));
+    }
+    let mut visible = 0;
+    for v in &scene.views {
+        let Some(cam_from_base) = v.base_from_color.try_inverse() else { continue };
+        if let Some(px) = v.color_camera.project(&transform_point(&cam_from_base, &pos)) {
+            t.pixels.insert(v.name.clone(), [px.x, px.y]);
+            if v.color_camera.contains(&Point2::new(px.x, px.y)) {
+                visible += 1;
+            } else {
+                warnings.push(format!("projects outside the {} image at ({:.0}, {:.0})", v.name, px.x, px.y));
+            }
+        }
+    }
+    if visible == 0 {
+        problems.push("outside every camera image: nobody can check it".into());
+    }
+    // Probe pose: tool Z = −normal.
+    let tool_z = -hit.normal;
+    let rot = if paper {
+        let start = matrix_from_rotvec(&Vector3::from(opts.paper_start_rotvec));
+        smallest_rotation(&start.column(2).into_owned(), &tool_z).map(|r| r.matrix() * start)
+    } else {
+        let hint = cranial.unwrap_or_else(Vector3::y);
+        frame_from_z_and_x_hint(&tool_z, &hint)
+            .or_else(|| frame_from_z_and_x_hint(&tool_z, &Vector3::x()))
+    };
+    let at = if paper { hit.point } else { pos };
+    if let Some(rot) = rot {
+        let rv = rotvec_from_matrix(&Matrix3::from(rot));
+        t.probe_pose = Some([at.x, at.y, at.z, rv.x, rv.y, rv.z]);
+    }
+    if paper {
+        warnings.extend(problems);
+    } else if !problems.is_empty() {
+        t.ok = false;
+        t.error = Some(problems.join("; "));
+        t.warnings = warnings;
+        return t;
+    }
+    t.ok = true;
+    t.warnings = warnings;
+    t
+}

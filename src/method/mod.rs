@@ -1,0 +1,15 @@
+//! The localization method (METHOD.md): keypoints → triangulation → fused
+//! surface → ratio-model targets → surface normal → probe pose.
+//!
+//! Pure: takes a [`crate::scene::Scene`] and options, returns a
+//! [`localize::Localization`]. No I/O, no async, no hardware.
+
+pub mod keypoints;
+pub mod localize;
+pub mod options;
+pub mod surface;
+pub mod targets;
+
+pub use localize::{localize, LocalizeError, Localization, TargetResult};
+pub use options::{Gates, LocalizeOptions, Mode, SurfaceOptions};
+pub use targets::{RatioSet, Ratios};

@@ -1,0 +1,149 @@
+//! Localization options: the mode, the ratios, the surface parameters and
+//! the gates that default mode applies. Defaults are documented per field;
+//! [`LocalizeOptions::validate`] rejects out-of-range values (never clamps).
+
+use serde::{Deserialize, Serialize};
+
+use super::targets::RatioSet;
+use crate::geometry::tsdf::TsdfParams;
+
+/// Which method to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The method as published, quirks included (for comparison only).
+    Paper,
+    /// pleura's method: registered depth, oriented normals, anatomical
+    /// directions, gated inputs, bounded nearest-neighbour search.
+    Default,
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "paper" => Ok(Self::Paper),
+            "default" => Ok(Self::Default),
+            other => Err(format!("unknown mode {other:?} (paper or default)")),
+        }
+    }
+}
+
+/// Refusal thresholds of default mode. Paper mode reports the same checks
+/// as warnings and refuses nothing.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Gates {
+    /// A view's keypoint is used only at or above this confidence (0–1;
+    /// default 0.3: ViTPose's shoulders on the real capture score 0.72–0.91,
+    /// its hidden hips 0.15–0.20).
+    pub min_confidence: f64,
+    /// Largest reprojection error of a triangulated keypoint in any view
+    /// used, pixels (default 8: two views that disagree by more than that
+    /// are not seeing the same joint).
+    pub max_reprojection_px: f64,
+    /// Largest planar distance from a query to the nearest surface point,
+    /// metres (default 0.01: one down-sampling voxel; farther means the
+    /// surface was not observed there).
+    pub max_nn_xy_m: f64,
+    /// Largest |z_surface − z_triangulated| of a keypoint, metres (default
+    /// 0.08: joints lie a few cm under the skin; a detection 0.5 m below the
+    /// surface is wrong).
+    pub max_depth_correction_m: f64,
+}
+
+impl Default for Gates {
+    fn default() -> Self {
+        Self {
+            min_confidence: 0.3,
+            max_reprojection_px: 8.0,
+            max_nn_xy_m: 0.01,
+            max_depth_correction_m: 0.08,
+        }
+    }
+}
+
+/// Surface reconstruction parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SurfaceOptions {
+    pub tsdf: TsdfParams,
+    /// Down-sampling voxel, metres (reference 0.01).
+    pub downsample_m: f64,
+    /// Normal estimation radius, metres (reference 0.1).
+    pub normal_radius_m: f64,
+    /// Normal estimation neighbour cap (reference 30).
+    pub normal_max_nn: usize,
+    /// Fuse only the region of interest around the subject (default mode;
+    /// paper mode always fuses the whole scene, as the reference).
+    pub use_roi: bool,
+    /// Margin of the region of interest around keypoints and predicted
+    /// targets, metres (default 0.15: the normal radius plus slack).
+    pub roi_margin_m: f64,
+}
+
+impl Default for SurfaceOptions {
+    fn default() -> Self {
+        Self {
+            tsdf: TsdfParams::default(),
+            downsample_m: 0.01,
+            normal_radius_m: 0.1,
+            normal_max_nn: 30,
+            use_roi: true,
+            roi_margin_m: 0.15,
+        }
+    }
+}
+
+/// Everything `localize` needs besides the scene.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalizeOptions {
+    pub mode: Mode,
+    pub ratios: RatioSet,
+    pub surface: SurfaceOptions,
+    pub gates: Gates,
+    /// Worker threads for fusion and normals (≥ 1).
+    pub threads: usize,
+    /// Paper mode: the tool orientation the smallest rotation starts from
+    /// (rotation vector; default tool Z pointing down, `[π, 0, 0]`).
+    pub paper_start_rotvec: [f64; 3],
+}
+
+impl LocalizeOptions {
+    /// Defaults for a mode.
+    #[must_use]
+    pub fn new(mode: Mode) -> Self {
+        Self {
+            mode,
+            ratios: RatioSet::REFERENCE_DEFAULT,
+            surface: SurfaceOptions::default(),
+            gates: Gates::default(),
+            threads: std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+            paper_start_rotvec: [std::f64::consts::PI, 0.0, 0.0],
+        }
+    }
+
+    /// Reject values outside their documented ranges.
+    pub fn validate(&self) -> Result<(), String> {
+        let g = &self.gates;
+        let s = &self.surface;
+        let checks: [(bool, &str); 9] = [
+            ((0.0..=1.0).contains(&g.min_confidence), "gates.min_confidence must be in [0, 1]"),
+            (g.max_reprojection_px > 0.0 && g.max_reprojection_px.is_finite(), "gates.max_reprojection_px must be > 0"),
+            (g.max_nn_xy_m > 0.0 && g.max_nn_xy_m <= 0.2, "gates.max_nn_xy_m must be in (0, 0.2]"),
+            (
+                g.max_depth_correction_m > 0.0 && g.max_depth_correction_m <= 0.5,
+                "gates.max_depth_correction_m must be in (0, 0.5]",
+            ),
+            (s.downsample_m >= 0.002 && s.downsample_m <= 0.05, "surface.downsample_m must be in [0.002, 0.05]"),
+            (s.normal_radius_m > s.downsample_m && s.normal_radius_m <= 0.5, "surface.normal_radius_m must be in (downsample_m, 0.5]"),
+            ((3..=500).contains(&s.normal_max_nn), "surface.normal_max_nn must be in [3, 500]"),
+            (s.roi_margin_m >= s.normal_radius_m && s.roi_margin_m <= 1.0, "surface.roi_margin_m must be in [normal_radius_m, 1]"),
+            (self.threads >= 1 && self.threads <= 256, "threads must be in [1, 256]"),
+        ];
+        if let Some((_, why)) = checks.iter().find(|(ok, _)| !ok) {
+            return Err((*why).to_owned());
+        }
+        s.tsdf.validate().map_err(|e| e.to_string())
+    }
+}

@@ -1,0 +1,166 @@
+//! The fused surface: TSDF over all depth views → zero-crossing points →
+//! voxel down-sampling → normals, with a planar (XY) k-d tree for the
+//! nearest-neighbour depth/normal update of METHOD.md step 6.
+
+use nalgebra::{Matrix4, Point3, Vector3};
+use serde::Serialize;
+
+use super::options::{Mode, SurfaceOptions};
+use crate::geometry::cloud::{estimate_normals, orient_towards_nearest, voxel_down_sample, GridAnchor};
+use crate::geometry::kdtree::KdTree;
+use crate::geometry::tsdf::{DepthFrame, Tsdf, TsdfError, XyBox};
+use crate::geometry::transform::origin;
+use crate::scene::Scene;
+
+/// The surface the targets are placed on.
+pub struct Surface {
+    pub points: Vec<Point3<f64>>,
+    pub normals: Vec<Vector3<f64>>,
+    xy: KdTree<2>,
+    pub stats: SurfaceStats,
+}
+
+/// What was built, for the report and the benchmark.
+#[derive(Debug, Clone, Serialize)]
+pub struct SurfaceStats {
+    pub blocks: usize,
+    pub tsdf_memory_bytes: usize,
+    pub raw_points: usize,
+    pub points: usize,
+    /// The XY region fused, if restricted: `[min_x, min_y, max_x, max_y]`.
+    pub roi_xy: Option<[f64; 4]>,
+    pub timing_ms: Vec<(String, f64)>,
+}
+
+/// Result of a planar nearest-neighbour lookup.
+#[derive(Debug, Clone, Copy)]
+pub struct NnHit {
+    pub index: usize,
+    pub point: Point3<f64>,
+    pub normal: Vector3<f64>,
+    pub xy_distance_m: f64,
+}
+
+/// The depth sensors' poses in the base frame for a mode, and a warning per
+/// view whose depth-to-colour extrinsic is unknown.
+#[must_use]
+pub fn depth_poses(scene: &Scene, mode: Mode) -> (Vec<Option<Matrix4<f64>>>, Vec<String>) {
+    let mut warnings = Vec::new();
+    let poses = scene
+        .views
+        .iter()
+        .map(|v| match (mode, v.color_from_depth) {
+            // The reference integrates depth with the colour sensor's pose.
+            (Mode::Paper, _) => Some(v.base_from_color),
+            (Mode::Default, Some(c)) => Some(v.base_from_color * c),
+            (Mode::Default, None) => {
+                warnings.push(format!(
+                    "{}: color_from_depth unknown, depth treated as co-located with colour (about 15 mm misregistration on a D415)",
+                    v.name
+                ));
+                Some(v.base_from_color)
+            }
+        })
+        .collect();
+    (poses, warnings)
+}
+
+fn ms(t: std::time::Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Fuse the scene's depth maps and build the down-sampled, normal-bearing
+/// cloud. `roi` restricts fusion to an XY box.
+pub fn build_surface(
+    scene: &Scene,
+    base_from_depth: &[Option<Matrix4<f64>>],
+    mode: Mode,
+    opts: &SurfaceOptions,
+    roi: Option<XyBox>,
+    threads: usize,
+) -> Result<Surface, TsdfError> {
+    let mut timing = Vec::new();
+    let t0 = std::time::Instant::now();
+    let mut tsdf = Tsdf::new(opts.tsdf)?;
+    let mut viewpoints = Vec::new();
+    for (view, pose) in scene.views.iter().zip(base_from_depth) {
+        let Some(pose) = pose else { continue };
+        let camera_from_base = pose.try_inverse().ok_or(TsdfError::SingularExtrinsic)?;
+        viewpoints.push(origin(pose));
+        tsdf.integrate(
+            &DepthFrame {
+                camera: view.depth_camera,
+                camera_from_base,
+                raw: &view.depth_raw,
+                scale_m: view.depth_scale_m,
+            },
+            roi.as_ref(),
+            threads,
+        )?;
+    }
+    timing.push(("tsdf_integrate".to_owned(), ms(t0)));
+    let t1 = std::time::Instant::now();
+    let raw = tsdf.extract_points(threads);
+    timing.push(("tsdf_extract".to_owned(), ms(t1)));
+    let t2 = std::time::Instant::now();
+    let anchor = match mode {
+        Mode::Paper => GridAnchor::MinBound,
+        Mode::Default => GridAnchor::Lattice,
+    };
+    let points = voxel_down_sample(&raw, opts.downsample_m, anchor);
+    timing.push(("downsample".to_owned(), ms(t2)));
+    let t3 = std::time::Instant::now();
+    let pca = estimate_normals(&points, opts.normal_radius_m, opts.normal_max_nn, threads);
+    let normals: Vec<Vector3<f64>> = points
+        .iter()
+        .zip(pca)
+        .map(|(p, n)| match mode {
+            // Open3D leaves PCA normals unoriented but flips each to agree
+            // with the TSDF-gradient normal it inherited; we evaluate that
+            // gradient at the down-sampled point.
+            Mode::Paper => {
+                let g = tsdf.gradient_normal_at(p);
+                match (n, g) {
+                    (Some(n), Some(g)) if n.dot(&g) < 0.0 => -n,
+                    (Some(n), _) => n,
+                    (None, Some(g)) => g,
+                    (None, None) => Vector3::z(),
+                }
+            }
+            Mode::Default => {
+                let n = n.or_else(|| tsdf.gradient_normal_at(p)).unwrap_or_else(Vector3::z);
+                orient_towards_nearest(p, &n, &viewpoints)
+            }
+        })
+        .collect();
+    timing.push(("normals".to_owned(), ms(t3)));
+    let xy = KdTree::new(points.iter().map(|p| [p.x, p.y]).collect());
+    let stats = SurfaceStats {
+        blocks: tsdf.block_count(),
+        tsdf_memory_bytes: tsdf.memory_bytes(),
+        raw_points: raw.len(),
+        points: points.len(),
+        roi_xy: roi.map(|b| [b.min[0], b.min[1], b.max[0], b.max[1]]),
+        timing_ms: timing,
+    };
+    Ok(Surface {
+        points,
+        normals,
+        xy,
+        stats,
+    })
+}
+
+impl Surface {
+    /// The surface point nearest to `p` in base XY (METHOD.md step 6).
+    #[must_use]
+    pub fn nearest_xy(&self, p: &Point3<f64>) -> Option<NnHit> {
+        let n = self.xy.nearest(&[p.x, p.y])?;
+        Some(NnHit {
+            index: n.index,
+            point: self.points[n.index],
+            normal: self.normals[n.index],
+            xy_distance_m: n.dist2.sqrt(),
+        })
+    }
+}

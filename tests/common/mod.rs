@@ -1,0 +1,46 @@
+//! Shared helpers of the integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// The real captures in `../shared/fixtures` (or `$PLEURA_SHARED_FIXTURES`).
+/// `None`, with a line saying so, where they are absent: they are not ours to
+/// redistribute, so a user's checkout does not have them.
+pub fn shared_fixture(name: &str) -> Option<PathBuf> {
+    let base = std::env::var_os("PLEURA_SHARED_FIXTURES")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"), PathBuf::from);
+    let dir = base.join(name);
+    if dir.join("capture.json").is_file() {
+        Some(dir)
+    } else {
+        eprintln!(
+            "SKIPPED: shared fixture {} not found (set PLEURA_SHARED_FIXTURES to the folder holding it)",
+            dir.display()
+        );
+        None
+    }
+}
+
+/// The project's own generated capture.
+pub fn sim_fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("sim-fixtures").join(name)
+}
+
+pub fn v3(v: &serde_json::Value) -> [f64; 3] {
+    let a = v.as_array().expect("array");
+    [a[0].as_f64().expect("f64"), a[1].as_f64().expect("f64"), a[2].as_f64().expect("f64")]
+}
+
+pub fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Angle between two directions in degrees, optionally ignoring sign.
+pub fn angle_deg(a: [f64; 3], b: [f64; 3], up_to_sign: bool) -> f64 {
+    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let na = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    let nb = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt();
+    let c = (dot / (na * nb)).clamp(-1.0, 1.0);
+    let c = if up_to_sign { c.abs() } else { c };
+    c.acos().to_degrees()
+}
