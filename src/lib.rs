@@ -8,3 +8,6 @@ pub mod geometry;
 pub mod ingest;
 pub mod method;
 pub mod scene;
+pub mod config;
+pub mod overlay;
+pub mod synth_simple;

@@ -1,1 +1,64 @@
-fn main(){}
+//! The `pleura` command line. The binary owns I/O, logging and exit codes;
+//! the method lives in the library.
+
+mod cmd;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Exit code for bad configuration or usage (sysexits EX_USAGE).
+pub const EXIT_CONFIG: u8 = 64;
+/// Exit code for a malformed capture (sysexits EX_DATAERR).
+pub const EXIT_DATA: u8 = 65;
+/// Exit code when localization ran but refused at least one target.
+pub const EXIT_REFUSED: u8 = 3;
+
+#[derive(Parser)]
+#[command(name = "pleura", version, about = "Robotic lung-ultrasound cell: scan-target localization")]
+struct Cli {
+    /// Configuration file (TOML); defaults apply where it is silent.
+    #[arg(long, global = true)]
+    config: Option<std::path::PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Localize the scan targets in one capture folder.
+    Localize(cmd::localize::Args),
+    /// Time fusion + targets on a capture; prints the median and peak memory.
+    Bench(cmd::bench::Args),
+    /// Write the project's own synthetic torso capture (exact truth).
+    MakeFixture(cmd::fixture::Args),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("PLEURA_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .init();
+    let cli = Cli::parse();
+    let cfg = match cmd::load_config(cli.config.as_deref()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("pleura: bad configuration: {e:#}");
+            return ExitCode::from(EXIT_CONFIG);
+        }
+    };
+    let r = match cli.command {
+        Command::Localize(a) => cmd::localize::run(&a, &cfg),
+        Command::Bench(a) => cmd::bench::run(&a, &cfg),
+        Command::MakeFixture(a) => cmd::fixture::run(&a),
+    };
+    match r {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("pleura: {:#}", e.error);
+            ExitCode::from(e.code)
+        }
+    }
+}

@@ -16,10 +16,40 @@
 //! is identical to the full volume's.
 
 use std::collections::{HashMap, HashSet};
+use std::hash::{BuildHasherDefault, Hasher};
 
 use nalgebra::{Matrix4, Point3, Vector3};
 
 use super::camera::{Distortion, PinholeCamera};
+
+/// A multiply-rotate hasher for small integer keys (block coordinates):
+/// SipHash's DoS resistance buys nothing here and costs most of the time
+/// spent deciding which blocks a frame touches.
+#[derive(Default, Clone, Copy)]
+pub struct BlockHasher(u64);
+
+impl Hasher for BlockHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_i32(&mut self, i: i32) {
+        self.write_u64(u64::from(i as u32));
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(5) ^ i).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_usize(&mut self, i: usize) {
+        self.write_u64(i as u64);
+    }
+}
+
+type BlockMap<V> = HashMap<[i32; 3], V, BuildHasherDefault<BlockHasher>>;
+type BlockSet = HashSet<[i32; 3], BuildHasherDefault<BlockHasher>>;
 
 /// Fusion parameters (defaults are the reference's).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -80,6 +110,8 @@ impl XyBox {
 struct Block {
     tsdf: Vec<f32>,
     weight: Vec<f32>,
+    /// Some voxel has |tsdf| < 0.98: the block can hold surface points.
+    near_surface: bool,
 }
 
 /// A sparse TSDF volume.
@@ -87,7 +119,7 @@ struct Block {
 pub struct Tsdf {
     params: TsdfParams,
     unit_m: f64,
-    map: HashMap<[i32; 3], usize>,
+    map: BlockMap<usize>,
     keys: Vec<[i32; 3]>,
     blocks: Vec<Block>,
 }
@@ -126,7 +158,7 @@ impl Tsdf {
         Ok(Self {
             params,
             unit_m: params.voxel_m * params.block_resolution as f64,
-            map: HashMap::new(),
+            map: BlockMap::default(),
             keys: Vec::new(),
             blocks: Vec::new(),
         })
@@ -167,6 +199,7 @@ impl Tsdf {
         self.blocks.push(Block {
             tsdf: vec![0.0; n],
             weight: vec![0.0; n],
+            near_surface: false,
         });
         self.keys.push(key);
         self.map.insert(key, i);
@@ -211,7 +244,7 @@ impl Tsdf {
         // Blocks this view touches.
         let t = self.params.sdf_trunc_m;
         let stride = self.params.depth_sampling_stride;
-        let mut touched: HashSet<[i32; 3]> = HashSet::new();
+        let mut touched = BlockSet::default();
         for v in (0..h).step_by(stride) {
             for u in (0..w).step_by(stride) {
                 let d = depth[v * w + u];
@@ -343,6 +376,9 @@ impl Tsdf {
         let half = vl * 0.5;
         let key = self.keys[b];
         let origin = Vector3::new(f64::from(key[0]), f64::from(key[1]), f64::from(key[2])) * self.unit_m;
+        if !self.blocks[b].near_surface {
+            return;
+        }
         for x in 0..r {
             for y in 0..r {
                 for z in 0..r {
@@ -449,6 +485,7 @@ impl Kernel<'_> {
         let safe_w = self.w as f32 - 0.0001;
         let safe_h = self.h as f32 - 0.0001;
         let distorted = self.camera.distortion != Distortion::None;
+        let mut near = false;
         for x in 0..r {
             for y in 0..r {
                 let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
@@ -490,11 +527,15 @@ impl Kernel<'_> {
                         let tsdf = (sdf * inv_trunc).min(1.0);
                         let i = (x * r + y) * r + z;
                         let wt = block.weight[i];
-                        block.tsdf[i] = (block.tsdf[i] * wt + tsdf) / (wt + 1.0);
+                        let f = (block.tsdf[i] * wt + tsdf) / (wt + 1.0);
+                        block.tsdf[i] = f;
                         block.weight[i] = wt + 1.0;
+                        near |= f < 0.98 && f >= -0.98;
                     }
                 }
             }
         }
+        // Conservative: once near, a block stays a candidate for extraction.
+        block.near_surface |= near;
     }
 }

@@ -1,0 +1,80 @@
+//! `pleura bench`: fusion + targets, timed over repeated runs.
+
+use std::path::PathBuf;
+
+use pleura::config::PleuraConfig;
+use pleura::method::{localize, Mode};
+
+use super::Failure;
+
+/// The goal for fusion + targets on 2 cores, milliseconds.
+const GOAL_MS: f64 = 50.0;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Capture folder; default: the real capture in ../shared/fixtures if
+    /// present, else the project's own synthetic capture.
+    pub capture: Option<PathBuf>,
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    #[arg(long)]
+    pub mode: Option<Mode>,
+}
+
+fn default_capture() -> PathBuf {
+    let shared = std::env::var_os("PLEURA_SHARED_FIXTURES")
+        .map_or_else(|| PathBuf::from("../shared/fixtures"), PathBuf::from)
+        .join("atp-vitpose-01");
+    if shared.join("capture.json").is_file() {
+        shared
+    } else {
+        PathBuf::from("sim-fixtures/torso-01")
+    }
+}
+
+/// Peak resident set size of this process, from /proc (Linux).
+fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
+    let opts = super::options(cfg, args.mode, None)?;
+    let dir = args.capture.clone().unwrap_or_else(default_capture);
+    let capture = pleura_camera::read_capture(&dir).map_err(Failure::data)?;
+    let scene = pleura::ingest::scene_from_capture(&capture);
+    let runs = args.runs.max(1);
+    let mut totals = Vec::with_capacity(runs);
+    let mut last = None;
+    for _ in 0..runs {
+        let t = std::time::Instant::now();
+        let loc = localize(&scene, &opts).map_err(Failure::data)?;
+        totals.push(t.elapsed().as_secs_f64() * 1e3);
+        last = Some(loc);
+    }
+    totals.sort_by(f64::total_cmp);
+    let median = totals[totals.len() / 2];
+    let p90 = totals[(totals.len() * 9 / 10).min(totals.len() - 1)];
+    println!("capture      {}", dir.display());
+    println!("mode         {:?}, threads {}", opts.mode, opts.threads);
+    println!("runs         {runs}");
+    println!("median       {median:.1} ms   (goal {GOAL_MS:.0} ms: ratio {:.2})", median / GOAL_MS);
+    println!("min / p90    {:.1} / {p90:.1} ms", totals[0]);
+    if let Some(loc) = last {
+        let stages: Vec<String> = loc.timing_ms.iter().map(|(k, v)| format!("{k} {v:.1}")).collect();
+        println!("last run     {}", stages.join(", "));
+        println!(
+            "surface      {} blocks ({:.0} MiB of voxels), {} raw points, {} points",
+            loc.surface.blocks,
+            loc.surface.tsdf_memory_bytes as f64 / 1_048_576.0,
+            loc.surface.raw_points,
+            loc.surface.points
+        );
+    }
+    if let Some(m) = peak_rss_mib() {
+        println!("peak RSS     {m:.0} MiB");
+    }
+    Ok(0)
+}

@@ -1,0 +1,135 @@
+//! `pleura localize`.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use pleura::config::PleuraConfig;
+use pleura::method::{localize, Localization, Mode};
+use pleura::overlay;
+
+use super::Failure;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Capture folder (pleura-capture/1).
+    pub capture: PathBuf,
+    /// paper | default (overrides the config).
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Ratios file (JSON or TOML) with T1, T2, T4 = [r1, r2].
+    #[arg(long)]
+    pub ratios: Option<PathBuf>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// Write `<camera>_overlay.png` images with keypoints and targets here.
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
+}
+
+pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
+    let opts = super::options(cfg, args.mode, args.ratios.as_deref())?;
+    let t_load = std::time::Instant::now();
+    let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
+    let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+    let scene = pleura::ingest::scene_from_capture(&capture);
+    let mut loc = localize(&scene, &opts).map_err(Failure::data)?;
+    loc.timing_ms.insert("load".to_owned(), load_ms);
+    for w in &loc.warnings {
+        tracing::warn!("{w}");
+    }
+    for (name, t) in &loc.targets {
+        if let Some(e) = &t.error {
+            tracing::warn!(target = %name, "refused: {e}");
+        }
+    }
+    if let Some(dir) = &args.overlay {
+        write_overlays(dir, &capture, &loc).map_err(Failure::other)?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&loc).map_err(Failure::other)?);
+    } else {
+        print!("{}", text_report(&loc));
+    }
+    let refused = loc.targets.values().any(|t| !t.ok);
+    Ok(if refused { crate::EXIT_REFUSED } else { 0 })
+}
+
+fn fmt3(p: Option<[f64; 3]>) -> String {
+    p.map_or_else(|| "-".to_owned(), |p| format!("({:+.4}, {:+.4}, {:+.4})", p[0], p[1], p[2]))
+}
+
+fn text_report(loc: &Localization) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "mode {:?}, posture {:?}", loc.mode, loc.posture);
+    let _ = writeln!(s, "keypoints (base frame, m):");
+    for (name, k) in &loc.keypoints {
+        let reproj: Vec<String> = k.reprojection_error_px.iter().map(|(v, e)| format!("{v} {e:.1}px")).collect();
+        let conf: Vec<String> = k.confidence.iter().map(|(v, c)| format!("{v} {c:.2}")).collect();
+        let _ = writeln!(
+            s,
+            "  {name:<15} {} tri {} surf {}  conf [{}] reproj [{}]{}",
+            if k.ok { "ok     " } else { "REFUSED" },
+            fmt3(k.triangulated_in_base),
+            fmt3(k.after_nn_in_base),
+            conf.join(", "),
+            reproj.join(", "),
+            if k.problems.is_empty() { String::new() } else { format!("\n      {}", k.problems.join("; ")) }
+        );
+    }
+    let _ = writeln!(s, "targets:");
+    for (name, t) in &loc.targets {
+        if t.ok {
+            let p = t.probe_pose.unwrap_or_default();
+            let _ = writeln!(
+                s,
+                "  {name:<4} ok  at {} normal {} nn {:.1} mm\n       probe pose X Y Z RX RY RZ: {:.4} {:.4} {:.4} {:.4} {:.4} {:.4}",
+                fmt3(t.position_in_base),
+                fmt3(t.normal_in_base),
+                t.nn_xy_distance_m.unwrap_or(f64::NAN) * 1e3,
+                p[0],
+                p[1],
+                p[2],
+                p[3],
+                p[4],
+                p[5]
+            );
+        } else {
+            let _ = writeln!(s, "  {name:<4} REFUSED: {}", t.error.as_deref().unwrap_or("?"));
+        }
+        for w in &t.warnings {
+            let _ = writeln!(s, "       warning: {w}");
+        }
+    }
+    for w in &loc.warnings {
+        let _ = writeln!(s, "warning: {w}");
+    }
+    let _ = writeln!(s, "time: {:.1} ms total", loc.timing_ms.get("total").copied().unwrap_or(f64::NAN));
+    s
+}
+
+fn write_overlays(dir: &std::path::Path, capture: &pleura_camera::Capture, loc: &Localization) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for view in &capture.views {
+        let name = &view.meta.name;
+        let mut img = view.color.clone();
+        for k in loc.keypoints.values() {
+            if let Some(px) = k.pixels.get(name) {
+                let c = if k.ok { overlay::KEYPOINT } else { overlay::BAD };
+                overlay::cross(&mut img, px[0], px[1], 7.0, c);
+            }
+        }
+        for t in loc.targets.values() {
+            if let Some(px) = t.pixels.get(name) {
+                let c = if t.ok { overlay::OK } else { overlay::BAD };
+                overlay::disc(&mut img, px[0], px[1], 5.0, c);
+                overlay::ring(&mut img, px[0], px[1], 10.0, c);
+            }
+        }
+        let path = dir.join(format!("{name}_overlay.png"));
+        let bytes = pleura_camera::replay::encode_png_rgb(&img)?;
+        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,70 @@
+//! Subcommands of the `pleura` binary.
+
+pub mod bench;
+pub mod fixture;
+pub mod localize;
+
+use std::path::Path;
+
+use anyhow::Context;
+use pleura::config::PleuraConfig;
+use pleura::method::{LocalizeOptions, Mode, RatioSet};
+
+/// An error with the exit code it maps to.
+pub struct Failure {
+    pub error: anyhow::Error,
+    pub code: u8,
+}
+
+impl Failure {
+    pub fn config(e: impl Into<anyhow::Error>) -> Self {
+        Self {
+            error: e.into(),
+            code: crate::EXIT_CONFIG,
+        }
+    }
+    pub fn data(e: impl Into<anyhow::Error>) -> Self {
+        Self {
+            error: e.into(),
+            code: crate::EXIT_DATA,
+        }
+    }
+    pub fn other(e: impl Into<anyhow::Error>) -> Self {
+        Self { error: e.into(), code: 1 }
+    }
+}
+
+/// Load the configuration file, or the defaults without one.
+pub fn load_config(path: Option<&Path>) -> anyhow::Result<PleuraConfig> {
+    let Some(path) = path else {
+        return Ok(PleuraConfig::default());
+    };
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    PleuraConfig::from_toml(&text)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("in {}", path.display()))
+}
+
+/// Options from config, overridden by the command line.
+pub fn options(cfg: &PleuraConfig, mode: Option<Mode>, ratios: Option<&Path>) -> Result<LocalizeOptions, Failure> {
+    let ratio_path = ratios.map(Path::to_path_buf).or_else(|| {
+        (!cfg.localize.ratios_file.is_empty()).then(|| std::path::PathBuf::from(&cfg.localize.ratios_file))
+    });
+    let ratios = match ratio_path {
+        None => RatioSet::REFERENCE_DEFAULT,
+        Some(p) => {
+            let text = std::fs::read_to_string(&p)
+                .with_context(|| format!("reading ratios file {}", p.display()))
+                .map_err(Failure::config)?;
+            RatioSet::parse(&text)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("ratios file {}", p.display()))
+                .map_err(Failure::config)?
+        }
+    };
+    let mut cfg = cfg.clone();
+    if let Some(m) = mode {
+        cfg.localize.mode = m;
+    }
+    cfg.options(ratios).map_err(|e| Failure::config(anyhow::anyhow!(e)))
+}

@@ -1,0 +1,51 @@
+//! The operator's check picture: keypoints and targets drawn on a colour
+//! image. Pure pixel arithmetic on an RGB buffer.
+
+use pleura_camera::ColorImage;
+
+/// Colours used on the overlay.
+pub const OK: [u8; 3] = [40, 220, 60];
+pub const BAD: [u8; 3] = [235, 40, 40];
+pub const KEYPOINT: [u8; 3] = [40, 160, 255];
+
+/// A filled disc.
+pub fn disc(img: &mut ColorImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
+    let (x0, y0) = (x.round() as i64, y.round() as i64);
+    let ri = r.ceil() as i64;
+    for dy in -ri..=ri {
+        for dx in -ri..=ri {
+            if (dx * dx + dy * dy) as f64 <= r * r {
+                img.put(x0 + dx, y0 + dy, c);
+            }
+        }
+    }
+}
+
+/// A ring (outline circle).
+pub fn ring(img: &mut ColorImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
+    let n = (r * 8.0).max(16.0) as usize;
+    for i in 0..n {
+        let a = i as f64 / n as f64 * std::f64::consts::TAU;
+        disc(img, x + r * a.cos(), y + r * a.sin(), 1.0, c);
+    }
+}
+
+/// A cross of half-size `r`.
+pub fn cross(img: &mut ColorImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
+    let ri = r as i64;
+    for d in -ri..=ri {
+        for w in -1..=1 {
+            img.put(x.round() as i64 + d, y.round() as i64 + w, c);
+            img.put(x.round() as i64 + w, y.round() as i64 + d, c);
+        }
+    }
+}
+
+/// A straight line.
+pub fn line(img: &mut ColorImage, a: [f64; 2], b: [f64; 2], c: [u8; 3]) {
+    let n = ((b[0] - a[0]).abs().max((b[1] - a[1]).abs()).ceil() as usize).clamp(1, 4000);
+    for i in 0..=n {
+        let t = i as f64 / n as f64;
+        disc(img, a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, 0.8, c);
+    }
+}
