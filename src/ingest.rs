@@ -31,15 +31,19 @@ pub fn scene_from_capture(capture: &Capture) -> Scene {
         .views
         .iter()
         .map(|v| {
-            let keypoints = capture.keypoints.as_ref().and_then(|k| k.views.get(&v.meta.name)).map(|rows| {
-                rows.iter()
-                    .map(|r| Keypoint2d {
-                        x: r[0],
-                        y: r[1],
-                        confidence: r[2],
-                    })
-                    .collect()
-            });
+            let keypoints = capture
+                .keypoints
+                .as_ref()
+                .and_then(|k| k.views.get(&v.meta.name))
+                .map(|rows| {
+                    rows.iter()
+                        .map(|r| Keypoint2d {
+                            x: r[0],
+                            y: r[1],
+                            confidence: r[2],
+                        })
+                        .collect()
+                });
             SceneView {
                 name: v.meta.name.clone(),
                 color_camera: camera_from_meta(&v.meta.color_intrinsics),

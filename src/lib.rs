@@ -4,10 +4,10 @@
 //! hardware, no file I/O. `ingest` converts the replay driver's captures
 //! into scenes. See `ARCHITECTURE.md`.
 
+pub mod config;
 pub mod geometry;
 pub mod ingest;
 pub mod method;
-pub mod scene;
-pub mod config;
 pub mod overlay;
+pub mod scene;
 pub mod synth_simple;

@@ -15,7 +15,11 @@ pub const EXIT_DATA: u8 = 65;
 pub const EXIT_REFUSED: u8 = 3;
 
 #[derive(Parser)]
-#[command(name = "pleura", version, about = "Robotic lung-ultrasound cell: scan-target localization")]
+#[command(
+    name = "pleura",
+    version,
+    about = "Robotic lung-ultrasound cell: scan-target localization"
+)]
 struct Cli {
     /// Configuration file (TOML); defaults apply where it is silent.
     #[arg(long, global = true)]
@@ -38,7 +42,8 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("PLEURA_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            tracing_subscriber::EnvFilter::try_from_env("PLEURA_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .init();
     let cli = Cli::parse();

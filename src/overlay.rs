@@ -46,6 +46,12 @@ pub fn line(img: &mut ColorImage, a: [f64; 2], b: [f64; 2], c: [u8; 3]) {
     let n = ((b[0] - a[0]).abs().max((b[1] - a[1]).abs()).ceil() as usize).clamp(1, 4000);
     for i in 0..=n {
         let t = i as f64 / n as f64;
-        disc(img, a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, 0.8, c);
+        disc(
+            img,
+            a[0] + (b[0] - a[0]) * t,
+            a[1] + (b[1] - a[1]) * t,
+            0.8,
+            c,
+        );
     }
 }

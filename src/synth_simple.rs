@@ -16,8 +16,8 @@ use std::collections::BTreeMap;
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 use pleura_camera::format::rows4;
 use pleura_camera::{
-    CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage, DistortionModel, IntrinsicsMeta, KeypointsFile,
-    Posture, TruthFile, TruthTarget, View, FORMAT_V1,
+    CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage, DistortionModel, IntrinsicsMeta,
+    KeypointsFile, Posture, TruthFile, TruthTarget, View, FORMAT_V1,
 };
 
 use crate::geometry::camera::PinholeCamera;
@@ -29,23 +29,63 @@ use crate::method::targets::{front_target, side_target, RatioSet, SignRule};
 /// `atp-vitpose-01`, Charuco hand-eye of the reference cell).
 pub const REFERENCE_BASE_FROM_COLOR: [[[f64; 4]; 4]; 2] = [
     [
-        [0.859_882_916_634_406_2, 0.027_122_091_741_212_82, 0.509_770_309_368_583_6, 0.139_596_037_836_731_13],
-        [0.028_143_304_900_332_216, -0.999_587_585_694_807_1, 0.005_710_345_463_405_248_6, -0.118_878_816_781_606_13],
-        [0.509_714_947_565_645_3, 0.009_436_390_338_868_063, -0.860_291_589_177_567_3, 0.568_704_832_782_255_9],
+        [
+            0.859_882_916_634_406_2,
+            0.027_122_091_741_212_82,
+            0.509_770_309_368_583_6,
+            0.139_596_037_836_731_13,
+        ],
+        [
+            0.028_143_304_900_332_216,
+            -0.999_587_585_694_807_1,
+            0.005_710_345_463_405_248_6,
+            -0.118_878_816_781_606_13,
+        ],
+        [
+            0.509_714_947_565_645_3,
+            0.009_436_390_338_868_063,
+            -0.860_291_589_177_567_3,
+            0.568_704_832_782_255_9,
+        ],
         [0.0, 0.0, 0.0, 1.0],
     ],
     [
-        [0.922_517_813_588_59, -0.012_488_297_570_053_3, 0.385_752_424_393_528_14, 0.232_653_196_885_185_93],
-        [0.060_295_320_330_955_09, -0.982_541_217_687_089_2, -0.176_003_480_248_002_97, 0.124_439_178_698_358_78],
-        [0.381_215_636_694_206_9, 0.185_625_409_812_324_03, -0.905_658_786_068_916_6, 0.480_751_701_539_298_2],
+        [
+            0.922_517_813_588_59,
+            -0.012_488_297_570_053_3,
+            0.385_752_424_393_528_14,
+            0.232_653_196_885_185_93,
+        ],
+        [
+            0.060_295_320_330_955_09,
+            -0.982_541_217_687_089_2,
+            -0.176_003_480_248_002_97,
+            0.124_439_178_698_358_78,
+        ],
+        [
+            0.381_215_636_694_206_9,
+            0.185_625_409_812_324_03,
+            -0.905_658_786_068_916_6,
+            0.480_751_701_539_298_2,
+        ],
         [0.0, 0.0, 0.0, 1.0],
     ],
 ];
 
 /// D415 colour intrinsics of the reference cell.
-pub const D415_COLOR: [f64; 4] = [613.220_275_88, 612.145_812_99, 318.161_682_13, 235.910_720_83];
+pub const D415_COLOR: [f64; 4] = [
+    613.220_275_88,
+    612.145_812_99,
+    318.161_682_13,
+    235.910_720_83,
+];
 /// D415 depth intrinsics of the reference cell.
-pub const D415_DEPTH: [f64; 4] = [595.137_451_17, 595.137_451_17, 318.537_109_38, 245.474_929_81];
+pub const D415_DEPTH: [f64; 4] = [
+    595.137_451_17,
+    595.137_451_17,
+    318.537_109_38,
+    245.474_929_81,
+];
 
 /// The torso and cell.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,7 +142,11 @@ impl TorsoSpec {
             };
             z = z.max(self.stretcher_z_m + self.depth_m * along * (1.0 - u * u).sqrt());
         }
-        let head = Point3::new(self.center_x_m, self.shoulder_y_m + 0.22, self.stretcher_z_m + 0.09);
+        let head = Point3::new(
+            self.center_x_m,
+            self.shoulder_y_m + 0.22,
+            self.stretcher_z_m + 0.09,
+        );
         let d2 = (x - head.x).powi(2) + (y - head.y).powi(2);
         let r = 0.095;
         if d2 < r * r {
@@ -130,10 +174,30 @@ impl TorsoSpec {
         let zs = self.stretcher_z_m + 0.07;
         let zh = self.stretcher_z_m + 0.09;
         BTreeMap::from([
-            ("right_shoulder", Point3::new(self.center_x_m - self.shoulder_offset_m, self.shoulder_y_m, zs)),
-            ("left_shoulder", Point3::new(self.center_x_m + self.shoulder_offset_m, self.shoulder_y_m, zs)),
-            ("right_hip", Point3::new(self.center_x_m - self.hip_offset_m, self.hip_y_m, zh)),
-            ("left_hip", Point3::new(self.center_x_m + self.hip_offset_m, self.hip_y_m, zh)),
+            (
+                "right_shoulder",
+                Point3::new(
+                    self.center_x_m - self.shoulder_offset_m,
+                    self.shoulder_y_m,
+                    zs,
+                ),
+            ),
+            (
+                "left_shoulder",
+                Point3::new(
+                    self.center_x_m + self.shoulder_offset_m,
+                    self.shoulder_y_m,
+                    zs,
+                ),
+            ),
+            (
+                "right_hip",
+                Point3::new(self.center_x_m - self.hip_offset_m, self.hip_y_m, zh),
+            ),
+            (
+                "left_hip",
+                Point3::new(self.center_x_m + self.hip_offset_m, self.hip_y_m, zh),
+            ),
         ])
     }
 
@@ -141,7 +205,10 @@ impl TorsoSpec {
     /// lifted to the skin above them), anatomical directions, analytic
     /// normals.
     #[must_use]
-    pub fn truth_targets(&self, ratios: &RatioSet) -> BTreeMap<String, (Point3<f64>, Vector3<f64>)> {
+    pub fn truth_targets(
+        &self,
+        ratios: &RatioSet,
+    ) -> BTreeMap<String, (Point3<f64>, Vector3<f64>)> {
         let j = self.joints();
         let skin = |n: &str| {
             let p = j[n];
@@ -155,12 +222,60 @@ impl TorsoSpec {
                 out.insert(name.to_owned(), (p, self.normal(p.x, p.y)));
             }
         };
-        put("T1", front_target(&skin("right_shoulder"), &skin("left_shoulder"), ratios.t1, caudal));
-        put("T2", front_target(&skin("right_shoulder"), &skin("left_shoulder"), ratios.t2, caudal));
-        put("T1L", front_target(&skin("left_shoulder"), &skin("right_shoulder"), ratios.t1, caudal));
-        put("T2L", front_target(&skin("left_shoulder"), &skin("right_shoulder"), ratios.t2, caudal));
-        put("T4", side_target(&skin("right_shoulder"), &skin("right_hip"), ratios.t4, SignRule::Towards(Vector3::x())));
-        put("T4L", side_target(&skin("left_shoulder"), &skin("left_hip"), ratios.t4, SignRule::Towards(-Vector3::x())));
+        put(
+            "T1",
+            front_target(
+                &skin("right_shoulder"),
+                &skin("left_shoulder"),
+                ratios.t1,
+                caudal,
+            ),
+        );
+        put(
+            "T2",
+            front_target(
+                &skin("right_shoulder"),
+                &skin("left_shoulder"),
+                ratios.t2,
+                caudal,
+            ),
+        );
+        put(
+            "T1L",
+            front_target(
+                &skin("left_shoulder"),
+                &skin("right_shoulder"),
+                ratios.t1,
+                caudal,
+            ),
+        );
+        put(
+            "T2L",
+            front_target(
+                &skin("left_shoulder"),
+                &skin("right_shoulder"),
+                ratios.t2,
+                caudal,
+            ),
+        );
+        put(
+            "T4",
+            side_target(
+                &skin("right_shoulder"),
+                &skin("right_hip"),
+                ratios.t4,
+                SignRule::Towards(Vector3::x()),
+            ),
+        );
+        put(
+            "T4L",
+            side_target(
+                &skin("left_shoulder"),
+                &skin("left_hip"),
+                ratios.t4,
+                SignRule::Towards(-Vector3::x()),
+            ),
+        );
         out
     }
 
@@ -205,7 +320,12 @@ fn intrinsics(k: [f64; 4]) -> IntrinsicsMeta {
     }
 }
 
-fn ray(camera: &PinholeCamera, base_from_cam: &Matrix4<f64>, u: f64, v: f64) -> (Point3<f64>, Vector3<f64>) {
+fn ray(
+    camera: &PinholeCamera,
+    base_from_cam: &Matrix4<f64>,
+    u: f64,
+    v: f64,
+) -> (Point3<f64>, Vector3<f64>) {
     let p = camera.deproject(&Point2::new(u, v), 1.0);
     let o = origin(base_from_cam);
     let d = transform_point(base_from_cam, &p) - o;
@@ -250,8 +370,16 @@ pub fn render(spec: &TorsoSpec) -> Capture {
                     let n = spec.normal(hit.x, hit.y);
                     let shade = 0.25 + 0.75 * n.dot(&light).max(0.0);
                     let skin = hit.z > spec.stretcher_z_m + 0.005;
-                    let base = if skin { [225.0, 180.0, 155.0] } else { [90.0, 110.0, 140.0] };
-                    [(base[0] * shade) as u8, (base[1] * shade) as u8, (base[2] * shade) as u8]
+                    let base = if skin {
+                        [225.0, 180.0, 155.0]
+                    } else {
+                        [90.0, 110.0, 140.0]
+                    };
+                    [
+                        (base[0] * shade) as u8,
+                        (base[1] * shade) as u8,
+                        (base[2] * shade) as u8,
+                    ]
                 });
                 color.put(i64::from(u), i64::from(v), c);
             }
@@ -302,7 +430,8 @@ pub fn render(spec: &TorsoSpec) -> Capture {
                     .filter_map(|v| {
                         let bfc = pleura_camera::format::matrix4(&v.meta.base_from_color);
                         let cfb = inverse(&bfc)?;
-                        let px = camera_from_meta(&v.meta.color_intrinsics).project(&transform_point(&cfb, &p))?;
+                        let px = camera_from_meta(&v.meta.color_intrinsics)
+                            .project(&transform_point(&cfb, &p))?;
                         Some((v.meta.name.clone(), [px.x, px.y]))
                     })
                     .collect();
@@ -316,7 +445,11 @@ pub fn render(spec: &TorsoSpec) -> Capture {
                 )
             })
             .collect(),
-        keypoints_in_base: spec.joints().into_iter().map(|(n, p)| (n.to_owned(), [p.x, p.y, p.z])).collect(),
+        keypoints_in_base: spec
+            .joints()
+            .into_iter()
+            .map(|(n, p)| (n.to_owned(), [p.x, p.y, p.z]))
+            .collect(),
         subject: serde_json::json!({"kind": "analytic torso height field", "ratios": "reference default", "spec": format!("{spec:?}")}),
     };
     Capture {

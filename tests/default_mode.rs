@@ -15,6 +15,8 @@ fn run(mode: Mode) -> Option<pleura::method::Localization> {
 
 #[test]
 fn default_mode_places_t1_t2_on_the_chest_and_refuses_t4() {
-    let Some(loc) = run(Mode::Default) else { return };
+    let Some(loc) = run(Mode::Default) else {
+        return;
+    };
     println!("{}", serde_json::to_string_pretty(&loc).expect("json"));
 }

@@ -60,10 +60,17 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     println!("capture      {}", dir.display());
     println!("mode         {:?}, threads {}", opts.mode, opts.threads);
     println!("runs         {runs}");
-    println!("median       {median:.1} ms   (goal {GOAL_MS:.0} ms: ratio {:.2})", median / GOAL_MS);
+    println!(
+        "median       {median:.1} ms   (goal {GOAL_MS:.0} ms: ratio {:.2})",
+        median / GOAL_MS
+    );
     println!("min / p90    {:.1} / {p90:.1} ms", totals[0]);
     if let Some(loc) = last {
-        let stages: Vec<String> = loc.timing_ms.iter().map(|(k, v)| format!("{k} {v:.1}")).collect();
+        let stages: Vec<String> = loc
+            .timing_ms
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.1}"))
+            .collect();
         println!("last run     {}", stages.join(", "));
         println!(
             "surface      {} blocks ({:.0} MiB of voxels), {} raw points, {} points",

@@ -48,7 +48,10 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         write_overlays(dir, &capture, &loc).map_err(Failure::other)?;
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&loc).map_err(Failure::other)?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&loc).map_err(Failure::other)?
+        );
     } else {
         print!("{}", text_report(&loc));
     }
@@ -57,7 +60,10 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
 }
 
 fn fmt3(p: Option<[f64; 3]>) -> String {
-    p.map_or_else(|| "-".to_owned(), |p| format!("({:+.4}, {:+.4}, {:+.4})", p[0], p[1], p[2]))
+    p.map_or_else(
+        || "-".to_owned(),
+        |p| format!("({:+.4}, {:+.4}, {:+.4})", p[0], p[1], p[2]),
+    )
 }
 
 fn text_report(loc: &Localization) -> String {
@@ -65,8 +71,16 @@ fn text_report(loc: &Localization) -> String {
     let _ = writeln!(s, "mode {:?}, posture {:?}", loc.mode, loc.posture);
     let _ = writeln!(s, "keypoints (base frame, m):");
     for (name, k) in &loc.keypoints {
-        let reproj: Vec<String> = k.reprojection_error_px.iter().map(|(v, e)| format!("{v} {e:.1}px")).collect();
-        let conf: Vec<String> = k.confidence.iter().map(|(v, c)| format!("{v} {c:.2}")).collect();
+        let reproj: Vec<String> = k
+            .reprojection_error_px
+            .iter()
+            .map(|(v, e)| format!("{v} {e:.1}px"))
+            .collect();
+        let conf: Vec<String> = k
+            .confidence
+            .iter()
+            .map(|(v, c)| format!("{v} {c:.2}"))
+            .collect();
         let _ = writeln!(
             s,
             "  {name:<15} {} tri {} surf {}  conf [{}] reproj [{}]{}",
@@ -75,7 +89,11 @@ fn text_report(loc: &Localization) -> String {
             fmt3(k.after_nn_in_base),
             conf.join(", "),
             reproj.join(", "),
-            if k.problems.is_empty() { String::new() } else { format!("\n      {}", k.problems.join("; ")) }
+            if k.problems.is_empty() {
+                String::new()
+            } else {
+                format!("\n      {}", k.problems.join("; "))
+            }
         );
     }
     let _ = writeln!(s, "targets:");
@@ -96,7 +114,11 @@ fn text_report(loc: &Localization) -> String {
                 p[5]
             );
         } else {
-            let _ = writeln!(s, "  {name:<4} REFUSED: {}", t.error.as_deref().unwrap_or("?"));
+            let _ = writeln!(
+                s,
+                "  {name:<4} REFUSED: {}",
+                t.error.as_deref().unwrap_or("?")
+            );
         }
         for w in &t.warnings {
             let _ = writeln!(s, "       warning: {w}");
@@ -105,18 +127,30 @@ fn text_report(loc: &Localization) -> String {
     for w in &loc.warnings {
         let _ = writeln!(s, "warning: {w}");
     }
-    let _ = writeln!(s, "time: {:.1} ms total", loc.timing_ms.get("total").copied().unwrap_or(f64::NAN));
+    let _ = writeln!(
+        s,
+        "time: {:.1} ms total",
+        loc.timing_ms.get("total").copied().unwrap_or(f64::NAN)
+    );
     s
 }
 
-fn write_overlays(dir: &std::path::Path, capture: &pleura_camera::Capture, loc: &Localization) -> anyhow::Result<()> {
+fn write_overlays(
+    dir: &std::path::Path,
+    capture: &pleura_camera::Capture,
+    loc: &Localization,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for view in &capture.views {
         let name = &view.meta.name;
         let mut img = view.color.clone();
         for k in loc.keypoints.values() {
             if let Some(px) = k.pixels.get(name) {
-                let c = if k.ok { overlay::KEYPOINT } else { overlay::BAD };
+                let c = if k.ok {
+                    overlay::KEYPOINT
+                } else {
+                    overlay::BAD
+                };
                 overlay::cross(&mut img, px[0], px[1], 7.0, c);
             }
         }

@@ -30,7 +30,10 @@ impl Failure {
         }
     }
     pub fn other(e: impl Into<anyhow::Error>) -> Self {
-        Self { error: e.into(), code: 1 }
+        Self {
+            error: e.into(),
+            code: 1,
+        }
     }
 }
 
@@ -39,16 +42,22 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<PleuraConfig> {
     let Some(path) = path else {
         return Ok(PleuraConfig::default());
     };
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     PleuraConfig::from_toml(&text)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("in {}", path.display()))
 }
 
 /// Options from config, overridden by the command line.
-pub fn options(cfg: &PleuraConfig, mode: Option<Mode>, ratios: Option<&Path>) -> Result<LocalizeOptions, Failure> {
+pub fn options(
+    cfg: &PleuraConfig,
+    mode: Option<Mode>,
+    ratios: Option<&Path>,
+) -> Result<LocalizeOptions, Failure> {
     let ratio_path = ratios.map(Path::to_path_buf).or_else(|| {
-        (!cfg.localize.ratios_file.is_empty()).then(|| std::path::PathBuf::from(&cfg.localize.ratios_file))
+        (!cfg.localize.ratios_file.is_empty())
+            .then(|| std::path::PathBuf::from(&cfg.localize.ratios_file))
     });
     let ratios = match ratio_path {
         None => RatioSet::REFERENCE_DEFAULT,
@@ -66,5 +75,6 @@ pub fn options(cfg: &PleuraConfig, mode: Option<Mode>, ratios: Option<&Path>) ->
     if let Some(m) = mode {
         cfg.localize.mode = m;
     }
-    cfg.options(ratios).map_err(|e| Failure::config(anyhow::anyhow!(e)))
+    cfg.options(ratios)
+        .map_err(|e| Failure::config(anyhow::anyhow!(e)))
 }

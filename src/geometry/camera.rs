@@ -134,7 +134,10 @@ impl PinholeCamera {
     /// so the valid span is [-0.5, w-0.5)).
     #[must_use]
     pub fn contains(&self, px: &Point2<f64>) -> bool {
-        px.x >= -0.5 && px.y >= -0.5 && px.x < f64::from(self.width) - 0.5 && px.y < f64::from(self.height) - 0.5
+        px.x >= -0.5
+            && px.y >= -0.5
+            && px.x < f64::from(self.width) - 0.5
+            && px.y < f64::from(self.height) - 0.5
     }
 }
 
@@ -165,7 +168,11 @@ mod tests {
                 let px = Point2::new(u, v);
                 let p = cam.deproject(&px, 0.8);
                 let back = cam.project(&p).expect("in front");
-                assert!((back - px).norm() < 1e-9, "{:?}: {px} -> {back}", cam.distortion);
+                assert!(
+                    (back - px).norm() < 1e-9,
+                    "{:?}: {px} -> {back}",
+                    cam.distortion
+                );
             }
         }
     }

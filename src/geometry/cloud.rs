@@ -22,7 +22,11 @@ pub enum GridAnchor {
 /// Average the points falling into each voxel. Output order is by voxel
 /// index (deterministic).
 #[must_use]
-pub fn voxel_down_sample(points: &[Point3<f64>], voxel_m: f64, anchor: GridAnchor) -> Vec<Point3<f64>> {
+pub fn voxel_down_sample(
+    points: &[Point3<f64>],
+    voxel_m: f64,
+    anchor: GridAnchor,
+) -> Vec<Point3<f64>> {
     if points.is_empty() {
         return Vec::new();
     }
@@ -36,7 +40,8 @@ pub fn voxel_down_sample(points: &[Point3<f64>], voxel_m: f64, anchor: GridAncho
         }
         GridAnchor::Lattice => Vector3::zeros(),
     };
-    let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32)> = HashMap::with_capacity(points.len() / 16 + 1);
+    let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32)> =
+        HashMap::with_capacity(points.len() / 16 + 1);
     for p in points {
         let r = (p.coords - origin) / voxel_m;
         let key = [r.x.floor() as i64, r.y.floor() as i64, r.z.floor() as i64];
@@ -44,7 +49,8 @@ pub fn voxel_down_sample(points: &[Point3<f64>], voxel_m: f64, anchor: GridAncho
         e.0 += p.coords;
         e.1 += 1;
     }
-    let mut cells: Vec<([i64; 3], Vector3<f64>, u32)> = acc.into_iter().map(|(k, (s, n))| (k, s, n)).collect();
+    let mut cells: Vec<([i64; 3], Vector3<f64>, u32)> =
+        acc.into_iter().map(|(k, (s, n))| (k, s, n)).collect();
     cells.sort_unstable_by_key(|c| c.0);
     cells
         .into_iter()
@@ -72,11 +78,14 @@ pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
         return None;
     }
     let eig = SymmetricEigen::new(cov);
-    let (imin, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .fold((0, f64::INFINITY), |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) });
+    let (imin, _) =
+        eig.eigenvalues
+            .iter()
+            .enumerate()
+            .fold(
+                (0, f64::INFINITY),
+                |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) },
+            );
     let v = eig.eigenvectors.column(imin).into_owned();
     let norm = v.norm();
     (norm > 0.0).then(|| v / norm)
@@ -87,7 +96,12 @@ pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
 /// the eigen-solver returns; orient them afterwards. Points whose
 /// neighbourhood is degenerate get `None`.
 #[must_use]
-pub fn estimate_normals(points: &[Point3<f64>], radius_m: f64, max_nn: usize, threads: usize) -> Vec<Option<Vector3<f64>>> {
+pub fn estimate_normals(
+    points: &[Point3<f64>],
+    radius_m: f64,
+    max_nn: usize,
+    threads: usize,
+) -> Vec<Option<Vector3<f64>>> {
     let tree = KdTree::new(points.iter().map(|p| [p.x, p.y, p.z]).collect());
     let threads = threads.max(1);
     let chunk = points.len().div_ceil(threads).max(1);
@@ -125,7 +139,11 @@ pub fn estimate_normals(points: &[Point3<f64>], radius_m: f64, max_nn: usize, th
 
 /// Flip `n` so that it points towards the nearest of `viewpoints` from `p`.
 #[must_use]
-pub fn orient_towards_nearest(p: &Point3<f64>, n: &Vector3<f64>, viewpoints: &[Point3<f64>]) -> Vector3<f64> {
+pub fn orient_towards_nearest(
+    p: &Point3<f64>,
+    n: &Vector3<f64>,
+    viewpoints: &[Point3<f64>],
+) -> Vector3<f64> {
     let Some(v) = viewpoints
         .iter()
         .min_by(|a, b| (*a - p).norm_squared().total_cmp(&(*b - p).norm_squared()))

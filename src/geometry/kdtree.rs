@@ -9,8 +9,16 @@ const LEAF: usize = 8;
 
 #[derive(Debug, Clone)]
 enum Node {
-    Leaf { lo: u32, hi: u32 },
-    Split { dim: u8, value: f64, left: u32, right: u32 },
+    Leaf {
+        lo: u32,
+        hi: u32,
+    },
+    Split {
+        dim: u8,
+        value: f64,
+        left: u32,
+        right: u32,
+    },
 }
 
 /// A balanced k-d tree built once over a point set.
@@ -78,7 +86,13 @@ impl<const K: usize> KdTree<K> {
         self.idx.is_empty()
     }
 
-    fn build(pts: &[[f64; K]], idx: &mut [u32], nodes: &mut Vec<Node>, lo: usize, hi: usize) -> u32 {
+    fn build(
+        pts: &[[f64; K]],
+        idx: &mut [u32],
+        nodes: &mut Vec<Node>,
+        lo: usize,
+        hi: usize,
+    ) -> u32 {
         let me = nodes.len() as u32;
         if hi - lo <= LEAF {
             nodes.push(Node::Leaf {
@@ -100,7 +114,9 @@ impl<const K: usize> KdTree<K> {
             .max_by(|&a, &b| (hi_b[a] - lo_b[a]).total_cmp(&(hi_b[b] - lo_b[b])))
             .unwrap_or(0);
         let mid = (lo + hi) / 2;
-        idx[lo..hi].select_nth_unstable_by(mid - lo, |&a, &b| pts[a as usize][dim].total_cmp(&pts[b as usize][dim]));
+        idx[lo..hi].select_nth_unstable_by(mid - lo, |&a, &b| {
+            pts[a as usize][dim].total_cmp(&pts[b as usize][dim])
+        });
         let value = pts[idx[mid] as usize][dim];
         nodes.push(Node::Leaf { lo: 0, hi: 0 });
         let left = Self::build(pts, idx, nodes, lo, mid);
@@ -141,9 +157,18 @@ impl<const K: usize> KdTree<K> {
                     }
                 }
             }
-            Node::Split { dim, value, left, right } => {
+            Node::Split {
+                dim,
+                value,
+                left,
+                right,
+            } => {
                 let d = q[dim as usize] - value;
-                let (near, far) = if d < 0.0 { (left, right) } else { (right, left) };
+                let (near, far) = if d < 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
                 self.nearest_rec(near, q, best);
                 // `<=` so that an equally distant point with a lower index is found.
                 if d * d <= best.dist2 {
@@ -165,7 +190,14 @@ impl<const K: usize> KdTree<K> {
         v
     }
 
-    fn knn_rec(&self, node: u32, q: &[f64; K], k: usize, r2: f64, heap: &mut BinaryHeap<Neighbour>) {
+    fn knn_rec(
+        &self,
+        node: u32,
+        q: &[f64; K],
+        k: usize,
+        r2: f64,
+        heap: &mut BinaryHeap<Neighbour>,
+    ) {
         match self.nodes[node as usize] {
             Node::Leaf { lo, hi } => {
                 for &i in &self.idx[lo as usize..hi as usize] {
@@ -184,9 +216,18 @@ impl<const K: usize> KdTree<K> {
                     }
                 }
             }
-            Node::Split { dim, value, left, right } => {
+            Node::Split {
+                dim,
+                value,
+                left,
+                right,
+            } => {
                 let d = q[dim as usize] - value;
-                let (near, far) = if d < 0.0 { (left, right) } else { (right, left) };
+                let (near, far) = if d < 0.0 {
+                    (left, right)
+                } else {
+                    (right, left)
+                };
                 self.knn_rec(near, q, k, r2, heap);
                 let worst = if heap.len() < k {
                     r2
@@ -207,7 +248,9 @@ mod tests {
 
     /// A small deterministic generator so the tests need no crate.
     fn lcg(seed: &mut u64) -> f64 {
-        *seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        *seed = seed
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
         (*seed >> 11) as f64 / (1u64 << 53) as f64
     }
 
@@ -220,7 +263,10 @@ mod tests {
             .collect();
         let tree = KdTree::new(pts.clone());
         for _ in 0..500 {
-            let q = [(lcg(&mut s) * 60.0 - 5.0).round() + 0.5, (lcg(&mut s) * 60.0 - 5.0).round()];
+            let q = [
+                (lcg(&mut s) * 60.0 - 5.0).round() + 0.5,
+                (lcg(&mut s) * 60.0 - 5.0).round(),
+            ];
             let brute = pts
                 .iter()
                 .enumerate()
@@ -237,7 +283,9 @@ mod tests {
     #[test]
     fn knn_within_matches_brute_force() {
         let mut s = 11;
-        let pts: Vec<[f64; 3]> = (0..2000).map(|_| [lcg(&mut s), lcg(&mut s), lcg(&mut s)]).collect();
+        let pts: Vec<[f64; 3]> = (0..2000)
+            .map(|_| [lcg(&mut s), lcg(&mut s), lcg(&mut s)])
+            .collect();
         let tree = KdTree::new(pts.clone());
         for _ in 0..200 {
             let q = [lcg(&mut s), lcg(&mut s), lcg(&mut s)];

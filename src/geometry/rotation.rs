@@ -26,7 +26,11 @@ pub fn smallest_rotation(from: &Vector3<f64>, to: &Vector3<f64>) -> Option<Rotat
         return Some(r);
     }
     // Antiparallel: turn by π about any perpendicular axis.
-    let helper = if a.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let helper = if a.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
     let axis = Unit::try_new(a.cross(&helper), 1e-12)?;
     Some(Rotation3::from_axis_angle(&axis, std::f64::consts::PI))
 }

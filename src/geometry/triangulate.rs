@@ -19,12 +19,18 @@ pub enum TriangulationError {
 
 /// `P = K [I|0] camera_from_base`: base-frame points to pixels.
 #[must_use]
-pub fn projection_matrix(camera: &PinholeCamera, camera_from_base: &Matrix4<f64>) -> Matrix3x4<f64> {
+pub fn projection_matrix(
+    camera: &PinholeCamera,
+    camera_from_base: &Matrix4<f64>,
+) -> Matrix3x4<f64> {
     camera.k_matrix() * camera_from_base.fixed_view::<3, 4>(0, 0)
 }
 
 /// Triangulate one point from pixels in several views.
-pub fn triangulate(projections: &[Matrix3x4<f64>], pixels: &[Point2<f64>]) -> Result<Point3<f64>, TriangulationError> {
+pub fn triangulate(
+    projections: &[Matrix3x4<f64>],
+    pixels: &[Point2<f64>],
+) -> Result<Point3<f64>, TriangulationError> {
     let n = projections.len().min(pixels.len());
     if n < 2 {
         return Err(TriangulationError::TooFewViews(n));
@@ -41,11 +47,14 @@ pub fn triangulate(projections: &[Matrix3x4<f64>], pixels: &[Point2<f64>]) -> Re
     }
     let svd = a.svd(false, true);
     let v_t = svd.v_t.ok_or(TriangulationError::NotFinite)?;
-    let (imin, _) = svd
-        .singular_values
-        .iter()
-        .enumerate()
-        .fold((0, f64::INFINITY), |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) });
+    let (imin, _) =
+        svd.singular_values
+            .iter()
+            .enumerate()
+            .fold(
+                (0, f64::INFINITY),
+                |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) },
+            );
     let x = v_t.row(imin);
     let w = x[3];
     if w.abs() < 1e-300 || !w.is_finite() {
@@ -81,7 +90,8 @@ mod tests {
         (0..n)
             .map(|i| {
                 let a = 0.3 * i as f64;
-                let r = Rotation3::from_euler_angles(std::f64::consts::PI + 0.1 * a, 0.2 - a * 0.5, a);
+                let r =
+                    Rotation3::from_euler_angles(std::f64::consts::PI + 0.1 * a, 0.2 - a * 0.5, a);
                 let t = Vector3::new(0.1 * i as f64, -0.05, 0.6);
                 projection_matrix(&cam, &from_rt(r.matrix(), &t))
             })
@@ -93,7 +103,10 @@ mod tests {
         for n in [2, 3, 5] {
             let ps = views(n);
             for x in [Point3::new(0.1, 0.2, -0.05), Point3::new(-0.2, 0.05, 0.1)] {
-                let px: Vec<_> = ps.iter().map(|p| project(p, &x).expect("visible")).collect();
+                let px: Vec<_> = ps
+                    .iter()
+                    .map(|p| project(p, &x).expect("visible"))
+                    .collect();
                 let got = triangulate(&ps, &px).expect("triangulates");
                 assert!((got - x).norm() < 1e-9, "n={n}: {got} vs {x}");
                 for (p, q) in ps.iter().zip(&px) {

@@ -208,7 +208,12 @@ impl Tsdf {
 
     /// Fuse one depth map. With `roi`, only blocks near depth samples whose
     /// base-frame XY lies in the box are allocated. `threads` ≥ 1.
-    pub fn integrate(&mut self, frame: &DepthFrame<'_>, roi: Option<&XyBox>, threads: usize) -> Result<(), TsdfError> {
+    pub fn integrate(
+        &mut self,
+        frame: &DepthFrame<'_>,
+        roi: Option<&XyBox>,
+        threads: usize,
+    ) -> Result<(), TsdfError> {
         let (w, h) = (frame.camera.width as usize, frame.camera.height as usize);
         if frame.raw.len() != w * h {
             return Err(TsdfError::SizeMismatch {
@@ -217,7 +222,10 @@ impl Tsdf {
                 h: frame.camera.height,
             });
         }
-        let base_from_camera = frame.camera_from_base.try_inverse().ok_or(TsdfError::SingularExtrinsic)?;
+        let base_from_camera = frame
+            .camera_from_base
+            .try_inverse()
+            .ok_or(TsdfError::SingularExtrinsic)?;
         // Depth in metres as Open3D's float image, truncated.
         let trunc = self.params.depth_trunc_m as f32;
         let depth: Vec<f32> = frame
@@ -252,7 +260,12 @@ impl Tsdf {
                     continue;
                 }
                 let z = f64::from(d);
-                let pc = nalgebra::Vector4::new((u as f64 - cam.cx) * z / cam.fx, (v as f64 - cam.cy) * z / cam.fy, z, 1.0);
+                let pc = nalgebra::Vector4::new(
+                    (u as f64 - cam.cx) * z / cam.fx,
+                    (v as f64 - cam.cy) * z / cam.fy,
+                    z,
+                    1.0,
+                );
                 let pb = base_from_camera * pc;
                 if let Some(b) = roi {
                     if !b.contains(pb.x, pb.y) {
@@ -375,7 +388,8 @@ impl Tsdf {
         let vl = self.params.voxel_m;
         let half = vl * 0.5;
         let key = self.keys[b];
-        let origin = Vector3::new(f64::from(key[0]), f64::from(key[1]), f64::from(key[2])) * self.unit_m;
+        let origin =
+            Vector3::new(f64::from(key[0]), f64::from(key[1]), f64::from(key[2])) * self.unit_m;
         if !self.blocks[b].near_surface {
             return;
         }
@@ -386,7 +400,11 @@ impl Tsdf {
                     if !(w0 != 0.0 && f0 < 0.98 && f0 >= -0.98) {
                         continue;
                     }
-                    let p0 = Vector3::new(half + vl * x as f64, half + vl * y as f64, half + vl * z as f64) + origin;
+                    let p0 = Vector3::new(
+                        half + vl * x as f64,
+                        half + vl * y as f64,
+                        half + vl * z as f64,
+                    ) + origin;
                     for axis in 0..3 {
                         let mut idx = [x, y, z];
                         idx[axis] += 1;
@@ -399,7 +417,8 @@ impl Tsdf {
                             let (r0, r1) = (f0.abs(), f1.abs());
                             let mut p = p0;
                             let p1 = p0[axis] + vl;
-                            p[axis] = (p0[axis] * f64::from(r1) + p1 * f64::from(r0)) / f64::from(r0 + r1);
+                            p[axis] = (p0[axis] * f64::from(r1) + p1 * f64::from(r0))
+                                / f64::from(r0 + r1);
                             out.push(Point3::from(p));
                         }
                     }
@@ -428,10 +447,18 @@ impl Tsdf {
             idx0[a] = i as usize;
             frac[a] = g[a] - i as f64;
         }
-        let f = |dx: usize, dy: usize, dz: usize| f64::from(self.voxel_across(key, [idx0[0] + dx, idx0[1] + dy, idx0[2] + dz]).0);
+        let f = |dx: usize, dy: usize, dz: usize| {
+            f64::from(
+                self.voxel_across(key, [idx0[0] + dx, idx0[1] + dy, idx0[2] + dz])
+                    .0,
+            )
+        };
         let [rx, ry, rz] = frac;
-        (1.0 - rx) * ((1.0 - ry) * ((1.0 - rz) * f(0, 0, 0) + rz * f(0, 0, 1)) + ry * ((1.0 - rz) * f(0, 1, 0) + rz * f(0, 1, 1)))
-            + rx * ((1.0 - ry) * ((1.0 - rz) * f(1, 0, 0) + rz * f(1, 0, 1)) + ry * ((1.0 - rz) * f(1, 1, 0) + rz * f(1, 1, 1)))
+        (1.0 - rx)
+            * ((1.0 - ry) * ((1.0 - rz) * f(0, 0, 0) + rz * f(0, 0, 1))
+                + ry * ((1.0 - rz) * f(0, 1, 0) + rz * f(0, 1, 1)))
+            + rx * ((1.0 - ry) * ((1.0 - rz) * f(1, 0, 0) + rz * f(1, 0, 1))
+                + ry * ((1.0 - rz) * f(1, 1, 0) + rz * f(1, 1, 1)))
     }
 
     /// TSDF gradient direction at a point (towards free space, i.e. towards
@@ -480,7 +507,11 @@ impl Kernel<'_> {
             f64::from(key[2]) * self.unit_m,
         ];
         let e = &self.ext;
-        let step = [e[(0, 2)] * self.voxel, e[(1, 2)] * self.voxel, e[(2, 2)] * self.voxel];
+        let step = [
+            e[(0, 2)] * self.voxel,
+            e[(1, 2)] * self.voxel,
+            e[(2, 2)] * self.voxel,
+        ];
         let inv_trunc = 1.0 / self.trunc;
         let safe_w = self.w as f32 - 0.0001;
         let safe_h = self.h as f32 - 0.0001;
@@ -506,13 +537,20 @@ impl Kernel<'_> {
                     }
                     let (u_f, v_f) = if distorted {
                         // Rare path: depth streams with lens distortion.
-                        let pt = nalgebra::Point3::new(f64::from(c[0]), f64::from(c[1]), f64::from(c[2]));
+                        let pt = nalgebra::Point3::new(
+                            f64::from(c[0]),
+                            f64::from(c[1]),
+                            f64::from(c[2]),
+                        );
                         match self.camera.project(&pt) {
                             Some(q) => (q.x as f32 + 0.5, q.y as f32 + 0.5),
                             None => continue,
                         }
                     } else {
-                        (c[0] * self.fx / c[2] + self.cx + 0.5, c[1] * self.fy / c[2] + self.cy + 0.5)
+                        (
+                            c[0] * self.fx / c[2] + self.cx + 0.5,
+                            c[1] * self.fy / c[2] + self.cy + 0.5,
+                        )
                     };
                     if !(u_f >= 0.0001 && u_f < safe_w && v_f >= 0.0001 && v_f < safe_h) {
                         continue;

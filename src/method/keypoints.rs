@@ -19,7 +19,12 @@ pub enum Joint {
 }
 
 impl Joint {
-    pub const ALL: [Self; 4] = [Self::LeftShoulder, Self::RightShoulder, Self::LeftHip, Self::RightHip];
+    pub const ALL: [Self; 4] = [
+        Self::LeftShoulder,
+        Self::RightShoulder,
+        Self::LeftHip,
+        Self::RightHip,
+    ];
 
     /// Index in the COCO-17 layout.
     #[must_use]
@@ -97,7 +102,12 @@ pub fn check_view(kp: &Keypoint2d, view: &SceneView, min_confidence: f64) -> Res
 /// max_reproj_px)` in default mode, `None` in paper mode (every view with a
 /// keypoint is used, confidence ignored, as the reference).
 #[must_use]
-pub fn triangulate_joint(joint: Joint, obs: &[ViewObservation<'_>], gate: Option<(f64, f64)>, undistort: bool) -> KeypointResult {
+pub fn triangulate_joint(
+    joint: Joint,
+    obs: &[ViewObservation<'_>],
+    gate: Option<(f64, f64)>,
+    undistort: bool,
+) -> KeypointResult {
     let mut r = KeypointResult {
         name: joint.name(),
         coco_index: joint.coco_index(),
@@ -116,8 +126,12 @@ pub fn triangulate_joint(joint: Joint, obs: &[ViewObservation<'_>], gate: Option
     let mut pxs = Vec::new();
     let mut used = Vec::new();
     for o in obs {
-        let Some(kps) = o.view.keypoints.as_ref() else { continue };
-        let Some(kp) = kps.get(joint.coco_index()) else { continue };
+        let Some(kps) = o.view.keypoints.as_ref() else {
+            continue;
+        };
+        let Some(kp) = kps.get(joint.coco_index()) else {
+            continue;
+        };
         r.pixels.insert(o.view.name.clone(), [kp.x, kp.y]);
         r.confidence.insert(o.view.name.clone(), kp.confidence);
         let check = check_view(kp, o.view, gate.map_or(0.0, |g| g.0));
@@ -128,13 +142,20 @@ pub fn triangulate_joint(joint: Joint, obs: &[ViewObservation<'_>], gate: Option
             }
         }
         let px = Point2::new(kp.x, kp.y);
-        let px = if undistort { o.view.color_camera.undistort_pixel(&px) } else { px };
+        let px = if undistort {
+            o.view.color_camera.undistort_pixel(&px)
+        } else {
+            px
+        };
         ps.push(o.projection);
         pxs.push(px);
         used.push(o);
     }
     if ps.len() < 2 {
-        r.problems.push(format!("usable in {} view(s), triangulation needs 2", ps.len()));
+        r.problems.push(format!(
+            "usable in {} view(s), triangulation needs 2",
+            ps.len()
+        ));
         return r;
     }
     let x = match triangulate(&ps, &pxs) {

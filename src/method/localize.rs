@@ -11,7 +11,9 @@ use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObse
 use super::options::{LocalizeOptions, Mode};
 use super::surface::{build_surface, depth_poses, Surface, SurfaceStats};
 use super::targets::{front_target, side_target, ModelTrace, SignRule};
-use crate::geometry::rotation::{frame_from_z_and_x_hint, matrix_from_rotvec, rotvec_from_matrix, smallest_rotation};
+use crate::geometry::rotation::{
+    frame_from_z_and_x_hint, matrix_from_rotvec, rotvec_from_matrix, smallest_rotation,
+};
 use crate::geometry::transform::{origin, transform_point};
 use crate::geometry::triangulate::projection_matrix;
 use crate::geometry::tsdf::{TsdfError, XyBox};
@@ -23,7 +25,9 @@ use crate::scene::{Posture, Scene};
 pub enum LocalizeError {
     #[error("need at least 2 camera views, the scene has {0}")]
     TooFewViews(usize),
-    #[error("no keypoints: at least 2 views need COCO-17 keypoints (keypoints.json or a pose model)")]
+    #[error(
+        "no keypoints: at least 2 views need COCO-17 keypoints (keypoints.json or a pose model)"
+    )]
     NoKeypoints,
     #[error("view {view}: {why}")]
     BadView { view: String, why: String },
@@ -151,10 +155,13 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
                 why: "keypoints must have the 17 COCO rows".into(),
             });
         }
-        let camera_from_base = v.base_from_color.try_inverse().ok_or_else(|| LocalizeError::BadView {
-            view: v.name.clone(),
-            why: "base_from_color is singular".into(),
-        })?;
+        let camera_from_base =
+            v.base_from_color
+                .try_inverse()
+                .ok_or_else(|| LocalizeError::BadView {
+                    view: v.name.clone(),
+                    why: "base_from_color is singular".into(),
+                })?;
         obs.push(ViewObservation {
             view: v,
             projection: projection_matrix(&v.color_camera, &camera_from_base),
@@ -170,7 +177,8 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
     // 2. Fuse the surface (default mode: only the region of interest).
     let names = target_names(opts.mode, scene.posture);
     if !paper && scene.posture == Posture::Unknown {
-        warnings.push("posture unknown: computing front and side targets from one capture".to_owned());
+        warnings
+            .push("posture unknown: computing front and side targets from one capture".to_owned());
     }
     let (poses, pose_warnings) = depth_poses(scene, opts.mode);
     warnings.extend(pose_warnings);
@@ -179,7 +187,10 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
     } else {
         let roi = region_of_interest(&keypoints, &names, opts);
         if roi.is_none() {
-            warnings.push("no reliable keypoint to bound the region of interest: fusing the whole scene".to_owned());
+            warnings.push(
+                "no reliable keypoint to bound the region of interest: fusing the whole scene"
+                    .to_owned(),
+            );
         }
         roi
     };
@@ -233,14 +244,25 @@ fn region_of_interest(
     names: &[&str],
     opts: &LocalizeOptions,
 ) -> Option<XyBox> {
-    let good = |j: Joint| keypoints.get(j.name()).filter(|k| k.ok).and_then(|k| point(k.triangulated_in_base));
-    let mut xy: Vec<[f64; 2]> = Joint::ALL.iter().filter_map(|&j| good(j)).map(|p| [p.x, p.y]).collect();
+    let good = |j: Joint| {
+        keypoints
+            .get(j.name())
+            .filter(|k| k.ok)
+            .and_then(|k| point(k.triangulated_in_base))
+    };
+    let mut xy: Vec<[f64; 2]> = Joint::ALL
+        .iter()
+        .filter_map(|&j| good(j))
+        .map(|p| [p.x, p.y])
+        .collect();
     if xy.is_empty() {
         return None;
     }
     for name in names {
         let (a, b) = target_inputs(name);
-        let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else { continue };
+        let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
+            continue;
+        };
         // Either sign of t2: the box must hold the target whichever way it goes.
         for sign in [1.0, -1.0] {
             let hint = SignRule::Towards(Vector3::new(sign, sign, 0.0));
@@ -271,8 +293,12 @@ fn region_of_interest(
 }
 
 fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOptions) {
-    let Some(p) = point(kp.triangulated_in_base) else { return };
-    let Some(hit) = surface.nearest_xy(&p) else { return };
+    let Some(p) = point(kp.triangulated_in_base) else {
+        return;
+    };
+    let Some(hit) = surface.nearest_xy(&p) else {
+        return;
+    };
     kp.after_nn_in_base = Some([p.x, p.y, hit.point.z]);
     kp.nn_xy_distance_m = Some(hit.xy_distance_m);
     let dz = hit.point.z - p.z;
@@ -307,7 +333,10 @@ fn anterior(at: &Point3<f64>, viewpoints: &[Point3<f64>]) -> Option<Vector3<f64>
     if viewpoints.is_empty() {
         return None;
     }
-    let mean = viewpoints.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / viewpoints.len() as f64;
+    let mean = viewpoints
+        .iter()
+        .fold(Vector3::zeros(), |a, p| a + p.coords)
+        / viewpoints.len() as f64;
     let d = mean - at.coords;
     let n = d.norm();
     (n > 1e-6).then(|| d / n)
@@ -355,7 +384,11 @@ fn compute_target(
         match (k.ok, point(k.after_nn_in_base)) {
             (true, Some(p)) => pts.push(p),
             (_, p) => {
-                let why = if k.problems.is_empty() { "not triangulated".to_owned() } else { k.problems.join("; ") };
+                let why = if k.problems.is_empty() {
+                    "not triangulated".to_owned()
+                } else {
+                    k.problems.join("; ")
+                };
                 if paper {
                     if let Some(p) = p {
                         warnings.push(format!("input {} is unreliable: {why}", j.name()));
@@ -363,7 +396,12 @@ fn compute_target(
                         continue;
                     }
                 }
-                return refused(name, ratios, inputs, format!("needs {}, which is unusable: {why}", j.name()));
+                return refused(
+                    name,
+                    ratios,
+                    inputs,
+                    format!("needs {}, which is unusable: {why}", j.name()),
+                );
             }
         }
     }
@@ -371,7 +409,11 @@ fn compute_target(
         for j in [ja, jb] {
             if let Some(k) = keypoints.get(j.name()) {
                 if k.ok && !k.problems.is_empty() {
-                    warnings.push(format!("input {} is doubtful: {}", j.name(), k.problems.join("; ")));
+                    warnings.push(format!(
+                        "input {} is doubtful: {}",
+                        j.name(),
+                        k.problems.join("; ")
+                    ));
                 }
             }
         }
@@ -397,10 +439,16 @@ fn compute_target(
             name,
             ratios,
             inputs,
-            format!("{} and {} coincide or are vertically aligned", ja.name(), jb.name()),
+            format!(
+                "{} and {} coincide or are vertically aligned",
+                ja.name(),
+                jb.name()
+            ),
         );
     };
-    place_on_surface(name, &m, ratios, inputs, surface, scene, opts, cranial, warnings)
+    place_on_surface(
+        name, &m, ratios, inputs, surface, scene, opts, cranial, warnings,
+    )
 }
 
 /// Default mode's t2 direction (caudal for T1/T2, medial for T4) and the
@@ -414,7 +462,12 @@ fn anatomical_rule(
 ) -> Result<(SignRule, Option<Vector3<f64>>), String> {
     let mid = Point3::from((p1.coords + p2.coords) / 2.0);
     let a = anterior(&mid, viewpoints).ok_or("no camera pose to tell anterior from posterior")?;
-    let good = |j: Joint| keypoints.get(j.name()).filter(|k| k.ok).and_then(|k| point(k.after_nn_in_base));
+    let good = |j: Joint| {
+        keypoints
+            .get(j.name())
+            .filter(|k| k.ok)
+            .and_then(|k| point(k.after_nn_in_base))
+    };
     if is_side_model(name) {
         // p1 shoulder → p2 hip is caudal; patient's left = anterior × caudal.
         let caudal = (p2 - p1).normalize();
@@ -480,13 +533,21 @@ fn place_on_surface(
     }
     let mut visible = 0;
     for v in &scene.views {
-        let Some(cam_from_base) = v.base_from_color.try_inverse() else { continue };
-        if let Some(px) = v.color_camera.project(&transform_point(&cam_from_base, &pos)) {
+        let Some(cam_from_base) = v.base_from_color.try_inverse() else {
+            continue;
+        };
+        if let Some(px) = v
+            .color_camera
+            .project(&transform_point(&cam_from_base, &pos))
+        {
             t.pixels.insert(v.name.clone(), [px.x, px.y]);
             if v.color_camera.contains(&Point2::new(px.x, px.y)) {
                 visible += 1;
             } else {
-                warnings.push(format!("projects outside the {} image at ({:.0}, {:.0})", v.name, px.x, px.y));
+                warnings.push(format!(
+                    "projects outside the {} image at ({:.0}, {:.0})",
+                    v.name, px.x, px.y
+                ));
             }
         }
     }

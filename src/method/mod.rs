@@ -10,6 +10,6 @@ pub mod options;
 pub mod surface;
 pub mod targets;
 
-pub use localize::{localize, LocalizeError, Localization, TargetResult};
+pub use localize::{localize, Localization, LocalizeError, TargetResult};
 pub use options::{Gates, LocalizeOptions, Mode, SurfaceOptions};
 pub use targets::{RatioSet, Ratios};

@@ -128,18 +128,42 @@ impl LocalizeOptions {
         let g = &self.gates;
         let s = &self.surface;
         let checks: [(bool, &str); 9] = [
-            ((0.0..=1.0).contains(&g.min_confidence), "gates.min_confidence must be in [0, 1]"),
-            (g.max_reprojection_px > 0.0 && g.max_reprojection_px.is_finite(), "gates.max_reprojection_px must be > 0"),
-            (g.max_nn_xy_m > 0.0 && g.max_nn_xy_m <= 0.2, "gates.max_nn_xy_m must be in (0, 0.2]"),
+            (
+                (0.0..=1.0).contains(&g.min_confidence),
+                "gates.min_confidence must be in [0, 1]",
+            ),
+            (
+                g.max_reprojection_px > 0.0 && g.max_reprojection_px.is_finite(),
+                "gates.max_reprojection_px must be > 0",
+            ),
+            (
+                g.max_nn_xy_m > 0.0 && g.max_nn_xy_m <= 0.2,
+                "gates.max_nn_xy_m must be in (0, 0.2]",
+            ),
             (
                 g.max_depth_correction_m > 0.0 && g.max_depth_correction_m <= 0.5,
                 "gates.max_depth_correction_m must be in (0, 0.5]",
             ),
-            (s.downsample_m >= 0.002 && s.downsample_m <= 0.05, "surface.downsample_m must be in [0.002, 0.05]"),
-            (s.normal_radius_m > s.downsample_m && s.normal_radius_m <= 0.5, "surface.normal_radius_m must be in (downsample_m, 0.5]"),
-            ((3..=500).contains(&s.normal_max_nn), "surface.normal_max_nn must be in [3, 500]"),
-            (s.roi_margin_m >= s.normal_radius_m && s.roi_margin_m <= 1.0, "surface.roi_margin_m must be in [normal_radius_m, 1]"),
-            (self.threads >= 1 && self.threads <= 256, "threads must be in [1, 256]"),
+            (
+                s.downsample_m >= 0.002 && s.downsample_m <= 0.05,
+                "surface.downsample_m must be in [0.002, 0.05]",
+            ),
+            (
+                s.normal_radius_m > s.downsample_m && s.normal_radius_m <= 0.5,
+                "surface.normal_radius_m must be in (downsample_m, 0.5]",
+            ),
+            (
+                (3..=500).contains(&s.normal_max_nn),
+                "surface.normal_max_nn must be in [3, 500]",
+            ),
+            (
+                s.roi_margin_m >= s.normal_radius_m && s.roi_margin_m <= 1.0,
+                "surface.roi_margin_m must be in [normal_radius_m, 1]",
+            ),
+            (
+                self.threads >= 1 && self.threads <= 256,
+                "threads must be in [1, 256]",
+            ),
         ];
         if let Some((_, why)) = checks.iter().find(|(ok, _)| !ok) {
             return Err((*why).to_owned());

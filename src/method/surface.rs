@@ -6,10 +6,12 @@ use nalgebra::{Matrix4, Point3, Vector3};
 use serde::Serialize;
 
 use super::options::{Mode, SurfaceOptions};
-use crate::geometry::cloud::{estimate_normals, orient_towards_nearest, voxel_down_sample, GridAnchor};
+use crate::geometry::cloud::{
+    estimate_normals, orient_towards_nearest, voxel_down_sample, GridAnchor,
+};
 use crate::geometry::kdtree::KdTree;
-use crate::geometry::tsdf::{DepthFrame, Tsdf, TsdfError, XyBox};
 use crate::geometry::transform::origin;
+use crate::geometry::tsdf::{DepthFrame, Tsdf, TsdfError, XyBox};
 use crate::scene::Scene;
 
 /// The surface the targets are placed on.
@@ -128,7 +130,9 @@ pub fn build_surface(
                 }
             }
             Mode::Default => {
-                let n = n.or_else(|| tsdf.gradient_normal_at(p)).unwrap_or_else(Vector3::z);
+                let n = n
+                    .or_else(|| tsdf.gradient_normal_at(p))
+                    .unwrap_or_else(Vector3::z);
                 orient_towards_nearest(p, &n, &viewpoints)
             }
         })

@@ -48,7 +48,10 @@ impl RatioSet {
             r1: 0.275_884_55,
             r2: 0.576_797_19,
         },
-        t4: Ratios { r1: 0.3438, r2: 0.1083 },
+        t4: Ratios {
+            r1: 0.3438,
+            r2: 0.1083,
+        },
     };
 
     /// Ratios for a target name (mirrors map to their right-side twin).
@@ -75,12 +78,15 @@ impl RatioSet {
                 .map_err(|e| format!("not a TOML ratios file: {e}"))?
                 .try_deserialize()
                 .map_err(|e| format!("not a TOML ratios file: {e}"))?;
-            v.try_deserialize().map_err(|e| format!("ratios must map T1/T2/T4 to [r1, r2]: {e}"))?
+            v.try_deserialize()
+                .map_err(|e| format!("ratios must map T1/T2/T4 to [r1, r2]: {e}"))?
         };
         let get = |k: &str| -> Result<Ratios, String> {
             let [r1, r2] = map.get(k).copied().ok_or_else(|| format!("missing {k}"))?;
             if !(r1.is_finite() && r2.is_finite() && r1.abs() <= 2.0 && r2.abs() <= 2.0) {
-                return Err(format!("{k}: ratios [{r1}, {r2}] must be finite and within [-2, 2]"));
+                return Err(format!(
+                    "{k}: ratios [{r1}, {r2}] must be finite and within [-2, 2]"
+                ));
             }
             Ok(Ratios { r1, r2 })
         };
@@ -89,7 +95,10 @@ impl RatioSet {
             t2: get("T2")?,
             t4: get("T4")?,
         };
-        if let Some(k) = map.keys().find(|k| !matches!(k.as_str(), "T1" | "T2" | "T4")) {
+        if let Some(k) = map
+            .keys()
+            .find(|k| !matches!(k.as_str(), "T1" | "T2" | "T4"))
+        {
             return Err(format!("unknown key {k:?} (expected T1, T2, T4)"));
         }
         Ok(set)
@@ -143,7 +152,12 @@ fn choose_sign(t2: Vector3<f64>, rule: SignRule, paper_component: usize) -> Vect
 /// Front model (T1, T2): `f1` the shoulder on the target's side, `f2` the
 /// other shoulder.
 #[must_use]
-pub fn front_target(f1: &Point3<f64>, f2: &Point3<f64>, r: Ratios, rule: SignRule) -> Option<ModelTrace> {
+pub fn front_target(
+    f1: &Point3<f64>,
+    f2: &Point3<f64>,
+    r: Ratios,
+    rule: SignRule,
+) -> Option<ModelTrace> {
     let d = f2 - f1;
     let len = d.norm();
     if !(len > 1e-9) {
@@ -164,7 +178,12 @@ pub fn front_target(f1: &Point3<f64>, f2: &Point3<f64>, r: Ratios, rule: SignRul
 
 /// Side model (T4): `s1` the shoulder, `s2` the hip of the target's side.
 #[must_use]
-pub fn side_target(s1: &Point3<f64>, s2: &Point3<f64>, r: Ratios, rule: SignRule) -> Option<ModelTrace> {
+pub fn side_target(
+    s1: &Point3<f64>,
+    s2: &Point3<f64>,
+    r: Ratios,
+    rule: SignRule,
+) -> Option<ModelTrace> {
     let d = s2 - s1;
     let len = d.norm();
     if !(len > 1e-9) {
@@ -205,10 +224,21 @@ mod tests {
     fn paper_sign_rules() {
         let f1 = Point3::new(0.0, 0.0, 0.0);
         let f2 = Point3::new(0.1, 0.4, 0.0);
-        let m = front_target(&f1, &f2, Ratios { r1: 0.5, r2: 0.5 }, SignRule::PaperBaseFrame).expect("ok");
+        let m = front_target(
+            &f1,
+            &f2,
+            Ratios { r1: 0.5, r2: 0.5 },
+            SignRule::PaperBaseFrame,
+        )
+        .expect("ok");
         assert!(m.t2.x >= 0.0);
-        let s = side_target(&f1, &Point3::new(0.4, -0.1, 0.0), Ratios { r1: 0.5, r2: 0.5 }, SignRule::PaperBaseFrame)
-            .expect("ok");
+        let s = side_target(
+            &f1,
+            &Point3::new(0.4, -0.1, 0.0),
+            Ratios { r1: 0.5, r2: 0.5 },
+            SignRule::PaperBaseFrame,
+        )
+        .expect("ok");
         assert!(s.t2.y >= 0.0);
     }
 
@@ -216,7 +246,13 @@ mod tests {
     fn side_model_scales_with_s1s3() {
         let s1 = Point3::new(0.0, 0.0, 0.0);
         let s2 = Point3::new(0.0, -0.5, 0.0);
-        let m = side_target(&s1, &s2, Ratios { r1: 0.4, r2: 0.25 }, SignRule::Towards(Vector3::x())).expect("ok");
+        let m = side_target(
+            &s1,
+            &s2,
+            Ratios { r1: 0.4, r2: 0.25 },
+            SignRule::Towards(Vector3::x()),
+        )
+        .expect("ok");
         // S3 = (0, -0.2, 0); |S3 - S1| = 0.2; offset 0.05 along +x.
         assert!((m.target - Point3::new(0.05, -0.2, 0.0)).norm() < 1e-12);
     }
@@ -224,9 +260,21 @@ mod tests {
     #[test]
     fn degenerate_inputs() {
         let p = Point3::new(0.1, 0.1, 0.1);
-        assert!(front_target(&p, &p, Ratios { r1: 0.3, r2: 0.1 }, SignRule::PaperBaseFrame).is_none());
+        assert!(front_target(
+            &p,
+            &p,
+            Ratios { r1: 0.3, r2: 0.1 },
+            SignRule::PaperBaseFrame
+        )
+        .is_none());
         let q = Point3::new(0.1, 0.1, 0.5);
-        assert!(side_target(&p, &q, Ratios { r1: 0.3, r2: 0.1 }, SignRule::PaperBaseFrame).is_none());
+        assert!(side_target(
+            &p,
+            &q,
+            Ratios { r1: 0.3, r2: 0.1 },
+            SignRule::PaperBaseFrame
+        )
+        .is_none());
     }
 
     #[test]
@@ -236,8 +284,13 @@ mod tests {
         let t = "T1 = [0.3, 0.1]\nT2 = [0.3, 0.55]\nT4 = [0.35, 0.1]\n";
         assert_eq!(RatioSet::parse(t), Ok(RatioSet::REFERENCE_DEFAULT));
         assert!(RatioSet::parse(r#"{"T1": [0.3, 0.1], "T2": [0.3, 0.55]}"#).is_err());
-        assert!(RatioSet::parse(r#"{"T1": [0.3, 0.1], "T2": [0.3, 0.55], "T4": [0.35, 9.0]}"#).is_err());
-        assert!(RatioSet::parse(r#"{"T1": [0.3, 0.1], "T2": [0.3, 0.55], "T4": [0.35, 0.1], "T9": [0, 0]}"#).is_err());
+        assert!(
+            RatioSet::parse(r#"{"T1": [0.3, 0.1], "T2": [0.3, 0.55], "T4": [0.35, 9.0]}"#).is_err()
+        );
+        assert!(RatioSet::parse(
+            r#"{"T1": [0.3, 0.1], "T2": [0.3, 0.55], "T4": [0.35, 0.1], "T9": [0, 0]}"#
+        )
+        .is_err());
         assert!(RatioSet::parse("not = [valid").is_err());
     }
 }

@@ -7,8 +7,10 @@ use std::path::PathBuf;
 /// `None`, with a line saying so, where they are absent: they are not ours to
 /// redistribute, so a user's checkout does not have them.
 pub fn shared_fixture(name: &str) -> Option<PathBuf> {
-    let base = std::env::var_os("PLEURA_SHARED_FIXTURES")
-        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"), PathBuf::from);
+    let base = std::env::var_os("PLEURA_SHARED_FIXTURES").map_or_else(
+        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"),
+        PathBuf::from,
+    );
     let dir = base.join(name);
     if dir.join("capture.json").is_file() {
         Some(dir)
@@ -23,12 +25,18 @@ pub fn shared_fixture(name: &str) -> Option<PathBuf> {
 
 /// The project's own generated capture.
 pub fn sim_fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("sim-fixtures").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("sim-fixtures")
+        .join(name)
 }
 
 pub fn v3(v: &serde_json::Value) -> [f64; 3] {
     let a = v.as_array().expect("array");
-    [a[0].as_f64().expect("f64"), a[1].as_f64().expect("f64"), a[2].as_f64().expect("f64")]
+    [
+        a[0].as_f64().expect("f64"),
+        a[1].as_f64().expect("f64"),
+        a[2].as_f64().expect("f64"),
+    ]
 }
 
 pub fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {

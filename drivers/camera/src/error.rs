@@ -62,7 +62,13 @@ impl fmt::Display for CaptureError {
         if self.field.is_empty() {
             write!(f, "{}: {}", self.file.display(), self.problem)
         } else {
-            write!(f, "{}: {}: {}", self.file.display(), self.field, self.problem)
+            write!(
+                f,
+                "{}: {}: {}",
+                self.file.display(),
+                self.field,
+                self.problem
+            )
         }
     }
 }

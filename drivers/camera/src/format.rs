@@ -155,11 +155,19 @@ fn validate_capture_meta(meta: &CaptureMeta, file: &Path) -> Result<(), CaptureE
     }
     for (i, cam) in meta.cameras.iter().enumerate() {
         let at = |f: &str| format!("cameras[{i}].{f}");
-        if cam.name.is_empty() || !cam.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        if cam.name.is_empty()
+            || !cam
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
             return Err(CaptureError::new(
                 file,
                 at("name"),
-                Problem::Invalid(format!("camera name {:?} must be non-empty [A-Za-z0-9_-]", cam.name)),
+                Problem::Invalid(format!(
+                    "camera name {:?} must be non-empty [A-Za-z0-9_-]",
+                    cam.name
+                )),
             ));
         }
         if meta.cameras[..i].iter().any(|c| c.name == cam.name) {
@@ -174,7 +182,9 @@ fn validate_capture_meta(meta: &CaptureMeta, file: &Path) -> Result<(), CaptureE
                 return Err(CaptureError::new(
                     file,
                     at(name),
-                    Problem::Invalid(format!("{f:?} must be a plain file name inside the capture folder")),
+                    Problem::Invalid(format!(
+                        "{f:?} must be a plain file name inside the capture folder"
+                    )),
                 ));
             }
         }
@@ -227,7 +237,10 @@ fn validate_intrinsics(k: &IntrinsicsMeta, file: &Path, field: &str) -> Result<(
         return Err(CaptureError::new(
             file,
             format!("{field}.width"),
-            Problem::Invalid(format!("image size {}x{} is not plausible", k.width, k.height)),
+            Problem::Invalid(format!(
+                "image size {}x{} is not plausible",
+                k.width, k.height
+            )),
         ));
     }
     check_positive(k.fx, file, &format!("{field}.fx"))?;
@@ -273,7 +286,9 @@ pub fn validate_rigid(m: &[[f64; 4]; 4], file: &Path, field: &str) -> Result<(),
             file,
             field,
             Problem::NotRigid {
-                why: format!("rotation block deviates from orthonormal by {dev:.3e}, determinant {det:.6}"),
+                why: format!(
+                    "rotation block deviates from orthonormal by {dev:.3e}, determinant {det:.6}"
+                ),
             },
         ));
     }
@@ -299,14 +314,21 @@ pub fn rows4(m: &Matrix4<f64>) -> [[f64; 4]; 4] {
 }
 
 /// Parse and validate `keypoints.json` against the capture's camera names.
-pub fn parse_keypoints(text: &str, file: &Path, cameras: &[String]) -> Result<KeypointsFile, CaptureError> {
-    let kp: KeypointsFile =
-        serde_json::from_str(text).map_err(|e| CaptureError::new(file, "", Problem::Json(e.to_string())))?;
+pub fn parse_keypoints(
+    text: &str,
+    file: &Path,
+    cameras: &[String],
+) -> Result<KeypointsFile, CaptureError> {
+    let kp: KeypointsFile = serde_json::from_str(text)
+        .map_err(|e| CaptureError::new(file, "", Problem::Json(e.to_string())))?;
     if kp.layout != "coco17" {
         return Err(CaptureError::new(
             file,
             "layout",
-            Problem::Invalid(format!("layout {:?} is not supported (only \"coco17\")", kp.layout)),
+            Problem::Invalid(format!(
+                "layout {:?} is not supported (only \"coco17\")",
+                kp.layout
+            )),
         ));
     }
     for (view, rows) in &kp.views {
@@ -345,10 +367,15 @@ pub fn parse_keypoints(text: &str, file: &Path, cameras: &[String]) -> Result<Ke
 
 /// Parse and validate `truth.json`.
 pub fn parse_truth(text: &str, file: &Path) -> Result<TruthFile, CaptureError> {
-    let t: TruthFile =
-        serde_json::from_str(text).map_err(|e| CaptureError::new(file, "", Problem::Json(e.to_string())))?;
+    let t: TruthFile = serde_json::from_str(text)
+        .map_err(|e| CaptureError::new(file, "", Problem::Json(e.to_string())))?;
     for (name, target) in &t.targets {
-        for (j, v) in target.position_in_base.iter().chain(&target.normal_in_base).enumerate() {
+        for (j, v) in target
+            .position_in_base
+            .iter()
+            .chain(&target.normal_in_base)
+            .enumerate()
+        {
             check_finite(*v, file, &format!("targets.{name}[{j}]"))?;
         }
         let n = target.normal_in_base;

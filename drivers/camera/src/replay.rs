@@ -6,7 +6,8 @@ use image::{DynamicImage, ImageEncoder};
 
 use crate::error::{CaptureError, Problem};
 use crate::format::{
-    parse_capture_meta, parse_keypoints, parse_truth, CameraMeta, CaptureMeta, KeypointsFile, TruthFile,
+    parse_capture_meta, parse_keypoints, parse_truth, CameraMeta, CaptureMeta, KeypointsFile,
+    TruthFile,
 };
 use crate::frame::{ColorImage, DepthImage};
 
@@ -104,7 +105,12 @@ pub fn read_color(path: &Path, width: u32, height: u32) -> Result<ColorImage, Ca
 }
 
 /// Read a depth image; it must be 16-bit single-channel of the given size.
-pub fn read_depth(path: &Path, width: u32, height: u32, scale_m: f64) -> Result<DepthImage, CaptureError> {
+pub fn read_depth(
+    path: &Path,
+    width: u32,
+    height: u32,
+    scale_m: f64,
+) -> Result<DepthImage, CaptureError> {
     let img = open_image(path)?;
     let DynamicImage::ImageLuma16(d) = img else {
         return Err(CaptureError::new(
@@ -129,7 +135,11 @@ pub fn read_depth(path: &Path, width: u32, height: u32, scale_m: f64) -> Result<
 /// `truth.json`) are `None` when absent and an error when malformed.
 pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
     if !dir.is_dir() {
-        return Err(CaptureError::new(dir, "", Problem::Invalid("not a capture folder".into())));
+        return Err(CaptureError::new(
+            dir,
+            "",
+            Problem::Invalid("not a capture folder".into()),
+        ));
     }
     let meta_path = dir.join("capture.json");
     let meta = parse_capture_meta(&read_text(&meta_path)?, &meta_path)?;
@@ -200,8 +210,12 @@ pub fn write_capture(dir: &Path, capture: &Capture) -> Result<(), CaptureError> 
         let cpath = dir.join(&view.meta.color);
         let lower = view.meta.color.to_ascii_lowercase();
         if lower.ends_with(".jpg") || lower.ends_with(".jpeg") {
-            let buf = image::RgbImage::from_raw(view.color.width, view.color.height, view.color.rgb.clone())
-                .ok_or_else(|| write_err(&cpath, "colour buffer size does not match its dimensions"))?;
+            let buf = image::RgbImage::from_raw(
+                view.color.width,
+                view.color.height,
+                view.color.rgb.clone(),
+            )
+            .ok_or_else(|| write_err(&cpath, "colour buffer size does not match its dimensions"))?;
             buf.save_with_format(&cpath, image::ImageFormat::Jpeg)
                 .map_err(|e| write_err(&cpath, e))?;
         } else {

@@ -57,7 +57,10 @@ impl ReplaySource {
             Err(CaptureError::new(
                 "",
                 "",
-                Problem::Invalid(format!("{op} needs state {want:?}, source is {:?}", self.state)),
+                Problem::Invalid(format!(
+                    "{op} needs state {want:?}, source is {:?}",
+                    self.state
+                )),
             ))
         }
     }
@@ -67,11 +70,19 @@ impl RgbdSource for ReplaySource {
     fn connect(&mut self) -> Result<(), CaptureError> {
         self.require(SourceState::Constructed, "connect")?;
         if self.dirs.is_empty() {
-            return Err(CaptureError::new("", "", Problem::Invalid("no capture folders to replay".into())));
+            return Err(CaptureError::new(
+                "",
+                "",
+                Problem::Invalid("no capture folders to replay".into()),
+            ));
         }
         for d in &self.dirs {
             if !d.join("capture.json").is_file() {
-                return Err(CaptureError::new(d.join("capture.json"), "", Problem::MissingFile));
+                return Err(CaptureError::new(
+                    d.join("capture.json"),
+                    "",
+                    Problem::MissingFile,
+                ));
             }
         }
         self.state = SourceState::Connected;
