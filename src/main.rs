@@ -7,9 +7,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-/// Exit code for bad configuration or usage (sysexits EX_USAGE).
+/// Exit code for bad configuration or usage (sysexits `EX_USAGE`).
 pub const EXIT_CONFIG: u8 = 64;
-/// Exit code for a malformed capture (sysexits EX_DATAERR).
+/// Exit code for a malformed capture (sysexits `EX_DATAERR`).
 pub const EXIT_DATA: u8 = 65;
 /// Exit code when localization ran but refused at least one target.
 pub const EXIT_REFUSED: u8 = 3;

@@ -29,7 +29,7 @@ fn paper_mode_matches_reference_json() {
             let want = v3(&kp["triangulated_in_base"]);
             let got = loc.keypoints_in_base[name.as_str()];
             let d = dist(got, want);
-            eprintln!("{set_name} {name}: triangulated off by {:.3e} m", d);
+            eprintln!("{set_name} {name}: triangulated off by {d:.3e} m");
             assert!(
                 d < 1e-4,
                 "{name}: triangulated {got:?} vs reference {want:?}"
@@ -49,8 +49,7 @@ fn paper_mode_matches_reference_json() {
                 true,
             );
             eprintln!(
-                "{set_name} {name}: before-NN {:.3e} m, after-NN {:.4} m, normal {:.2} deg",
-                d, after, ang
+                "{set_name} {name}: before-NN {d:.3e} m, after-NN {after:.4} m, normal {ang:.2} deg"
             );
             assert!(
                 d < 1e-4,

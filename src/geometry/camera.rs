@@ -1,4 +1,4 @@
-//! Pinhole cameras with the RealSense distortion models.
+//! Pinhole cameras with the `RealSense` distortion models.
 //!
 //! Conventions (as librealsense): pixel `u = fx·x' + cx`, `v = fy·y' + cy`
 //! with `(x', y')` the (distorted) normalised coordinates, origin at the

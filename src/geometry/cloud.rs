@@ -10,7 +10,7 @@ use super::kdtree::KdTree;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GridAnchor {
-    /// Open3D `voxel_down_sample`: the cloud's min bound − half a voxel. The
+    /// `Open3D` `voxel_down_sample`: the cloud's min bound − half a voxel. The
     /// grid then moves with whatever the cloud contains (the whole room).
     MinBound,
     /// A fixed lattice at integer multiples of the voxel size in the base
@@ -92,7 +92,7 @@ pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
 }
 
 /// PCA normals over the `max_nn` nearest neighbours within `radius_m`
-/// (Open3D `KDTreeSearchParamHybrid`). Unoriented: the sign is whatever
+/// (`Open3D` `KDTreeSearchParamHybrid`). Unoriented: the sign is whatever
 /// the eigen-solver returns; orient them afterwards. Points whose
 /// neighbourhood is degenerate get `None`.
 #[must_use]
@@ -190,7 +190,7 @@ mod tests {
         let mut pts = Vec::new();
         for i in 0..30 {
             for j in 0..30 {
-                pts.push(Point3::from(u * (i as f64 * 0.01) + v * (j as f64 * 0.01)));
+                pts.push(Point3::from(u * (f64::from(i) * 0.01) + v * (f64::from(j) * 0.01)));
             }
         }
         let normals = estimate_normals(&pts, 0.1, 30, 2);

@@ -1,6 +1,6 @@
 //! A static k-d tree over `K`-dimensional points: exact nearest neighbour
 //! (ties go to the lowest point index, as `numpy.argmin` over the cloud
-//! does) and k-nearest within a radius (Open3D's hybrid search).
+//! does) and k-nearest within a radius (`Open3D`'s hybrid search).
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;

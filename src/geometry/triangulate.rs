@@ -1,4 +1,4 @@
-//! Linear (DLT) triangulation from N ≥ 2 views, as OpenCV's
+//! Linear (DLT) triangulation from N ≥ 2 views, as `OpenCV`'s
 //! `triangulatePoints`: for each view the rows `x·P₃ − P₁` and `y·P₃ − P₂`,
 //! the right singular vector of the smallest singular value, de-homogenised.
 

@@ -1,6 +1,6 @@
 //! Truncated signed distance fusion of depth maps on a sparse block grid.
 //!
-//! The arithmetic follows Open3D's legacy `ScalableTSDFVolume` (the
+//! The arithmetic follows `Open3D`'s legacy `ScalableTSDFVolume` (the
 //! reference's fusion) step for step, in the same `f32` precision, so that
 //! `paper` mode reproduces the reference's surface: blocks of 16³ voxels
 //! are allocated around stride-4 depth samples (± `sdf_trunc`), a block is
@@ -23,7 +23,7 @@ use nalgebra::{Matrix4, Point3, Vector3};
 use super::camera::{Distortion, PinholeCamera};
 
 /// A multiply-rotate hasher for small integer keys (block coordinates):
-/// SipHash's DoS resistance buys nothing here and costs most of the time
+/// `SipHash`'s `DoS` resistance buys nothing here and costs most of the time
 /// spent deciding which blocks a frame touches.
 #[derive(Default, Clone, Copy)]
 pub struct BlockHasher(u64);
@@ -353,7 +353,7 @@ impl Tsdf {
         }
     }
 
-    /// Zero-crossing surface points (Open3D `ExtractPointCloud`).
+    /// Zero-crossing surface points (`Open3D` `ExtractPointCloud`).
     #[must_use]
     pub fn extract_points(&self, threads: usize) -> Vec<Point3<f64>> {
         let n = self.blocks.len();
@@ -397,7 +397,7 @@ impl Tsdf {
             for y in 0..r {
                 for z in 0..r {
                     let (f0, w0) = self.voxel(b, x, y, z);
-                    if !(w0 != 0.0 && f0 < 0.98 && f0 >= -0.98) {
+                    if !(w0 != 0.0 && (-0.98..0.98).contains(&f0)) {
                         continue;
                     }
                     let p0 = Vector3::new(
@@ -413,7 +413,7 @@ impl Tsdf {
                         } else {
                             self.voxel_across(key, idx)
                         };
-                        if w1 != 0.0 && f1 < 0.98 && f1 >= -0.98 && f0 * f1 < 0.0 {
+                        if w1 != 0.0 && (-0.98..0.98).contains(&f1) && f0 * f1 < 0.0 {
                             let (r0, r1) = (f0.abs(), f1.abs());
                             let mut p = p0;
                             let p1 = p0[axis] + vl;
@@ -427,7 +427,7 @@ impl Tsdf {
         }
     }
 
-    /// Trilinearly interpolated TSDF at a point (Open3D `GetTSDFAt`); 0 where
+    /// Trilinearly interpolated TSDF at a point (`Open3D` `GetTSDFAt`); 0 where
     /// no block is allocated.
     #[must_use]
     pub fn tsdf_at(&self, p: &Point3<f64>) -> f64 {
@@ -568,7 +568,7 @@ impl Kernel<'_> {
                         let f = (block.tsdf[i] * wt + tsdf) / (wt + 1.0);
                         block.tsdf[i] = f;
                         block.weight[i] = wt + 1.0;
-                        near |= f < 0.98 && f >= -0.98;
+                        near |= (-0.98..0.98).contains(&f);
                     }
                 }
             }

@@ -35,7 +35,7 @@ impl std::str::FromStr for Mode {
 #[serde(deny_unknown_fields, default)]
 pub struct Gates {
     /// A view's keypoint is used only at or above this confidence (0–1;
-    /// default 0.3: ViTPose's shoulders on the real capture score 0.72–0.91,
+    /// default 0.3: `ViTPose`'s shoulders on the real capture score 0.72–0.91,
     /// its hidden hips 0.15–0.20).
     pub min_confidence: f64,
     /// Largest reprojection error of a triangulated keypoint in any view
@@ -46,7 +46,7 @@ pub struct Gates {
     /// metres (default 0.01: one down-sampling voxel; farther means the
     /// surface was not observed there).
     pub max_nn_xy_m: f64,
-    /// Largest |z_surface − z_triangulated| of a keypoint, metres (default
+    /// Largest |`z_surface` − `z_triangulated`| of a keypoint, metres (default
     /// 0.08: joints lie a few cm under the skin; a detection 0.5 m below the
     /// surface is wrong).
     pub max_depth_correction_m: f64,

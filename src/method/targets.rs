@@ -160,7 +160,7 @@ pub fn front_target(
 ) -> Option<ModelTrace> {
     let d = f2 - f1;
     let len = d.norm();
-    if !(len > 1e-9) {
+    if len.is_nan() || len <= 1e-9 {
         return None;
     }
     let t1 = d / len;
@@ -186,7 +186,7 @@ pub fn side_target(
 ) -> Option<ModelTrace> {
     let d = s2 - s1;
     let len = d.norm();
-    if !(len > 1e-9) {
+    if len.is_nan() || len <= 1e-9 {
         return None;
     }
     let t1 = d / len;

@@ -13,7 +13,7 @@ use crate::error::{CaptureError, Problem};
 /// The only format version this build reads and writes.
 pub const FORMAT_V1: &str = "pleura-capture/1";
 
-/// Tolerance on ‖RᵀR − I‖∞ and |det R − 1| for a matrix to count as rigid.
+/// Tolerance on ‖`RᵀR` − I‖∞ and |det R − 1| for a matrix to count as rigid.
 /// Hand-eye results printed to 8 decimals are orthonormal to ~1e-8; a real
 /// error (a scaled or sheared matrix) is orders of magnitude larger.
 pub const RIGID_TOLERANCE: f64 = 1e-5;
@@ -268,7 +268,10 @@ pub fn validate_rigid(m: &[[f64; 4]; 4], file: &Path, field: &str) -> Result<(),
             check_finite(*v, file, &format!("{field}[{r}][{c}]"))?;
         }
     }
-    if m[3] != [0.0, 0.0, 0.0, 1.0] {
+    // Exact comparison on purpose: a homogeneous row is written, not computed.
+    #[allow(clippy::float_cmp)]
+    let bad_last_row = m[3] != [0.0, 0.0, 0.0, 1.0];
+    if bad_last_row {
         return Err(CaptureError::new(
             file,
             field,

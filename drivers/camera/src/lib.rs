@@ -1,6 +1,6 @@
 //! RGB-D cameras for pleura: the `pleura-capture/1` replay format, the replay
 //! driver that plays recorded captures, and the [`RgbdSource`] trait that the
-//! real RealSense driver will implement too.
+//! real `RealSense` driver will implement too.
 //!
 //! This crate knows files, pixels and JSON; it knows nothing of the method.
 //! It depends on `image`, `serde`, `nalgebra` and `thiserror` only, so it

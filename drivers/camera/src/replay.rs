@@ -208,8 +208,11 @@ pub fn write_capture(dir: &Path, capture: &Capture) -> Result<(), CaptureError> 
     write_json(&dir.join("capture.json"), &capture.meta)?;
     for view in &capture.views {
         let cpath = dir.join(&view.meta.color);
-        let lower = view.meta.color.to_ascii_lowercase();
-        if lower.ends_with(".jpg") || lower.ends_with(".jpeg") {
+        let is_jpeg = Path::new(&view.meta.color)
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| e.eq_ignore_ascii_case("jpg") || e.eq_ignore_ascii_case("jpeg"));
+        if is_jpeg {
             let buf = image::RgbImage::from_raw(
                 view.color.width,
                 view.color.height,
