@@ -1,0 +1,246 @@
+//! Every validation rule of the capture reader, each with the file and
+//! field it must name.
+
+use std::path::{Path, PathBuf};
+
+use pleura_camera::format::{validate_rigid, FORMAT_V1};
+use pleura_camera::{
+    read_capture, write_capture, CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage, DistortionModel,
+    IntrinsicsMeta, KeypointsFile, Posture, Problem, View,
+};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pleura-cam-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn k(w: u32, h: u32) -> IntrinsicsMeta {
+    IntrinsicsMeta {
+        width: w,
+        height: h,
+        fx: 10.0,
+        fy: 10.0,
+        cx: 4.0,
+        cy: 3.0,
+        model: DistortionModel::None,
+        coeffs: [0.0; 5],
+    }
+}
+
+fn identity() -> [[f64; 4]; 4] {
+    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+}
+
+fn capture() -> Capture {
+    let views = (0..2)
+        .map(|i| View {
+            meta: CameraMeta {
+                name: format!("cam{i}"),
+                serial: None,
+                color: format!("cam{i}_color.png"),
+                depth: format!("cam{i}_depth.png"),
+                depth_scale_m: 0.001,
+                depth_registered_to_color: false,
+                color_intrinsics: k(8, 6),
+                depth_intrinsics: k(8, 6),
+                color_from_depth: None,
+                base_from_color: identity(),
+            },
+            color: ColorImage::new(8, 6),
+            depth: DepthImage {
+                width: 8,
+                height: 6,
+                raw: vec![700; 48],
+                scale_m: 0.001,
+            },
+        })
+        .collect::<Vec<_>>();
+    Capture {
+        dir: PathBuf::new(),
+        meta: CaptureMeta {
+            format: FORMAT_V1.into(),
+            posture: Posture::Front,
+            source: "test".into(),
+            cameras: views.iter().map(|v| v.meta.clone()).collect(),
+        },
+        views,
+        keypoints: Some(KeypointsFile {
+            model: "test".into(),
+            layout: "coco17".into(),
+            views: [("cam0".to_owned(), vec![[1.0, 2.0, 0.9]; 17])].into_iter().collect(),
+        }),
+        truth: None,
+    }
+}
+
+fn written(name: &str) -> PathBuf {
+    let d = tmp(name);
+    write_capture(&d, &capture()).expect("writes");
+    d
+}
+
+fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json");
+    f(&mut v);
+    std::fs::write(path, serde_json::to_string(&v).expect("ser")).expect("write");
+}
+
+#[test]
+fn round_trip() {
+    let d = written("ok");
+    let c = read_capture(&d).expect("reads");
+    assert_eq!(c.views.len(), 2);
+    assert_eq!(c.views[0].depth.raw, vec![700; 48]);
+    assert!(c.keypoints.is_some() && c.truth.is_none());
+}
+
+#[test]
+fn missing_capture_json() {
+    let d = written("nojson");
+    std::fs::remove_file(d.join("capture.json")).expect("rm");
+    let e = read_capture(&d).expect_err("must fail");
+    assert_eq!(e.problem, Problem::MissingFile);
+    assert!(e.file.ends_with("capture.json"));
+}
+
+#[test]
+fn unknown_format_version() {
+    let d = written("fmt");
+    edit_json(&d.join("capture.json"), |v| v["format"] = "pleura-capture/9".into());
+    let e = read_capture(&d).expect_err("must fail");
+    assert_eq!(e.field, "format");
+    assert!(matches!(e.problem, Problem::UnknownFormat { .. }));
+}
+
+#[test]
+fn missing_image() {
+    let d = written("noimg");
+    std::fs::remove_file(d.join("cam1_depth.png")).expect("rm");
+    let e = read_capture(&d).expect_err("must fail");
+    assert_eq!(e.problem, Problem::MissingFile);
+    assert!(e.file.ends_with("cam1_depth.png"));
+}
+
+#[test]
+fn wrong_size() {
+    let d = written("size");
+    edit_json(&d.join("capture.json"), |v| v["cameras"][0]["color_intrinsics"]["width"] = 10.into());
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("cam0_color.png"));
+    assert!(matches!(e.problem, Problem::WrongSize { expected_w: 10, found_w: 8, .. }), "{e}");
+}
+
+#[test]
+fn wrong_bit_depth() {
+    let d = written("bits");
+    image::GrayImage::new(8, 6).save(d.join("cam0_depth.png")).expect("save");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("cam0_depth.png"));
+    assert!(matches!(e.problem, Problem::WrongPixelFormat { .. }), "{e}");
+    let d = written("bits2");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(8, 6).save(d.join("cam1_color.png")).expect("save");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("cam1_color.png"));
+    assert!(matches!(e.problem, Problem::WrongPixelFormat { .. }), "{e}");
+}
+
+#[test]
+fn corrupt_image() {
+    let d = written("corrupt");
+    std::fs::write(d.join("cam0_color.png"), b"not a png").expect("write");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("cam0_color.png"));
+    assert!(matches!(e.problem, Problem::Decode(_) | Problem::Io(_)), "{e}");
+}
+
+#[test]
+fn non_rigid_and_non_finite_matrices() {
+    let d = written("rigid");
+    edit_json(&d.join("capture.json"), |v| v["cameras"][1]["base_from_color"][0][0] = 1.1.into());
+    let e = read_capture(&d).expect_err("must fail");
+    assert_eq!(e.field, "cameras[1].base_from_color");
+    assert!(matches!(e.problem, Problem::NotRigid { .. }));
+    let d = written("lastrow");
+    edit_json(&d.join("capture.json"), |v| v["cameras"][0]["color_from_depth"] = serde_json::json!([[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]));
+    let e = read_capture(&d).expect_err("must fail");
+    assert_eq!(e.field, "cameras[0].color_from_depth");
+    // JSON cannot carry NaN; the validator itself must still reject it.
+    let mut m = identity();
+    m[1][3] = f64::NAN;
+    let e = validate_rigid(&m, Path::new("x.json"), "m").expect_err("nan");
+    assert_eq!((e.field.as_str(), e.problem), ("m[1][3]", Problem::NotFinite));
+    let mut m = identity();
+    m[0][0] = -1.0; // a reflection is orthonormal but not a rotation
+    assert!(validate_rigid(&m, Path::new("x.json"), "m").is_err());
+}
+
+#[test]
+fn bad_intrinsics_and_scale() {
+    for (field, value, name) in [
+        ("fx", serde_json::json!(0.0), "cameras[0].color_intrinsics.fx"),
+        ("model", serde_json::json!("fisheye"), ""),
+    ] {
+        let d = written(&format!("intr-{field}"));
+        edit_json(&d.join("capture.json"), |v| v["cameras"][0]["color_intrinsics"][field] = value);
+        let e = read_capture(&d).expect_err("must fail");
+        assert_eq!(e.field, name, "{e}");
+    }
+    let d = written("scale");
+    edit_json(&d.join("capture.json"), |v| v["cameras"][0]["depth_scale_m"] = (-1.0).into());
+    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[0].depth_scale_m");
+    let d = written("reg");
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][0]["depth_registered_to_color"] = true.into();
+        v["cameras"][0]["depth_intrinsics"]["fx"] = 11.0.into();
+    });
+    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[0].depth_intrinsics");
+    let d = written("dup");
+    edit_json(&d.join("capture.json"), |v| v["cameras"][1]["name"] = "cam0".into());
+    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[1].name");
+    let d = written("path");
+    edit_json(&d.join("capture.json"), |v| v["cameras"][1]["color"] = "../../etc/passwd".into());
+    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[1].color");
+}
+
+#[test]
+fn bad_keypoints_and_truth() {
+    let d = written("kp-rows");
+    edit_json(&d.join("keypoints.json"), |v| v["views"]["cam0"] = serde_json::json!([[1, 2, 0.5]]));
+    let e = read_capture(&d).expect_err("fail");
+    assert!(e.file.ends_with("keypoints.json") && e.field == "views.cam0", "{e}");
+    let d = written("kp-view");
+    edit_json(&d.join("keypoints.json"), |v| v["views"]["cam7"] = v["views"]["cam0"].clone());
+    assert_eq!(read_capture(&d).expect_err("fail").field, "views.cam7");
+    let d = written("kp-conf");
+    edit_json(&d.join("keypoints.json"), |v| v["views"]["cam0"][3][2] = 3.0.into());
+    assert_eq!(read_capture(&d).expect_err("fail").field, "views.cam0[3][2]");
+    let d = written("truth");
+    std::fs::write(
+        d.join("truth.json"),
+        r#"{"targets": {"T1": {"position_in_base": [0,0,0], "normal_in_base": [0,0,2]}}}"#,
+    )
+    .expect("write");
+    let e = read_capture(&d).expect_err("fail");
+    assert!(e.file.ends_with("truth.json") && e.field == "targets.T1.normal_in_base", "{e}");
+    let d = written("truth-json");
+    std::fs::write(d.join("truth.json"), "{").expect("write");
+    assert!(matches!(read_capture(&d).expect_err("fail").problem, Problem::Json(_)));
+}
+
+#[test]
+fn replay_source_lifecycle() {
+    use pleura_camera::{ReplaySource, RgbdSource, SourceState};
+    let d = written("src");
+    let mut s = ReplaySource::new(vec![d]);
+    assert!(s.capture().is_err(), "capture before connect must fail");
+    s.connect().expect("connect");
+    s.activate().expect("activate");
+    assert_eq!(s.state(), SourceState::Active);
+    assert_eq!(s.capture().expect("capture").views.len(), 2);
+    s.deactivate().expect("deactivate");
+    assert!(s.capture().is_err());
+    s.shutdown().expect("shutdown");
+    let mut bad = ReplaySource::new(vec![tmp("nothing")]);
+    assert!(bad.connect().is_err());
+}
