@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Set up pleura on a fresh Debian 12 machine and run the main job (localize
+# the project's own replay capture with the default configuration).
+# Installs nothing that is not on the package registries: the C toolchain
+# from Debian, the Rust crates from crates.io.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=()
+command -v cc >/dev/null 2>&1 || need_apt+=(gcc libc6-dev)
+command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq "${need_apt[@]}"
+  else sudo apt-get update -qq && sudo apt-get install -y -qq "${need_apt[@]}"; fi
+fi
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "setup: cargo not found. pleura needs Rust >= 1.80 (Debian 12's packaged rustc is too old);" >&2
+  echo "setup: install a toolchain with rustup, then run this script again." >&2
+  exit 1
+fi
+cargo build --release --locked
+./target/release/pleura --config config/pleura.toml localize sim-fixtures/torso-01 --overlay target/overlay
