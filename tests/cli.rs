@@ -26,11 +26,20 @@ fn localize_json_has_the_stable_fields() {
         .arg(common::sim_fixture("torso-01"))
         .output()
         .expect("runs");
-    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     assert_eq!(v["mode"], "default");
     for k in ["right_shoulder", "left_shoulder", "right_hip", "left_hip"] {
-        assert_eq!(v["keypoints_in_base"][k].as_array().map(Vec::len), Some(3), "{k}");
+        assert_eq!(
+            v["keypoints_in_base"][k].as_array().map(Vec::len),
+            Some(3),
+            "{k}"
+        );
     }
     let t1 = &v["targets"]["T1"];
     assert_eq!(t1["ok"], true);
@@ -54,16 +63,24 @@ fn paper_mode_from_the_command_line() {
         .expect("runs");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert_eq!(v["mode"], "paper");
-    assert!(v["targets"].get("T1L").is_none(), "paper mode computes T1, T2, T4 only");
+    assert!(
+        v["targets"].get("T1L").is_none(),
+        "paper mode computes T1, T2, T4 only"
+    );
 }
 
 #[test]
 fn refused_target_exits_3_with_the_reason() {
-    let Some(dir) = common::shared_fixture("atp-vitpose-01") else { return };
+    let Some(dir) = common::shared_fixture("atp-vitpose-01") else {
+        return;
+    };
     let out = pleura().arg("localize").arg(dir).output().expect("runs");
     assert_eq!(out.status.code(), Some(3));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("T4   REFUSED") && text.contains("right_hip"), "{text}");
+    assert!(
+        text.contains("T4   REFUSED") && text.contains("right_hip"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -97,24 +114,46 @@ fn shipped_config_runs() {
         .arg(common::sim_fixture("torso-01"))
         .output()
         .expect("runs");
-    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
 fn malformed_capture_exits_65_naming_file_and_field() {
     let d = tmp("badcap");
     let src = common::sim_fixture("torso-01");
-    for f in ["cam0_color.png", "cam0_depth.png", "cam1_color.png", "cam1_depth.png", "keypoints.json"] {
+    for f in [
+        "cam0_color.png",
+        "cam0_depth.png",
+        "cam1_color.png",
+        "cam1_depth.png",
+        "keypoints.json",
+    ] {
         std::fs::copy(src.join(f), d.join(f)).expect("copy");
     }
     let text = std::fs::read_to_string(src.join("capture.json")).expect("read");
-    std::fs::write(d.join("capture.json"), text.replace("\"fx\": 613.", "\"fx\": -613.")).expect("write");
+    std::fs::write(
+        d.join("capture.json"),
+        text.replace("\"fx\": 613.", "\"fx\": -613."),
+    )
+    .expect("write");
     let out = pleura().arg("localize").arg(&d).output().expect("runs");
     assert_eq!(out.status.code(), Some(65));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("capture.json") && err.contains("cameras[0].color_intrinsics.fx"), "{err}");
+    assert!(
+        err.contains("capture.json") && err.contains("cameras[0].color_intrinsics.fx"),
+        "{err}"
+    );
     // A folder that is not a capture at all.
-    let out = pleura().arg("localize").arg(tmp("empty")).output().expect("runs");
+    let out = pleura()
+        .arg("localize")
+        .arg(tmp("empty"))
+        .output()
+        .expect("runs");
     assert_eq!(out.status.code(), Some(65));
     assert!(String::from_utf8_lossy(&out.stderr).contains("capture.json"));
 }
@@ -128,5 +167,8 @@ fn bench_prints_median_and_memory() {
         .expect("runs");
     assert_eq!(out.status.code(), Some(0));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("median") && text.contains("peak RSS"), "{text}");
+    assert!(
+        text.contains("median") && text.contains("peak RSS"),
+        "{text}"
+    );
 }

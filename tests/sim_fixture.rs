@@ -37,13 +37,29 @@ fn roi_fusion_gives_the_same_targets_as_the_full_volume() {
     full_opts.surface.use_roi = false;
     let full = localize(&scene, &full_opts).expect("full");
     assert!(roi.surface.roi_xy.is_some() && full.surface.roi_xy.is_none());
-    assert!(roi.surface.blocks < full.surface.blocks, "the ROI must fuse less");
+    assert!(
+        roi.surface.blocks < full.surface.blocks,
+        "the ROI must fuse less"
+    );
     for (name, a) in &roi.targets {
         let b = &full.targets[name];
         assert_eq!(a.ok, b.ok, "{name}");
         if a.ok {
-            assert!(dist(a.position_in_base.expect("p"), b.position_in_base.expect("p")) < 1e-12, "{name}");
-            assert!(angle_deg(a.normal_in_base.expect("n"), b.normal_in_base.expect("n"), false) < 1e-6, "{name}");
+            assert!(
+                dist(
+                    a.position_in_base.expect("p"),
+                    b.position_in_base.expect("p")
+                ) < 1e-12,
+                "{name}"
+            );
+            assert!(
+                angle_deg(
+                    a.normal_in_base.expect("n"),
+                    b.normal_in_base.expect("n"),
+                    false
+                ) < 1e-6,
+                "{name}"
+            );
         }
     }
 }
@@ -59,7 +75,10 @@ fn paper_mode_ignores_the_depth_offset_and_pays_for_it() {
     let dz = (d.keypoints["right_shoulder"].after_nn_in_base.expect("z")[2]
         - p.keypoints["right_shoulder"].after_nn_in_base.expect("z")[2])
         .abs();
-    assert!(dz > 1e-3, "misregistration should move the surface, moved {dz}");
+    assert!(
+        dz > 1e-3,
+        "misregistration should move the surface, moved {dz}"
+    );
 }
 
 #[test]
@@ -70,7 +89,10 @@ fn committed_truth_is_what_the_generator_computes() {
     assert_eq!(truth.targets.len(), fresh.len());
     for (name, (p, n)) in fresh {
         let t = &truth.targets[&name];
-        assert!(dist(t.position_in_base, [p.x, p.y, p.z]) < 1e-12, "{name}: regenerate with `pleura make-fixture`");
+        assert!(
+            dist(t.position_in_base, [p.x, p.y, p.z]) < 1e-12,
+            "{name}: regenerate with `pleura make-fixture`"
+        );
         assert!(angle_deg(t.normal_in_base, [n.x, n.y, n.z], false) < 1e-9);
     }
 }

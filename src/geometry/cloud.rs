@@ -190,7 +190,9 @@ mod tests {
         let mut pts = Vec::new();
         for i in 0..30 {
             for j in 0..30 {
-                pts.push(Point3::from(u * (f64::from(i) * 0.01) + v * (f64::from(j) * 0.01)));
+                pts.push(Point3::from(
+                    u * (f64::from(i) * 0.01) + v * (f64::from(j) * 0.01),
+                ));
             }
         }
         let normals = estimate_normals(&pts, 0.1, 30, 2);

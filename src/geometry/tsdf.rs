@@ -565,7 +565,12 @@ impl Kernel<'_> {
                         let tsdf = (sdf * inv_trunc).min(1.0);
                         let i = (x * r + y) * r + z;
                         let wt = block.weight[i];
-                        let f = (block.tsdf[i] * wt + tsdf) / (wt + 1.0);
+                        // First observation: (t·0 + tsdf)/1 is tsdf exactly; skip the division.
+                        let f = if wt == 0.0 {
+                            tsdf
+                        } else {
+                            (block.tsdf[i] * wt + tsdf) / (wt + 1.0)
+                        };
                         block.tsdf[i] = f;
                         block.weight[i] = wt + 1.0;
                         near |= (-0.98..0.98).contains(&f);

@@ -185,7 +185,8 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
     let roi = if paper || !opts.surface.use_roi {
         None
     } else {
-        let roi = region_of_interest(&keypoints, &names, opts);
+        let viewpoints: Vec<Point3<f64>> = poses.iter().flatten().map(origin).collect();
+        let roi = region_of_interest(&keypoints, &names, opts, &viewpoints);
         if roi.is_none() {
             warnings.push(
                 "no reliable keypoint to bound the region of interest: fusing the whole scene"
@@ -243,6 +244,7 @@ fn region_of_interest(
     keypoints: &BTreeMap<&'static str, KeypointResult>,
     names: &[&str],
     opts: &LocalizeOptions,
+    viewpoints: &[Point3<f64>],
 ) -> Option<XyBox> {
     let good = |j: Joint| {
         keypoints
@@ -258,24 +260,24 @@ fn region_of_interest(
     if xy.is_empty() {
         return None;
     }
+    let viewpoints: Vec<Point3<f64>> = viewpoints.to_vec();
     for name in names {
         let (a, b) = target_inputs(name);
         let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
             continue;
         };
-        // Either sign of t2: the box must hold the target whichever way it goes.
-        for sign in [1.0, -1.0] {
-            let hint = SignRule::Towards(Vector3::new(sign, sign, 0.0));
-            let m = if is_side_model(name) {
-                side_target(&pa, &pb, r, hint)
-            } else {
-                front_target(&pa, &pb, r, hint)
-            };
-            if let Some(m) = m {
-                xy.push([m.target.x, m.target.y]);
-                let flipped = m.p3 - (m.target - m.p3);
-                xy.push([flipped.x, flipped.y]);
-            }
+        // The same anatomical direction the target will use (hips are not
+        // yet depth-corrected, so their consistency check waits for later).
+        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, &BTreeMap::new(), &viewpoints) else {
+            continue;
+        };
+        let m = if is_side_model(name) {
+            side_target(&pa, &pb, r, rule)
+        } else {
+            front_target(&pa, &pb, r, rule)
+        };
+        if let Some(m) = m {
+            xy.push([m.target.x, m.target.y]);
         }
     }
     let m = opts.surface.roi_margin_m;

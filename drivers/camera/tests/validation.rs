@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use pleura_camera::format::{validate_rigid, FORMAT_V1};
 use pleura_camera::{
-    read_capture, write_capture, CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage, DistortionModel,
-    IntrinsicsMeta, KeypointsFile, Posture, Problem, View,
+    read_capture, write_capture, CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage,
+    DistortionModel, IntrinsicsMeta, KeypointsFile, Posture, Problem, View,
 };
 
 fn tmp(name: &str) -> PathBuf {
@@ -29,7 +29,12 @@ fn k(w: u32, h: u32) -> IntrinsicsMeta {
 }
 
 fn identity() -> [[f64; 4]; 4] {
-    [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
 }
 
 fn capture() -> Capture {
@@ -68,7 +73,9 @@ fn capture() -> Capture {
         keypoints: Some(KeypointsFile {
             model: "test".into(),
             layout: "coco17".into(),
-            views: [("cam0".to_owned(), vec![[1.0, 2.0, 0.9]; 17])].into_iter().collect(),
+            views: [("cam0".to_owned(), vec![[1.0, 2.0, 0.9]; 17])]
+                .into_iter()
+                .collect(),
         }),
         truth: None,
     }
@@ -81,7 +88,8 @@ fn written(name: &str) -> PathBuf {
 }
 
 fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json");
     f(&mut v);
     std::fs::write(path, serde_json::to_string(&v).expect("ser")).expect("write");
 }
@@ -107,7 +115,9 @@ fn missing_capture_json() {
 #[test]
 fn unknown_format_version() {
     let d = written("fmt");
-    edit_json(&d.join("capture.json"), |v| v["format"] = "pleura-capture/9".into());
+    edit_json(&d.join("capture.json"), |v| {
+        v["format"] = "pleura-capture/9".into()
+    });
     let e = read_capture(&d).expect_err("must fail");
     assert_eq!(e.field, "format");
     assert!(matches!(e.problem, Problem::UnknownFormat { .. }));
@@ -125,21 +135,37 @@ fn missing_image() {
 #[test]
 fn wrong_size() {
     let d = written("size");
-    edit_json(&d.join("capture.json"), |v| v["cameras"][0]["color_intrinsics"]["width"] = 10.into());
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][0]["color_intrinsics"]["width"] = 10.into()
+    });
     let e = read_capture(&d).expect_err("must fail");
     assert!(e.file.ends_with("cam0_color.png"));
-    assert!(matches!(e.problem, Problem::WrongSize { expected_w: 10, found_w: 8, .. }), "{e}");
+    assert!(
+        matches!(
+            e.problem,
+            Problem::WrongSize {
+                expected_w: 10,
+                found_w: 8,
+                ..
+            }
+        ),
+        "{e}"
+    );
 }
 
 #[test]
 fn wrong_bit_depth() {
     let d = written("bits");
-    image::GrayImage::new(8, 6).save(d.join("cam0_depth.png")).expect("save");
+    image::GrayImage::new(8, 6)
+        .save(d.join("cam0_depth.png"))
+        .expect("save");
     let e = read_capture(&d).expect_err("must fail");
     assert!(e.file.ends_with("cam0_depth.png"));
     assert!(matches!(e.problem, Problem::WrongPixelFormat { .. }), "{e}");
     let d = written("bits2");
-    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(8, 6).save(d.join("cam1_color.png")).expect("save");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(8, 6)
+        .save(d.join("cam1_color.png"))
+        .expect("save");
     let e = read_capture(&d).expect_err("must fail");
     assert!(e.file.ends_with("cam1_color.png"));
     assert!(matches!(e.problem, Problem::WrongPixelFormat { .. }), "{e}");
@@ -151,25 +177,36 @@ fn corrupt_image() {
     std::fs::write(d.join("cam0_color.png"), b"not a png").expect("write");
     let e = read_capture(&d).expect_err("must fail");
     assert!(e.file.ends_with("cam0_color.png"));
-    assert!(matches!(e.problem, Problem::Decode(_) | Problem::Io(_)), "{e}");
+    assert!(
+        matches!(e.problem, Problem::Decode(_) | Problem::Io(_)),
+        "{e}"
+    );
 }
 
 #[test]
 fn non_rigid_and_non_finite_matrices() {
     let d = written("rigid");
-    edit_json(&d.join("capture.json"), |v| v["cameras"][1]["base_from_color"][0][0] = 1.1.into());
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][1]["base_from_color"][0][0] = 1.1.into()
+    });
     let e = read_capture(&d).expect_err("must fail");
     assert_eq!(e.field, "cameras[1].base_from_color");
     assert!(matches!(e.problem, Problem::NotRigid { .. }));
     let d = written("lastrow");
-    edit_json(&d.join("capture.json"), |v| v["cameras"][0]["color_from_depth"] = serde_json::json!([[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]));
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][0]["color_from_depth"] =
+            serde_json::json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]])
+    });
     let e = read_capture(&d).expect_err("must fail");
     assert_eq!(e.field, "cameras[0].color_from_depth");
     // JSON cannot carry NaN; the validator itself must still reject it.
     let mut m = identity();
     m[1][3] = f64::NAN;
     let e = validate_rigid(&m, Path::new("x.json"), "m").expect_err("nan");
-    assert_eq!((e.field.as_str(), e.problem), ("m[1][3]", Problem::NotFinite));
+    assert_eq!(
+        (e.field.as_str(), e.problem),
+        ("m[1][3]", Problem::NotFinite)
+    );
     let mut m = identity();
     m[0][0] = -1.0; // a reflection is orthonormal but not a rotation
     assert!(validate_rigid(&m, Path::new("x.json"), "m").is_err());
@@ -178,43 +215,76 @@ fn non_rigid_and_non_finite_matrices() {
 #[test]
 fn bad_intrinsics_and_scale() {
     for (field, value, name) in [
-        ("fx", serde_json::json!(0.0), "cameras[0].color_intrinsics.fx"),
+        (
+            "fx",
+            serde_json::json!(0.0),
+            "cameras[0].color_intrinsics.fx",
+        ),
         ("model", serde_json::json!("fisheye"), ""),
     ] {
         let d = written(&format!("intr-{field}"));
-        edit_json(&d.join("capture.json"), |v| v["cameras"][0]["color_intrinsics"][field] = value);
+        edit_json(&d.join("capture.json"), |v| {
+            v["cameras"][0]["color_intrinsics"][field] = value
+        });
         let e = read_capture(&d).expect_err("must fail");
         assert_eq!(e.field, name, "{e}");
     }
     let d = written("scale");
-    edit_json(&d.join("capture.json"), |v| v["cameras"][0]["depth_scale_m"] = (-1.0).into());
-    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[0].depth_scale_m");
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][0]["depth_scale_m"] = (-1.0).into()
+    });
+    assert_eq!(
+        read_capture(&d).expect_err("fail").field,
+        "cameras[0].depth_scale_m"
+    );
     let d = written("reg");
     edit_json(&d.join("capture.json"), |v| {
         v["cameras"][0]["depth_registered_to_color"] = true.into();
         v["cameras"][0]["depth_intrinsics"]["fx"] = 11.0.into();
     });
-    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[0].depth_intrinsics");
+    assert_eq!(
+        read_capture(&d).expect_err("fail").field,
+        "cameras[0].depth_intrinsics"
+    );
     let d = written("dup");
-    edit_json(&d.join("capture.json"), |v| v["cameras"][1]["name"] = "cam0".into());
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][1]["name"] = "cam0".into()
+    });
     assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[1].name");
     let d = written("path");
-    edit_json(&d.join("capture.json"), |v| v["cameras"][1]["color"] = "../../etc/passwd".into());
-    assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[1].color");
+    edit_json(&d.join("capture.json"), |v| {
+        v["cameras"][1]["color"] = "../../etc/passwd".into()
+    });
+    assert_eq!(
+        read_capture(&d).expect_err("fail").field,
+        "cameras[1].color"
+    );
 }
 
 #[test]
 fn bad_keypoints_and_truth() {
     let d = written("kp-rows");
-    edit_json(&d.join("keypoints.json"), |v| v["views"]["cam0"] = serde_json::json!([[1, 2, 0.5]]));
+    edit_json(&d.join("keypoints.json"), |v| {
+        v["views"]["cam0"] = serde_json::json!([[1, 2, 0.5]])
+    });
     let e = read_capture(&d).expect_err("fail");
-    assert!(e.file.ends_with("keypoints.json") && e.field == "views.cam0", "{e}");
+    assert!(
+        e.file.ends_with("keypoints.json") && e.field == "views.cam0",
+        "{e}"
+    );
     let d = written("kp-view");
-    edit_json(&d.join("keypoints.json"), |v| v["views"]["cam7"] = v["views"]["cam0"].clone());
+    edit_json(&d.join("keypoints.json"), |v| {
+        v["views"]["cam7"] = v["views"]["cam0"].clone()
+    });
     assert_eq!(read_capture(&d).expect_err("fail").field, "views.cam7");
     let d = written("kp-conf");
-    edit_json(&d.join("keypoints.json"), |v| v["views"]["cam0"][3][2] = 3.0.into());
-    assert_eq!(read_capture(&d).expect_err("fail").field, "views.cam0[3][2]");
+    edit_json(&d.join("keypoints.json"), |v| {
+        v["views"]["cam0"][3][2] = 3.0.into()
+    });
+    assert_eq!(
+        read_capture(&d).expect_err("fail").field,
+        "views.cam0[3][2]"
+    );
     let d = written("truth");
     std::fs::write(
         d.join("truth.json"),
@@ -222,10 +292,16 @@ fn bad_keypoints_and_truth() {
     )
     .expect("write");
     let e = read_capture(&d).expect_err("fail");
-    assert!(e.file.ends_with("truth.json") && e.field == "targets.T1.normal_in_base", "{e}");
+    assert!(
+        e.file.ends_with("truth.json") && e.field == "targets.T1.normal_in_base",
+        "{e}"
+    );
     let d = written("truth-json");
     std::fs::write(d.join("truth.json"), "{").expect("write");
-    assert!(matches!(read_capture(&d).expect_err("fail").problem, Problem::Json(_)));
+    assert!(matches!(
+        read_capture(&d).expect_err("fail").problem,
+        Problem::Json(_)
+    ));
 }
 
 #[test]
