@@ -116,7 +116,7 @@ fn missing_capture_json() {
 fn unknown_format_version() {
     let d = written("fmt");
     edit_json(&d.join("capture.json"), |v| {
-        v["format"] = "pleura-capture/9".into()
+        v["format"] = "pleura-capture/9".into();
     });
     let e = read_capture(&d).expect_err("must fail");
     assert_eq!(e.field, "format");
@@ -136,7 +136,7 @@ fn missing_image() {
 fn wrong_size() {
     let d = written("size");
     edit_json(&d.join("capture.json"), |v| {
-        v["cameras"][0]["color_intrinsics"]["width"] = 10.into()
+        v["cameras"][0]["color_intrinsics"]["width"] = 10.into();
     });
     let e = read_capture(&d).expect_err("must fail");
     assert!(e.file.ends_with("cam0_color.png"));
@@ -187,7 +187,7 @@ fn corrupt_image() {
 fn non_rigid_and_non_finite_matrices() {
     let d = written("rigid");
     edit_json(&d.join("capture.json"), |v| {
-        v["cameras"][1]["base_from_color"][0][0] = 1.1.into()
+        v["cameras"][1]["base_from_color"][0][0] = 1.1.into();
     });
     let e = read_capture(&d).expect_err("must fail");
     assert_eq!(e.field, "cameras[1].base_from_color");
@@ -195,7 +195,7 @@ fn non_rigid_and_non_finite_matrices() {
     let d = written("lastrow");
     edit_json(&d.join("capture.json"), |v| {
         v["cameras"][0]["color_from_depth"] =
-            serde_json::json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]])
+            serde_json::json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]);
     });
     let e = read_capture(&d).expect_err("must fail");
     assert_eq!(e.field, "cameras[0].color_from_depth");
@@ -224,14 +224,14 @@ fn bad_intrinsics_and_scale() {
     ] {
         let d = written(&format!("intr-{field}"));
         edit_json(&d.join("capture.json"), |v| {
-            v["cameras"][0]["color_intrinsics"][field] = value
+            v["cameras"][0]["color_intrinsics"][field] = value;
         });
         let e = read_capture(&d).expect_err("must fail");
         assert_eq!(e.field, name, "{e}");
     }
     let d = written("scale");
     edit_json(&d.join("capture.json"), |v| {
-        v["cameras"][0]["depth_scale_m"] = (-1.0).into()
+        v["cameras"][0]["depth_scale_m"] = (-1.0).into();
     });
     assert_eq!(
         read_capture(&d).expect_err("fail").field,
@@ -248,12 +248,12 @@ fn bad_intrinsics_and_scale() {
     );
     let d = written("dup");
     edit_json(&d.join("capture.json"), |v| {
-        v["cameras"][1]["name"] = "cam0".into()
+        v["cameras"][1]["name"] = "cam0".into();
     });
     assert_eq!(read_capture(&d).expect_err("fail").field, "cameras[1].name");
     let d = written("path");
     edit_json(&d.join("capture.json"), |v| {
-        v["cameras"][1]["color"] = "../../etc/passwd".into()
+        v["cameras"][1]["color"] = "../../etc/passwd".into();
     });
     assert_eq!(
         read_capture(&d).expect_err("fail").field,
@@ -265,7 +265,7 @@ fn bad_intrinsics_and_scale() {
 fn bad_keypoints_and_truth() {
     let d = written("kp-rows");
     edit_json(&d.join("keypoints.json"), |v| {
-        v["views"]["cam0"] = serde_json::json!([[1, 2, 0.5]])
+        v["views"]["cam0"] = serde_json::json!([[1, 2, 0.5]]);
     });
     let e = read_capture(&d).expect_err("fail");
     assert!(
@@ -274,12 +274,12 @@ fn bad_keypoints_and_truth() {
     );
     let d = written("kp-view");
     edit_json(&d.join("keypoints.json"), |v| {
-        v["views"]["cam7"] = v["views"]["cam0"].clone()
+        v["views"]["cam7"] = v["views"]["cam0"].clone();
     });
     assert_eq!(read_capture(&d).expect_err("fail").field, "views.cam7");
     let d = written("kp-conf");
     edit_json(&d.join("keypoints.json"), |v| {
-        v["views"]["cam0"][3][2] = 3.0.into()
+        v["views"]["cam0"][3][2] = 3.0.into();
     });
     assert_eq!(
         read_capture(&d).expect_err("fail").field,
