@@ -3,11 +3,34 @@
 
 mod common;
 
+use std::ffi::OsStr;
 use std::path::PathBuf;
-use std::process::Command;
+use std::process::{Command, Output};
 
-fn pleura() -> Command {
+/// Run `pleura` with these arguments.
+fn pleura<I, S>(args: I) -> Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<OsStr>,
+{
     Command::new(env!("CARGO_BIN_EXE_pleura"))
+        .args(args)
+        .output()
+        .expect("pleura runs")
+}
+
+fn assert_exit(out: &Output, code: i32) {
+    assert_eq!(
+        out.status.code(),
+        Some(code),
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn sim() -> PathBuf {
+    common::sim_fixture("torso-01")
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -20,18 +43,14 @@ fn tmp(name: &str) -> PathBuf {
 #[test]
 fn localize_json_has_the_stable_fields() {
     let out_dir = tmp("overlay");
-    let out = pleura()
-        .args(["localize", "--json", "--overlay"])
-        .arg(&out_dir)
-        .arg(common::sim_fixture("torso-01"))
-        .output()
-        .expect("runs");
-    assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = pleura([
+        OsStr::new("localize"),
+        OsStr::new("--json"),
+        OsStr::new("--overlay"),
+        out_dir.as_os_str(),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 0);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     assert_eq!(v["mode"], "default");
     for k in ["right_shoulder", "left_shoulder", "right_hip", "left_hip"] {
@@ -56,11 +75,14 @@ fn localize_json_has_the_stable_fields() {
 
 #[test]
 fn paper_mode_from_the_command_line() {
-    let out = pleura()
-        .args(["localize", "--json", "--mode", "paper"])
-        .arg(common::sim_fixture("torso-01"))
-        .output()
-        .expect("runs");
+    let out = pleura([
+        OsStr::new("localize"),
+        OsStr::new("--json"),
+        OsStr::new("--mode"),
+        OsStr::new("paper"),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 0);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert_eq!(v["mode"], "paper");
     assert!(
@@ -74,8 +96,8 @@ fn refused_target_exits_3_with_the_reason() {
     let Some(dir) = common::shared_fixture("atp-vitpose-01") else {
         return;
     };
-    let out = pleura().arg("localize").arg(dir).output().expect("runs");
-    assert_eq!(out.status.code(), Some(3));
+    let out = pleura([OsStr::new("localize"), dir.as_os_str()]);
+    assert_exit(&out, 3);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.contains("T4   REFUSED") && text.contains("right_hip"),
@@ -85,47 +107,69 @@ fn refused_target_exits_3_with_the_reason() {
 
 #[test]
 fn bad_config_exits_64() {
-    let d = tmp("cfg");
-    let cfg = d.join("bad.toml");
+    let cfg = tmp("cfg").join("bad.toml");
     std::fs::write(&cfg, "[localize.gates]\nmin_confidence = 7\n").expect("write");
-    let out = pleura()
-        .arg("--config")
-        .arg(&cfg)
-        .arg("localize")
-        .arg(common::sim_fixture("torso-01"))
-        .output()
-        .expect("runs");
-    assert_eq!(out.status.code(), Some(64));
+    let out = pleura([
+        OsStr::new("--config"),
+        cfg.as_os_str(),
+        OsStr::new("localize"),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 64);
     assert!(String::from_utf8_lossy(&out.stderr).contains("min_confidence"));
-    let out = pleura()
-        .args(["localize", "--ratios", "/nonexistent/ratios.json"])
-        .arg(common::sim_fixture("torso-01"))
-        .output()
-        .expect("runs");
-    assert_eq!(out.status.code(), Some(64));
+    let out = pleura([
+        OsStr::new("localize"),
+        OsStr::new("--ratios"),
+        OsStr::new("/nonexistent/ratios.json"),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 64);
 }
 
 #[test]
-fn shipped_config_runs() {
-    let out = pleura()
-        .arg("--config")
-        .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/pleura.toml"))
-        .arg("localize")
-        .arg(common::sim_fixture("torso-01"))
-        .output()
-        .expect("runs");
+fn shipped_config_and_ratios_file_are_used() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let out = pleura([
+        OsStr::new("--config"),
+        root.join("config/pleura.toml").as_os_str(),
+        OsStr::new("localize"),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 0);
+    // A ratios file changes where the targets go.
+    let ratios = tmp("ratios").join("r.toml");
+    std::fs::write(
+        &ratios,
+        "T1 = [0.25, 0.2]\nT2 = [0.3, 0.55]\nT4 = [0.35, 0.1]\n",
+    )
+    .expect("write");
+    let sim_dir = sim();
+    let json = |extra: &[&OsStr]| -> serde_json::Value {
+        let mut args = vec![OsStr::new("localize"), OsStr::new("--json")];
+        args.extend_from_slice(extra);
+        args.push(sim_dir.as_os_str());
+        serde_json::from_slice(&pleura(args).stdout).expect("json")
+    };
+    let base = json(&[]);
+    let moved = json(&[OsStr::new("--ratios"), ratios.as_os_str()]);
     assert_eq!(
-        out.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        moved["targets"]["T1"]["ratios"],
+        serde_json::json!([0.25, 0.2])
+    );
+    assert_ne!(
+        base["targets"]["T1"]["position_in_base"],
+        moved["targets"]["T1"]["position_in_base"]
+    );
+    assert_eq!(
+        base["targets"]["T2"]["position_in_base"],
+        moved["targets"]["T2"]["position_in_base"]
     );
 }
 
 #[test]
 fn malformed_capture_exits_65_naming_file_and_field() {
     let d = tmp("badcap");
-    let src = common::sim_fixture("torso-01");
+    let src = sim();
     for f in [
         "cam0_color.png",
         "cam0_depth.png",
@@ -141,31 +185,28 @@ fn malformed_capture_exits_65_naming_file_and_field() {
         text.replace("\"fx\": 613.", "\"fx\": -613."),
     )
     .expect("write");
-    let out = pleura().arg("localize").arg(&d).output().expect("runs");
-    assert_eq!(out.status.code(), Some(65));
+    let out = pleura([OsStr::new("localize"), d.as_os_str()]);
+    assert_exit(&out, 65);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("capture.json") && err.contains("cameras[0].color_intrinsics.fx"),
         "{err}"
     );
     // A folder that is not a capture at all.
-    let out = pleura()
-        .arg("localize")
-        .arg(tmp("empty"))
-        .output()
-        .expect("runs");
-    assert_eq!(out.status.code(), Some(65));
+    let out = pleura([OsStr::new("localize"), tmp("empty").as_os_str()]);
+    assert_exit(&out, 65);
     assert!(String::from_utf8_lossy(&out.stderr).contains("capture.json"));
 }
 
 #[test]
 fn bench_prints_median_and_memory() {
-    let out = pleura()
-        .args(["bench", "--runs", "2"])
-        .arg(common::sim_fixture("torso-01"))
-        .output()
-        .expect("runs");
-    assert_eq!(out.status.code(), Some(0));
+    let out = pleura([
+        OsStr::new("bench"),
+        OsStr::new("--runs"),
+        OsStr::new("2"),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 0);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.contains("median") && text.contains("peak RSS"),

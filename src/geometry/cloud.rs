@@ -78,14 +78,7 @@ pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
         return None;
     }
     let eig = SymmetricEigen::new(cov);
-    let (imin, _) =
-        eig.eigenvalues
-            .iter()
-            .enumerate()
-            .fold(
-                (0, f64::INFINITY),
-                |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) },
-            );
+    let imin = super::argmin(eig.eigenvalues.iter())?;
     let v = eig.eigenvectors.column(imin).into_owned();
     let norm = v.norm();
     (norm > 0.0).then(|| v / norm)

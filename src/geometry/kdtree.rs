@@ -130,52 +130,12 @@ impl<const K: usize> KdTree<K> {
         me
     }
 
-    /// The nearest point; ties go to the lowest index.
+    /// The nearest point; ties go to the lowest index (the heap orders by
+    /// distance, then index, and the search descends into equally distant
+    /// cells).
     #[must_use]
     pub fn nearest(&self, q: &[f64; K]) -> Option<Neighbour> {
-        if self.nodes.is_empty() {
-            return None;
-        }
-        let mut best = Neighbour {
-            index: usize::MAX,
-            dist2: f64::INFINITY,
-        };
-        self.nearest_rec(0, q, &mut best);
-        (best.index != usize::MAX).then_some(best)
-    }
-
-    fn nearest_rec(&self, node: u32, q: &[f64; K], best: &mut Neighbour) {
-        match self.nodes[node as usize] {
-            Node::Leaf { lo, hi } => {
-                for &i in &self.idx[lo as usize..hi as usize] {
-                    let c = Neighbour {
-                        index: i as usize,
-                        dist2: dist2(&self.pts[i as usize], q),
-                    };
-                    if c < *best {
-                        *best = c;
-                    }
-                }
-            }
-            Node::Split {
-                dim,
-                value,
-                left,
-                right,
-            } => {
-                let d = q[dim as usize] - value;
-                let (near, far) = if d < 0.0 {
-                    (left, right)
-                } else {
-                    (right, left)
-                };
-                self.nearest_rec(near, q, best);
-                // `<=` so that an equally distant point with a lower index is found.
-                if d * d <= best.dist2 {
-                    self.nearest_rec(far, q, best);
-                }
-            }
-        }
+        self.knn_within(q, 1, f64::INFINITY).into_iter().next()
     }
 
     /// Up to `k` nearest points within `radius`, nearest first.

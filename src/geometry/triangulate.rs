@@ -47,14 +47,7 @@ pub fn triangulate(
     }
     let svd = a.svd(false, true);
     let v_t = svd.v_t.ok_or(TriangulationError::NotFinite)?;
-    let (imin, _) =
-        svd.singular_values
-            .iter()
-            .enumerate()
-            .fold(
-                (0, f64::INFINITY),
-                |(bi, bv), (i, &v)| if v < bv { (i, v) } else { (bi, bv) },
-            );
+    let imin = super::argmin(svd.singular_values.iter()).ok_or(TriangulationError::NotFinite)?;
     let x = v_t.row(imin);
     let w = x[3];
     if w.abs() < 1e-300 || !w.is_finite() {

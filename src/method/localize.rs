@@ -182,10 +182,10 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
     }
     let (poses, pose_warnings) = depth_poses(scene, opts.mode);
     warnings.extend(pose_warnings);
+    let viewpoints: Vec<Point3<f64>> = poses.iter().map(origin).collect();
     let roi = if paper || !opts.surface.use_roi {
         None
     } else {
-        let viewpoints: Vec<Point3<f64>> = poses.iter().flatten().map(origin).collect();
         let roi = region_of_interest(&keypoints, &names, opts, &viewpoints);
         if roi.is_none() {
             warnings.push(
@@ -210,7 +210,6 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
 
     // 4. Targets.
     let t4 = Instant::now();
-    let viewpoints: Vec<Point3<f64>> = poses.iter().flatten().map(origin).collect();
     let mut targets = BTreeMap::new();
     for name in names {
         let t = compute_target(name, &keypoints, &surface, &viewpoints, scene, opts);
@@ -260,7 +259,6 @@ fn region_of_interest(
     if xy.is_empty() {
         return None;
     }
-    let viewpoints: Vec<Point3<f64>> = viewpoints.to_vec();
     for name in names {
         let (a, b) = target_inputs(name);
         let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
@@ -268,7 +266,7 @@ fn region_of_interest(
         };
         // The same anatomical direction the target will use (hips are not
         // yet depth-corrected, so their consistency check waits for later).
-        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, &BTreeMap::new(), &viewpoints) else {
+        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, &BTreeMap::new(), viewpoints) else {
             continue;
         };
         let m = if is_side_model(name) {
@@ -344,22 +342,32 @@ fn anterior(at: &Point3<f64>, viewpoints: &[Point3<f64>]) -> Option<Vector3<f64>
     (n > 1e-6).then(|| d / n)
 }
 
-fn refused(name: &str, ratios: [f64; 2], inputs: [&'static str; 2], why: String) -> TargetResult {
-    let _ = name;
-    TargetResult {
-        ok: false,
-        error: Some(why),
-        ratios,
-        inputs,
-        position_before_nn: None,
-        position_in_base: None,
-        nn_point_in_base: None,
-        normal_in_base: None,
-        probe_pose: None,
-        nn_xy_distance_m: None,
-        pixels: BTreeMap::new(),
-        intermediate: None,
-        warnings: Vec::new(),
+impl TargetResult {
+    /// A target not (yet) placed.
+    fn unplaced(ratios: [f64; 2], inputs: [&'static str; 2]) -> Self {
+        Self {
+            ok: false,
+            error: None,
+            ratios,
+            inputs,
+            position_before_nn: None,
+            position_in_base: None,
+            nn_point_in_base: None,
+            normal_in_base: None,
+            probe_pose: None,
+            nn_xy_distance_m: None,
+            pixels: BTreeMap::new(),
+            intermediate: None,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// A target refused before it could be placed.
+    fn refused(ratios: [f64; 2], inputs: [&'static str; 2], why: String) -> Self {
+        Self {
+            error: Some(why),
+            ..Self::unplaced(ratios, inputs)
+        }
     }
 }
 
@@ -381,7 +389,7 @@ fn compute_target(
     let mut pts = Vec::new();
     for j in [ja, jb] {
         let Some(k) = keypoints.get(j.name()) else {
-            return refused(name, ratios, inputs, format!("{} missing", j.name()));
+            return TargetResult::refused(ratios, inputs, format!("{} missing", j.name()));
         };
         match (k.ok, point(k.after_nn_in_base)) {
             (true, Some(p)) => pts.push(p),
@@ -398,8 +406,7 @@ fn compute_target(
                         continue;
                     }
                 }
-                return refused(
-                    name,
+                return TargetResult::refused(
                     ratios,
                     inputs,
                     format!("needs {}, which is unusable: {why}", j.name()),
@@ -428,7 +435,7 @@ fn compute_target(
     } else {
         match anatomical_rule(name, &p1, &p2, keypoints, viewpoints) {
             Ok(v) => v,
-            Err(why) => return refused(name, ratios, inputs, why),
+            Err(why) => return TargetResult::refused(ratios, inputs, why),
         }
     };
     let model = if is_side_model(name) {
@@ -437,8 +444,7 @@ fn compute_target(
         front_target(&p1, &p2, r, rule)
     };
     let Some(m) = model else {
-        return refused(
-            name,
+        return TargetResult::refused(
             ratios,
             inputs,
             format!(
@@ -448,9 +454,7 @@ fn compute_target(
             ),
         );
     };
-    place_on_surface(
-        name, &m, ratios, inputs, surface, scene, opts, cranial, warnings,
-    )
+    place_on_surface(&m, ratios, inputs, surface, scene, opts, cranial, warnings)
 }
 
 /// Default mode's t2 direction (caudal for T1/T2, medial for T4) and the
@@ -495,7 +499,6 @@ fn anatomical_rule(
 }
 
 fn place_on_surface(
-    name: &str,
     m: &ModelTrace,
     ratios: [f64; 2],
     inputs: [&'static str; 2],
@@ -506,8 +509,7 @@ fn place_on_surface(
     mut warnings: Vec<String>,
 ) -> TargetResult {
     let paper = opts.mode == Mode::Paper;
-    let mut t = refused(name, ratios, inputs, String::new());
-    t.error = None;
+    let mut t = TargetResult::unplaced(ratios, inputs);
     t.position_before_nn = Some(arr(&m.target));
     t.intermediate = Some(Intermediate {
         f1: arr(&m.p1),

@@ -46,21 +46,21 @@ pub struct NnHit {
 /// The depth sensors' poses in the base frame for a mode, and a warning per
 /// view whose depth-to-colour extrinsic is unknown.
 #[must_use]
-pub fn depth_poses(scene: &Scene, mode: Mode) -> (Vec<Option<Matrix4<f64>>>, Vec<String>) {
+pub fn depth_poses(scene: &Scene, mode: Mode) -> (Vec<Matrix4<f64>>, Vec<String>) {
     let mut warnings = Vec::new();
     let poses = scene
         .views
         .iter()
         .map(|v| match (mode, v.color_from_depth) {
             // The reference integrates depth with the colour sensor's pose.
-            (Mode::Paper, _) => Some(v.base_from_color),
-            (Mode::Default, Some(c)) => Some(v.base_from_color * c),
+            (Mode::Paper, _) => v.base_from_color,
+            (Mode::Default, Some(c)) => v.base_from_color * c,
             (Mode::Default, None) => {
                 warnings.push(format!(
                     "{}: color_from_depth unknown, depth treated as co-located with colour (about 15 mm misregistration on a D415)",
                     v.name
                 ));
-                Some(v.base_from_color)
+                v.base_from_color
             }
         })
         .collect();
@@ -75,7 +75,7 @@ fn ms(t: std::time::Instant) -> f64 {
 /// cloud. `roi` restricts fusion to an XY box.
 pub fn build_surface(
     scene: &Scene,
-    base_from_depth: &[Option<Matrix4<f64>>],
+    base_from_depth: &[Matrix4<f64>],
     mode: Mode,
     opts: &SurfaceOptions,
     roi: Option<XyBox>,
@@ -86,7 +86,6 @@ pub fn build_surface(
     let mut tsdf = Tsdf::new(opts.tsdf)?;
     let mut viewpoints = Vec::new();
     for (view, pose) in scene.views.iter().zip(base_from_depth) {
-        let Some(pose) = pose else { continue };
         let camera_from_base = pose.try_inverse().ok_or(TsdfError::SingularExtrinsic)?;
         viewpoints.push(origin(pose));
         tsdf.integrate(
