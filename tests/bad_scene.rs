@@ -1,0 +1,122 @@
+//! Scenes that cannot be (fully) localized get a typed error or a refusal
+//! that says why, never a silent empty result.
+
+mod common;
+
+use pleura::method::{localize, LocalizeError, LocalizeOptions, Mode};
+use pleura::scene::{Keypoint2d, Scene};
+
+fn scene() -> Scene {
+    let capture = pleura_camera::read_capture(&common::sim_fixture("torso-01")).expect("reads");
+    pleura::ingest::scene_from_capture(&capture)
+}
+
+fn run(s: &Scene) -> Result<pleura::method::Localization, LocalizeError> {
+    localize(s, &LocalizeOptions::new(Mode::Default))
+}
+
+#[test]
+fn one_view_is_too_few() {
+    let mut s = scene();
+    s.views.truncate(1);
+    assert_eq!(run(&s).err(), Some(LocalizeError::TooFewViews(1)));
+}
+
+#[test]
+fn no_keypoints_is_an_error() {
+    let mut s = scene();
+    s.views[1].keypoints = None;
+    assert_eq!(run(&s).err(), Some(LocalizeError::NoKeypoints));
+}
+
+#[test]
+fn wrong_keypoint_count_names_the_view() {
+    let mut s = scene();
+    s.views[0].keypoints.as_mut().expect("kp").truncate(5);
+    assert!(matches!(run(&s), Err(LocalizeError::BadView { view, .. }) if view == "cam0"));
+}
+
+#[test]
+fn no_depth_anywhere_is_an_empty_surface() {
+    let mut s = scene();
+    for v in &mut s.views {
+        v.depth_raw.iter_mut().for_each(|d| *d = 0);
+    }
+    assert_eq!(run(&s).err(), Some(LocalizeError::EmptySurface));
+}
+
+#[test]
+fn depth_buffer_of_the_wrong_size_is_an_error() {
+    let mut s = scene();
+    s.views[0].depth_raw.truncate(100);
+    assert!(matches!(run(&s), Err(LocalizeError::Fusion(_))));
+}
+
+#[test]
+fn one_camera_without_depth_still_localizes_from_the_other() {
+    // A camera whose depth stream died: the surface comes from the other.
+    let mut s = scene();
+    s.views[1].depth_raw.iter_mut().for_each(|d| *d = 0);
+    let loc = run(&s).expect("localizes");
+    assert!(loc.targets["T1"].ok, "{:?}", loc.targets["T1"].error);
+}
+
+#[test]
+fn a_missing_keypoint_refuses_only_the_targets_that_need_it() {
+    let mut s = scene();
+    // Left hip (COCO 11) not detected in cam0.
+    s.views[0].keypoints.as_mut().expect("kp")[11] = Keypoint2d {
+        x: 0.0,
+        y: 0.0,
+        confidence: 0.0,
+    };
+    let loc = run(&s).expect("localizes");
+    let hip = &loc.keypoints["left_hip"];
+    assert!(!hip.ok && hip.problems.iter().any(|p| p.contains("not detected in cam0")), "{:?}", hip.problems);
+    let t4l = &loc.targets["T4L"];
+    assert!(!t4l.ok && t4l.error.as_deref().is_some_and(|e| e.contains("left_hip")));
+    for name in ["T1", "T2", "T1L", "T2L", "T4"] {
+        assert!(loc.targets[name].ok, "{name}: {:?}", loc.targets[name].error);
+    }
+}
+
+#[test]
+fn swapped_left_right_labels_are_caught_by_the_hips() {
+    // Swap the shoulders' labels in both views: the caudal direction flips,
+    // the (correct) hips then lie cranial, and the front targets are refused.
+    let mut s = scene();
+    for v in &mut s.views {
+        let k = v.keypoints.as_mut().expect("kp");
+        k.swap(5, 6);
+    }
+    let loc = run(&s).expect("localizes");
+    for name in ["T1", "T2"] {
+        let t = &loc.targets[name];
+        assert!(!t.ok, "{name} accepted with swapped shoulders");
+        assert!(t.error.as_deref().is_some_and(|e| e.contains("inconsistent")), "{:?}", t.error);
+    }
+}
+
+#[test]
+fn a_target_off_the_observed_surface_is_refused() {
+    // Ratios that throw T2 far outside the body.
+    let s = scene();
+    let mut opts = LocalizeOptions::new(Mode::Default);
+    opts.ratios.t2.r2 = 1.9;
+    let loc = localize(&s, &opts).expect("localizes");
+    let t2 = &loc.targets["T2"];
+    assert!(!t2.ok);
+    assert!(t2.error.as_deref().is_some_and(|e| e.contains("outside")), "{:?}", t2.error);
+    // Paper mode places it anyway and warns.
+    let mut paper = LocalizeOptions::new(Mode::Paper);
+    paper.ratios = opts.ratios;
+    let p = localize(&s, &paper).expect("localizes");
+    assert!(p.targets["T2"].ok && !p.targets["T2"].warnings.is_empty());
+}
+
+#[test]
+fn invalid_options_are_rejected() {
+    let mut opts = LocalizeOptions::new(Mode::Default);
+    opts.gates.max_nn_xy_m = -1.0;
+    assert!(matches!(localize(&scene(), &opts), Err(LocalizeError::Options(_))));
+}
