@@ -72,11 +72,23 @@ fn a_missing_keypoint_refuses_only_the_targets_that_need_it() {
     };
     let loc = run(&s).expect("localizes");
     let hip = &loc.keypoints["left_hip"];
-    assert!(!hip.ok && hip.problems.iter().any(|p| p.contains("not detected in cam0")), "{:?}", hip.problems);
+    assert!(
+        !hip.ok
+            && hip
+                .problems
+                .iter()
+                .any(|p| p.contains("not detected in cam0")),
+        "{:?}",
+        hip.problems
+    );
     let t4l = &loc.targets["T4L"];
     assert!(!t4l.ok && t4l.error.as_deref().is_some_and(|e| e.contains("left_hip")));
     for name in ["T1", "T2", "T1L", "T2L", "T4"] {
-        assert!(loc.targets[name].ok, "{name}: {:?}", loc.targets[name].error);
+        assert!(
+            loc.targets[name].ok,
+            "{name}: {:?}",
+            loc.targets[name].error
+        );
     }
 }
 
@@ -93,7 +105,13 @@ fn swapped_left_right_labels_are_caught_by_the_hips() {
     for name in ["T1", "T2"] {
         let t = &loc.targets[name];
         assert!(!t.ok, "{name} accepted with swapped shoulders");
-        assert!(t.error.as_deref().is_some_and(|e| e.contains("inconsistent")), "{:?}", t.error);
+        assert!(
+            t.error
+                .as_deref()
+                .is_some_and(|e| e.contains("inconsistent")),
+            "{:?}",
+            t.error
+        );
     }
 }
 
@@ -106,7 +124,11 @@ fn a_target_off_the_observed_surface_is_refused() {
     let loc = localize(&s, &opts).expect("localizes");
     let t2 = &loc.targets["T2"];
     assert!(!t2.ok);
-    assert!(t2.error.as_deref().is_some_and(|e| e.contains("outside")), "{:?}", t2.error);
+    assert!(
+        t2.error.as_deref().is_some_and(|e| e.contains("outside")),
+        "{:?}",
+        t2.error
+    );
     // Paper mode places it anyway and warns.
     let mut paper = LocalizeOptions::new(Mode::Paper);
     paper.ratios = opts.ratios;
@@ -118,5 +140,8 @@ fn a_target_off_the_observed_surface_is_refused() {
 fn invalid_options_are_rejected() {
     let mut opts = LocalizeOptions::new(Mode::Default);
     opts.gates.max_nn_xy_m = -1.0;
-    assert!(matches!(localize(&scene(), &opts), Err(LocalizeError::Options(_))));
+    assert!(matches!(
+        localize(&scene(), &opts),
+        Err(LocalizeError::Options(_))
+    ));
 }

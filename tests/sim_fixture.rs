@@ -24,8 +24,9 @@ fn default_mode_recovers_analytic_truth() {
         assert!(got.ok, "{name}: {:?}", got.error);
         let e = dist(got.position_in_base.expect("placed"), t.position_in_base);
         let a = angle_deg(got.normal_in_base.expect("normal"), t.normal_in_base, false);
-        assert!(e < 3e-3, "{name}: {e} m from truth");
-        assert!(a < 2.0, "{name}: normal {a} deg from truth");
+        // Noise-free depth: what is left is fusion and 1 mm quantisation.
+        assert!(e < 0.5e-3, "{name}: {e} m from truth");
+        assert!(a < 0.5, "{name}: normal {a} deg from truth");
     }
 }
 
@@ -67,18 +68,24 @@ fn roi_fusion_gives_the_same_targets_as_the_full_volume() {
 #[test]
 fn paper_mode_ignores_the_depth_offset_and_pays_for_it() {
     // The fixture has a known 15 mm depth-to-colour offset; paper mode
-    // integrates depth with the colour pose, as the reference does.
+    // integrates depth with the colour pose, as the reference does, so its
+    // surface is misregistered. Measured against the analytic height.
     let (scene, _) = scene();
+    let spec = TorsoSpec::default();
     let d = localize(&scene, &LocalizeOptions::new(Mode::Default)).expect("default");
     let p = localize(&scene, &LocalizeOptions::new(Mode::Paper)).expect("paper");
-    assert!(d.surface.points > 0 && p.surface.points > 0);
-    let dz = (d.keypoints["right_shoulder"].after_nn_in_base.expect("z")[2]
-        - p.keypoints["right_shoulder"].after_nn_in_base.expect("z")[2])
-        .abs();
-    assert!(
-        dz > 1e-3,
-        "misregistration should move the surface, moved {dz}"
-    );
+    let mut worst_paper = 0.0f64;
+    for joint in ["left_shoulder", "right_shoulder"] {
+        let err = |loc: &pleura::method::Localization| {
+            let q = loc.keypoints[joint].after_nn_in_base.expect("updated");
+            (q[2] - spec.height(q[0], q[1])).abs()
+        };
+        let (ed, ep) = (err(&d), err(&p));
+        eprintln!("{joint}: surface height error default {ed:.4} m, paper {ep:.4} m");
+        assert!(ed < 1e-3, "{joint}: default mode surface off by {ed} m");
+        worst_paper = worst_paper.max(ep);
+    }
+    assert!(worst_paper > 5e-3, "paper mode should be misregistered, worst {worst_paper} m");
 }
 
 #[test]

@@ -84,6 +84,145 @@ pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
     (norm > 0.0).then(|| v / norm)
 }
 
+/// How a neighbourhood becomes a normal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormalFit {
+    /// Best-fit plane (`Open3D`, the reference). On a curved surface sampled
+    /// unevenly (a 1 cm lattice cutting a chest) the plane tilts by about 1°
+    /// towards the denser side.
+    Plane,
+    /// Best-fit quadric height field in the plane's frame, differentiated
+    /// at the query point (an osculating jet, Cazals & Pouget 2005): the
+    /// curvature no longer biases the normal.
+    Quadric,
+}
+
+/// A local second-order surface `h = a + b·x + c·y + d·x² + e·xy + f·y²`
+/// in a frame centred on `origin` with axes `u`, `v` (tangent) and `n`
+/// (the neighbourhood's plane normal).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalQuadric {
+    pub origin: Point3<f64>,
+    pub u: Vector3<f64>,
+    pub v: Vector3<f64>,
+    pub n: Vector3<f64>,
+    pub coef: [f64; 6],
+}
+
+impl LocalQuadric {
+    /// Least-squares fit to `neighbours` around `origin` (an osculating
+    /// jet, Cazals & Pouget 2005). `None` for fewer than 6 points or a
+    /// singular fit (points on a line).
+    #[must_use]
+    pub fn fit(origin: &Point3<f64>, neighbours: &[Point3<f64>]) -> Option<Self> {
+        if neighbours.len() < 6 {
+            return None;
+        }
+        let n = pca_normal(neighbours)?;
+        let helper = if n.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let u = n.cross(&helper).normalize();
+        let v = n.cross(&u);
+        let mut ata = nalgebra::Matrix6::<f64>::zeros();
+        let mut atb = nalgebra::Vector6::<f64>::zeros();
+        for q in neighbours {
+            let d = q - origin;
+            let (x, y, h) = (d.dot(&u), d.dot(&v), d.dot(&n));
+            let row = nalgebra::Vector6::new(1.0, x, y, x * x, x * y, y * y);
+            ata += row * row.transpose();
+            atb += row * h;
+        }
+        let sol = ata.cholesky()?.solve(&atb);
+        let coef = [sol[0], sol[1], sol[2], sol[3], sol[4], sol[5]];
+        coef.iter().all(|c| c.is_finite()).then_some(Self {
+            origin: *origin,
+            u,
+            v,
+            n,
+            coef,
+        })
+    }
+
+    fn local(&self, p: &Point3<f64>) -> (f64, f64, f64) {
+        let d = p - self.origin;
+        (d.dot(&self.u), d.dot(&self.v), d.dot(&self.n))
+    }
+
+    fn height(&self, x: f64, y: f64) -> f64 {
+        let [a, b, c, d, e, f] = self.coef;
+        a + b * x + c * y + d * x * x + e * x * y + f * y * y
+    }
+
+    /// Unit normal of the fitted surface above local (x, y), on the side of `n`.
+    #[must_use]
+    pub fn normal_at(&self, p: &Point3<f64>) -> Vector3<f64> {
+        let (x, y, _) = self.local(p);
+        let [_, b, c, d, e, f] = self.coef;
+        let (hx, hy) = (b + 2.0 * d * x + e * y, c + e * x + 2.0 * f * y);
+        (self.n - self.u * hx - self.v * hy).normalize()
+    }
+
+    /// Where the vertical line through base (x, y) meets the fitted
+    /// surface, by Newton's method from `z0`; `None` if the surface is
+    /// (nearly) vertical there or the iteration does not settle.
+    #[must_use]
+    pub fn on_vertical(&self, x: f64, y: f64, z0: f64) -> Option<Point3<f64>> {
+        let mut z = z0;
+        for _ in 0..8 {
+            let p = Point3::new(x, y, z);
+            let (lx, ly, lh) = self.local(&p);
+            let g = lh - self.height(lx, ly);
+            let [_, b, c, d, e, f] = self.coef;
+            let (hx, hy) = (b + 2.0 * d * lx + e * ly, c + e * lx + 2.0 * f * ly);
+            let dg = self.n.z - hx * self.u.z - hy * self.v.z;
+            if dg.abs() < 0.2 {
+                return None;
+            }
+            let step = g / dg;
+            z -= step;
+            if step.abs() < 1e-9 {
+                return Some(Point3::new(x, y, z));
+            }
+        }
+        None
+    }
+}
+
+/// Normal at `p` from a [`LocalQuadric`] fit of its neighbours, falling
+/// back to the plane fit where the quadric is singular.
+#[must_use]
+pub fn quadric_normal(p: &Point3<f64>, neighbours: &[Point3<f64>]) -> Option<Vector3<f64>> {
+    match LocalQuadric::fit(p, neighbours) {
+        Some(q) => Some(q.normal_at(p)),
+        None => pca_normal(neighbours),
+    }
+}
+
+/// A 3-D k-d tree over a cloud, for normals and local fits.
+#[must_use]
+pub fn point_tree(points: &[Point3<f64>]) -> KdTree<3> {
+    KdTree::new(points.iter().map(|p| [p.x, p.y, p.z]).collect())
+}
+
+/// The `max_nn` nearest points of `points` (indexed by `tree`) within `radius_m` of `q`.
+#[must_use]
+pub fn neighbourhood(
+    points: &[Point3<f64>],
+    tree: &KdTree<3>,
+    q: &Point3<f64>,
+    max_nn: usize,
+    radius_m: f64,
+) -> Vec<Point3<f64>> {
+    tree.knn_within(&[q.x, q.y, q.z], max_nn, radius_m)
+        .iter()
+        .map(|n| points[n.index])
+        .collect()
+}
+
 /// PCA normals over the `max_nn` nearest neighbours within `radius_m`
 /// (`Open3D` `KDTreeSearchParamHybrid`). Unoriented: the sign is whatever
 /// the eigen-solver returns; orient them afterwards. Points whose
@@ -91,11 +230,12 @@ pub fn pca_normal(points: &[Point3<f64>]) -> Option<Vector3<f64>> {
 #[must_use]
 pub fn estimate_normals(
     points: &[Point3<f64>],
+    tree: &KdTree<3>,
     radius_m: f64,
     max_nn: usize,
+    fit: NormalFit,
     threads: usize,
 ) -> Vec<Option<Vector3<f64>>> {
-    let tree = KdTree::new(points.iter().map(|p| [p.x, p.y, p.z]).collect());
     let threads = threads.max(1);
     let chunk = points.len().div_ceil(threads).max(1);
     let mut out = Vec::with_capacity(points.len());
@@ -103,20 +243,16 @@ pub fn estimate_normals(
         let handles: Vec<_> = points
             .chunks(chunk)
             .map(|part| {
-                let tree = &tree;
                 std::thread::Builder::new()
                     .name("normals".into())
                     .spawn_scoped(s, move || {
-                        let mut buf = Vec::with_capacity(max_nn);
                         part.iter()
                             .map(|p| {
-                                buf.clear();
-                                buf.extend(
-                                    tree.knn_within(&[p.x, p.y, p.z], max_nn, radius_m)
-                                        .iter()
-                                        .map(|n| points[n.index]),
-                                );
-                                pca_normal(&buf)
+                                let buf = neighbourhood(points, tree, p, max_nn, radius_m);
+                                match fit {
+                                    NormalFit::Plane => pca_normal(&buf),
+                                    NormalFit::Quadric => quadric_normal(p, &buf),
+                                }
                             })
                             .collect::<Vec<_>>()
                     })
@@ -188,7 +324,7 @@ mod tests {
                 ));
             }
         }
-        let normals = estimate_normals(&pts, 0.1, 30, 2);
+        let normals = estimate_normals(&pts, &point_tree(&pts), 0.1, 30, NormalFit::Plane, 2);
         for (p, m) in pts.iter().zip(&normals) {
             let m = orient_towards_nearest(p, &m.expect("planar"), &[Point3::new(0.0, 0.0, 5.0)]);
             assert!(m.dot(&n) > (1.0f64).to_radians().cos(), "{m} vs {n}");

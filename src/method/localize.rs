@@ -299,9 +299,9 @@ fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOp
     let Some(hit) = surface.nearest_xy(&p) else {
         return;
     };
-    kp.after_nn_in_base = Some([p.x, p.y, hit.point.z]);
+    kp.after_nn_in_base = Some([p.x, p.y, hit.z]);
     kp.nn_xy_distance_m = Some(hit.xy_distance_m);
-    let dz = hit.point.z - p.z;
+    let dz = hit.z - p.z;
     kp.depth_correction_m = Some(dz);
     let g = &opts.gates;
     let mut problems = Vec::new();
@@ -522,10 +522,10 @@ fn place_on_surface(
         t.error = Some("no surface".into());
         return t;
     };
-    let pos = Point3::new(m.target.x, m.target.y, hit.point.z);
+    let pos = Point3::new(m.target.x, m.target.y, hit.z);
     t.position_in_base = Some(arr(&pos));
     t.nn_point_in_base = Some(arr(&hit.point));
-    t.normal_in_base = Some(varr(&hit.normal));
+    t.normal_in_base = Some(varr(&hit.query_normal));
     t.nn_xy_distance_m = Some(hit.xy_distance_m);
     let mut problems = Vec::new();
     if hit.xy_distance_m > opts.gates.max_nn_xy_m {
@@ -559,7 +559,7 @@ fn place_on_surface(
         problems.push("outside every camera image: nobody can check it".into());
     }
     // Probe pose: tool Z = −normal.
-    let tool_z = -hit.normal;
+    let tool_z = -hit.query_normal;
     let rot = if paper {
         let start = matrix_from_rotvec(&Vector3::from(opts.paper_start_rotvec));
         smallest_rotation(&start.column(2).into_owned(), &tool_z).map(|r| r.matrix() * start)

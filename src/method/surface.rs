@@ -7,7 +7,8 @@ use serde::Serialize;
 
 use super::options::{Mode, SurfaceOptions};
 use crate::geometry::cloud::{
-    estimate_normals, orient_towards_nearest, voxel_down_sample, GridAnchor,
+    estimate_normals, neighbourhood, orient_towards_nearest, point_tree, voxel_down_sample,
+    GridAnchor, LocalQuadric, NormalFit,
 };
 use crate::geometry::kdtree::KdTree;
 use crate::geometry::transform::origin;
@@ -19,6 +20,10 @@ pub struct Surface {
     pub points: Vec<Point3<f64>>,
     pub normals: Vec<Vector3<f64>>,
     xy: KdTree<2>,
+    xyz: KdTree<3>,
+    opts: SurfaceOptions,
+    /// Default mode: evaluate height and normal at the query (see [`NnHit`]).
+    interpolate: bool,
     pub stats: SurfaceStats,
 }
 
@@ -38,9 +43,18 @@ pub struct SurfaceStats {
 #[derive(Debug, Clone, Copy)]
 pub struct NnHit {
     pub index: usize,
+    /// The nearest cloud point itself.
     pub point: Point3<f64>,
+    /// Its (oriented) normal.
     pub normal: Vector3<f64>,
     pub xy_distance_m: f64,
+    /// Surface height under the query XY: the nearest point's z (paper), or
+    /// the local quadric through its neighbours evaluated at the query
+    /// (default), which removes the error of a sample up to 7 mm away on a
+    /// sloped chest.
+    pub z: f64,
+    /// Normal at the query (same rule as `z`), oriented like `normal`.
+    pub query_normal: Vector3<f64>,
 }
 
 /// The depth sensors' poses in the base frame for a mode, and a warning per
@@ -111,7 +125,20 @@ pub fn build_surface(
     let points = voxel_down_sample(&raw, opts.downsample_m, anchor);
     timing.push(("downsample".to_owned(), ms(t2)));
     let t3 = std::time::Instant::now();
-    let pca = estimate_normals(&points, opts.normal_radius_m, opts.normal_max_nn, threads);
+    // Paper: Open3D's plane fit. Default: the quadric fit (no curvature bias).
+    let fit = match mode {
+        Mode::Paper => NormalFit::Plane,
+        Mode::Default => NormalFit::Quadric,
+    };
+    let xyz = point_tree(&points);
+    let pca = estimate_normals(
+        &points,
+        &xyz,
+        opts.normal_radius_m,
+        opts.normal_max_nn,
+        fit,
+        threads,
+    );
     let normals: Vec<Vector3<f64>> = points
         .iter()
         .zip(pca)
@@ -150,6 +177,9 @@ pub fn build_surface(
         points,
         normals,
         xy,
+        xyz,
+        opts: *opts,
+        interpolate: mode == Mode::Default,
         stats,
     })
 }
@@ -159,11 +189,35 @@ impl Surface {
     #[must_use]
     pub fn nearest_xy(&self, p: &Point3<f64>) -> Option<NnHit> {
         let n = self.xy.nearest(&[p.x, p.y])?;
-        Some(NnHit {
+        let point = self.points[n.index];
+        let normal = self.normals[n.index];
+        let mut hit = NnHit {
             index: n.index,
-            point: self.points[n.index],
-            normal: self.normals[n.index],
+            point,
+            normal,
             xy_distance_m: n.dist2.sqrt(),
-        })
+            z: point.z,
+            query_normal: normal,
+        };
+        if self.interpolate {
+            let nb = neighbourhood(
+                &self.points,
+                &self.xyz,
+                &point,
+                self.opts.normal_max_nn,
+                self.opts.normal_radius_m,
+            );
+            if let Some(q) = LocalQuadric::fit(&point, &nb) {
+                if let Some(on) = q.on_vertical(p.x, p.y, point.z) {
+                    // Trust the fit only near the sample it was centred on.
+                    if (on.z - point.z).abs() <= 2.0 * self.opts.downsample_m {
+                        let qn = q.normal_at(&on);
+                        hit.z = on.z;
+                        hit.query_normal = if qn.dot(&normal) < 0.0 { -qn } else { qn };
+                    }
+                }
+            }
+        }
+        Some(hit)
     }
 }
