@@ -55,3 +55,32 @@ pub fn line(img: &mut ColorImage, a: [f64; 2], b: [f64; 2], c: [u8; 3]) {
         );
     }
 }
+
+/// Blend a registered depth map (metres on the colour grid, 0 = none) over
+/// the colour image: near is red, far is blue, no depth is darkened. An
+/// operator sees at once whether depth and colour line up.
+pub fn depth_tint(img: &mut ColorImage, depth_m: &[f32]) {
+    let mut valid: Vec<f32> = depth_m.iter().copied().filter(|d| *d > 0.0).collect();
+    if valid.is_empty() || depth_m.len() != img.rgb.len() / 3 {
+        return;
+    }
+    // 5th–95th percentile, so a far floor does not flatten the subject.
+    valid.sort_by(f32::total_cmp);
+    let lo = valid[valid.len() / 20];
+    let hi = valid[valid.len() * 19 / 20];
+    let span = (hi - lo).max(1e-3);
+    for (i, &d) in depth_m.iter().enumerate() {
+        let px = &mut img.rgb[i * 3..i * 3 + 3];
+        if d <= 0.0 {
+            for c in px.iter_mut() {
+                *c /= 3;
+            }
+            continue;
+        }
+        let t = ((d - lo) / span).clamp(0.0, 1.0);
+        let tint = [255.0 * (1.0 - t), 64.0, 255.0 * t];
+        for (c, k) in px.iter_mut().zip(tint) {
+            *c = ((f32::from(*c) + k) / 2.0) as u8;
+        }
+    }
+}

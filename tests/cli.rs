@@ -70,6 +70,7 @@ fn localize_json_has_the_stable_fields() {
     assert!(v["timing_ms"]["total"].as_f64().expect("total") > 0.0);
     for cam in ["cam0", "cam1"] {
         assert!(out_dir.join(format!("{cam}_overlay.png")).is_file());
+        assert!(out_dir.join(format!("{cam}_depth_on_color.png")).is_file());
     }
 }
 

@@ -85,7 +85,10 @@ fn paper_mode_ignores_the_depth_offset_and_pays_for_it() {
         assert!(ed < 1e-3, "{joint}: default mode surface off by {ed} m");
         worst_paper = worst_paper.max(ep);
     }
-    assert!(worst_paper > 5e-3, "paper mode should be misregistered, worst {worst_paper} m");
+    assert!(
+        worst_paper > 5e-3,
+        "paper mode should be misregistered, worst {worst_paper} m"
+    );
 }
 
 #[test]
@@ -101,5 +104,69 @@ fn committed_truth_is_what_the_generator_computes() {
             "{name}: regenerate with `pleura make-fixture`"
         );
         assert!(angle_deg(t.normal_in_base, [n.x, n.y, n.z], false) < 1e-9);
+    }
+}
+
+#[test]
+fn depth_registered_to_colour_matches_the_colour_cameras_own_ray_cast() {
+    use nalgebra::Point2;
+    use pleura::geometry::registration::register_depth_to_color;
+    use pleura::geometry::transform::{origin, transform_point};
+    let (scene, _) = scene();
+    let spec = TorsoSpec::default();
+    for view in &scene.views {
+        let c_from_d = view.color_from_depth.expect("known offset");
+        let reg = |m| {
+            register_depth_to_color(
+                &view.depth_raw,
+                view.depth_scale_m,
+                &view.depth_camera,
+                &view.color_camera,
+                m,
+            )
+        };
+        let (good, naive) = (reg(&c_from_d), reg(&nalgebra::Matrix4::identity()));
+        let base_from_color = view.base_from_color;
+        let color_from_base = base_from_color.try_inverse().expect("rigid");
+        let o = origin(&base_from_color);
+        let (mut eg, mut en) = (Vec::new(), Vec::new());
+        for v in (0..480).step_by(7) {
+            for u in (0..640).step_by(7) {
+                let i = v * 640 + u;
+                let p = view
+                    .color_camera
+                    .deproject(&Point2::new(u as f64, v as f64), 1.0);
+                let dir = (transform_point(&base_from_color, &p) - o).normalize();
+                let Some(hit) = spec.cast(&o, &dir) else {
+                    continue;
+                };
+                let z = transform_point(&color_from_base, &hit).z;
+                if good[i] > 0.0 {
+                    eg.push((f64::from(good[i]) - z).abs());
+                }
+                if naive[i] > 0.0 {
+                    en.push((f64::from(naive[i]) - z).abs());
+                }
+            }
+        }
+        let median = |mut e: Vec<f64>| {
+            e.sort_by(f64::total_cmp);
+            e[e.len() / 2]
+        };
+        let (mg, mn) = (median(eg.clone()), median(en));
+        let p95 = {
+            eg.sort_by(f64::total_cmp);
+            eg[eg.len() * 95 / 100]
+        };
+        eprintln!(
+            "{}: registered median {mg:.5} m p95 {p95:.5}, co-located median {mn:.5} m",
+            view.name
+        );
+        assert!(mg < 1e-3, "{}: registration error {mg} m", view.name);
+        assert!(
+            mn > 2.0 * mg,
+            "{}: ignoring the offset should cost accuracy",
+            view.name
+        );
     }
 }

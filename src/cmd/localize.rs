@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use pleura::config::PleuraConfig;
+use pleura::geometry::registration::register_depth_to_color;
 use pleura::method::{localize, Localization, Mode};
 use pleura::overlay;
 
@@ -45,7 +46,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         }
     }
     if let Some(dir) = &args.overlay {
-        write_overlays(dir, &capture, &loc).map_err(Failure::other)?;
+        write_overlays(dir, &capture, &scene, &loc).map_err(Failure::other)?;
     }
     if args.json {
         println!(
@@ -138,6 +139,7 @@ fn text_report(loc: &Localization) -> String {
 fn write_overlays(
     dir: &std::path::Path,
     capture: &pleura_camera::Capture,
+    scene: &pleura::scene::Scene,
     loc: &Localization,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -162,6 +164,27 @@ fn write_overlays(
             }
         }
         let path = dir.join(format!("{name}_overlay.png"));
+        let bytes = pleura_camera::replay::encode_png_rgb(&img)?;
+        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    }
+    // Depth registered onto colour: shows how well the two line up.
+    for v in &scene.views {
+        let c_from_d = v
+            .color_from_depth
+            .unwrap_or_else(nalgebra::Matrix4::identity);
+        let reg = register_depth_to_color(
+            &v.depth_raw,
+            v.depth_scale_m,
+            &v.depth_camera,
+            &v.color_camera,
+            &c_from_d,
+        );
+        let Some(view) = capture.views.iter().find(|c| c.meta.name == v.name) else {
+            continue;
+        };
+        let mut img = view.color.clone();
+        overlay::depth_tint(&mut img, &reg);
+        let path = dir.join(format!("{}_depth_on_color.png", v.name));
         let bytes = pleura_camera::replay::encode_png_rgb(&img)?;
         std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
     }

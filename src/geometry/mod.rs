@@ -5,6 +5,7 @@
 pub mod camera;
 pub mod cloud;
 pub mod kdtree;
+pub mod registration;
 pub mod rotation;
 pub mod transform;
 pub mod triangulate;
