@@ -53,7 +53,7 @@ type BlockSet = HashSet<[i32; 3], BuildHasherDefault<BlockHasher>>;
 
 /// Fusion parameters (defaults are the reference's).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct TsdfParams {
     /// Voxel edge, metres (reference: 1/512 m).
     pub voxel_m: f64,
