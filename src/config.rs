@@ -80,7 +80,8 @@ mod tests {
     fn partial_sections_keep_the_other_defaults() {
         // Regression: a [localize.surface.tsdf] section with one key used to
         // fail with "missing field voxel_m".
-        let cfg = PleuraConfig::from_toml("[localize.surface.tsdf]\nsdf_trunc_m = 0.03\n").expect("valid");
+        let cfg = PleuraConfig::from_toml("[localize.surface.tsdf]\nsdf_trunc_m = 0.03\n")
+            .expect("valid");
         let t = cfg.localize.surface.tsdf;
         assert!((t.sdf_trunc_m - 0.03).abs() < 1e-12);
         assert_eq!(t.block_resolution, 16);

@@ -37,7 +37,7 @@ fn roi_fusion_gives_the_same_targets_as_the_full_volume() {
     let mut full_opts = LocalizeOptions::new(Mode::Default);
     full_opts.surface.use_roi = false;
     let full = localize(&scene, &full_opts).expect("full");
-    assert!(roi.surface.roi_xy.is_some() && full.surface.roi_xy.is_none());
+    assert!(roi.surface.roi.is_some() && full.surface.roi.is_none());
     assert!(
         roi.surface.blocks < full.surface.blocks,
         "the ROI must fuse less"

@@ -20,7 +20,10 @@ pub fn register_depth_to_color(
     color_from_depth: &Matrix4<f64>,
 ) -> Vec<f32> {
     let (dw, dh) = (depth_camera.width as usize, depth_camera.height as usize);
-    let (cw, ch) = (i64::from(color_camera.width), i64::from(color_camera.height));
+    let (cw, ch) = (
+        i64::from(color_camera.width),
+        i64::from(color_camera.height),
+    );
     let mut out = vec![f32::INFINITY; (cw * ch) as usize];
     if depth_raw.len() != dw * dh {
         return vec![0.0; (cw * ch) as usize];

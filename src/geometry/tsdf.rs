@@ -10,7 +10,7 @@
 //! `-sdf_trunc` behind, and weights count observations. Surface points are
 //! the zero crossings between face-adjacent voxels whose |tsdf| < 0.98.
 //!
-//! `integrate` may be restricted to an XY region of interest: only blocks
+//! `integrate` may be restricted to a box (region of interest): only blocks
 //! touched by depth samples inside it are allocated. A voxel's value does
 //! not depend on which other blocks exist, so inside the region the surface
 //! is identical to the full volume's.
@@ -50,6 +50,9 @@ impl Hasher for BlockHasher {
 
 type BlockMap<V> = HashMap<[i32; 3], V, BuildHasherDefault<BlockHasher>>;
 type BlockSet = HashSet<[i32; 3], BuildHasherDefault<BlockHasher>>;
+
+/// Largest voxels-per-block edge accepted.
+const MAX_RES: usize = 64;
 
 /// Fusion parameters (defaults are the reference's).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -92,17 +95,20 @@ pub struct DepthFrame<'a> {
     pub scale_m: f64,
 }
 
-/// An axis-aligned box in the base XY plane.
+/// An axis-aligned box in the base frame (a bound may be infinite).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct XyBox {
-    pub min: [f64; 2],
-    pub max: [f64; 2],
+pub struct RoiBox {
+    pub min: [f64; 3],
+    pub max: [f64; 3],
 }
 
-impl XyBox {
+impl RoiBox {
     #[must_use]
-    pub fn contains(&self, x: f64, y: f64) -> bool {
-        x >= self.min[0] && x <= self.max[0] && y >= self.min[1] && y <= self.max[1]
+    pub fn contains(&self, x: f64, y: f64, z: f64) -> bool {
+        [x, y, z]
+            .iter()
+            .zip(self.min.iter().zip(&self.max))
+            .all(|(v, (lo, hi))| v >= lo && v <= hi)
     }
 }
 
@@ -142,7 +148,7 @@ impl TsdfParams {
             && self.sdf_trunc_m.is_finite()
             && self.sdf_trunc_m > self.voxel_m
             && self.depth_trunc_m > 0.0
-            && (2..=64).contains(&self.block_resolution)
+            && (2..=MAX_RES).contains(&self.block_resolution)
             && (1..=64).contains(&self.depth_sampling_stride);
         if ok {
             Ok(())
@@ -206,12 +212,12 @@ impl Tsdf {
         i
     }
 
-    /// Fuse one depth map. With `roi`, only blocks near depth samples whose
-    /// base-frame XY lies in the box are allocated. `threads` ≥ 1.
+    /// Fuse one depth map. With `roi`, only blocks near depth samples inside
+    /// the box are allocated. `threads` ≥ 1.
     pub fn integrate(
         &mut self,
         frame: &DepthFrame<'_>,
-        roi: Option<&XyBox>,
+        roi: Option<&RoiBox>,
         threads: usize,
     ) -> Result<(), TsdfError> {
         let (w, h) = (frame.camera.width as usize, frame.camera.height as usize);
@@ -249,10 +255,13 @@ impl Tsdf {
             .map(|i| (1.0 + xx[i % w] * xx[i % w] + yy[i / w] * yy[i / w]).sqrt())
             .collect();
 
+        let depth_mult: Vec<[f32; 2]> = depth.iter().zip(&mult).map(|(&d, &m)| [d, m]).collect();
         // Blocks this view touches.
         let t = self.params.sdf_trunc_m;
         let stride = self.params.depth_sampling_stride;
-        let mut touched = BlockSet::default();
+        // Samples a few pixels apart mostly span the same block range:
+        // collect distinct ranges first, then expand each once.
+        let mut ranges: HashSet<[i32; 6], BuildHasherDefault<BlockHasher>> = HashSet::default();
         for v in (0..h).step_by(stride) {
             for u in (0..w).step_by(stride) {
                 let d = depth[v * w + u];
@@ -268,17 +277,21 @@ impl Tsdf {
                 );
                 let pb = base_from_camera * pc;
                 if let Some(b) = roi {
-                    if !b.contains(pb.x, pb.y) {
+                    if !b.contains(pb.x, pb.y, pb.z) {
                         continue;
                     }
                 }
                 let lo = self.locate(&Point3::new(pb.x - t, pb.y - t, pb.z - t));
                 let hi = self.locate(&Point3::new(pb.x + t, pb.y + t, pb.z + t));
-                for bx in lo[0]..=hi[0] {
-                    for by in lo[1]..=hi[1] {
-                        for bz in lo[2]..=hi[2] {
-                            touched.insert([bx, by, bz]);
-                        }
+                ranges.insert([lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]]);
+            }
+        }
+        let mut touched = BlockSet::default();
+        for r in ranges {
+            for bx in r[0]..=r[3] {
+                for by in r[1]..=r[4] {
+                    for bz in r[2]..=r[5] {
+                        touched.insert([bx, by, bz]);
                     }
                 }
             }
@@ -289,8 +302,7 @@ impl Tsdf {
             flags[i] = true;
         }
         let kernel = Kernel {
-            depth: &depth,
-            mult: &mult,
+            depth_mult: &depth_mult,
             w,
             h,
             fx,
@@ -393,6 +405,12 @@ impl Tsdf {
         if !self.blocks[b].near_surface {
             return;
         }
+        // The blocks after this one along x, y, z (looked up once, not per voxel).
+        let next: [Option<usize>; 3] = std::array::from_fn(|a| {
+            let mut k = key;
+            k[a] += 1;
+            self.map.get(&k).copied()
+        });
         for x in 0..r {
             for y in 0..r {
                 for z in 0..r {
@@ -411,7 +429,9 @@ impl Tsdf {
                         let (f1, w1) = if idx[axis] < r {
                             self.voxel(b, idx[0], idx[1], idx[2])
                         } else {
-                            self.voxel_across(key, idx)
+                            idx[axis] = 0;
+                            next[axis]
+                                .map_or((0.0, 0.0), |nb| self.voxel(nb, idx[0], idx[1], idx[2]))
                         };
                         if w1 != 0.0 && (-0.98..0.98).contains(&f1) && f0 * f1 < 0.0 {
                             let (r0, r1) = (f0.abs(), f1.abs());
@@ -481,8 +501,9 @@ impl Tsdf {
 
 /// Per-frame constants of the voxel update.
 struct Kernel<'a> {
-    depth: &'a [f32],
-    mult: &'a [f32],
+    /// Per pixel: depth (m) and the ray-length multiplier, side by side so
+    /// one cache line serves both.
+    depth_mult: &'a [[f32; 2]],
     w: usize,
     h: usize,
     fx: f32,
@@ -517,6 +538,12 @@ impl Kernel<'_> {
         let safe_h = self.h as f32 - 0.0001;
         let distorted = self.camera.distortion != Distortion::None;
         let mut near = false;
+        // Per column of voxels along base z: first the camera-frame points
+        // (accumulated step by step in f32, as Open3D does), then the pixel
+        // coordinates in a branch-free loop the compiler vectorises, then the
+        // data-dependent update.
+        let mut cam = [[0f32; MAX_RES]; 3];
+        let mut uv = [[0f32; MAX_RES]; 2];
         for x in 0..r {
             for y in 0..r {
                 let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
@@ -532,38 +559,45 @@ impl Kernel<'_> {
                         c[1] += step[1];
                         c[2] += step[2];
                     }
-                    if c[2] <= 0.0 {
-                        continue;
-                    }
-                    let (u_f, v_f) = if distorted {
-                        // Rare path: depth streams with lens distortion.
+                    cam[0][z] = c[0];
+                    cam[1][z] = c[1];
+                    cam[2][z] = c[2];
+                }
+                if distorted {
+                    // Rare path: depth streams with lens distortion.
+                    for z in 0..r {
                         let pt = nalgebra::Point3::new(
-                            f64::from(c[0]),
-                            f64::from(c[1]),
-                            f64::from(c[2]),
+                            f64::from(cam[0][z]),
+                            f64::from(cam[1][z]),
+                            f64::from(cam[2][z]),
                         );
-                        match self.camera.project(&pt) {
-                            Some(q) => (q.x as f32 + 0.5, q.y as f32 + 0.5),
-                            None => continue,
-                        }
-                    } else {
-                        (
-                            c[0] * self.fx / c[2] + self.cx + 0.5,
-                            c[1] * self.fy / c[2] + self.cy + 0.5,
-                        )
-                    };
-                    if !(u_f >= 0.0001 && u_f < safe_w && v_f >= 0.0001 && v_f < safe_h) {
+                        let q = self.camera.project(&pt);
+                        uv[0][z] = q.map_or(-1.0, |q| q.x as f32 + 0.5);
+                        uv[1][z] = q.map_or(-1.0, |q| q.y as f32 + 0.5);
+                    }
+                } else {
+                    for z in 0..r {
+                        uv[0][z] = cam[0][z] * self.fx / cam[2][z] + self.cx + 0.5;
+                        uv[1][z] = cam[1][z] * self.fy / cam[2][z] + self.cy + 0.5;
+                    }
+                }
+                let base = (x * r + y) * r;
+                for z in 0..r {
+                    let (cz, u_f, v_f) = (cam[2][z], uv[0][z], uv[1][z]);
+                    if cz <= 0.0
+                        || !(u_f >= 0.0001 && u_f < safe_w && v_f >= 0.0001 && v_f < safe_h)
+                    {
                         continue;
                     }
-                    let (u, v) = (u_f as usize, v_f as usize);
-                    let d = self.depth[v * self.w + u];
+                    let pix = (v_f as usize) * self.w + u_f as usize;
+                    let [d, m] = self.depth_mult[pix];
                     if d <= 0.0 {
                         continue;
                     }
-                    let sdf = (d - c[2]) * self.mult[v * self.w + u];
+                    let sdf = (d - cz) * m;
                     if sdf > -self.trunc {
                         let tsdf = (sdf * inv_trunc).min(1.0);
-                        let i = (x * r + y) * r + z;
+                        let i = base + z;
                         let wt = block.weight[i];
                         // First observation: (t·0 + tsdf)/1 is tsdf exactly; skip the division.
                         let f = if wt == 0.0 {

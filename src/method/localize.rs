@@ -16,7 +16,7 @@ use crate::geometry::rotation::{
 };
 use crate::geometry::transform::{origin, transform_point};
 use crate::geometry::triangulate::projection_matrix;
-use crate::geometry::tsdf::{TsdfError, XyBox};
+use crate::geometry::tsdf::{RoiBox, TsdfError};
 use crate::scene::{Posture, Scene};
 
 /// Why nothing could be localized at all (per-target refusals are in
@@ -234,31 +234,34 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
     })
 }
 
-/// Region of interest (default mode): the XY box around the reliable
+/// Region of interest (default mode): in XY, the box around the reliable
 /// keypoints and the targets they predict (from the triangulated, not yet
-/// depth-corrected keypoints), grown by `roi_margin_m`. The margin covers
+/// depth-corrected keypoints), grown by `roi_margin_m`; the margin covers
 /// the normal-estimation radius, so every query and every neighbour of its
-/// nearest point lies inside the box.
+/// nearest point lies inside. In z, a band from `roi_below_m` under the
+/// lowest reliable keypoint to `roi_above_m` over the highest: the joints
+/// lie inside the torso and the scan targets on its upper surface, so the
+/// stretcher and the floor beside the patient are left out.
 fn region_of_interest(
     keypoints: &BTreeMap<&'static str, KeypointResult>,
     names: &[&str],
     opts: &LocalizeOptions,
     viewpoints: &[Point3<f64>],
-) -> Option<XyBox> {
+) -> Option<RoiBox> {
     let good = |j: Joint| {
         keypoints
             .get(j.name())
             .filter(|k| k.ok)
             .and_then(|k| point(k.triangulated_in_base))
     };
-    let mut xy: Vec<[f64; 2]> = Joint::ALL
-        .iter()
-        .filter_map(|&j| good(j))
-        .map(|p| [p.x, p.y])
-        .collect();
-    if xy.is_empty() {
+    let joints: Vec<Point3<f64>> = Joint::ALL.iter().filter_map(|&j| good(j)).collect();
+    if joints.is_empty() {
         return None;
     }
+    let z_lo = joints.iter().map(|p| p.z).fold(f64::INFINITY, f64::min) - opts.surface.roi_below_m;
+    let z_hi =
+        joints.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max) + opts.surface.roi_above_m;
+    let mut xy: Vec<[f64; 2]> = joints.iter().map(|p| [p.x, p.y]).collect();
     for name in names {
         let (a, b) = target_inputs(name);
         let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
@@ -286,9 +289,9 @@ fn region_of_interest(
             hi[a] = hi[a].max(p[a]);
         }
     }
-    Some(XyBox {
-        min: [lo[0] - m, lo[1] - m],
-        max: [hi[0] + m, hi[1] + m],
+    Some(RoiBox {
+        min: [lo[0] - m, lo[1] - m, z_lo],
+        max: [hi[0] + m, hi[1] + m, z_hi],
     })
 }
 

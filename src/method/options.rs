@@ -80,6 +80,12 @@ pub struct SurfaceOptions {
     /// Margin of the region of interest around keypoints and predicted
     /// targets, metres (default 0.15: the normal radius plus slack).
     pub roi_margin_m: f64,
+    /// The region's floor below the lowest reliable keypoint, metres
+    /// (default 0.10: joints lie mid-torso; the stretcher is lower).
+    pub roi_below_m: f64,
+    /// The region's ceiling above the highest reliable keypoint, metres
+    /// (default 0.35: room for a deep chest or abdomen).
+    pub roi_above_m: f64,
 }
 
 impl Default for SurfaceOptions {
@@ -91,6 +97,8 @@ impl Default for SurfaceOptions {
             normal_max_nn: 30,
             use_roi: true,
             roi_margin_m: 0.15,
+            roi_below_m: 0.10,
+            roi_above_m: 0.35,
         }
     }
 }
@@ -127,7 +135,15 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 9] = [
+        let checks: [(bool, &str); 11] = [
+            (
+                s.roi_below_m >= 0.03 && s.roi_below_m <= 2.0,
+                "surface.roi_below_m must be in [0.03, 2]",
+            ),
+            (
+                s.roi_above_m >= 0.03 && s.roi_above_m <= 2.0,
+                "surface.roi_above_m must be in [0.03, 2]",
+            ),
             (
                 (0.0..=1.0).contains(&g.min_confidence),
                 "gates.min_confidence must be in [0, 1]",

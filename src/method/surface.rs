@@ -12,7 +12,7 @@ use crate::geometry::cloud::{
 };
 use crate::geometry::kdtree::KdTree;
 use crate::geometry::transform::origin;
-use crate::geometry::tsdf::{DepthFrame, Tsdf, TsdfError, XyBox};
+use crate::geometry::tsdf::{DepthFrame, RoiBox, Tsdf, TsdfError};
 use crate::scene::Scene;
 
 /// The surface the targets are placed on.
@@ -34,8 +34,8 @@ pub struct SurfaceStats {
     pub tsdf_memory_bytes: usize,
     pub raw_points: usize,
     pub points: usize,
-    /// The XY region fused, if restricted: `[min_x, min_y, max_x, max_y]`.
-    pub roi_xy: Option<[f64; 4]>,
+    /// The region fused, if restricted: `[min_x, min_y, min_z, max_x, max_y, max_z]`.
+    pub roi: Option<[f64; 6]>,
     pub timing_ms: Vec<(String, f64)>,
 }
 
@@ -92,7 +92,7 @@ pub fn build_surface(
     base_from_depth: &[Matrix4<f64>],
     mode: Mode,
     opts: &SurfaceOptions,
-    roi: Option<XyBox>,
+    roi: Option<RoiBox>,
     threads: usize,
 ) -> Result<Surface, TsdfError> {
     let mut timing = Vec::new();
@@ -170,7 +170,7 @@ pub fn build_surface(
         tsdf_memory_bytes: tsdf.memory_bytes(),
         raw_points: raw.len(),
         points: points.len(),
-        roi_xy: roi.map(|b| [b.min[0], b.min[1], b.max[0], b.max[1]]),
+        roi: roi.map(|b| [b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]]),
         timing_ms: timing,
     };
     Ok(Surface {
