@@ -538,12 +538,6 @@ impl Kernel<'_> {
         let safe_h = self.h as f32 - 0.0001;
         let distorted = self.camera.distortion != Distortion::None;
         let mut near = false;
-        // Per column of voxels along base z: first the camera-frame points
-        // (accumulated step by step in f32, as Open3D does), then the pixel
-        // coordinates in a branch-free loop the compiler vectorises, then the
-        // data-dependent update.
-        let mut cam = [[0f32; MAX_RES]; 3];
-        let mut uv = [[0f32; MAX_RES]; 2];
         for x in 0..r {
             for y in 0..r {
                 let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
@@ -553,62 +547,60 @@ impl Kernel<'_> {
                 for (i, ci) in c.iter_mut().enumerate() {
                     *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
                 }
-                for z in 0..r {
-                    if z > 0 {
-                        c[0] += step[0];
-                        c[1] += step[1];
-                        c[2] += step[2];
-                    }
-                    cam[0][z] = c[0];
-                    cam[1][z] = c[1];
-                    cam[2][z] = c[2];
-                }
-                if distorted {
-                    // Rare path: depth streams with lens distortion.
-                    for z in 0..r {
-                        let pt = nalgebra::Point3::new(
-                            f64::from(cam[0][z]),
-                            f64::from(cam[1][z]),
-                            f64::from(cam[2][z]),
-                        );
-                        let q = self.camera.project(&pt);
-                        uv[0][z] = q.map_or(-1.0, |q| q.x as f32 + 0.5);
-                        uv[1][z] = q.map_or(-1.0, |q| q.y as f32 + 0.5);
-                    }
-                } else {
-                    for z in 0..r {
-                        uv[0][z] = cam[0][z] * self.fx / cam[2][z] + self.cx + 0.5;
-                        uv[1][z] = cam[1][z] * self.fy / cam[2][z] + self.cy + 0.5;
-                    }
-                }
                 let base = (x * r + y) * r;
+                // `c` is accumulated step by step in f32, as Open3D does; the
+                // step is taken first so that `continue` cannot skip it.
                 for z in 0..r {
-                    let (cz, u_f, v_f) = (cam[2][z], uv[0][z], uv[1][z]);
-                    if cz <= 0.0
-                        || !(u_f >= 0.0001 && u_f < safe_w && v_f >= 0.0001 && v_f < safe_h)
-                    {
+                    let p = c;
+                    c[0] += step[0];
+                    c[1] += step[1];
+                    c[2] += step[2];
+                    if p[2] <= 0.0 {
                         continue;
                     }
-                    let pix = (v_f as usize) * self.w + u_f as usize;
-                    let [d, m] = self.depth_mult[pix];
+                    let (u_f, v_f) = if distorted {
+                        // Rare path: depth streams with lens distortion.
+                        let pt = nalgebra::Point3::new(
+                            f64::from(p[0]),
+                            f64::from(p[1]),
+                            f64::from(p[2]),
+                        );
+                        match self.camera.project(&pt) {
+                            Some(q) => (q.x as f32 + 0.5, q.y as f32 + 0.5),
+                            None => continue,
+                        }
+                    } else {
+                        (
+                            p[0] * self.fx / p[2] + self.cx + 0.5,
+                            p[1] * self.fy / p[2] + self.cy + 0.5,
+                        )
+                    };
+                    if !(u_f >= 0.0001 && u_f < safe_w && v_f >= 0.0001 && v_f < safe_h) {
+                        continue;
+                    }
+                    // Via i32: in range (checked above), and float→i32 is one
+                    // instruction where float→usize is many.
+                    let [d, m] =
+                        self.depth_mult[(v_f as i32 as usize) * self.w + u_f as i32 as usize];
                     if d <= 0.0 {
                         continue;
                     }
-                    let sdf = (d - cz) * m;
-                    if sdf > -self.trunc {
-                        let tsdf = (sdf * inv_trunc).min(1.0);
-                        let i = base + z;
-                        let wt = block.weight[i];
-                        // First observation: (t·0 + tsdf)/1 is tsdf exactly; skip the division.
-                        let f = if wt == 0.0 {
-                            tsdf
-                        } else {
-                            (block.tsdf[i] * wt + tsdf) / (wt + 1.0)
-                        };
-                        block.tsdf[i] = f;
-                        block.weight[i] = wt + 1.0;
-                        near |= (-0.98..0.98).contains(&f);
+                    let sdf = (d - p[2]) * m;
+                    if sdf <= -self.trunc {
+                        continue;
                     }
+                    let tsdf = (sdf * inv_trunc).min(1.0);
+                    let i = base + z;
+                    let wt = block.weight[i];
+                    // First observation: (t·0 + tsdf)/1 is tsdf exactly; skip the division.
+                    let f = if wt == 0.0 {
+                        tsdf
+                    } else {
+                        (block.tsdf[i] * wt + tsdf) / (wt + 1.0)
+                    };
+                    block.tsdf[i] = f;
+                    block.weight[i] = wt + 1.0;
+                    near |= (-0.98..0.98).contains(&f);
                 }
             }
         }
