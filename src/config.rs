@@ -37,6 +37,8 @@ impl Default for LocalizeConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct PleuraConfig {
     pub localize: LocalizeConfig,
+    /// `pleura synth`: synthetic subjects, cell and sensor models.
+    pub synth: crate::synth::SynthConfig,
 }
 
 impl PleuraConfig {
@@ -48,6 +50,7 @@ impl PleuraConfig {
             .and_then(config::Config::try_deserialize)
             .map_err(|e| e.to_string())?;
         cfg.options(RatioSet::REFERENCE_DEFAULT)?;
+        cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
         Ok(cfg)
     }
 

@@ -10,4 +10,5 @@ pub mod ingest;
 pub mod method;
 pub mod overlay;
 pub mod scene;
+pub mod synth;
 pub mod synth_simple;

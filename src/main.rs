@@ -36,6 +36,8 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Write the project's own synthetic torso capture (exact truth).
     MakeFixture(cmd::fixture::Args),
+    /// Write synthetic subjects (both postures) as capture folders.
+    Synth(cmd::synth::Args),
 }
 
 fn main() -> ExitCode {
@@ -58,6 +60,7 @@ fn main() -> ExitCode {
         Command::Localize(a) => cmd::localize::run(&a, &cfg),
         Command::Bench(a) => cmd::bench::run(&a, &cfg),
         Command::MakeFixture(a) => cmd::fixture::run(&a),
+        Command::Synth(a) => cmd::synth::run(&a, &cfg),
     };
     match r {
         Ok(code) => ExitCode::from(code),

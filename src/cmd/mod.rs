@@ -3,6 +3,8 @@
 pub mod bench;
 pub mod fixture;
 pub mod localize;
+pub mod progress;
+pub mod synth;
 
 use std::path::Path;
 

@@ -133,6 +133,27 @@ fn is_left(name: &str) -> bool {
 
 /// Localize the scan targets in one scene.
 pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, LocalizeError> {
+    let prepared = prepare(scene, opts)?;
+    Ok(finish(&prepared, scene, opts))
+}
+
+/// Everything of a localization that does not depend on the ratios: the
+/// triangulated, depth-corrected keypoints and the fused surface. The
+/// evaluation builds this once per capture and places targets with the
+/// ratios of each leave-one-out fold ([`finish`]).
+pub struct Prepared {
+    pub mode: Mode,
+    pub posture: Posture,
+    pub keypoints: BTreeMap<&'static str, KeypointResult>,
+    pub surface: Surface,
+    /// Depth-sensor origins in the base frame (anterior = towards them).
+    pub viewpoints: Vec<Point3<f64>>,
+    pub warnings: Vec<String>,
+    pub timing_ms: BTreeMap<String, f64>,
+}
+
+/// Steps 1–3 of [`localize`]: triangulate, fuse, depth-correct.
+pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, LocalizeError> {
     let t_start = Instant::now();
     opts.validate().map_err(LocalizeError::Options)?;
     if scene.views.len() < 2 {
@@ -207,31 +228,58 @@ pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, L
     for kp in keypoints.values_mut() {
         update_keypoint(kp, &surface, opts);
     }
-
-    // 4. Targets.
-    let t4 = Instant::now();
-    let mut targets = BTreeMap::new();
-    for name in names {
-        let t = compute_target(name, &keypoints, &surface, &viewpoints, scene, opts);
-        targets.insert(name.to_owned(), t);
-    }
-    timing.insert("targets".to_owned(), t4.elapsed().as_secs_f64() * 1e3);
-    timing.insert("total".to_owned(), t_start.elapsed().as_secs_f64() * 1e3);
-
-    let keypoints_in_base = keypoints
-        .iter()
-        .filter_map(|(n, k)| k.triangulated_in_base.map(|p| (*n, p)))
-        .collect();
-    Ok(Localization {
+    timing.insert("prepare".to_owned(), t_start.elapsed().as_secs_f64() * 1e3);
+    Ok(Prepared {
         mode: opts.mode,
         posture: scene.posture,
-        keypoints_in_base,
         keypoints,
-        targets,
-        surface: surface.stats,
+        surface,
+        viewpoints,
         warnings,
         timing_ms: timing,
     })
+}
+
+/// Step 4 of [`localize`]: the targets from prepared keypoints and surface
+/// with `opts.ratios`. `scene` is only used for its cameras (projections);
+/// its depth images are not read.
+#[must_use]
+pub fn finish(prepared: &Prepared, scene: &Scene, opts: &LocalizeOptions) -> Localization {
+    let t4 = Instant::now();
+    let mut timing = prepared.timing_ms.clone();
+    let mut targets = BTreeMap::new();
+    for name in target_names(prepared.mode, prepared.posture) {
+        let t = compute_target(
+            name,
+            &prepared.keypoints,
+            &prepared.surface,
+            &prepared.viewpoints,
+            scene,
+            opts,
+        );
+        targets.insert(name.to_owned(), t);
+    }
+    let t_targets = t4.elapsed().as_secs_f64() * 1e3;
+    timing.insert("targets".to_owned(), t_targets);
+    let total = timing.get("prepare").copied().unwrap_or(0.0) + t_targets;
+    timing.remove("prepare");
+    timing.insert("total".to_owned(), total);
+
+    let keypoints_in_base = prepared
+        .keypoints
+        .iter()
+        .filter_map(|(n, k)| k.triangulated_in_base.map(|p| (*n, p)))
+        .collect();
+    Localization {
+        mode: prepared.mode,
+        posture: prepared.posture,
+        keypoints_in_base,
+        keypoints: prepared.keypoints.clone(),
+        targets,
+        surface: prepared.surface.stats.clone(),
+        warnings: prepared.warnings.clone(),
+        timing_ms: timing,
+    }
 }
 
 /// Region of interest (default mode): in XY, the box around the reliable

@@ -10,6 +10,8 @@ pub mod options;
 pub mod surface;
 pub mod targets;
 
-pub use localize::{localize, Localization, LocalizeError, TargetResult};
+pub use localize::{
+    finish, localize, prepare, Localization, LocalizeError, Prepared, TargetResult,
+};
 pub use options::{Gates, LocalizeOptions, Mode, SurfaceOptions};
 pub use targets::{RatioSet, Ratios};

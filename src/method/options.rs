@@ -47,8 +47,9 @@ pub struct Gates {
     /// surface was not observed there).
     pub max_nn_xy_m: f64,
     /// Largest |`z_surface` − `z_triangulated`| of a keypoint, metres (default
-    /// 0.08: joints lie a few cm under the skin; a detection 0.5 m below the
-    /// surface is wrong).
+    /// 0.15: hip joints of the synthetic population lie 8–14 cm under the
+    /// skin, more with obesity, plus the triangulation's depth error; the
+    /// faulty hip of the real capture lay 0.5 m below the surface).
     pub max_depth_correction_m: f64,
 }
 
@@ -58,7 +59,7 @@ impl Default for Gates {
             min_confidence: 0.3,
             max_reprojection_px: 8.0,
             max_nn_xy_m: 0.01,
-            max_depth_correction_m: 0.08,
+            max_depth_correction_m: 0.15,
         }
     }
 }

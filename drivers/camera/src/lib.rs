@@ -18,5 +18,8 @@ pub use format::{
     TruthTarget, FORMAT_V1,
 };
 pub use frame::{ColorImage, DepthImage};
-pub use replay::{read_capture, write_capture, Capture, View};
+pub use replay::{
+    keypoints_file_name, read_capture, read_keypoints_named, write_capture, write_keypoints_named,
+    Capture, View,
+};
 pub use source::{ReplaySource, RgbdSource, SourceState};

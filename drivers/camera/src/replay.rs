@@ -243,3 +243,29 @@ pub fn write_capture(dir: &Path, capture: &Capture) -> Result<(), CaptureError> 
     }
     Ok(())
 }
+
+/// File name of an alternative keypoint set: `keypoints-<key>.json`.
+#[must_use]
+pub fn keypoints_file_name(key: &str) -> String {
+    format!("keypoints-{key}.json")
+}
+
+/// Read the alternative keypoint set `key` of a capture
+/// (`keypoints-<key>.json`, same schema as `keypoints.json`).
+pub fn read_keypoints_named(
+    dir: &Path,
+    key: &str,
+    cameras: &[String],
+) -> Result<KeypointsFile, CaptureError> {
+    let path = dir.join(keypoints_file_name(key));
+    parse_keypoints(&read_text(&path)?, &path, cameras)
+}
+
+/// Write an alternative keypoint set (`keypoints-<key>.json`).
+pub fn write_keypoints_named(
+    dir: &Path,
+    key: &str,
+    keypoints: &KeypointsFile,
+) -> Result<(), CaptureError> {
+    write_json(&dir.join(keypoints_file_name(key)), keypoints)
+}
