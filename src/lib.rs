@@ -5,6 +5,7 @@
 //! into scenes. See `ARCHITECTURE.md`.
 
 pub mod config;
+pub mod eval;
 pub mod geometry;
 pub mod ingest;
 pub mod method;

@@ -38,6 +38,10 @@ enum Command {
     MakeFixture(cmd::fixture::Args),
     /// Write synthetic subjects (both postures) as capture folders.
     Synth(cmd::synth::Args),
+    /// Fit the ratio models on captures with truth.json.
+    Fit(cmd::fit::Args),
+    /// Leave-one-out evaluation with the paper's metrics and plots.
+    Eval(cmd::eval::Args),
 }
 
 fn main() -> ExitCode {
@@ -61,6 +65,8 @@ fn main() -> ExitCode {
         Command::Bench(a) => cmd::bench::run(&a, &cfg),
         Command::MakeFixture(a) => cmd::fixture::run(&a),
         Command::Synth(a) => cmd::synth::run(&a, &cfg),
+        Command::Fit(a) => cmd::fit::run(&a, &cfg),
+        Command::Eval(a) => cmd::eval::run(&a, &cfg),
     };
     match r {
         Ok(code) => ExitCode::from(code),

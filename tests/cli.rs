@@ -214,3 +214,113 @@ fn bench_prints_median_and_memory() {
         "{text}"
     );
 }
+
+#[test]
+fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
+    let d = tmp("synth");
+    let set = d.join("set");
+    let out = pleura(
+        ["synth", "--subjects", "2", "--seed", "5", "--out"]
+            .map(OsStr::new)
+            .into_iter()
+            .chain([set.as_os_str()]),
+    );
+    assert_exit(&out, 0);
+    for case in ["s000-front", "s000-side", "s001-front", "s001-side"] {
+        for f in [
+            "capture.json",
+            "truth.json",
+            "keypoints.json",
+            "keypoints-vitpose-l.json",
+            "keypoints-openpose.json",
+            "keypoints-exact.json",
+        ] {
+            assert!(set.join(case).join(f).is_file(), "{case}/{f} missing");
+        }
+    }
+    // The replay format reads it unchanged.
+    let loc = pleura([
+        OsStr::new("localize"),
+        set.join("s000-front").as_os_str(),
+        OsStr::new("--json"),
+    ]);
+    assert!(
+        matches!(loc.status.code(), Some(0 | 3)),
+        "{}",
+        String::from_utf8_lossy(&loc.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&loc.stdout).expect("json");
+    assert_eq!(j["posture"], "front");
+
+    // A malformed capture and a truth-less one.
+    std::fs::create_dir_all(set.join("broken")).expect("dir");
+    std::fs::write(set.join("broken/capture.json"), "{not json").expect("write");
+    let nt = set.join("no-truth");
+    std::fs::create_dir_all(&nt).expect("dir");
+    for f in std::fs::read_dir(set.join("s001-front")).expect("ls") {
+        let f = f.expect("entry").path();
+        if f.file_name().is_some_and(|n| n != "truth.json") {
+            std::fs::copy(&f, nt.join(f.file_name().expect("name"))).expect("copy");
+        }
+    }
+    let e = d.join("eval");
+    let ev = pleura([
+        OsStr::new("eval"),
+        set.as_os_str(),
+        OsStr::new("--out"),
+        e.as_os_str(),
+    ]);
+    assert_exit(&ev, 0);
+    let stdout = String::from_utf8_lossy(&ev.stdout);
+    assert!(stdout.contains("skipped 2 capture(s)"), "{stdout}");
+    assert!(
+        stdout.contains("broken") && stdout.contains("no truth.json"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("leave-one-out over 2 subjects (4 captures, 2 skipped)"),
+        "{stdout}"
+    );
+    let rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(e.join("eval.json")).expect("eval.json"))
+            .expect("json");
+    assert_eq!(rep["skipped"].as_array().map(Vec::len), Some(2));
+    assert_eq!(rep["report"]["folds"].as_array().map(Vec::len), Some(2));
+    for png in [
+        "success_heatmap.png",
+        "position_error.png",
+        "orientation_error.png",
+    ] {
+        let img = image::open(e.join(png)).expect("png decodes");
+        assert!(img.width() > 100 && img.height() > 100);
+    }
+    // Fit writes a ratios file that localize reads.
+    let r = d.join("ratios.json");
+    let fit = pleura([
+        OsStr::new("fit"),
+        set.as_os_str(),
+        OsStr::new("--out"),
+        r.as_os_str(),
+    ]);
+    assert_exit(&fit, 0);
+    let text = std::fs::read_to_string(&r).expect("ratios");
+    assert!(pleura::method::RatioSet::parse(&text).is_ok(), "{text}");
+    let loc = pleura([
+        OsStr::new("localize"),
+        set.join("s000-front").as_os_str(),
+        OsStr::new("--ratios"),
+        r.as_os_str(),
+    ]);
+    assert!(matches!(loc.status.code(), Some(0 | 3)));
+    // An unknown keypoint set: every capture skipped, a data error.
+    let none = pleura([
+        OsStr::new("eval"),
+        set.as_os_str(),
+        OsStr::new("--keypoints"),
+        OsStr::new("nosuch"),
+        OsStr::new("--out"),
+        e.as_os_str(),
+    ]);
+    assert_exit(&none, 65);
+    assert!(String::from_utf8_lossy(&none.stdout).contains("keypoints-nosuch.json"));
+}

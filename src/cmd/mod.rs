@@ -1,6 +1,9 @@
 //! Subcommands of the `pleura` binary.
 
 pub mod bench;
+pub mod dataset;
+pub mod eval;
+pub mod fit;
 pub mod fixture;
 pub mod localize;
 pub mod progress;

@@ -225,9 +225,9 @@ pub fn sample_subject(pop: &Population, seed: u64, index: u64) -> Subject {
         },
         skin_rgb,
         placement: [
-            0.03 * r.normal().clamp(-2.0, 2.0),
-            0.02 * r.normal().clamp(-2.0, 2.0),
-            (3.0f64).to_radians() * r.normal().clamp(-2.0, 2.0),
+            0.015 * r.normal().clamp(-2.0, 2.0),
+            0.01 * r.normal().clamp(-2.0, 2.0),
+            (2.0f64).to_radians() * r.normal().clamp(-2.0, 2.0),
         ],
     }
 }

@@ -25,7 +25,7 @@ use crate::geometry::camera::PinholeCamera;
 use crate::geometry::transform::{from_rt, inverse, transform_point, transform_vector};
 use anatomy::{build_body, sample_subject, Body, Population, Subject, SynthPosture, COCO_NAMES};
 use pose::{PoseModel, COCO_SIGMAS};
-use render::{render_color, render_depth, CellWorld, DepthNoise};
+use render::{render_color, render_depth, CellWorld, DepthNoise, World};
 use rng::Rng;
 
 /// One simulated camera.
@@ -78,7 +78,7 @@ pub const CELL_BASE_FROM_COLOR: [[[f64; 4]; 4]; 2] = [
             -0.028_143_304_900_332_216,
             0.999_587_585_694_807_1,
             -0.005_710_345_463_405_248_6,
-            0.118_878_816_781_606_13,
+            0.118_878_817_181_606_13,
         ],
         [
             0.859_882_916_634_406_2,
@@ -99,7 +99,7 @@ pub const CELL_BASE_FROM_COLOR: [[[f64; 4]; 4]; 2] = [
             -0.060_295_320_330_955_09,
             0.982_541_217_687_089_2,
             0.176_003_480_248_002_97,
-            -0.124_439_178_698_358_78,
+            -0.124_439_179_358_698_78,
         ],
         [
             0.922_517_813_588_59,
@@ -133,14 +133,15 @@ impl Default for Cell {
             // With no pull-back, (-0.11, 0.485) puts an average male's
             // shoulders (1.75 m, BMI 23) within ~20 px of where ViTPose found
             // them in the real capture, whose hips lay on the bottom edge.
-            // Pulled back 0.35 m, the torso of a 1.55–1.95 m subject fits in
-            // both views once the patient lies 0.10 m further cranially.
-            patient_origin_in_base: [-0.21, 0.485, -0.17],
+            // Pulled back 0.45 m, the torso of a 1.55–1.95 m subject of BMI
+            // up to 36 fits in both views once the patient lies 0.08 m
+            // further cranially.
+            patient_origin_in_base: [-0.19, 0.485, -0.17],
             patient_yaw_deg: 0.0,
             stretcher_half_width_m: 0.32,
             floor_below_m: 0.80,
             light_in_base: [0.3, -0.2, 1.0],
-            camera_pullback_m: 0.35,
+            camera_pullback_m: 0.45,
         }
     }
 }
@@ -402,12 +403,22 @@ pub fn render_subject(
         };
         let pb = transform_point(&b_from_body, &pt);
         let nb = transform_vector(&b_from_body, &n);
+        // Pixels only where the camera sees the point (an annotator cannot
+        // click what is hidden).
         let pixels = views
             .iter()
             .zip(&cams)
             .filter_map(|(v, (cam, cfb))| {
-                cam.project(&transform_point(cfb, &pb))
-                    .map(|px| (v.meta.name.clone(), [px.x, px.y]))
+                let px = cam.project(&transform_point(cfb, &pb))?;
+                if !cam.contains(&px) {
+                    return None;
+                }
+                let bfc = pleura_camera::format::matrix4(&v.meta.base_from_color);
+                let eye =
+                    transform_point(&body_from_base, &crate::geometry::transform::origin(&bfc));
+                let to = pt - eye;
+                let hit = world.cast(&eye, &to.normalize())?;
+                (hit.t >= to.norm() - 0.002).then(|| (v.meta.name.clone(), [px.x, px.y]))
             })
             .collect();
         targets.insert(

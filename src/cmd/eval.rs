@@ -1,0 +1,208 @@
+//! `pleura eval`: leave-one-out evaluation over subjects with the paper's
+//! metrics; JSON, PNG plots and a table on stdout.
+
+use std::path::{Path, PathBuf};
+
+use pleura::config::PleuraConfig;
+use pleura::eval::{evaluate, plot, thresholds_mm, EvalReport, SideSolver};
+use pleura::method::Mode;
+
+use super::Failure;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Folder of capture folders with truth.json (e.g. from `pleura synth`).
+    pub dir: PathBuf,
+    /// `default` or `paper`.
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Keypoint set: reads `keypoints-<NAME>.json` instead of `keypoints.json`.
+    #[arg(long)]
+    pub keypoints: Option<String>,
+    /// Side-model solver: `sgd` (the paper) or `lm`; default by mode.
+    #[arg(long)]
+    pub side_solver: Option<SideSolver>,
+    /// Simulated annotation noise on the truth pixels for the single- vs
+    /// two-view comparison (px RMS per axis; use 0 for annotated data).
+    #[arg(long, default_value_t = 1.5)]
+    pub click_noise_px: f64,
+    /// Output folder (default `<DIR>/eval-<mode>-<keypoints>`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn print_skipped(skipped: &[(String, String)]) {
+    if skipped.is_empty() {
+        return;
+    }
+    println!("skipped {} capture(s):", skipped.len());
+    for (d, why) in skipped {
+        println!("  {d}: {why}");
+    }
+}
+
+fn fmt_stats(label: &str, s: &pleura::eval::Stats) -> String {
+    let at = |t: f64| {
+        s.success
+            .iter()
+            .find(|(x, _)| (*x - t).abs() < 1e-9)
+            .map_or(f64::NAN, |(_, v)| v * 100.0)
+    };
+    format!(
+        "{label:<8} {:>4} {:>6} {:>7}  {:>6.2} ± {:<6.2} {:>6.2} ± {:<6.2} {:>5.0} % {:>5.0} %",
+        s.cases,
+        s.placed,
+        s.refused,
+        s.position_mm.mean,
+        s.position_mm.sd,
+        s.orientation_deg.mean,
+        s.orientation_deg.sd,
+        at(10.0),
+        at(25.0)
+    )
+}
+
+pub fn print_report(r: &EvalReport, skipped: usize) {
+    println!(
+        "leave-one-out over {} subjects ({} captures, {} skipped), mode {}, side solver {:?}",
+        r.subjects,
+        r.captures,
+        skipped,
+        r.mode.name(),
+        r.side_solver
+    );
+    println!("target   cases placed refused  position (mm)   orientation (°)  ≤10 mm ≤25 mm");
+    for (n, s) in &r.per_target {
+        println!("{}", fmt_stats(n, s));
+    }
+    println!("{}", fmt_stats("T1,T2,T4", &r.paper_targets));
+    println!("{}", fmt_stats("all", &r.overall));
+    println!("ground truth from clicks (single view vs two views), pixel error / 3D error:");
+    for (setup, g) in &r.ground_truth_setups {
+        let px: Vec<String> = g
+            .pixel_error
+            .iter()
+            .map(|(c, s)| format!("{c} {:.2} ± {:.2} px", s.mean, s.sd))
+            .collect();
+        println!(
+            "  {setup:<9} {}; 3D {:.2} ± {:.2} mm (n={})",
+            px.join(", "),
+            g.error_3d_mm.mean,
+            g.error_3d_mm.sd,
+            g.error_3d_mm.n
+        );
+    }
+}
+
+fn write_png(path: &Path, c: &plot::Canvas) -> Result<(), Failure> {
+    let img = pleura_camera::ColorImage {
+        width: c.width,
+        height: c.height,
+        rgb: c.rgb.clone(),
+    };
+    let bytes = pleura_camera::replay::encode_png_rgb(&img).map_err(Failure::other)?;
+    std::fs::write(path, bytes)
+        .map_err(|e| Failure::other(anyhow::anyhow!("writing {}: {e}", path.display())))
+}
+
+/// Write `eval.json` and the figures into `out`.
+pub fn write_outputs(
+    out: &Path,
+    r: &EvalReport,
+    skipped: &[(String, String)],
+    label: &str,
+) -> Result<(), Failure> {
+    std::fs::create_dir_all(out)
+        .map_err(|e| Failure::other(anyhow::anyhow!("creating {}: {e}", out.display())))?;
+    let json = serde_json::json!({
+        "keypoints": label,
+        "skipped": skipped.iter().map(|(d, w)| serde_json::json!({"capture": d, "why": w})).collect::<Vec<_>>(),
+        "report": r,
+    });
+    std::fs::write(
+        out.join("eval.json"),
+        serde_json::to_string_pretty(&json).map_err(Failure::other)? + "\n",
+    )
+    .map_err(|e| Failure::other(anyhow::anyhow!("writing eval.json: {e}")))?;
+    let th = thresholds_mm();
+    let mut rows: Vec<(String, Vec<f64>)> = r
+        .per_target
+        .iter()
+        .map(|(n, s)| (n.clone(), s.success.iter().map(|(_, v)| *v).collect()))
+        .collect();
+    rows.push((
+        "all".to_owned(),
+        r.overall.success.iter().map(|(_, v)| *v).collect(),
+    ));
+    let title = format!("success rate (%), {} mode, {label}", r.mode.name());
+    write_png(
+        &out.join("success_heatmap.png"),
+        &plot::heat_map(&title, &rows, &th),
+    )?;
+    let group = |f: &dyn Fn(&pleura::eval::TargetScore) -> Option<f64>| -> Vec<(String, Vec<f64>)> {
+        r.per_target
+            .keys()
+            .map(|n| {
+                (
+                    n.clone(),
+                    r.scores
+                        .iter()
+                        .filter(|s| &s.target == n && s.ok)
+                        .filter_map(f)
+                        .collect(),
+                )
+            })
+            .collect()
+    };
+    write_png(
+        &out.join("position_error.png"),
+        &plot::box_plot("position error", "mm", &group(&|s| s.position_error_mm)),
+    )?;
+    write_png(
+        &out.join("orientation_error.png"),
+        &plot::box_plot(
+            "orientation error",
+            "degrees",
+            &group(&|s| s.orientation_error_deg),
+        ),
+    )?;
+    Ok(())
+}
+
+pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
+    if !(args.click_noise_px >= 0.0 && args.click_noise_px <= 50.0) {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--click-noise-px must be in [0, 50]"
+        )));
+    }
+    let opts = super::options(cfg, args.mode, None)?;
+    let solver = args
+        .side_solver
+        .unwrap_or_else(|| SideSolver::for_mode(opts.mode));
+    let loaded = super::dataset::load(
+        &args.dir,
+        args.keypoints.as_deref(),
+        &opts,
+        args.click_noise_px,
+    )?;
+    print_skipped(&loaded.skipped);
+    if loaded.cases.is_empty() {
+        return Err(Failure::data(anyhow::anyhow!(
+            "no usable capture in {}",
+            args.dir.display()
+        )));
+    }
+    let report = evaluate(&loaded.cases, &opts, solver);
+    print_report(&report, loaded.skipped.len());
+    let label = args
+        .keypoints
+        .clone()
+        .unwrap_or_else(|| "keypoints".to_owned());
+    let out = args.out.clone().unwrap_or_else(|| {
+        args.dir
+            .join(format!("eval-{}-{}", opts.mode.name(), label))
+    });
+    write_outputs(&out, &report, &loaded.skipped, &label)?;
+    println!("wrote {}", out.display());
+    Ok(0)
+}
