@@ -42,6 +42,8 @@ enum Command {
     Fit(cmd::fit::Args),
     /// Leave-one-out evaluation with the paper's metrics and plots.
     Eval(cmd::eval::Args),
+    /// Time synth + fit + leave-one-out evaluation of N subjects in memory.
+    BenchEval(cmd::bench_eval::Args),
 }
 
 fn main() -> ExitCode {
@@ -67,6 +69,7 @@ fn main() -> ExitCode {
         Command::Synth(a) => cmd::synth::run(&a, &cfg),
         Command::Fit(a) => cmd::fit::run(&a, &cfg),
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
+        Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
     };
     match r {
         Ok(code) => ExitCode::from(code),

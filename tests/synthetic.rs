@@ -17,8 +17,8 @@ use pleura::synth::{render_subject, SynthConfig, CELL_BASE_FROM_COLOR};
 struct Ball(Union);
 
 impl World for Ball {
-    fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
-        self.0.cast(o, d, 10.0)
+    fn cast_from(&self, o: &Point3<f64>, d: &Vector3<f64>, t_hint: f64) -> Option<Hit> {
+        self.0.cast_from(o, d, t_hint, 10.0)
     }
     fn albedo(&self, _: u8) -> [f64; 3] {
         [0.5; 3]

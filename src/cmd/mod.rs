@@ -1,6 +1,7 @@
 //! Subcommands of the `pleura` binary.
 
 pub mod bench;
+pub mod bench_eval;
 pub mod dataset;
 pub mod eval;
 pub mod fit;

@@ -24,7 +24,21 @@ use crate::geometry::transform::{origin, transform_point, transform_vector};
 /// Anything rays can be cast against (in its own frame).
 pub trait World: Sync {
     /// First hit along `o + t·d`, `d` unit.
-    fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit>;
+    fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
+        self.cast_from(o, d, 0.0)
+    }
+    /// As `cast`, knowing from neighbouring rays that the subject is not
+    /// hit before `t_hint` (a world may ignore the hint).
+    fn cast_from(&self, o: &Point3<f64>, d: &Vector3<f64>, t_hint: f64) -> Option<Hit>;
+    /// As `cast`, with a lower bound of the ray's distance to the subject
+    /// when it misses it (0 = unknown).
+    fn cast_with_clearance(&self, o: &Point3<f64>, d: &Vector3<f64>) -> (Option<Hit>, f64) {
+        (self.cast(o, d), 0.0)
+    }
+    /// Everything but the subject (for rays known to miss it).
+    fn cast_background(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
+        self.cast(o, d)
+    }
     /// Linear RGB albedo of a material.
     fn albedo(&self, material: u8) -> [f64; 3];
     /// Materials that are the subject (for its silhouette area).
@@ -45,8 +59,8 @@ pub struct CellWorld<'a> {
     pub skin_rgb: [f64; 3],
 }
 
-impl World for CellWorld<'_> {
-    fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
+impl CellWorld<'_> {
+    fn background(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         if let Some((t0, _)) = ray_box(o, d, &self.stretcher_min, &self.stretcher_max) {
             if t0 > 0.0 {
@@ -84,11 +98,28 @@ impl World for CellWorld<'_> {
                 });
             }
         }
-        let t_max = best.map_or(10.0, |b| b.t);
-        if let Some(h) = self.body.cast(o, d, t_max) {
-            return Some(h);
-        }
         best
+    }
+}
+
+impl World for CellWorld<'_> {
+    fn cast_from(&self, o: &Point3<f64>, d: &Vector3<f64>, t_hint: f64) -> Option<Hit> {
+        let best = self.background(o, d);
+        let t_max = best.map_or(10.0, |b| b.t);
+        self.body.cast_from(o, d, t_hint, t_max).or(best)
+    }
+
+    fn cast_with_clearance(&self, o: &Point3<f64>, d: &Vector3<f64>) -> (Option<Hit>, f64) {
+        let best = self.background(o, d);
+        let t_max = best.map_or(10.0, |b| b.t);
+        match self.body.cast_with_clearance(o, d, t_max) {
+            (Some(h), c) => (Some(h), c),
+            (None, c) => (best, c),
+        }
+    }
+
+    fn cast_background(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
+        self.background(o, d)
     }
 
     fn albedo(&self, material: u8) -> [f64; 3] {
@@ -185,6 +216,63 @@ fn rows_parallel<T: Send + Copy + Default>(
     out
 }
 
+/// How far before the nearest neighbouring coarse hit a fine ray starts.
+const HINT_MARGIN_M: f64 = 0.25;
+/// Coarse grid step (pixels).
+const COARSE: usize = 4;
+
+/// Cast every pixel's ray: first a coarse grid, then each pixel starting
+/// shortly before the nearest hit of the four coarse rays around it when
+/// all four hit the subject (anywhere else, the full ray).
+fn cast_image(
+    world: &dyn World,
+    cam: &PinholeCamera,
+    world_from_cam: &Matrix4<f64>,
+    threads: usize,
+) -> Vec<Option<(Hit, Vector3<f64>)>> {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let (cw, ch) = (w.div_ceil(COARSE) + 1, h.div_ceil(COARSE) + 1);
+    // Per coarse ray: the subject's hit distance (NaN if missed), the
+    // clearance of a miss, and how far the ray went.
+    let coarse: Vec<(f64, f64, f64)> = rows_parallel(cw, ch, threads, &|i, j| {
+        let (u, v) = ((i * COARSE).min(w - 1), (j * COARSE).min(h - 1));
+        let (o, d) = pixel_ray(cam, world_from_cam, u, v);
+        match world.cast_with_clearance(&o, &d) {
+            (Some(hit), _) if world.is_subject(hit.material) => (hit.t, 0.0, hit.t),
+            (Some(hit), c) => (f64::NAN, c, hit.t),
+            (None, c) => (f64::NAN, c, 10.0),
+        }
+    });
+    // Angle between a pixel's ray and a coarse neighbour's, with margin.
+    let spread = 1.5 * (COARSE as f64) * std::f64::consts::SQRT_2 / cam.fx.min(cam.fy);
+    rows_parallel(w, h, threads, &|u, v| {
+        let (i0, j0) = (u / COARSE, v / COARSE);
+        let (mut hint, mut all_hit, mut clear, mut reach) =
+            (f64::INFINITY, true, f64::INFINITY, 0.0f64);
+        for (i, j) in [(i0, j0), (i0 + 1, j0), (i0, j0 + 1), (i0 + 1, j0 + 1)] {
+            let (t, c, r) = coarse[j.min(ch - 1) * cw + i.min(cw - 1)];
+            if t.is_nan() {
+                all_hit = false;
+                clear = clear.min(c);
+            } else {
+                hint = hint.min(t);
+                clear = 0.0;
+            }
+            reach = reach.max(r);
+        }
+        let (o, d) = pixel_ray(cam, world_from_cam, u, v);
+        let hit = if all_hit {
+            world.cast_from(&o, &d, (hint - HINT_MARGIN_M).max(0.0))
+        } else if clear > spread * (reach + 0.5) {
+            // All four neighbours passed the subject with room to spare.
+            world.cast_background(&o, &d)
+        } else {
+            world.cast(&o, &d)
+        };
+        hit.map(|h| (h, d))
+    })
+}
+
 fn pixel_ray(
     cam: &PinholeCamera,
     world_from_cam: &Matrix4<f64>,
@@ -209,9 +297,9 @@ pub fn render_color(
 ) -> (Vec<[u8; 3]>, usize) {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let light = light_in_world.normalize();
+    let hits = cast_image(world, cam, world_from_cam, threads);
     let px = rows_parallel(w, h, threads, &|u, v| {
-        let (o, d) = pixel_ray(cam, world_from_cam, u, v);
-        let Some(hit) = world.cast(&o, &d) else {
+        let Some((hit, d)) = hits[v * w + u] else {
             return ([8u8, 8, 10], false);
         };
         let a = world.albedo(hit.material);
@@ -252,9 +340,9 @@ pub fn render_depth(
         noise.grazing_deg[1].to_radians().cos(),
     );
     // Exact depth and the grazing-angle drop-out decision per pixel.
+    let hits = cast_image(world, cam, world_from_cam, threads);
     let exact: Vec<(f64, bool)> = rows_parallel(w, h, threads, &|u, v| {
-        let (o, d) = pixel_ray(cam, world_from_cam, u, v);
-        let Some(hit) = world.cast(&o, &d) else {
+        let Some((hit, d)) = hits[v * w + u] else {
             return (0.0, false);
         };
         let z = transform_point(&cam_from_world, &hit.point).z;
@@ -313,7 +401,7 @@ mod tests {
     /// A horizontal plane z = 0 (material 0) for tests.
     struct Plane;
     impl World for Plane {
-        fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<Hit> {
+        fn cast_from(&self, o: &Point3<f64>, d: &Vector3<f64>, _: f64) -> Option<Hit> {
             (d.z < 0.0).then(|| {
                 let t = -o.z / d.z;
                 Hit {

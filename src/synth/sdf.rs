@@ -81,14 +81,67 @@ fn round_cone(p: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>, r1: f64, r2: f6
 /// Cubic smooth minimum of blend width `k` (equals `min` when `|a−b| ≥ k`).
 #[must_use]
 pub fn smooth_min(a: f64, b: f64, k: f64) -> f64 {
-    let h = (k - (a - b).abs()).max(0.0) / k;
+    let diff = (a - b).abs();
+    if diff >= k {
+        return a.min(b);
+    }
+    let h = (k - diff) / k;
     a.min(b) - h * h * h * k / 6.0
+}
+
+/// A primitive with its distance constants precomputed.
+#[derive(Debug, Clone, Copy)]
+enum Prim {
+    Ellipsoid {
+        c: Point3<f64>,
+        inv_r: Vector3<f64>,
+        inv_r2: Vector3<f64>,
+        r_min: f64,
+    },
+    Cone(Shape),
+}
+
+impl Prim {
+    fn new(s: &Shape) -> Self {
+        match *s {
+            Shape::Ellipsoid { c, r } => Prim::Ellipsoid {
+                c,
+                inv_r: r.map(|x| 1.0 / x),
+                inv_r2: r.map(|x| 1.0 / (x * x)),
+                r_min: r.min(),
+            },
+            cone @ Shape::RoundCone { .. } => Prim::Cone(cone),
+        }
+    }
+
+    #[inline]
+    fn distance(&self, p: &Point3<f64>) -> f64 {
+        match self {
+            Prim::Ellipsoid {
+                c,
+                inv_r,
+                inv_r2,
+                r_min,
+            } => {
+                let q = p - c;
+                let k0 = q.component_mul(inv_r).norm();
+                let k1 = q.component_mul(inv_r2).norm();
+                if k1 < 1e-12 {
+                    -r_min
+                } else {
+                    k0 * (k0 - 1.0) / k1
+                }
+            }
+            Prim::Cone(s) => s.distance(p),
+        }
+    }
 }
 
 /// A smooth union of primitives with a material tag each.
 #[derive(Debug, Clone)]
 pub struct Union {
     pub shapes: Vec<Shape>,
+    prims: Vec<Prim>,
     /// Material index per shape (for colour).
     pub materials: Vec<u8>,
     pub blend_m: f64,
@@ -157,6 +210,7 @@ impl Union {
             }
         }
         Self {
+            prims: shapes.iter().map(Prim::new).collect(),
             shapes,
             materials,
             blend_m,
@@ -174,7 +228,7 @@ impl Union {
     fn distance_among(&self, p: &Point3<f64>, idx: impl Iterator<Item = usize>) -> f64 {
         let mut d = f64::INFINITY;
         for i in idx {
-            let di = self.shapes[i].distance(p);
+            let di = self.prims[i].distance(p);
             d = if d.is_infinite() {
                 di
             } else {
@@ -225,10 +279,55 @@ impl Union {
     /// First hit along `o + t·d` (`d` unit) for `t` in `(0, t_max)`.
     #[must_use]
     pub fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>, t_max: f64) -> Option<Hit> {
-        let (t_in, t_out) = ray_box(o, d, &self.bounds[0], &self.bounds[1])?;
+        self.cast_from(o, d, 0.0, t_max)
+    }
+
+    /// As [`Union::cast`], marching from `t_hint` (a lower bound of the hit
+    /// from neighbouring rays). If the ray is already inside there, the hint
+    /// was wrong and the full ray is cast.
+    #[must_use]
+    pub fn cast_from(
+        &self,
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        t_hint: f64,
+        t_max: f64,
+    ) -> Option<Hit> {
+        self.march(o, d, t_hint, t_max).0
+    }
+
+    /// A cast that also reports the ray's clearance when it misses: a lower
+    /// bound of the distance from every point of the ray (up to `t_max`) to
+    /// the surface. A ray that stays within the clearance of this one cannot
+    /// hit either (the distance is 1-Lipschitz).
+    #[must_use]
+    pub fn cast_with_clearance(
+        &self,
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        t_max: f64,
+    ) -> (Option<Hit>, f64) {
+        self.march(o, d, 0.0, t_max)
+    }
+
+    #[allow(clippy::too_many_lines)]
+    fn march(
+        &self,
+        o: &Point3<f64>,
+        d: &Vector3<f64>,
+        t_hint: f64,
+        t_max: f64,
+    ) -> (Option<Hit>, f64) {
+        // Outside every inflated sphere the union is at least this far.
+        let far = 1.5 * self.blend_m - self.blend_m / 6.0;
+        let Some((t_box, t_out)) = ray_box(o, d, &self.bounds[0], &self.bounds[1]) else {
+            return (None, far);
+        };
+        let retry = || self.march(o, d, 0.0, t_max);
+        let t_in = t_box.max(t_hint);
         let t_end = t_out.min(t_max);
         if t_in >= t_end {
-            return None;
+            return if t_hint > t_box { retry() } else { (None, far) };
         }
         // Candidates: primitives whose inflated sphere the segment meets.
         let mut cand: Vec<usize> = Vec::with_capacity(self.shapes.len());
@@ -240,18 +339,22 @@ impl Union {
             }
         }
         if cand.is_empty() {
-            return None;
+            return (None, far);
         }
         let f = |t: f64| self.distance_among(&(o + d * t), cand.iter().copied());
         let mut t = t_in;
         let mut dist = f(t);
         if dist < 0.0 {
-            // Started inside: not a camera situation; report no hit.
-            return None;
+            // Inside at the start: a wrong hint, or (without one) not a
+            // camera situation.
+            return if t_hint > t_box { retry() } else { (None, 0.0) };
         }
+        // The clearance is only meaningful for a ray marched from its start.
+        let mut clearance = if t_hint > t_box { 0.0 } else { far.min(dist) };
         // Over-relaxed sphere tracing (Keinert et al. 2014): step ω·d and
         // fall back to ω = 1 when consecutive spheres do not overlap.
         let (mut omega, mut step, mut prev_dist) = (1.4f64, 0.0f64, 0.0f64);
+        let mut converged = false;
         for _ in 0..256 {
             let failed = omega > 1.0 && (dist < 0.0 || dist + prev_dist < step);
             if failed {
@@ -262,10 +365,12 @@ impl Union {
                 step = 0.0;
                 continue;
             }
-            if dist < 5e-4 {
-                break;
+            if step > 0.0 {
+                // Between two samples the distance is at least this.
+                clearance = clearance.min(0.5 * (dist + prev_dist - step));
             }
-            if dist < 0.0 {
+            if dist < 5e-4 {
+                converged = true;
                 break;
             }
             step = dist * omega;
@@ -275,7 +380,8 @@ impl Union {
                     omega = 1.0;
                     continue;
                 }
-                return None;
+                clearance = clearance.min(dist - (t_end - t));
+                return (None, clearance.max(0.0));
             }
             t += step;
             dist = f(t);
@@ -293,8 +399,12 @@ impl Union {
                 }
                 t = lo;
                 dist = f(t);
+                converged = true;
                 break;
             }
+        }
+        if !converged {
+            return (None, 0.0);
         }
         // Newton along the ray to the zero crossing (quadratic convergence).
         for _ in 0..6 {
@@ -309,27 +419,30 @@ impl Union {
             t -= (dist / slope).clamp(-0.005, 0.005);
             dist = f(t);
         }
-        if t >= t_end {
-            return None;
+        if t >= t_end || dist.abs() > 1e-3 {
+            return (None, 0.0);
         }
         let p = o + d * t;
         let normal = self.normal_among(&p, &cand);
         let material = {
             let mut best = (f64::INFINITY, 0u8);
             for &i in &cand {
-                let di = self.shapes[i].distance(&p);
+                let di = self.prims[i].distance(&p);
                 if di < best.0 {
                     best = (di, self.materials[i]);
                 }
             }
             best.1
         };
-        Some(Hit {
-            t,
-            point: p,
-            normal,
-            material,
-        })
+        (
+            Some(Hit {
+                t,
+                point: p,
+                normal,
+                material,
+            }),
+            0.0,
+        )
     }
 }
 

@@ -1,0 +1,135 @@
+//! `pleura bench-eval`: synthesise N subjects in memory, prepare every
+//! capture, fit and run the leave-one-out evaluation; prints the time of
+//! each stage and the ratio to the goal.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use pleura::config::PleuraConfig;
+use pleura::eval::{evaluate, prepare_case, Case, SideSolver};
+use pleura::ingest::scene_from_capture;
+use pleura::method::Mode;
+use pleura::synth::anatomy::SynthPosture;
+use pleura::synth::render_subject;
+
+use super::progress::Progress;
+use super::Failure;
+
+/// The goal for synth + fit + LOO eval of 300 subjects on 2 cores.
+const GOAL_S: f64 = 60.0;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, default_value_t = 300)]
+    pub subjects: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long)]
+    pub mode: Option<Mode>,
+}
+
+pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
+    let opts = super::options(cfg, args.mode, None)?;
+    let t_all = Instant::now();
+    let mut synth = cfg.synth.resolved();
+    synth.threads = 1;
+    let mut single = opts;
+    single.threads = 1;
+    let jobs: Vec<(u64, SynthPosture)> = (0..args.subjects)
+        .flat_map(|i| [(i, SynthPosture::Front), (i, SynthPosture::Side)])
+        .collect();
+    let workers = opts.threads.max(1).min(jobs.len().max(1));
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<Case>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let times = Mutex::new((0.0f64, 0.0f64));
+    let bar = Mutex::new(Progress::new("bench-eval", jobs.len()));
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::Relaxed);
+                if k >= jobs.len() {
+                    break;
+                }
+                let (i, posture) = jobs[k];
+                let t0 = Instant::now();
+                let sc = render_subject(&synth, args.seed, i, posture);
+                let t1 = Instant::now();
+                let scene = scene_from_capture(&sc.capture);
+                let id = super::synth::case_name(i, posture);
+                let truth = sc
+                    .capture
+                    .truth
+                    .clone()
+                    .unwrap_or_else(|| pleura_camera::TruthFile {
+                        targets: Default::default(),
+                        keypoints_in_base: Default::default(),
+                        subject: serde_json::Value::Null,
+                    });
+                let case = prepare_case(&id, &scene, truth, &single, 1.5).ok();
+                let t2 = Instant::now();
+                if let Ok(mut t) = times.lock() {
+                    t.0 += (t1 - t0).as_secs_f64();
+                    t.1 += (t2 - t1).as_secs_f64();
+                }
+                if let Ok(mut o) = out.lock() {
+                    o[k] = case;
+                }
+                if let Ok(mut b) = bar.lock() {
+                    b.tick();
+                }
+            });
+        }
+    });
+    let t_prepared = t_all.elapsed().as_secs_f64();
+    let cases: Vec<Case> = out
+        .into_inner()
+        .unwrap_or_default()
+        .into_iter()
+        .flatten()
+        .collect();
+    let t_eval = Instant::now();
+    let report = evaluate(&cases, &opts, SideSolver::for_mode(opts.mode));
+    let eval_s = t_eval.elapsed().as_secs_f64();
+    let total = t_all.elapsed().as_secs_f64();
+    let (render_cpu, prepare_cpu) = times.into_inner().unwrap_or_default();
+    println!(
+        "subjects     {} ({} captures, {} usable), mode {}, {} worker(s)",
+        args.subjects,
+        jobs.len(),
+        cases.len(),
+        opts.mode.name(),
+        workers
+    );
+    println!(
+        "render       {render_cpu:.1} s CPU ({:.0} ms per capture)",
+        render_cpu * 1e3 / jobs.len().max(1) as f64
+    );
+    println!(
+        "prepare      {prepare_cpu:.1} s CPU ({:.0} ms per capture)",
+        prepare_cpu * 1e3 / jobs.len().max(1) as f64
+    );
+    println!("synth+prepare {t_prepared:.1} s wall");
+    println!(
+        "fit + LOO    {eval_s:.2} s wall ({} folds)",
+        report.folds.len()
+    );
+    println!(
+        "total        {total:.1} s wall; goal {GOAL_S:.0} s: {:.2}× the goal{}",
+        total / GOAL_S,
+        if total <= GOAL_S {
+            " (met)"
+        } else {
+            " (NOT met)"
+        }
+    );
+    println!(
+        "result       {:.2} ± {:.2} mm, {:.2} ± {:.2}° over {} targets",
+        report.overall.position_mm.mean,
+        report.overall.position_mm.sd,
+        report.overall.orientation_deg.mean,
+        report.overall.orientation_deg.sd,
+        report.overall.cases
+    );
+    Ok(0)
+}
