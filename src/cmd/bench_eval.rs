@@ -57,16 +57,11 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
                 let t1 = Instant::now();
                 let scene = scene_from_capture(&sc.capture);
                 let id = super::synth::case_name(i, posture);
-                let truth = sc
+                let case = sc
                     .capture
                     .truth
                     .clone()
-                    .unwrap_or_else(|| pleura_camera::TruthFile {
-                        targets: Default::default(),
-                        keypoints_in_base: Default::default(),
-                        subject: serde_json::Value::Null,
-                    });
-                let case = prepare_case(&id, &scene, truth, &single, 1.5).ok();
+                    .and_then(|truth| prepare_case(&id, &scene, truth, &single, 1.5).ok());
                 let t2 = Instant::now();
                 if let Ok(mut t) = times.lock() {
                     t.0 += (t1 - t0).as_secs_f64();
