@@ -77,6 +77,8 @@ mod tests {
         let text = include_str!("../config/pleura.toml");
         let cfg = PleuraConfig::from_toml(text).expect("valid");
         assert_eq!(cfg.localize.mode, Mode::Default);
+        // The shipped file documents the defaults: every value equal.
+        assert_eq!(cfg, PleuraConfig::default());
     }
 
     #[test]
@@ -99,6 +101,9 @@ mod tests {
             "[localize.surface]\ndownsample_m = 0.0\n",
             "[localize]\nunknown_key = 1\n",
             "[localize.surface.tsdf]\nvoxel_m = -1.0\n",
+            "[synth.population]\nheight_m = [1.9, 1.5]\n",
+            "[synth]\ndefault_pose_model = \"nosuch\"\n",
+            "[synth.depth_noise]\nbaseline_m = 0.0\n",
         ] {
             assert!(PleuraConfig::from_toml(bad).is_err(), "accepted: {bad}");
         }

@@ -586,6 +586,16 @@ fn place_on_surface(
             opts.gates.max_nn_xy_m * 1e3
         ));
     }
+    let skin = m.p1.z.min(m.p2.z);
+    if pos.z < skin - opts.gates.max_target_drop_m {
+        problems.push(format!(
+            "the surface there lies {:.0} mm below the skin at {} and {} (limit {:.0} mm): off the body",
+            (skin - pos.z) * 1e3,
+            inputs[0],
+            inputs[1],
+            opts.gates.max_target_drop_m * 1e3
+        ));
+    }
     let mut visible = 0;
     for v in &scene.views {
         let Some(cam_from_base) = v.base_from_color.try_inverse() else {

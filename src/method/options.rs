@@ -62,6 +62,11 @@ pub struct Gates {
     /// skin, more with obesity, plus the triangulation's depth error; the
     /// faulty hip of the real capture lay 0.5 m below the surface).
     pub max_depth_correction_m: f64,
+    /// Largest drop of a target's surface point below the lower of its two
+    /// model inputs' skin heights, metres (default 0.10: on the synthetic
+    /// population every scan target lies above that; a target beyond the
+    /// body's edge lands on the stretcher ≈ 0.2 m lower).
+    pub max_target_drop_m: f64,
 }
 
 impl Default for Gates {
@@ -71,6 +76,7 @@ impl Default for Gates {
             max_reprojection_px: 8.0,
             max_nn_xy_m: 0.01,
             max_depth_correction_m: 0.15,
+            max_target_drop_m: 0.10,
         }
     }
 }
@@ -147,7 +153,7 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 11] = [
+        let checks: [(bool, &str); 12] = [
             (
                 s.roi_below_m >= 0.03 && s.roi_below_m <= 2.0,
                 "surface.roi_below_m must be in [0.03, 2]",
@@ -171,6 +177,10 @@ impl LocalizeOptions {
             (
                 g.max_depth_correction_m > 0.0 && g.max_depth_correction_m <= 0.5,
                 "gates.max_depth_correction_m must be in (0, 0.5]",
+            ),
+            (
+                g.max_target_drop_m > 0.0 && g.max_target_drop_m <= 1.0,
+                "gates.max_target_drop_m must be in (0, 1]",
             ),
             (
                 s.downsample_m >= 0.002 && s.downsample_m <= 0.05,
