@@ -118,6 +118,9 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             " (NOT met)"
         }
     );
+    if let Some(m) = super::bench::peak_rss_mib() {
+        println!("peak RSS     {m:.0} MiB");
+    }
     println!(
         "result       {:.2} ± {:.2} mm, {:.2} ± {:.2}° over {} targets",
         report.overall.position_mm.mean,

@@ -82,13 +82,14 @@ pub fn print_report(r: &EvalReport, skipped: usize) {
         let px: Vec<String> = g
             .pixel_error
             .iter()
-            .map(|(c, s)| format!("{c} {:.2} ± {:.2} px", s.mean, s.sd))
+            .map(|(c, s)| format!("{c} {:.2} ± {:.2} px (median {:.2})", s.mean, s.sd, s.median))
             .collect();
         println!(
-            "  {setup:<9} {}; 3D {:.2} ± {:.2} mm (n={})",
+            "  {setup:<9} {}; 3D {:.2} ± {:.2} mm (median {:.2}, n={})",
             px.join(", "),
             g.error_3d_mm.mean,
             g.error_3d_mm.sd,
+            g.error_3d_mm.median,
             g.error_3d_mm.n
         );
     }

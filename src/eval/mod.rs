@@ -619,6 +619,9 @@ pub struct GtSetupStats {
     /// Back-projection error into each camera (px).
     pub pixel_error: BTreeMap<String, Summary>,
     pub error_3d_mm: Summary,
+    /// The pixel errors themselves, per camera (for the figure).
+    #[serde(skip)]
+    pub pixel_errors: BTreeMap<String, Vec<f64>>,
 }
 
 /// Per ground-truth setup: pixel errors per camera, and 3D errors.
@@ -678,8 +681,9 @@ pub fn evaluate(cases: &[Case], opts: &LocalizeOptions, solver: SideSolver) -> E
             (
                 k,
                 GtSetupStats {
-                    pixel_error: px.into_iter().map(|(c, v)| (c, Summary::of(&v))).collect(),
+                    pixel_error: px.iter().map(|(c, v)| (c.clone(), Summary::of(v))).collect(),
                     error_3d_mm: Summary::of(&e3),
+                    pixel_errors: px,
                 },
             )
         })

@@ -457,6 +457,7 @@ pub fn render_subject(
 
     let subject_json = serde_json::json!({
         "generator": "pleura synth",
+        "subject_id": subject.id,
         "seed": seed,
         "index": index,
         "posture": posture,
