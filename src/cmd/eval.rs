@@ -82,7 +82,12 @@ pub fn print_report(r: &EvalReport, skipped: usize) {
         let px: Vec<String> = g
             .pixel_error
             .iter()
-            .map(|(c, s)| format!("{c} {:.2} ± {:.2} px (median {:.2})", s.mean, s.sd, s.median))
+            .map(|(c, s)| {
+                format!(
+                    "{c} {:.2} ± {:.2} px (median {:.2})",
+                    s.mean, s.sd, s.median
+                )
+            })
             .collect();
         println!(
             "  {setup:<9} {}; 3D {:.2} ± {:.2} mm (median {:.2}, n={})",

@@ -681,7 +681,10 @@ pub fn evaluate(cases: &[Case], opts: &LocalizeOptions, solver: SideSolver) -> E
             (
                 k,
                 GtSetupStats {
-                    pixel_error: px.iter().map(|(c, v)| (c.clone(), Summary::of(v))).collect(),
+                    pixel_error: px
+                        .iter()
+                        .map(|(c, v)| (c.clone(), Summary::of(v)))
+                        .collect(),
                     error_3d_mm: Summary::of(&e3),
                     pixel_errors: px,
                 },

@@ -58,9 +58,9 @@ pub struct Gates {
     /// surface was not observed there).
     pub max_nn_xy_m: f64,
     /// Largest |`z_surface` − `z_triangulated`| of a keypoint, metres (default
-    /// 0.15: hip joints of the synthetic population lie 8–14 cm under the
-    /// skin, more with obesity, plus the triangulation's depth error; the
-    /// faulty hip of the real capture lay 0.5 m below the surface).
+    /// 0.25: the hip joints of heavy synthetic subjects, triangulated, lie
+    /// up to 0.17 m under the skin; the faulty hip of the real capture lay
+    /// 0.5 m below the surface).
     pub max_depth_correction_m: f64,
     /// Largest drop of a target's surface point below the lower of its two
     /// model inputs' skin heights, metres (default 0.10: on the synthetic
@@ -75,7 +75,7 @@ impl Default for Gates {
             min_confidence: 0.3,
             max_reprojection_px: 8.0,
             max_nn_xy_m: 0.01,
-            max_depth_correction_m: 0.15,
+            max_depth_correction_m: 0.25,
             max_target_drop_m: 0.10,
         }
     }
