@@ -16,8 +16,8 @@ use std::collections::BTreeMap;
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 use pleura_camera::format::rows4;
 use pleura_camera::{
-    CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage, DistortionModel, IntrinsicsMeta,
-    KeypointsFile, Posture, TruthFile, TruthTarget, View, FORMAT_V1,
+    CameraMeta, Capture, CaptureMeta, ColorImage, DepthImage, IntrinsicsMeta, KeypointsFile,
+    Posture, TruthFile, TruthTarget, View, FORMAT_V1,
 };
 
 use crate::geometry::camera::PinholeCamera;
@@ -308,16 +308,7 @@ impl TorsoSpec {
 }
 
 fn intrinsics(k: [f64; 4]) -> IntrinsicsMeta {
-    IntrinsicsMeta {
-        width: 640,
-        height: 480,
-        fx: k[0],
-        fy: k[1],
-        cx: k[2],
-        cy: k[3],
-        model: DistortionModel::None,
-        coeffs: [0.0; 5],
-    }
+    crate::synth::intrinsics(k, 640, 480)
 }
 
 fn ray(

@@ -13,6 +13,22 @@ use pleura::method::LocalizeOptions;
 use super::progress::Progress;
 use super::Failure;
 
+/// What `fit` and `eval` share on the command line.
+#[derive(clap::Args)]
+pub struct SetArgs {
+    /// Folder of capture folders with truth.json (e.g. from `pleura synth`).
+    pub dir: PathBuf,
+    /// `default` or `paper`.
+    #[arg(long)]
+    pub mode: Option<pleura::method::Mode>,
+    /// Keypoint set: reads `keypoints-<NAME>.json` instead of `keypoints.json`.
+    #[arg(long)]
+    pub keypoints: Option<String>,
+    /// Side-model solver: `sgd` (the paper) or `lm`; default by mode.
+    #[arg(long)]
+    pub side_solver: Option<pleura::eval::SideSolver>,
+}
+
 /// The usable cases and the skipped ones with why.
 pub struct Loaded {
     pub cases: Vec<Case>,

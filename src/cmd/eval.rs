@@ -5,23 +5,13 @@ use std::path::{Path, PathBuf};
 
 use pleura::config::PleuraConfig;
 use pleura::eval::{evaluate, plot, thresholds_mm, EvalReport, SideSolver};
-use pleura::method::Mode;
 
 use super::Failure;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Folder of capture folders with truth.json (e.g. from `pleura synth`).
-    pub dir: PathBuf,
-    /// `default` or `paper`.
-    #[arg(long)]
-    pub mode: Option<Mode>,
-    /// Keypoint set: reads `keypoints-<NAME>.json` instead of `keypoints.json`.
-    #[arg(long)]
-    pub keypoints: Option<String>,
-    /// Side-model solver: `sgd` (the paper) or `lm`; default by mode.
-    #[arg(long)]
-    pub side_solver: Option<SideSolver>,
+    #[command(flatten)]
+    pub set: super::dataset::SetArgs,
     /// Simulated annotation noise on the truth pixels for the single- vs
     /// two-view comparison (px RMS per axis; use 0 for annotated data).
     #[arg(long, default_value_t = 1.5)]
@@ -181,13 +171,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             "--click-noise-px must be in [0, 50]"
         )));
     }
-    let opts = super::options(cfg, args.mode, None)?;
+    let opts = super::options(cfg, args.set.mode, None)?;
     let solver = args
+        .set
         .side_solver
         .unwrap_or_else(|| SideSolver::for_mode(opts.mode));
     let loaded = super::dataset::load(
-        &args.dir,
-        args.keypoints.as_deref(),
+        &args.set.dir,
+        args.set.keypoints.as_deref(),
         &opts,
         args.click_noise_px,
     )?;
@@ -195,17 +186,19 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     if loaded.cases.is_empty() {
         return Err(Failure::data(anyhow::anyhow!(
             "no usable capture in {}",
-            args.dir.display()
+            args.set.dir.display()
         )));
     }
     let report = evaluate(&loaded.cases, &opts, solver);
     print_report(&report, loaded.skipped.len());
     let label = args
+        .set
         .keypoints
         .clone()
         .unwrap_or_else(|| "keypoints".to_owned());
     let out = args.out.clone().unwrap_or_else(|| {
-        args.dir
+        args.set
+            .dir
             .join(format!("eval-{}-{}", opts.mode.name(), label))
     });
     write_outputs(&out, &report, &loaded.skipped, &label)?;

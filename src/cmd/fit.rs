@@ -4,23 +4,14 @@ use std::path::{Path, PathBuf};
 
 use pleura::config::PleuraConfig;
 use pleura::eval::{case_samples, fit_ratios, FitReport, SideSolver};
-use pleura::method::{Mode, RatioSet};
+use pleura::method::RatioSet;
 
 use super::Failure;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Folder of capture folders with truth.json (e.g. from `pleura synth`).
-    pub dir: PathBuf,
-    /// `default` or `paper` (which keypoint pipeline feeds the fit).
-    #[arg(long)]
-    pub mode: Option<Mode>,
-    /// Keypoint set: reads `keypoints-<NAME>.json` instead of `keypoints.json`.
-    #[arg(long)]
-    pub keypoints: Option<String>,
-    /// Side-model solver: `sgd` (the paper) or `lm`; default by mode.
-    #[arg(long)]
-    pub side_solver: Option<SideSolver>,
+    #[command(flatten)]
+    pub set: super::dataset::SetArgs,
     /// Ratios file to write (JSON, read by `localize --ratios` and the config).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -59,11 +50,12 @@ pub fn print_fit(rep: &FitReport) {
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
-    let opts = super::options(cfg, args.mode, None)?;
+    let opts = super::options(cfg, args.set.mode, None)?;
     let solver = args
+        .set
         .side_solver
         .unwrap_or_else(|| SideSolver::for_mode(opts.mode));
-    let loaded = super::dataset::load(&args.dir, args.keypoints.as_deref(), &opts, 0.0)?;
+    let loaded = super::dataset::load(&args.set.dir, args.set.keypoints.as_deref(), &opts, 0.0)?;
     super::eval::print_skipped(&loaded.skipped);
     let samples: Vec<_> = loaded
         .cases
@@ -73,10 +65,10 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let rep = fit_ratios(&samples, &opts.ratios, solver);
     print_fit(&rep);
     let out = args.out.clone().unwrap_or_else(|| {
-        args.dir.join(format!(
+        args.set.dir.join(format!(
             "ratios-{}-{}.json",
             opts.mode.name(),
-            args.keypoints.as_deref().unwrap_or("keypoints")
+            args.set.keypoints.as_deref().unwrap_or("keypoints")
         ))
     });
     write(&out, &ratios_json(&rep.ratios))?;

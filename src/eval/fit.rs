@@ -96,30 +96,29 @@ pub fn rms_planar_distance(samples: &[Sample], r: Ratios) -> f64 {
         .sqrt()
 }
 
-/// Linear least squares for the front model. `None` if degenerate.
-#[must_use]
-pub fn fit_front_least_squares(samples: &[Sample]) -> Option<Ratios> {
+/// Least squares of `T − P1 = x1·d + x2·L·t2` over the samples (the front
+/// model, and the side model in `(r1, r1·r2)`). `None` if degenerate.
+fn linear_least_squares(samples: &[Sample]) -> Option<Vector2<f64>> {
     let (mut ata, mut atb) = (Matrix2::zeros(), Vector2::zeros());
     for s in samples {
         let a = Matrix2::from_columns(&[v(s.d), v(s.t2) * s.len]);
         ata += a.transpose() * a;
         atb += a.transpose() * (v(s.truth) - v(s.p1));
     }
-    let x = ata.try_inverse()? * atb;
-    Some(Ratios { r1: x[0], r2: x[1] })
+    Some(ata.try_inverse()? * atb)
+}
+
+/// Linear least squares for the front model. `None` if degenerate.
+#[must_use]
+pub fn fit_front_least_squares(samples: &[Sample]) -> Option<Ratios> {
+    linear_least_squares(samples).map(|x| Ratios { r1: x[0], r2: x[1] })
 }
 
 /// Closed form for the side model through `a = r1`, `b = r1·r2` (valid for
 /// r1 > 0): linear least squares in (a, b), then `r2 = b / a`.
 #[must_use]
 pub fn fit_side_closed_form(samples: &[Sample]) -> Option<Ratios> {
-    let (mut ata, mut atb) = (Matrix2::zeros(), Vector2::zeros());
-    for s in samples {
-        let a = Matrix2::from_columns(&[v(s.d), v(s.t2) * s.len]);
-        ata += a.transpose() * a;
-        atb += a.transpose() * (v(s.truth) - v(s.p1));
-    }
-    let x = ata.try_inverse()? * atb;
+    let x = linear_least_squares(samples)?;
     (x[0].abs() > 1e-12).then(|| Ratios {
         r1: x[0],
         r2: x[1] / x[0],

@@ -259,7 +259,9 @@ pub struct SynthCapture {
     pub keypoint_sets: Vec<(String, KeypointsFile)>,
 }
 
-fn intrinsics(k: [f64; 4], w: u32, h: u32) -> IntrinsicsMeta {
+/// Ideal-pinhole intrinsics `[fx, fy, cx, cy]` of a `w`×`h` image.
+#[must_use]
+pub fn intrinsics(k: [f64; 4], w: u32, h: u32) -> IntrinsicsMeta {
     IntrinsicsMeta {
         width: w,
         height: h,
