@@ -57,7 +57,7 @@ fn sphere_depth_matches_the_analytic_surface_within_the_d415_noise() {
         stereo_occlusion: false,
         ..DepthNoise::default()
     };
-    let (raw, _) = render_depth(&ball, &cam, &world_from_cam, &noise, 1e-4, 5, 2);
+    let (raw, _, _) = render_depth(&ball, &cam, &world_from_cam, &noise, 1e-4, 5, 2);
     let (mut sum, mut sum2, mut n, mut holes_inside) = (0.0, 0.0, 0usize, 0usize);
     for v in 0..240usize {
         for u in 0..320usize {

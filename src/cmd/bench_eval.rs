@@ -27,6 +27,9 @@ pub struct Args {
     pub seed: u64,
     #[arg(long)]
     pub mode: Option<Mode>,
+    /// Also render the colour images (nothing in the evaluation reads them).
+    #[arg(long)]
+    pub with_color: bool,
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
@@ -34,6 +37,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let t_all = Instant::now();
     let mut synth = cfg.synth.resolved();
     synth.threads = 1;
+    synth.render_color = args.with_color;
     let mut single = opts;
     single.threads = 1;
     let jobs: Vec<(u64, SynthPosture)> = (0..args.subjects)
@@ -89,12 +93,13 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let total = t_all.elapsed().as_secs_f64();
     let (render_cpu, prepare_cpu) = times.into_inner().unwrap_or_default();
     println!(
-        "subjects     {} ({} captures, {} usable), mode {}, {} worker(s)",
+        "subjects     {} ({} captures, {} usable), mode {}, {} worker(s), colour {}",
         args.subjects,
         jobs.len(),
         cases.len(),
         opts.mode.name(),
-        workers
+        workers,
+        if args.with_color { "rendered" } else { "skipped" }
     );
     println!(
         "render       {render_cpu:.1} s CPU ({:.0} ms per capture)",

@@ -171,6 +171,9 @@ pub struct SynthConfig {
     pub default_pose_model: String,
     /// Rendering threads; 0 = one per core.
     pub threads: usize,
+    /// Render the colour images (false leaves them black: for benchmarks
+    /// whose evaluation reads only depth and simulated keypoints).
+    pub render_color: bool,
 }
 
 impl Default for SynthConfig {
@@ -182,6 +185,7 @@ impl Default for SynthConfig {
             pose_models: PoseModel::presets(),
             default_pose_model: "vitpose-l".to_owned(),
             threads: 0,
+            render_color: true,
         }
     }
 }
@@ -341,9 +345,12 @@ pub fn render_subject(
         let body_from_color = body_from_base * base_from_color;
         let body_from_depth = body_from_color * color_from_depth;
         let img_seed = rng::hash_words(&[seed, index, pcode, ci as u64]);
-        let (rgb, n_subject) =
-            render_color(&world, &ccam, &body_from_color, &light, img_seed, threads);
-        let (raw, _) = render_depth(
+        let rgb = if cfg.render_color {
+            render_color(&world, &ccam, &body_from_color, &light, img_seed, threads).0
+        } else {
+            vec![[0u8; 3]; (c.width * c.height) as usize]
+        };
+        let (raw, _, n_subject) = render_depth(
             &world,
             &dcam,
             &body_from_depth,

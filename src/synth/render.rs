@@ -319,8 +319,9 @@ pub fn render_color(
     (px.into_iter().map(|p| p.0).collect(), subject)
 }
 
-/// Rendered depth (raw units of `scale_m`, 0 = no data), row-major, and
-/// the exact (noise-free, unquantised) depth in metres for tests.
+/// Rendered depth (raw units of `scale_m`, 0 = no data), row-major, the
+/// exact (noise-free, unquantised) depth in metres for tests, and the
+/// number of pixels whose ray meets the subject.
 #[must_use]
 pub fn render_depth(
     world: &dyn World,
@@ -330,7 +331,7 @@ pub fn render_depth(
     scale_m: f64,
     seed: u64,
     threads: usize,
-) -> (Vec<u16>, Vec<f64>) {
+) -> (Vec<u16>, Vec<f64>, usize) {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let cam_from_world = world_from_cam
         .try_inverse()
@@ -341,6 +342,10 @@ pub fn render_depth(
     );
     // Exact depth and the grazing-angle drop-out decision per pixel.
     let hits = cast_image(world, cam, world_from_cam, threads);
+    let subject = hits
+        .iter()
+        .filter(|h| h.is_some_and(|(hit, _)| world.is_subject(hit.material)))
+        .count();
     let exact: Vec<(f64, bool)> = rows_parallel(w, h, threads, &|u, v| {
         let Some((hit, d)) = hits[v * w + u] else {
             return (0.0, false);
@@ -391,7 +396,7 @@ pub fn render_depth(
             (zn / scale_m).round().clamp(1.0, 65535.0) as u16
         })
         .collect();
-    (raw, truth)
+    (raw, truth, subject)
 }
 
 #[cfg(test)]
@@ -436,7 +441,7 @@ mod tests {
             stereo_occlusion: false,
             ..DepthNoise::default()
         };
-        let (raw, truth) = render_depth(&Plane, &cam, &looking_down(1.5), &noise, 1e-4, 1, 2);
+        let (raw, truth, _) = render_depth(&Plane, &cam, &looking_down(1.5), &noise, 1e-4, 1, 2);
         let sigma = noise.sigma_m(1.5, 595.0);
         let res: Vec<f64> = raw
             .iter()
@@ -461,7 +466,7 @@ mod tests {
             noise_scale: 0.0,
             ..DepthNoise::default()
         };
-        let (raw, _) = render_depth(&Plane, &cam, &looking_down(1.0), &noise, 1e-3, 1, 1);
+        let (raw, _, _) = render_depth(&Plane, &cam, &looking_down(1.0), &noise, 1e-3, 1, 1);
         let row = &raw[240 * 640..241 * 640];
         let band = row.iter().take_while(|r| **r == 0).count();
         // fx·B/Z = 595 · 0.055 / 1.0 = 32.7 px.
