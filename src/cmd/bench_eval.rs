@@ -99,7 +99,11 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         cases.len(),
         opts.mode.name(),
         workers,
-        if args.with_color { "rendered" } else { "skipped" }
+        if args.with_color {
+            "rendered"
+        } else {
+            "skipped"
+        }
     );
     println!(
         "render       {render_cpu:.1} s CPU ({:.0} ms per capture)",
