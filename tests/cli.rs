@@ -290,6 +290,7 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
         "success_heatmap.png",
         "position_error.png",
         "orientation_error.png",
+        "gt_pixel_error.png",
     ] {
         let img = image::open(e.join(png)).expect("png decodes");
         assert!(img.width() > 100 && img.height() > 100);

@@ -162,6 +162,27 @@ pub fn write_outputs(
             &group(&|s| s.orientation_error_deg),
         ),
     )?;
+    // The paper's figure: ground truth from one camera vs from both, each
+    // back-projected into a camera's image.
+    let mut gt_groups = Vec::new();
+    if let Some(two) = r.ground_truth_setups.get("two-view") {
+        for (cam, two_errors) in &two.pixel_errors {
+            if let Some(one) = r.ground_truth_setups.get(cam) {
+                gt_groups.push((
+                    cam.clone(),
+                    one.pixel_errors.get(cam).cloned().unwrap_or_default(),
+                ));
+            }
+            gt_groups.push((
+                format!("2v>{}", cam.trim_start_matches("cam")),
+                two_errors.clone(),
+            ));
+        }
+    }
+    write_png(
+        &out.join("gt_pixel_error.png"),
+        &plot::box_plot("ground truth, 1 vs 2 views", "px", &gt_groups),
+    )?;
     Ok(())
 }
 

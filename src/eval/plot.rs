@@ -125,22 +125,54 @@ pub fn heat_map(title: &str, rows: &[(String, Vec<f64>)], thresholds: &[f64]) ->
     c
 }
 
+/// Quartiles and 1.5-IQR whisker ends of sorted values.
+fn box_stats(v: &[f64]) -> [f64; 5] {
+    let q = |p: f64| {
+        let x = p * (v.len() - 1) as f64;
+        let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
+        v[lo] + (v[hi] - v[lo]) * (x - lo as f64)
+    };
+    let (q1, q2, q3) = (q(0.25), q(0.5), q(0.75));
+    let iqr = q3 - q1;
+    let lo = v
+        .iter()
+        .copied()
+        .find(|x| *x >= q1 - 1.5 * iqr)
+        .unwrap_or(q1);
+    let hi = v
+        .iter()
+        .rev()
+        .copied()
+        .find(|x| *x <= q3 + 1.5 * iqr)
+        .unwrap_or(q3);
+    [lo, q1, q2, q3, hi]
+}
+
 /// Box plots (quartiles, whiskers at 1.5 IQR, median line) with every value
-/// drawn as a dot beside its box.
+/// drawn as a dot beside its box. The axis ends above the highest whisker;
+/// values beyond it are drawn on the top line and counted ("+n").
 #[must_use]
 pub fn box_plot(title: &str, unit: &str, groups: &[(String, Vec<f64>)]) -> Canvas {
-    let (left, top, plot_h, slot) = (90i64, 60i64, 360i64, 110i64);
-    let w = left + slot * groups.len().max(1) as i64 + 30;
+    let (left, top, plot_h, slot) = (90i64, 70i64, 360i64, 110i64);
+    let w = (left + slot * groups.len().max(1) as i64 + 30).max(Canvas::text_width(title, 2) + 20);
     let h = top + plot_h + 60;
     let mut c = Canvas::new(w as u32, h as u32);
     c.text(10, 12, title, 2, INK);
-    let max = groups
+    let sorted: Vec<Vec<f64>> = groups
         .iter()
-        .flat_map(|(_, v)| v.iter().copied())
-        .filter(|v| v.is_finite())
+        .map(|(_, v)| {
+            let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+            v.sort_by(f64::total_cmp);
+            v
+        })
+        .collect();
+    let max = sorted
+        .iter()
+        .filter(|v| !v.is_empty())
+        .map(|v| box_stats(v)[4])
         .fold(0.0f64, f64::max);
-    let top_v = nice_ceiling(max.max(1e-9));
-    let y_of = |v: f64| top + plot_h - ((v / top_v) * plot_h as f64).round() as i64;
+    let top_v = nice_ceiling((max * 1.25).max(1e-9));
+    let y_of = |v: f64| top + plot_h - ((v.min(top_v) / top_v) * plot_h as f64).round() as i64;
     for k in 0..=5 {
         let v = top_v * f64::from(k) / 5.0;
         let y = y_of(v);
@@ -149,38 +181,19 @@ pub fn box_plot(title: &str, unit: &str, groups: &[(String, Vec<f64>)]) -> Canva
         c.text(left - 10 - Canvas::text_width(&s, 1), y - 4, &s, 1, INK);
     }
     c.text(10, top - 20, unit, 1, INK);
-    for (i, (label, vals)) in groups.iter().enumerate() {
+    for (i, ((label, _), v)) in groups.iter().zip(&sorted).enumerate() {
         let x0 = left + i as i64 * slot + 20;
-        let mut v: Vec<f64> = vals.iter().copied().filter(|v| v.is_finite()).collect();
-        v.sort_by(f64::total_cmp);
         c.text(x0, top + plot_h + 12, label, 2, INK);
         let n = format!("n={}", v.len());
         c.text(x0, top + plot_h + 34, &n, 1, INK);
         if v.is_empty() {
             continue;
         }
-        let q = |p: f64| {
-            let x = p * (v.len() - 1) as f64;
-            let (lo, hi) = (x.floor() as usize, x.ceil() as usize);
-            v[lo] + (v[hi] - v[lo]) * (x - lo as f64)
-        };
-        let (q1, q2, q3) = (q(0.25), q(0.5), q(0.75));
-        let iqr = q3 - q1;
-        let lo = v
-            .iter()
-            .copied()
-            .find(|x| *x >= q1 - 1.5 * iqr)
-            .unwrap_or(q1);
-        let hi = v
-            .iter()
-            .rev()
-            .copied()
-            .find(|x| *x <= q3 + 1.5 * iqr)
-            .unwrap_or(q3);
+        let [lo, q1, q2, q3, hi] = box_stats(v);
         let (bx0, bx1) = (x0, x0 + 44);
         c.rect(bx0, y_of(q3), bx1, y_of(q1), [198, 219, 239]);
-        for (a, b, y) in [(bx0, bx1, y_of(q3)), (bx0, bx1, y_of(q1))] {
-            c.hline(a, b, y, INK);
+        for y in [y_of(q3), y_of(q1)] {
+            c.hline(bx0, bx1, y, INK);
         }
         c.vline(bx0, y_of(q3), y_of(q1), INK);
         c.vline(bx1, y_of(q3), y_of(q1), INK);
@@ -195,6 +208,10 @@ pub fn box_plot(title: &str, unit: &str, groups: &[(String, Vec<f64>)]) -> Canva
             let px = bx1 + 8 + jitter;
             let py = y_of(*x);
             c.rect(px - 1, py - 1, px + 1, py + 1, [60, 60, 160]);
+        }
+        let above = v.iter().filter(|x| **x > top_v).count();
+        if above > 0 {
+            c.text(bx1 + 6, top - 12, &format!("+{above}"), 1, [200, 40, 40]);
         }
     }
     c
