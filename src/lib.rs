@@ -10,6 +10,7 @@ pub mod geometry;
 pub mod ingest;
 pub mod method;
 pub mod overlay;
+pub mod pose;
 pub mod scene;
 pub mod synth;
 pub mod synth_simple;
