@@ -239,3 +239,44 @@ fn a_target_beyond_the_body_edge_is_refused_not_placed_on_the_stretcher() {
         "z {z}"
     );
 }
+
+#[test]
+fn the_person_box_from_depth_holds_the_torso_keypoints() {
+    use pleura::geometry::registration::register_depth_to_color;
+    use pleura::pose::person::{person_box_from_depth, DepthBoxOptions};
+    let cfg = small_config();
+    for posture in [SynthPosture::Front, SynthPosture::Side] {
+        let sc = render_subject(&cfg, 2, 4, posture);
+        let truth = sc.capture.truth.as_ref().expect("truth");
+        for v in &sc.capture.views {
+            let ccam = camera_from_meta(&v.meta.color_intrinsics);
+            let dcam = camera_from_meta(&v.meta.depth_intrinsics);
+            let cfd = pleura_camera::format::matrix4(
+                v.meta.color_from_depth.as_ref().expect("extrinsic"),
+            );
+            let reg = register_depth_to_color(&v.depth.raw, v.depth.scale_m, &dcam, &ccam, &cfd);
+            let b =
+                person_box_from_depth(&reg, &ccam, &DepthBoxOptions::default()).expect("a person");
+            let cfb =
+                inverse(&pleura_camera::format::matrix4(&v.meta.base_from_color)).expect("rigid");
+            for j in ["left_shoulder", "right_shoulder", "left_hip", "right_hip"] {
+                let px = ccam
+                    .project(&transform_point(
+                        &cfb,
+                        &Point3::from(truth.keypoints_in_base[j]),
+                    ))
+                    .expect("projects");
+                assert!(
+                    px.x >= b[0] - 8.0
+                        && px.x <= b[0] + b[2] + 8.0
+                        && px.y >= b[1] - 8.0
+                        && px.y <= b[1] + b[3] + 8.0,
+                    "{posture:?} {}: {j} at {px:?} outside {b:?}",
+                    v.meta.name
+                );
+            }
+            // The subject, not the whole view.
+            assert!(b[2] * b[3] < 0.9 * 640.0 * 480.0, "{b:?}");
+        }
+    }
+}

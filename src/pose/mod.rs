@@ -6,6 +6,7 @@
 
 pub mod crop;
 pub mod heatmap;
+pub mod person;
 
 use std::collections::BTreeMap;
 
