@@ -104,6 +104,7 @@ mod tests {
             "[synth.population]\nheight_m = [1.9, 1.5]\n",
             "[synth]\ndefault_pose_model = \"nosuch\"\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
+            "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
         ] {
             assert!(PleuraConfig::from_toml(bad).is_err(), "accepted: {bad}");
         }

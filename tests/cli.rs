@@ -263,13 +263,10 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
             std::fs::copy(&f, nt.join(f.file_name().expect("name"))).expect("copy");
         }
     }
-    let e = d.join("eval");
-    let ev = pleura([
-        OsStr::new("eval"),
-        set.as_os_str(),
-        OsStr::new("--out"),
-        e.as_os_str(),
-    ]);
+    // Default output goes inside the set (`eval-default-keypoints`); a
+    // later run must not take it for a capture.
+    let e = set.join("eval-default-keypoints");
+    let ev = pleura([OsStr::new("eval"), set.as_os_str()]);
     assert_exit(&ev, 0);
     let stdout = String::from_utf8_lossy(&ev.stdout);
     assert!(stdout.contains("skipped 2 capture(s)"), "{stdout}");
@@ -304,6 +301,12 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
         r.as_os_str(),
     ]);
     assert_exit(&fit, 0);
+    // Still the same two skips: the eval output folder is not a capture.
+    assert!(
+        String::from_utf8_lossy(&fit.stdout).contains("skipped 2 capture(s)"),
+        "{}",
+        String::from_utf8_lossy(&fit.stdout)
+    );
     let text = std::fs::read_to_string(&r).expect("ratios");
     assert!(pleura::method::RatioSet::parse(&text).is_ok(), "{text}");
     let loc = pleura([
@@ -324,4 +327,20 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
     ]);
     assert_exit(&none, 65);
     assert!(String::from_utf8_lossy(&none.stdout).contains("keypoints-nosuch.json"));
+}
+
+#[test]
+fn bench_eval_reports_stages_and_the_goal() {
+    let out = pleura(["bench-eval", "--subjects", "2"]);
+    assert_exit(&out, 0);
+    let s = String::from_utf8_lossy(&out.stdout);
+    for want in [
+        "4 captures, 4 usable",
+        "render",
+        "prepare",
+        "fit + LOO",
+        "goal 60 s",
+    ] {
+        assert!(s.contains(want), "{want} missing in:\n{s}");
+    }
 }

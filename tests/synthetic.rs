@@ -11,7 +11,7 @@ use pleura::ingest::camera_from_meta;
 use pleura::synth::anatomy::SynthPosture;
 use pleura::synth::render::{render_depth, DepthNoise, World};
 use pleura::synth::sdf::{Hit, Shape, Union};
-use pleura::synth::{render_subject, SynthConfig, CELL_BASE_FROM_COLOR};
+use pleura::synth::{cell_base_from_color, render_subject, Cell, SynthConfig};
 
 /// A single sphere built through the body's own SDF machinery.
 struct Ball(Union);
@@ -201,8 +201,12 @@ fn cell_cameras_are_the_real_capture_turned_90_degrees() {
         rz[(1, 0)] = 1.0;
         rz[(1, 1)] = 0.0;
         let turned = rz * real;
-        let ours = pleura_camera::format::matrix4(&CELL_BASE_FROM_COLOR[i]);
+        let ours = pleura_camera::format::matrix4(&cell_base_from_color(i));
         assert!((turned - ours).abs().max() < 1e-12, "cam{i}");
+        assert_eq!(
+            Cell::default().cameras[i].base_from_color,
+            cell_base_from_color(i)
+        );
         // The simple fixture's copy of the same poses (regression: two
         // translations were mistyped by 0.4 and 0.7 nm).
         let simple =
@@ -279,4 +283,20 @@ fn the_person_box_from_depth_holds_the_torso_keypoints() {
             assert!(b[2] * b[3] < 0.9 * 640.0 * 480.0, "{b:?}");
         }
     }
+}
+
+#[test]
+fn skipping_colour_changes_nothing_else() {
+    let with = small_config();
+    let mut without = small_config();
+    without.render_color = false;
+    let a = render_subject(&with, 4, 3, SynthPosture::Front);
+    let b = render_subject(&without, 4, 3, SynthPosture::Front);
+    for (va, vb) in a.capture.views.iter().zip(&b.capture.views) {
+        assert_eq!(va.depth, vb.depth);
+        assert!(vb.color.rgb.iter().all(|c| *c == 0));
+        assert!(va.color.rgb.iter().any(|c| *c != 0));
+    }
+    assert_eq!(a.keypoint_sets, b.keypoint_sets);
+    assert_eq!(a.capture.truth, b.capture.truth);
 }

@@ -2,8 +2,6 @@
 //! capture, fit and run the leave-one-out evaluation; prints the time of
 //! each stage and the ratio to the goal.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 use std::time::Instant;
 
 use pleura::config::PleuraConfig;
@@ -13,7 +11,6 @@ use pleura::method::Mode;
 use pleura::synth::anatomy::SynthPosture;
 use pleura::synth::render_subject;
 
-use super::progress::Progress;
 use super::Failure;
 
 /// The goal for synth + fit + LOO eval of 300 subjects on 2 cores.
@@ -44,54 +41,28 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         .flat_map(|i| [(i, SynthPosture::Front), (i, SynthPosture::Side)])
         .collect();
     let workers = opts.threads.max(1).min(jobs.len().max(1));
-    let next = AtomicUsize::new(0);
-    let out: Mutex<Vec<Option<Case>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
-    let times = Mutex::new((0.0f64, 0.0f64));
-    let bar = Mutex::new(Progress::new("bench-eval", jobs.len()));
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| loop {
-                let k = next.fetch_add(1, Ordering::Relaxed);
-                if k >= jobs.len() {
-                    break;
-                }
-                let (i, posture) = jobs[k];
-                let t0 = Instant::now();
-                let sc = render_subject(&synth, args.seed, i, posture);
-                let t1 = Instant::now();
-                let scene = scene_from_capture(&sc.capture);
-                let id = super::synth::case_name(i, posture);
-                let case = sc
-                    .capture
-                    .truth
-                    .clone()
-                    .and_then(|truth| prepare_case(&id, &scene, truth, &single, 1.5).ok());
-                let t2 = Instant::now();
-                if let Ok(mut t) = times.lock() {
-                    t.0 += (t1 - t0).as_secs_f64();
-                    t.1 += (t2 - t1).as_secs_f64();
-                }
-                if let Ok(mut o) = out.lock() {
-                    o[k] = case;
-                }
-                if let Ok(mut b) = bar.lock() {
-                    b.tick();
-                }
-            });
-        }
+    let done = super::pool::run_indexed("bench-eval", jobs.len(), workers, |k| {
+        let (i, posture) = jobs[k];
+        let t0 = Instant::now();
+        let sc = render_subject(&synth, args.seed, i, posture);
+        let t1 = Instant::now();
+        let scene = scene_from_capture(&sc.capture);
+        let id = super::synth::case_name(i, posture);
+        let case = sc
+            .capture
+            .truth
+            .clone()
+            .and_then(|truth| prepare_case(&id, &scene, truth, &single, 1.5).ok());
+        (case, (t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64())
     });
     let t_prepared = t_all.elapsed().as_secs_f64();
-    let cases: Vec<Case> = out
-        .into_inner()
-        .unwrap_or_default()
-        .into_iter()
-        .flatten()
-        .collect();
+    let render_cpu: f64 = done.iter().map(|d| d.1).sum();
+    let prepare_cpu: f64 = done.iter().map(|d| d.2).sum();
+    let cases: Vec<Case> = done.into_iter().filter_map(|d| d.0).collect();
     let t_eval = Instant::now();
     let report = evaluate(&cases, &opts, SideSolver::for_mode(opts.mode));
     let eval_s = t_eval.elapsed().as_secs_f64();
     let total = t_all.elapsed().as_secs_f64();
-    let (render_cpu, prepare_cpu) = times.into_inner().unwrap_or_default();
     println!(
         "subjects     {} ({} captures, {} usable), mode {}, {} worker(s), colour {}",
         args.subjects,

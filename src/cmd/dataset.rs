@@ -3,14 +3,11 @@
 //! skipped with its reason; the rest go on.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 use pleura::eval::{prepare_case, Case};
 use pleura::ingest::scene_from_capture;
 use pleura::method::LocalizeOptions;
 
-use super::progress::Progress;
 use super::Failure;
 
 /// What `fit` and `eval` share on the command line.
@@ -110,45 +107,22 @@ pub fn load(
     click_noise_px: f64,
 ) -> Result<Loaded, Failure> {
     let dirs = capture_dirs(dir)?;
-    let workers = opts.threads.max(1).min(dirs.len());
     let mut single = *opts;
     single.threads = 1;
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<Case, String>>>> =
-        Mutex::new((0..dirs.len()).map(|_| None).collect());
-    let bar = Mutex::new(Progress::new("prepare", dirs.len()));
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= dirs.len() {
-                    break;
-                }
-                let r = load_one(&dirs[i], keypoints, &single, click_noise_px);
-                if let Ok(mut v) = results.lock() {
-                    v[i] = Some(r);
-                }
-                if let Ok(mut b) = bar.lock() {
-                    b.tick();
-                }
-            });
-        }
+    let results = super::pool::run_indexed("prepare", dirs.len(), opts.threads, |i| {
+        load_one(&dirs[i], keypoints, &single, click_noise_px)
     });
-    let results = results.into_inner().unwrap_or_default();
     let mut loaded = Loaded {
         cases: Vec::new(),
         skipped: Vec::new(),
     };
     for (d, r) in dirs.iter().zip(results) {
         match r {
-            Some(Ok(c)) => loaded.cases.push(c),
-            Some(Err(e)) => {
+            Ok(c) => loaded.cases.push(c),
+            Err(e) => {
                 tracing::warn!(capture = %d.display(), "skipped: {e}");
                 loaded.skipped.push((d.display().to_string(), e));
             }
-            None => loaded
-                .skipped
-                .push((d.display().to_string(), "not processed".to_owned())),
         }
     }
     Ok(loaded)

@@ -7,6 +7,7 @@ pub mod eval;
 pub mod fit;
 pub mod fixture;
 pub mod localize;
+pub mod pool;
 pub mod progress;
 pub mod synth;
 

@@ -142,6 +142,9 @@ fn ground_truth_setups(
     click_noise_px: f64,
 ) -> Vec<(String, Vec<GtEstimate>)> {
     let mut out = Vec::new();
+    if truth.targets.is_empty() {
+        return out;
+    }
     let cams: Vec<_> = scene
         .views
         .iter()
@@ -775,6 +778,22 @@ mod tests {
         assert_eq!(st.success[0], (5.0, 0.25));
         assert_eq!(st.success[4], (25.0, 0.5));
         assert!((st.position_mm.mean - 12.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn subjects_come_from_truth_or_the_folder_name() {
+        let mut t = TruthFile {
+            targets: BTreeMap::new(),
+            keypoints_in_base: BTreeMap::new(),
+            subject: serde_json::json!({"subject_id": "p17", "id": "other"}),
+        };
+        assert_eq!(subject_of("x-front", &t), "p17");
+        t.subject = serde_json::json!({"id": "p18"});
+        assert_eq!(subject_of("x-front", &t), "p18");
+        t.subject = serde_json::Value::Null;
+        assert_eq!(subject_of("s007-side", &t), "s007");
+        assert_eq!(subject_of("case-a-b", &t), "case-a");
+        assert_eq!(subject_of("plain", &t), "plain");
     }
 
     #[test]

@@ -65,63 +65,26 @@ pub struct Cell {
     pub camera_pullback_m: f64,
 }
 
-/// The real cell's colour-camera poses (`atp-vitpose-01`) turned 90°
-/// about the robot base's z axis (x ← −y, y ← x): in the capture the
-/// patient lies along base y, head at +y; turned, the caudal axis is +x
-/// and the patient's left +y, the frame in which the reference's base-frame
-/// sign rules (front `t2.x ≥ 0`, side `t2.y ≥ 0`) are anatomically right.
-/// The cameras' pose relative to the patient and their distance from the
-/// robot base are those of the real capture.
-pub const CELL_BASE_FROM_COLOR: [[[f64; 4]; 4]; 2] = [
-    [
-        [
-            -0.028_143_304_900_332_216,
-            0.999_587_585_694_807_1,
-            -0.005_710_345_463_405_248_6,
-            0.118_878_817_181_606_13,
-        ],
-        [
-            0.859_882_916_634_406_2,
-            0.027_122_091_741_212_82,
-            0.509_770_309_368_583_6,
-            0.139_596_037_836_731_13,
-        ],
-        [
-            0.509_714_947_565_645_3,
-            0.009_436_390_338_868_063,
-            -0.860_291_589_177_567_3,
-            0.568_704_832_782_255_9,
-        ],
-        [0.0, 0.0, 0.0, 1.0],
-    ],
-    [
-        [
-            -0.060_295_320_330_955_09,
-            0.982_541_217_687_089_2,
-            0.176_003_480_248_002_97,
-            -0.124_439_179_358_698_78,
-        ],
-        [
-            0.922_517_813_588_59,
-            -0.012_488_297_570_053_3,
-            0.385_752_424_393_528_14,
-            0.232_653_196_885_185_93,
-        ],
-        [
-            0.381_215_636_694_206_9,
-            0.185_625_409_812_324_03,
-            -0.905_658_786_068_916_6,
-            0.480_751_701_539_298_2,
-        ],
-        [0.0, 0.0, 0.0, 1.0],
-    ],
-];
+/// The real cell's colour-camera poses (`atp-vitpose-01`,
+/// [`crate::synth_simple::REFERENCE_BASE_FROM_COLOR`]) turned 90° about the
+/// robot base's z axis (x ← −y, y ← x): in the capture the patient lies
+/// along base y, head at +y; turned, the caudal axis is +x and the
+/// patient's left +y, the frame in which the reference's base-frame sign
+/// rules (front `t2.x ≥ 0`, side `t2.y ≥ 0`) are anatomically right. The
+/// cameras' pose relative to the patient and their distance from the robot
+/// base are those of the real capture. Exact: the turn only permutes and
+/// negates entries.
+#[must_use]
+pub fn cell_base_from_color(i: usize) -> [[f64; 4]; 4] {
+    let m = crate::synth_simple::REFERENCE_BASE_FROM_COLOR[i];
+    [m[1].map(|v| -v), m[0], m[2], m[3]]
+}
 
 impl Default for Cell {
     fn default() -> Self {
         let cam = |i: usize| SynthCamera {
             name: format!("cam{i}"),
-            base_from_color: CELL_BASE_FROM_COLOR[i],
+            base_from_color: cell_base_from_color(i),
             color: crate::synth_simple::D415_COLOR,
             depth: crate::synth_simple::D415_DEPTH,
             width: 640,
@@ -220,6 +183,21 @@ impl SynthConfig {
         for m in &self.pose_models {
             m.validate()?;
         }
+        let unique = |names: Vec<&str>, what: &str| -> Result<(), String> {
+            let mut seen = std::collections::BTreeSet::new();
+            match names.into_iter().find(|n| !seen.insert(*n)) {
+                Some(n) => Err(format!("{what} {n:?} appears twice")),
+                None => Ok(()),
+            }
+        };
+        unique(
+            self.cell.cameras.iter().map(|c| c.name.as_str()).collect(),
+            "camera",
+        )?;
+        unique(
+            self.pose_models.iter().map(|m| m.key.as_str()).collect(),
+            "pose model",
+        )?;
         if !self
             .pose_models
             .iter()
@@ -321,6 +299,9 @@ pub fn render_subject(
     index: u64,
     posture: SynthPosture,
 ) -> SynthCapture {
+    // Quality factors derived from an AP cost a Monte Carlo run each: once.
+    let resolved = cfg.resolved();
+    let cfg = &resolved;
     let subject = sample_subject(&cfg.population, seed, index);
     let body = build_body(&subject, posture);
     let world = world_for(&cfg.cell, &subject, &body);

@@ -263,19 +263,6 @@ impl Union {
         }
     }
 
-    /// The material of the primitive nearest to `p`.
-    #[must_use]
-    pub fn material_at(&self, p: &Point3<f64>) -> u8 {
-        let mut best = (f64::INFINITY, 0u8);
-        for (s, m) in self.shapes.iter().zip(&self.materials) {
-            let d = s.distance(p);
-            if d < best.0 {
-                best = (d, *m);
-            }
-        }
-        best.1
-    }
-
     /// First hit along `o + t·d` (`d` unit) for `t` in `(0, t_max)`.
     #[must_use]
     pub fn cast(&self, o: &Point3<f64>, d: &Vector3<f64>, t_max: f64) -> Option<Hit> {
