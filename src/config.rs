@@ -32,6 +32,93 @@ impl Default for LocalizeConfig {
     }
 }
 
+/// `[pose]`: the pose models and how they run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PoseConfig {
+    /// The model `localize --keypoints model` and `pleura pose` use.
+    pub model: String,
+    /// Where model files are; empty = `$PLEURA_MODEL_DIR`, else
+    /// `$XDG_CACHE_HOME/pleura/models`, else `~/.cache/pleura/models`.
+    pub model_dir: String,
+    /// `libonnxruntime.so.1.*`; empty = the one `<model_dir>/manifest.json` names.
+    pub onnxruntime: String,
+    /// `cpu` or `cuda` (falls back to CPU, loudly, when CUDA is not there).
+    pub provider: pleura_pose::spec::Provider,
+    pub cuda_device: i32,
+    /// Intra-op threads per model.
+    pub threads: usize,
+    /// Both shoulders must be seen with this confidence.
+    pub min_shoulder_confidence: f64,
+    /// Feet → head in the robot base frame; empty = the image's up.
+    pub head_direction_in_base: Vec<f64>,
+    pub models: Vec<pleura_pose::spec::ModelSpec>,
+}
+
+impl Default for PoseConfig {
+    fn default() -> Self {
+        Self {
+            model: "blazepose-heavy".into(),
+            model_dir: String::new(),
+            onnxruntime: String::new(),
+            provider: pleura_pose::spec::Provider::Cpu,
+            cuda_device: 0,
+            threads: 2,
+            min_shoulder_confidence: 0.3,
+            head_direction_in_base: Vec::new(),
+            models: vec![
+                pleura_pose::spec::ModelSpec::blazepose("blazepose-heavy", "blazepose_heavy.onnx"),
+                pleura_pose::spec::ModelSpec::blazepose("blazepose-full", "blazepose_full.onnx"),
+            ],
+        }
+    }
+}
+
+impl PoseConfig {
+    /// Check names, models and numbers.
+    pub fn validate(&self) -> Result<(), String> {
+        let mut names = std::collections::BTreeSet::new();
+        for m in &self.models {
+            m.validate().map_err(|e| e.to_string())?;
+            if !names.insert(m.name.as_str()) {
+                return Err(format!("model name {:?} appears twice", m.name));
+            }
+        }
+        if !names.contains(self.model.as_str()) {
+            return Err(format!(
+                "pose.model = {:?} is not among [[pose.models]]",
+                self.model
+            ));
+        }
+        if self.threads == 0 {
+            return Err("pose.threads must be ≥ 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.min_shoulder_confidence) {
+            return Err("pose.min_shoulder_confidence must be in [0, 1]".into());
+        }
+        if !(self.head_direction_in_base.is_empty()
+            || (self.head_direction_in_base.len() == 3
+                && self.head_direction_in_base.iter().any(|v| *v != 0.0)
+                && self.head_direction_in_base.iter().all(|v| v.is_finite())))
+        {
+            return Err("pose.head_direction_in_base must be empty or a non-zero [x, y, z]".into());
+        }
+        Ok(())
+    }
+
+    /// The configured head direction, if any.
+    #[must_use]
+    pub fn head_direction(&self) -> Option<nalgebra::Vector3<f64>> {
+        (self.head_direction_in_base.len() == 3).then(|| {
+            nalgebra::Vector3::new(
+                self.head_direction_in_base[0],
+                self.head_direction_in_base[1],
+                self.head_direction_in_base[2],
+            )
+        })
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -39,6 +126,8 @@ pub struct PleuraConfig {
     pub localize: LocalizeConfig,
     /// `pleura synth`: synthetic subjects, cell and sensor models.
     pub synth: crate::synth::SynthConfig,
+    /// Pose inference.
+    pub pose: PoseConfig,
 }
 
 impl PleuraConfig {
@@ -51,6 +140,7 @@ impl PleuraConfig {
             .map_err(|e| e.to_string())?;
         cfg.options(RatioSet::REFERENCE_DEFAULT)?;
         cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
+        cfg.pose.validate().map_err(|e| format!("[pose]: {e}"))?;
         Ok(cfg)
     }
 

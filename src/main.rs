@@ -44,6 +44,12 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Time synth + fit + leave-one-out evaluation of N subjects in memory.
     BenchEval(cmd::bench_eval::Args),
+    /// Run a pose model on an image or a capture's views.
+    #[cfg(feature = "onnx")]
+    Pose(cmd::pose::Args),
+    /// Time each configured pose model per image and for both views.
+    #[cfg(feature = "onnx")]
+    BenchPose(cmd::bench_pose::Args),
 }
 
 fn main() -> ExitCode {
@@ -70,6 +76,10 @@ fn main() -> ExitCode {
         Command::Fit(a) => cmd::fit::run(&a, &cfg),
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
+        #[cfg(feature = "onnx")]
+        Command::Pose(a) => cmd::pose::run(&a, &cfg),
+        #[cfg(feature = "onnx")]
+        Command::BenchPose(a) => cmd::bench_pose::run(&a, &cfg),
     };
     match r {
         Ok(code) => ExitCode::from(code),

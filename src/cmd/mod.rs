@@ -2,12 +2,16 @@
 
 pub mod bench;
 pub mod bench_eval;
+#[cfg(feature = "onnx")]
+pub mod bench_pose;
 pub mod dataset;
 pub mod eval;
 pub mod fit;
 pub mod fixture;
 pub mod localize;
 pub mod pool;
+#[cfg(feature = "onnx")]
+pub mod pose;
 pub mod progress;
 pub mod synth;
 

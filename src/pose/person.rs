@@ -94,6 +94,28 @@ pub fn person_box_from_depth(
     camera: &PinholeCamera,
     opts: &DepthBoxOptions,
 ) -> Result<[f64; 4], PoseError> {
+    person_region_from_depth(depth, camera, opts).map(|r| r.bbox)
+}
+
+/// The subject as seen in depth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PersonRegion {
+    /// `[x, y, w, h]` in pixels.
+    pub bbox: [f64; 4],
+    /// Centroid of the subject's pixels.
+    pub centroid: [f64; 2],
+    /// Median depth of the subject's pixels (m).
+    pub median_depth_m: f64,
+    /// Share of the sampled pixels that are the subject.
+    pub share: f64,
+}
+
+/// The subject's region: box, centroid and median depth (see the module).
+pub fn person_region_from_depth(
+    depth: &[f32],
+    camera: &PinholeCamera,
+    opts: &DepthBoxOptions,
+) -> Result<PersonRegion, PoseError> {
     let (w, h) = (camera.width as usize, camera.height as usize);
     if depth.len() != w * h {
         return Err(PoseError::NoPerson(format!(
@@ -204,16 +226,28 @@ pub fn person_box_from_depth(
         )));
     }
     let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
-    for (i, l) in label.iter().enumerate() {
-        if *l == best {
-            let (x, y) = (i % gw, i / gw);
+    let (mut sx, mut sy) = (0.0, 0.0);
+    let mut zs = Vec::with_capacity(best_size);
+    for (p, &c) in points.iter().zip(&cell) {
+        if label[c] == best {
+            let (x, y) = (c % gw, c / gw);
             (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+            sx += (x * s) as f64;
+            sy += (y * s) as f64;
+            zs.push(p.z);
         }
     }
+    zs.sort_by(f64::total_cmp);
+    let n = zs.len().max(1) as f64;
     let (bx, by) = ((x0 * s) as f64, (y0 * s) as f64);
     let bw = (((x1 + 1) * s).min(w) - x0 * s) as f64;
     let bh = (((y1 + 1) * s).min(h) - y0 * s) as f64;
-    Ok([bx, by, bw, bh])
+    Ok(PersonRegion {
+        bbox: [bx, by, bw, bh],
+        centroid: [sx / n, sy / n],
+        median_depth_m: zs.get(zs.len() / 2).copied().unwrap_or(0.0),
+        share: best_size as f64 / points.len() as f64,
+    })
 }
 
 #[cfg(test)]
@@ -237,7 +271,13 @@ mod tests {
     #[test]
     fn finds_the_box_above_the_plane() {
         let (d, cam) = scene(true);
-        let b = person_box_from_depth(&d, &cam, &DepthBoxOptions::default()).expect("found");
+        let r = person_region_from_depth(&d, &cam, &DepthBoxOptions::default()).expect("found");
+        assert!((r.median_depth_m - 0.8).abs() < 1e-6, "{r:?}");
+        assert!(
+            (r.centroid[0] - 80.0).abs() <= 4.0 && (r.centroid[1] - 60.0).abs() <= 4.0,
+            "{r:?}"
+        );
+        let b = r.bbox;
         // The 60 × 60 block at (50, 30), to the 4-px sampling grid.
         assert!(
             (b[0] - 52.0).abs() <= 4.0 && (b[1] - 32.0).abs() <= 4.0,

@@ -6,7 +6,10 @@
 //! Coordinates: pixel indices with pixel centres at integers (pixel 0 spans
 //! [−0.5, 0.5)), in the image and in the input. Internally the map is
 //! affine in continuous coordinates (`c = index + 0.5`), so a horizontal
-//! flip of the input (`u → W − 1 − u`) is exact in both.
+//! flip of the input (`u → W − 1 − u`) is exact in both. A crop may be
+//! rotated (`BlazePose` aligns its crop with the body): the input's axes are
+//! the image's turned by `rotation` (radians, clockwise on screen since
+//! image y points down).
 
 use serde::{Deserialize, Serialize};
 
@@ -18,6 +21,26 @@ pub enum ChannelOrder {
     Bgr,
 }
 
+/// Memory layout of the input tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    /// `N×3×H×W` (PyTorch exports: ViTPose, HRNet, RTMPose, YOLO).
+    Nchw,
+    /// `N×H×W×3` (TensorFlow/TFLite exports: `BlazePose`).
+    Nhwc,
+}
+
+/// How the input tensor is filled: `(value / 255 − mean) / std` per
+/// channel (RGB order for `mean`/`std`), in `order` and `layout`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Normalisation {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+    pub order: ChannelOrder,
+    pub layout: Layout,
+}
+
 /// A crop of the image that maps onto the model input.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Crop {
@@ -25,6 +48,8 @@ pub struct Crop {
     pub centre: [f64; 2],
     /// Size of the crop in image pixels (aspect = input's).
     pub size: [f64; 2],
+    /// Rotation of the crop's axes in the image (radians).
+    pub rotation: f64,
     /// Model input size (width, height).
     pub input: [usize; 2],
 }
@@ -48,6 +73,19 @@ impl Crop {
             // corner pixel's left edge is at `x` there.
             centre: [x + bbox[2].max(1.0) / 2.0, y + bbox[3].max(1.0) / 2.0],
             size: [w * padding, h * padding],
+            rotation: 0.0,
+            input,
+        }
+    }
+
+    /// A square, rotated crop centred on pixel `centre` (index), `side`
+    /// image pixels across (`BlazePose`'s region of interest).
+    #[must_use]
+    pub fn rotated_square(centre: [f64; 2], side: f64, rotation: f64, input: [usize; 2]) -> Self {
+        Self {
+            centre: [centre[0] + 0.5, centre[1] + 0.5],
+            size: [side, side * input[1] as f64 / input[0] as f64],
+            rotation,
             input,
         }
     }
@@ -65,9 +103,12 @@ impl Crop {
     #[must_use]
     pub fn image_from_input(&self, u: f64, v: f64) -> [f64; 2] {
         let s = self.scale();
+        let ox = (u + 0.5 - self.input[0] as f64 / 2.0) * s[0];
+        let oy = (v + 0.5 - self.input[1] as f64 / 2.0) * s[1];
+        let (sn, c) = self.rotation.sin_cos();
         [
-            self.centre[0] + (u + 0.5 - self.input[0] as f64 / 2.0) * s[0] - 0.5,
-            self.centre[1] + (v + 0.5 - self.input[1] as f64 / 2.0) * s[1] - 0.5,
+            self.centre[0] + c * ox - sn * oy - 0.5,
+            self.centre[1] + sn * ox + c * oy - 0.5,
         ]
     }
 
@@ -75,24 +116,25 @@ impl Crop {
     #[must_use]
     pub fn input_from_image(&self, x: f64, y: f64) -> [f64; 2] {
         let s = self.scale();
+        let (dx, dy) = (x + 0.5 - self.centre[0], y + 0.5 - self.centre[1]);
+        let (sn, c) = self.rotation.sin_cos();
+        let (ox, oy) = (c * dx + sn * dy, -sn * dx + c * dy);
         [
-            (x + 0.5 - self.centre[0]) / s[0] + self.input[0] as f64 / 2.0 - 0.5,
-            (y + 0.5 - self.centre[1]) / s[1] + self.input[1] as f64 / 2.0 - 0.5,
+            ox / s[0] + self.input[0] as f64 / 2.0 - 0.5,
+            oy / s[1] + self.input[1] as f64 / 2.0 - 0.5,
         ]
     }
 
-    /// Resample the image into a CHW float tensor: bilinear, outside the
-    /// image = 0 before normalisation, `(value / 255 − mean) / std` per
-    /// channel in `order`; `flip` mirrors it horizontally.
+    /// Resample the image into a float tensor: bilinear, outside the
+    /// image = 0 before normalisation; `flip` mirrors it horizontally.
     #[must_use]
-    pub fn tensor(
-        &self,
-        image: super::RgbImage<'_>,
-        mean: [f32; 3],
-        std: [f32; 3],
-        order: ChannelOrder,
-        flip: bool,
-    ) -> Vec<f32> {
+    pub fn tensor(&self, image: crate::RgbImage<'_>, norm: &Normalisation, flip: bool) -> Vec<f32> {
+        let Normalisation {
+            mean,
+            std,
+            order,
+            layout,
+        } = *norm;
         let [iw, ih] = self.input;
         let (w, h) = (i64::from(image.width), i64::from(image.height));
         let mut out = vec![0f32; 3 * iw * ih];
@@ -119,7 +161,11 @@ impl Crop {
                         ChannelOrder::Rgb => c,
                         ChannelOrder::Bgr => 2 - c,
                     };
-                    out[k * iw * ih + v * iw + u] = (val / 255.0 - mean[c]) / std[c];
+                    let at = match layout {
+                        Layout::Nchw => k * iw * ih + v * iw + u,
+                        Layout::Nhwc => (v * iw + u) * 3 + k,
+                    };
+                    out[at] = (val / 255.0 - mean[c]) / std[c];
                 }
             }
         }
@@ -165,19 +211,58 @@ mod tests {
                 [(x * 3) as u8, (y * 5) as u8, 7]
             })
             .collect();
-        let img = crate::pose::RgbImage {
+        let img = crate::RgbImage {
             width: w,
             height: h,
             rgb: &rgb,
         };
         let c = Crop::from_box([0.0, 0.0, 64.0, 48.0], [64, 48], 1.0);
-        let t = c.tensor(img, [0.0; 3], [1.0 / 255.0; 3], ChannelOrder::Rgb, false);
+        let mut norm = Normalisation {
+            mean: [0.0; 3],
+            std: [1.0 / 255.0; 3],
+            order: ChannelOrder::Rgb,
+            layout: Layout::Nchw,
+        };
+        let t = c.tensor(img, &norm, false);
         let at = |t: &[f32], ch: usize, u: usize, v: usize| t[ch * 64 * 48 + v * 64 + u];
         assert!((at(&t, 0, 10, 5) - 30.0).abs() < 1e-4);
         assert!((at(&t, 1, 10, 5) - 25.0).abs() < 1e-4);
-        let f = c.tensor(img, [0.0; 3], [1.0 / 255.0; 3], ChannelOrder::Bgr, true);
+        norm.order = ChannelOrder::Bgr;
+        let f = c.tensor(img, &norm, true);
         // Flipped: input column u shows image column 63 − u; BGR swaps channels.
         assert!((at(&f, 2, 10, 5) - at(&t, 0, 53, 5)).abs() < 1e-4);
         assert!((at(&f, 0, 10, 5) - 7.0).abs() < 1e-4);
+        // NHWC holds the same values interleaved.
+        norm.order = ChannelOrder::Rgb;
+        norm.layout = Layout::Nhwc;
+        let n = c.tensor(img, &norm, false);
+        assert!((n[(5 * 64 + 10) * 3 + 1] - at(&t, 1, 10, 5)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn rotated_crop_maps_are_inverse_and_turn_the_axes() {
+        // A quarter turn: the input's +u axis points along the image's +y.
+        let c = Crop::rotated_square(
+            [100.0, 80.0],
+            256.0,
+            std::f64::consts::FRAC_PI_2,
+            [256, 256],
+        );
+        // Input centre (127.5, 127.5) is the image centre pixel (100, 80).
+        let [x, y] = c.image_from_input(127.5, 127.5);
+        assert!(
+            (x - 100.0).abs() < 1e-9 && (y - 80.0).abs() < 1e-9,
+            "{x} {y}"
+        );
+        let [x, y] = c.image_from_input(137.5, 127.5);
+        assert!(
+            (x - 100.0).abs() < 1e-9 && (y - 90.0).abs() < 1e-9,
+            "{x} {y}"
+        );
+        for (x, y) in [(0.0, 0.0), (12.3, 45.6), (300.0, -20.0)] {
+            let [u, v] = c.input_from_image(x, y);
+            let [x2, y2] = c.image_from_input(u, v);
+            assert!((x - x2).abs() < 1e-9 && (y - y2).abs() < 1e-9);
+        }
     }
 }

@@ -6,7 +6,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::crop::Crop;
+use crate::crop::Crop;
+use crate::spec::Output;
+use crate::PoseError;
 
 /// Sub-pixel refinement of the arg-max.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -43,6 +45,24 @@ pub struct Heatmaps {
 }
 
 impl Heatmaps {
+    /// Heatmaps from a model output `1×K×h×w` (or `K×h×w`).
+    pub fn from_output(model: &str, out: &Output) -> Result<Self, PoseError> {
+        let (joints, height, width) = match out.shape.as_slice() {
+            [1, k, h, w] | [k, h, w] => (*k, *h, *w),
+            _ => return Err(out.bad_shape(model, "1×K×h×w heatmaps")),
+        };
+        if joints == 0 || height < 3 || width < 3 {
+            return Err(out.bad_shape(model, "1×K×h×w heatmaps, h and w ≥ 3"));
+        }
+        out.check_finite(model)?;
+        Ok(Self {
+            joints,
+            height,
+            width,
+            data: out.data.clone(),
+        })
+    }
+
     fn at(&self, j: usize, x: usize, y: usize) -> f32 {
         self.data[(j * self.height + y) * self.width + x]
     }
