@@ -38,6 +38,9 @@ impl Default for LocalizeConfig {
 pub struct PoseConfig {
     /// The model `localize --keypoints model` and `pleura pose` use.
     pub model: String,
+    /// A single-stage (`decoder = "yolo"`) model whose person box replaces
+    /// the depth box for the pose model; empty = the box from depth.
+    pub detector: String,
     /// Where model files are; empty = `$PLEURA_MODEL_DIR`, else
     /// `$XDG_CACHE_HOME/pleura/models`, else `~/.cache/pleura/models`.
     pub model_dir: String,
@@ -59,6 +62,7 @@ impl Default for PoseConfig {
     fn default() -> Self {
         Self {
             model: "blazepose-heavy".into(),
+            detector: String::new(),
             model_dir: String::new(),
             onnxruntime: String::new(),
             provider: pleura_pose::spec::Provider::Cpu,
@@ -88,6 +92,17 @@ impl PoseConfig {
             return Err(format!(
                 "pose.model = {:?} is not among [[pose.models]]",
                 self.model
+            ));
+        }
+        if !self.detector.is_empty()
+            && !self
+                .models
+                .iter()
+                .any(|m| m.name == self.detector && m.decoder == pleura_pose::spec::Decoder::Yolo)
+        {
+            return Err(format!(
+                "pose.detector = {:?} must name a [[pose.models]] entry with decoder = \"yolo\"",
+                self.detector
             ));
         }
         if self.threads == 0 {
@@ -193,6 +208,10 @@ mod tests {
             "[localize.surface.tsdf]\nvoxel_m = -1.0\n",
             "[synth.population]\nheight_m = [1.9, 1.5]\n",
             "[synth]\ndefault_pose_model = \"nosuch\"\n",
+            "[pose]\nmodel = \"nosuch\"\n",
+            "[pose]\ndetector = \"blazepose-full\"\n",
+            "[pose]\nthreads = 0\n",
+            "[pose]\nhead_direction_in_base = [0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
             "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
         ] {

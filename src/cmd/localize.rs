@@ -27,6 +27,60 @@ pub struct Args {
     /// Write `<camera>_overlay.png` images with keypoints and targets here.
     #[arg(long)]
     pub overlay: Option<PathBuf>,
+    /// Where the 2D keypoints come from: `file` (the capture's
+    /// keypoints.json) or `model` (run `pose.model` on each view's colour
+    /// image, the person's region from depth).
+    #[arg(long, default_value = "file")]
+    pub keypoints: KeypointSource,
+    /// With `--keypoints model`: the model (default `pose.model`).
+    #[arg(long)]
+    pub model: Option<String>,
+}
+
+/// Source of the 2D keypoints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum KeypointSource {
+    File,
+    Model,
+}
+
+/// Replace the scene's keypoints by the model's; a view the model fails
+/// on gets none (the localizer then refuses what needs it) and a warning.
+#[cfg(feature = "onnx")]
+fn keypoints_from_model(
+    args: &Args,
+    cfg: &PleuraConfig,
+    capture: &pleura_camera::Capture,
+    scene: &mut pleura::scene::Scene,
+) -> Result<Vec<String>, Failure> {
+    let name = args.model.clone().unwrap_or_else(|| cfg.pose.model.clone());
+    let worker = super::pose::start_worker(cfg, std::slice::from_ref(&name))?;
+    let mut warnings = Vec::new();
+    for (view, sv) in capture.views.iter().zip(scene.views.iter_mut()) {
+        let (r, w) = super::pose::estimate_view(&worker, cfg, None, sv, &view.color);
+        warnings.extend(w);
+        match r {
+            Ok(r) => sv.keypoints = Some(pleura::pose::to_keypoints(&r.keypoints)),
+            Err(e) => {
+                warnings.push(format!("{}: pose model {name}: {e}", sv.name));
+                sv.keypoints = None;
+            }
+        }
+    }
+    scene.keypoint_model = Some(name);
+    Ok(warnings)
+}
+
+#[cfg(not(feature = "onnx"))]
+fn keypoints_from_model(
+    _: &Args,
+    _: &PleuraConfig,
+    _: &pleura_camera::Capture,
+    _: &mut pleura::scene::Scene,
+) -> Result<Vec<String>, Failure> {
+    Err(Failure::config(anyhow::anyhow!(
+        "--keypoints model needs pleura built with the `onnx` feature"
+    )))
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
@@ -34,9 +88,20 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let t_load = std::time::Instant::now();
     let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
-    let scene = pleura::ingest::scene_from_capture(&capture);
+    let mut scene = pleura::ingest::scene_from_capture(&capture);
+    let mut pose_warnings = Vec::new();
+    let mut pose_ms = None;
+    if args.keypoints == KeypointSource::Model {
+        let t = std::time::Instant::now();
+        pose_warnings = keypoints_from_model(args, cfg, &capture, &mut scene)?;
+        pose_ms = Some(t.elapsed().as_secs_f64() * 1e3);
+    }
     let mut loc = localize(&scene, &opts).map_err(Failure::data)?;
     loc.timing_ms.insert("load".to_owned(), load_ms);
+    if let Some(ms) = pose_ms {
+        loc.timing_ms.insert("pose".to_owned(), ms);
+    }
+    loc.warnings.extend(pose_warnings);
     for w in &loc.warnings {
         tracing::warn!("{w}");
     }

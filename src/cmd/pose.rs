@@ -137,6 +137,39 @@ type Done = (
     Option<String>,
 );
 
+/// With `pose.detector`: its person box (the one overlapping the depth box
+/// most) replaces the depth box; on failure the depth box stays.
+pub fn detect(
+    worker: &PoseWorker,
+    cfg: &PleuraConfig,
+    color: &ColorImage,
+    mut hint: PersonHint,
+) -> (PersonHint, Option<String>) {
+    if cfg.pose.detector.is_empty() {
+        return (hint, None);
+    }
+    match worker.estimate(Some(&cfg.pose.detector), owned(color), hint) {
+        Ok(PoseResult {
+            person_box: Some(b),
+            ..
+        }) => {
+            hint.bbox = Some(b);
+            (hint, None)
+        }
+        Ok(_) => (
+            hint,
+            Some(format!("detector {} returned no box", cfg.pose.detector)),
+        ),
+        Err(e) => (
+            hint,
+            Some(format!(
+                "detector {}: {e}; using the box from depth",
+                cfg.pose.detector
+            )),
+        ),
+    }
+}
+
 /// Run the model on one view and apply the shoulder gate.
 pub fn estimate_view(
     worker: &PoseWorker,
@@ -145,7 +178,12 @@ pub fn estimate_view(
     view: &SceneView,
     color: &ColorImage,
 ) -> (Result<PoseResult, PoseError>, Option<String>) {
-    let (hint, warning) = view_hint(cfg, view);
+    let (hint, w1) = view_hint(cfg, view);
+    let (hint, w2) = detect(worker, cfg, color, hint);
+    let warning = match (w1, w2) {
+        (Some(a), Some(b)) => Some(format!("{a}; {b}")),
+        (a, b) => a.or(b),
+    };
     let r = worker
         .estimate(model, owned(color), hint)
         .and_then(|r| require_shoulders(&r, cfg.pose.min_shoulder_confidence).map(|()| r));
@@ -277,6 +315,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             bbox: args.r#box.as_ref().map(|b| [b[0], b[1], b[2], b[3]]),
             ..PersonHint::default()
         };
+        let (hint, warning) = detect(&worker, cfg, &color, hint);
         let r = worker
             .estimate(None, owned(&color), hint)
             .and_then(|r| require_shoulders(&r, min_conf).map(|()| r));
@@ -284,7 +323,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             .input
             .file_stem()
             .map_or_else(|| "image".into(), |s| s.to_string_lossy().into_owned());
-        done.push((name, color, r, None));
+        done.push((name, color, r, warning));
     }
     let single = !args.input.is_dir();
     let mut code = 0u8;

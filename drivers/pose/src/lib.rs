@@ -99,6 +99,9 @@ pub struct PoseResult {
     pub provider: String,
     /// The crop(s) the model saw, for the overlay: `[cx, cy, w, h, rotation]`.
     pub crops: Vec<[f64; 5]>,
+    /// The person's box `[x, y, w, h]` when the model detects one
+    /// (single-stage models), for use as a detector.
+    pub person_box: Option<[f64; 4]>,
 }
 
 /// Why an estimate failed (each names its cause).
@@ -197,6 +200,7 @@ mod tests {
             timing_ms: BTreeMap::new(),
             provider: "cpu".into(),
             crops: vec![],
+            person_box: None,
         };
         assert!(require_shoulders(&r, 0.3).is_ok());
         r.keypoints[6][2] = 0.1;

@@ -56,6 +56,7 @@ pub fn estimate(
     let name = spec.name.as_str();
     let whole = [0.0, 0.0, f64::from(image.width), f64::from(image.height)];
     let mut crops = Vec::new();
+    let mut person_box = None;
     let model_points: Vec<[f64; 3]> = match spec.decoder {
         Decoder::Heatmap | Decoder::Simcc => {
             let crop = Crop::from_box(hint.bbox.unwrap_or(whole), spec.input, spec.padding);
@@ -127,6 +128,7 @@ pub fn estimate(
                 ))
             })?;
             t = clock.add("decode", t);
+            person_box = Some(person.bbox);
             person.keypoints.clone()
         }
         Decoder::Blazepose => {
@@ -168,6 +170,7 @@ pub fn estimate(
         timing_ms: clock.ms,
         provider: engine.provider().to_string(),
         crops,
+        person_box,
     })
 }
 
@@ -251,6 +254,53 @@ mod tests {
         };
         let r = estimate(&mut Fixed(vec![], 0), &spec, short, &PersonHint::default());
         assert!(matches!(r, Err(PoseError::BadImage { .. })), "{r:?}");
+    }
+
+    #[test]
+    fn yolo_reports_the_person_box_and_no_person_is_an_error() {
+        let mut spec = heatmap_spec();
+        spec.decoder = Decoder::Yolo;
+        spec.input = [64, 64];
+        // One anchor: a person box centred in the 64 × 64 letterbox of a
+        // 64 × 48 image (8 px bars above and below).
+        let fields = 5 + 3 * 17;
+        let mut data = vec![0f32; fields];
+        data[..5].copy_from_slice(&[32.0, 32.0, 20.0, 30.0, 0.9]);
+        for j in 0..17 {
+            data[5 + 3 * j..8 + 3 * j].copy_from_slice(&[30.0, 20.0 + j as f32, 0.8]);
+        }
+        let out = Output {
+            name: "output0".into(),
+            shape: vec![1, fields, 1],
+            data,
+        };
+        let px = vec![0u8; 64 * 48 * 3];
+        let img = RgbImage {
+            width: 64,
+            height: 48,
+            rgb: &px,
+        };
+        let r = estimate(
+            &mut Fixed(vec![out.clone()], 0),
+            &spec,
+            img,
+            &PersonHint::default(),
+        )
+        .expect("ok");
+        let b = r.person_box.expect("box");
+        assert!(
+            (b[0] - 22.0).abs() < 0.51 && (b[1] - 9.0).abs() < 0.51 && (b[2] - 20.0).abs() < 1e-9,
+            "{b:?}"
+        );
+        assert!(
+            (r.keypoints[3][1] - 15.0).abs() < 0.51,
+            "{:?}",
+            r.keypoints[3]
+        );
+        let mut low = out;
+        low.data[4] = 0.1;
+        let r = estimate(&mut Fixed(vec![low], 0), &spec, img, &PersonHint::default());
+        assert!(matches!(r, Err(PoseError::NoPerson(_))), "{r:?}");
     }
 
     #[test]

@@ -56,7 +56,7 @@ fn hip_offset_m() -> f64 {
     0.15
 }
 fn roi_iterations() -> usize {
-    1
+    0
 }
 fn box_scale() -> f64 {
     3.4
