@@ -55,6 +55,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         let mut provider = String::new();
         let mut infer_ms = Vec::new();
         let mut failure = None;
+        let mut no_person = 0usize;
         for run in 0..=args.runs.max(1) {
             let t = Instant::now();
             for (v, h) in capture.views.iter().zip(&hints) {
@@ -65,6 +66,13 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
                         if run > 0 {
                             per_image.push(t1.elapsed().as_secs_f64() * 1e3);
                             infer_ms.push(r.timing_ms.get("infer").copied().unwrap_or(f64::NAN));
+                        }
+                    }
+                    // The model ran and saw nobody: still a timed run.
+                    Err(pleura_pose::PoseError::NoPerson(_)) => {
+                        if run > 0 {
+                            per_image.push(t1.elapsed().as_secs_f64() * 1e3);
+                            no_person += 1;
                         }
                     }
                     Err(e) => failure = Some(e.to_string()),
@@ -85,7 +93,11 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         per_image.sort_by(f64::total_cmp);
         both.sort_by(f64::total_cmp);
         let mean = per_image.iter().sum::<f64>() / per_image.len() as f64;
-        let infer = infer_ms.iter().sum::<f64>() / infer_ms.len() as f64;
+        let infer = if infer_ms.is_empty() {
+            f64::NAN
+        } else {
+            infer_ms.iter().sum::<f64>() / infer_ms.len() as f64
+        };
         let both_median = pct(&both, 0.5);
         rows.push(json!({
             "model": name,
@@ -98,6 +110,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             "throughput_images_per_s": 1e3 / mean,
             "goal_both_views_ms": GOAL_BOTH_VIEWS_MS,
             "ratio_to_goal": both_median / GOAL_BOTH_VIEWS_MS,
+            "images_without_a_person": no_person,
         }));
     }
     if args.json {
@@ -126,6 +139,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
                 r["throughput_images_per_s"].as_f64().unwrap_or(f64::NAN),
                 r["ratio_to_goal"].as_f64().unwrap_or(f64::NAN),
             );
+        }
+        for r in &rows {
+            if let Some(n) = r["images_without_a_person"].as_u64().filter(|n| *n > 0) {
+                println!(
+                    "note: {}: no person found in {n} of the timed images (timed all the same)",
+                    r["model"].as_str().unwrap_or("?")
+                );
+            }
         }
         println!("goal: both views <= {GOAL_BOTH_VIEWS_MS} ms on 2 CPU cores ('x goal' = both-views median / goal)");
     }

@@ -243,26 +243,8 @@ pub struct Body {
     pub target_xy: BTreeMap<String, [f64; 2]>,
 }
 
-/// COCO-17 names in index order.
-pub const COCO_NAMES: [&str; 17] = [
-    "nose",
-    "left_eye",
-    "right_eye",
-    "left_ear",
-    "right_ear",
-    "left_shoulder",
-    "right_shoulder",
-    "left_elbow",
-    "right_elbow",
-    "left_wrist",
-    "right_wrist",
-    "left_hip",
-    "right_hip",
-    "left_knee",
-    "right_knee",
-    "left_ankle",
-    "right_ankle",
-];
+/// COCO-17 names in index order (one list, the pose crate's).
+pub use pleura_pose::COCO_NAMES;
 
 fn p(x: f64, y: f64, z: f64) -> Point3<f64> {
     Point3::new(x, y, z)

@@ -113,30 +113,11 @@ pub fn decode(model: &str, outputs: &[Output], crop: &Crop) -> Result<Landmarks,
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::crop::{ChannelOrder, Layout};
-    use crate::spec::{Decoder, KeypointOrder};
 
     pub(crate) fn spec() -> ModelSpec {
         ModelSpec {
-            name: "bp".into(),
-            path: "x.onnx".into(),
-            decoder: Decoder::Blazepose,
-            input: [256, 256],
-            mean: [0.0; 3],
-            std: [1.0; 3],
-            channel_order: ChannelOrder::Rgb,
-            layout: Layout::Nhwc,
-            keypoints: KeypointOrder::Blazepose33,
-            padding: 1.25,
-            flip_test: false,
-            refine: crate::heatmap::Refine::Dark,
-            simcc_split_ratio: 2.0,
-            score_threshold: 0.25,
-            nms_iou: 0.65,
-            body_radius_m: 0.85,
-            hip_offset_m: 0.15,
             roi_iterations: 1,
-            box_scale: 3.4,
+            ..ModelSpec::blazepose("bp", "x.onnx")
         }
     }
 

@@ -177,9 +177,6 @@ pub fn estimate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::crop::{ChannelOrder, Layout};
-    use crate::heatmap::Refine;
-    use crate::spec::KeypointOrder;
 
     /// An engine that answers with fixed outputs and counts its runs.
     struct Fixed(Vec<Output>, usize);
@@ -195,25 +192,8 @@ mod tests {
 
     fn heatmap_spec() -> ModelSpec {
         ModelSpec {
-            name: "hm".into(),
-            path: "x.onnx".into(),
-            decoder: Decoder::Heatmap,
-            input: [192, 256],
-            mean: [0.485, 0.456, 0.406],
-            std: [0.229, 0.224, 0.225],
-            channel_order: ChannelOrder::Rgb,
-            layout: Layout::Nchw,
-            keypoints: KeypointOrder::Coco17,
-            padding: 1.25,
             flip_test: true,
-            refine: Refine::Dark,
-            simcc_split_ratio: 2.0,
-            score_threshold: 0.25,
-            nms_iou: 0.65,
-            body_radius_m: 0.85,
-            hip_offset_m: 0.15,
-            roi_iterations: 1,
-            box_scale: 3.4,
+            ..ModelSpec::heatmap("hm", "x.onnx")
         }
     }
 

@@ -132,15 +132,30 @@ impl ModelSpec {
     #[must_use]
     pub fn blazepose(name: &str, path: &str) -> Self {
         Self {
-            name: name.into(),
-            path: path.into(),
             decoder: Decoder::Blazepose,
             input: [256, 256],
             mean: [0.0; 3],
             std: [1.0; 3],
-            channel_order: ChannelOrder::Rgb,
             layout: Layout::Nhwc,
             keypoints: KeypointOrder::Blazepose33,
+            ..Self::heatmap(name, path)
+        }
+    }
+
+    /// A top-down heatmap model as `ViTPose`/`HRNet` exports come:
+    /// 192 × 256 NCHW RGB, `ImageNet` mean/std, COCO-17, DARK, no flip test.
+    #[must_use]
+    pub fn heatmap(name: &str, path: &str) -> Self {
+        Self {
+            name: name.into(),
+            path: path.into(),
+            decoder: Decoder::Heatmap,
+            input: [192, 256],
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+            channel_order: ChannelOrder::Rgb,
+            layout: Layout::Nchw,
+            keypoints: KeypointOrder::Coco17,
             padding: padding(),
             flip_test: false,
             refine: refine(),

@@ -6,12 +6,11 @@
 
 use std::path::PathBuf;
 
-use pleura_pose::crop::{ChannelOrder, Layout};
-use pleura_pose::heatmap::Refine;
+use pleura_pose::crop::Layout;
 use pleura_pose::onnx::{
     default_model_dir, library_from_manifest, OnnxEstimator, Provider, RuntimeOptions,
 };
-use pleura_pose::spec::{Decoder, KeypointOrder, ModelSpec};
+use pleura_pose::spec::ModelSpec;
 use pleura_pose::worker::{OwnedImage, PoseWorker};
 use pleura_pose::{PersonHint, PoseError, PoseEstimator};
 
@@ -33,19 +32,8 @@ fn setup() -> (PathBuf, RuntimeOptions) {
 
 fn dots_spec(flip: bool) -> ModelSpec {
     ModelSpec {
-        name: "dots".into(),
-        path: "test/dots_heatmap.onnx".into(),
-        decoder: Decoder::Heatmap,
-        input: [192, 256],
-        mean: [0.485, 0.456, 0.406],
-        std: [0.229, 0.224, 0.225],
-        channel_order: ChannelOrder::Rgb,
-        layout: Layout::Nchw,
-        keypoints: KeypointOrder::Coco17,
-        padding: 1.25,
         flip_test: flip,
-        refine: Refine::Dark,
-        ..ModelSpec::blazepose("dots", "test/dots_heatmap.onnx")
+        ..ModelSpec::heatmap("dots", "test/dots_heatmap.onnx")
     }
 }
 
