@@ -222,3 +222,57 @@ fn missing_model_and_wrong_input_shape_exit_64_naming_the_cause() {
     let out = pleura(&["pose", png.to_str().expect("utf-8"), "--model", "nosuch"]);
     assert_eq!(out.status.code(), Some(64), "{}", text(&out));
 }
+
+#[test]
+fn cuda_asked_for_on_a_cpu_runtime_says_so_loudly_and_runs_on_the_cpu() {
+    let d = tmp("cuda");
+    let png = d.join("blank.png");
+    image::RgbImage::from_pixel(64, 48, image::Rgb([128, 128, 128]))
+        .save(&png)
+        .expect("png");
+    let cfg = d.join("cuda.toml");
+    write(&cfg, "[pose]\nprovider = \"cuda\"\n");
+    let out = pleura(&[
+        "--config",
+        cfg.to_str().expect("utf-8"),
+        "pose",
+        png.to_str().expect("utf-8"),
+    ]);
+    // No person in a blank image (exit 3), but the model ran: on the CPU.
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("RUNNING ON CPU") && err.contains("no CUDA provider"),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_unloadable_runtime_library_exits_64_naming_it() {
+    let d = tmp("runtime");
+    let png = d.join("img.png");
+    image::RgbImage::from_pixel(64, 48, image::Rgb([0, 0, 0]))
+        .save(&png)
+        .expect("png");
+    let fake = d.join("libonnxruntime.so.1.22.1");
+    write(&fake, "not a shared library");
+    for lib in [
+        fake.display().to_string(),
+        d.join("missing.so").display().to_string(),
+    ] {
+        let cfg = d.join("rt.toml");
+        write(&cfg, &format!("[pose]\nonnxruntime = \"{lib}\"\n"));
+        let out = pleura(&[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "pose",
+            png.to_str().expect("utf-8"),
+        ]);
+        assert_eq!(out.status.code(), Some(64), "{}", text(&out));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("ONNX Runtime cannot be loaded") && err.contains(&lib),
+            "{err}"
+        );
+    }
+}

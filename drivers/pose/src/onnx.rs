@@ -58,8 +58,12 @@ pub fn init_runtime(library: &Path) -> Result<String, PoseError> {
                         .into(),
                 ));
             }
-            // `ort` panics when the library cannot be opened or is too old.
+            // `ort` panics when the library cannot be opened or is too old;
+            // the panic becomes this error (the default hook's backtrace is
+            // silenced for the once-per-process load).
             let lib = library.to_path_buf();
+            let hook = std::panic::take_hook();
+            std::panic::set_hook(Box::new(|_| {}));
             let r = catch_unwind(AssertUnwindSafe(move || {
                 let committed = ort::init_from(lib.display().to_string())
                     .with_name("pleura")
@@ -73,6 +77,7 @@ pub fn init_runtime(library: &Path) -> Result<String, PoseError> {
                         .to_string()
                 })
             }));
+            std::panic::set_hook(hook);
             match r {
                 Ok(Ok(v)) => {
                     tracing::info!(library = %path, version = %v, "ONNX Runtime loaded");
