@@ -300,3 +300,61 @@ fn skipping_colour_changes_nothing_else() {
     assert_eq!(a.keypoint_sets, b.keypoint_sets);
     assert_eq!(a.capture.truth, b.capture.truth);
 }
+
+#[test]
+fn the_person_hint_points_to_the_head_and_scales_like_the_body() {
+    use nalgebra::Vector3;
+    use pleura::pose::hint::person_hint;
+    use pleura::pose::person::DepthBoxOptions;
+    let cfg = small_config();
+    let sc = render_subject(&cfg, 3, 5, SynthPosture::Front);
+    let truth = sc.capture.truth.as_ref().expect("truth");
+    let scene = pleura::ingest::scene_from_capture(&sc.capture);
+    let k = |j: &str| Point3::from(truth.keypoints_in_base[j]);
+    let mid = |a: &str, b: &str| Point3::from((k(a).coords + k(b).coords) / 2.0);
+    // Feet → head in the base frame, from the truth joints.
+    let head = mid("left_shoulder", "right_shoulder") - mid("left_hip", "right_hip");
+    for v in &scene.views {
+        let (hint, region) = person_hint(
+            v,
+            Some(Vector3::new(head.x, head.y, 0.0)),
+            &DepthBoxOptions::default(),
+        )
+        .expect("a person");
+        let cfb = inverse(&v.base_from_color).expect("rigid");
+        let px = |p: Point3<f64>| {
+            v.color_camera
+                .project(&transform_point(&cfb, &p))
+                .expect("projects")
+        };
+        // Independent check: the image direction hips → shoulders.
+        let d = px(mid("left_shoulder", "right_shoulder")) - px(mid("left_hip", "right_hip"));
+        let d = d / d.norm();
+        let h = hint.head_direction.expect("projected");
+        let angle = (d.x * h[0] + d.y * h[1])
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
+        assert!(
+            angle < 20.0,
+            "{}: head direction {h:?} vs hips→shoulders {d:?}: {angle:.1}°",
+            v.name
+        );
+        // Scale: the shoulder width in pixels ≈ metres × pixels per metre.
+        let w_m = (k("left_shoulder") - k("right_shoulder")).norm();
+        let w_px = (px(k("left_shoulder")) - px(k("right_shoulder"))).norm();
+        let ppm = hint.pixels_per_metre.expect("scale");
+        assert!(
+            (w_m * ppm / w_px - 1.0).abs() < 0.3,
+            "{}: {w_m} m × {ppm} px/m vs {w_px} px",
+            v.name
+        );
+        assert!(
+            region.share > 0.05 && region.median_depth_m > 0.3,
+            "{region:?}"
+        );
+        // Without a configured direction: none (the model then assumes up).
+        let (plain, _) = person_hint(v, None, &DepthBoxOptions::default()).expect("a person");
+        assert!(plain.head_direction.is_none());
+    }
+}
