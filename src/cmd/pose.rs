@@ -284,7 +284,10 @@ fn exit_for(e: &PoseError) -> u8 {
         | PoseError::InputShape { .. }
         | PoseError::Config(_)
         | PoseError::UnknownModel(_) => crate::EXIT_CONFIG,
-        _ => 1,
+        PoseError::BadOutput { .. }
+        | PoseError::NonFinite { .. }
+        | PoseError::Inference { .. }
+        | PoseError::WorkerGone(_) => 1,
     }
 }
 

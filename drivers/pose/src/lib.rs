@@ -156,6 +156,29 @@ pub enum PoseError {
     WorkerGone(String),
 }
 
+impl PoseError {
+    /// Whether the next frame may succeed where this one failed (the
+    /// person moved, the view was poor); `false` for set-up faults that
+    /// need an operator.
+    #[must_use]
+    pub fn is_retryable(&self) -> bool {
+        match self {
+            Self::BadImage { .. }
+            | Self::NoPerson(_)
+            | Self::LowConfidence { .. }
+            | Self::Inference { .. } => true,
+            Self::ModelFile { .. }
+            | Self::Runtime { .. }
+            | Self::InputShape { .. }
+            | Self::BadOutput { .. }
+            | Self::NonFinite { .. }
+            | Self::Config(_)
+            | Self::UnknownModel(_)
+            | Self::WorkerGone(_) => false,
+        }
+    }
+}
+
 /// A pose model: one image (and what is known of the person) in, COCO-17
 /// keypoints out.
 pub trait PoseEstimator {

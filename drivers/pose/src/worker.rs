@@ -1,7 +1,7 @@
 //! The pose worker: a dedicated, named thread (`pleura-pose`) that owns the
 //! ONNX Runtime sessions, so inference never runs on an async runtime or a
-//! control loop. Requests go in over a channel with their own reply
-//! channel; a failed or panicking estimate is reported to its caller and the
+//! control loop. Requests go in over a bounded channel ([`QUEUE`]; a full
+//! queue blocks the caller) with their own reply channel; a failed or panicking estimate is reported to its caller and the
 //! worker carries on with the next request. A model that failed to load
 //! stays failed (its error is returned for every request naming it); the
 //! others keep working.
@@ -9,7 +9,7 @@
 use std::collections::BTreeMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
-use std::sync::mpsc::{channel, Receiver, Sender};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::thread::JoinHandle;
 
 use crate::onnx::{OnnxEstimator, RuntimeOptions};
@@ -35,19 +35,23 @@ impl OwnedImage {
     }
 }
 
+/// Requests the worker holds before callers block (back-pressure: one
+/// estimate per camera view in flight, no unbounded queue).
+pub const QUEUE: usize = 4;
+
 enum Job {
     Estimate {
         model: String,
         image: OwnedImage,
         hint: PersonHint,
-        reply: Sender<Result<PoseResult, PoseError>>,
+        reply: SyncSender<Result<PoseResult, PoseError>>,
     },
-    Status(Sender<BTreeMap<String, Result<String, PoseError>>>),
+    Status(SyncSender<BTreeMap<String, Result<String, PoseError>>>),
 }
 
 /// Handle to the worker thread; dropping it stops the thread.
 pub struct PoseWorker {
-    tx: Option<Sender<Job>>,
+    tx: Option<SyncSender<Job>>,
     handle: Option<JoinHandle<()>>,
     default_model: String,
 }
@@ -65,6 +69,7 @@ fn serve(rx: &Receiver<Job>, mut slots: BTreeMap<String, Slot>) {
                 hint,
                 reply,
             } => {
+                let _span = tracing::info_span!("pose_estimate", model = %model).entered();
                 let result = match slots.get_mut(&model) {
                     None => Err(PoseError::UnknownModel(model.clone())),
                     Some(Slot { estimator: Err(e) }) => Err(e.clone()),
@@ -120,7 +125,7 @@ impl PoseWorker {
         if !models.iter().any(|m| m.name == default_model) {
             return Err(PoseError::UnknownModel(default_model.into()));
         }
-        let (tx, rx) = channel::<Job>();
+        let (tx, rx) = sync_channel::<Job>(QUEUE);
         let handle = std::thread::Builder::new()
             .name("pleura-pose".into())
             .spawn(move || {
@@ -152,7 +157,7 @@ impl PoseWorker {
         image: OwnedImage,
         hint: PersonHint,
     ) -> Result<PoseResult, PoseError> {
-        let (reply, answer) = channel();
+        let (reply, answer) = sync_channel(1);
         let gone = || PoseError::WorkerGone("the pose thread has exited".into());
         self.tx
             .as_ref()
@@ -169,7 +174,7 @@ impl PoseWorker {
 
     /// Each model: `Ok("ready")` or why it cannot be used.
     pub fn status(&self) -> Result<BTreeMap<String, Result<String, PoseError>>, PoseError> {
-        let (reply, answer) = channel();
+        let (reply, answer) = sync_channel(1);
         let gone = || PoseError::WorkerGone("the pose thread has exited".into());
         self.tx
             .as_ref()
