@@ -134,6 +134,14 @@ impl PoseConfig {
     }
 }
 
+/// `[motion]`: the safety envelope and the approach to a target.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionConfig {
+    pub envelope: crate::motion::envelope::EnvelopeConfig,
+    pub approach: crate::motion::plan::ApproachConfig,
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -143,6 +151,8 @@ pub struct PleuraConfig {
     pub synth: crate::synth::SynthConfig,
     /// Pose inference.
     pub pose: PoseConfig,
+    /// Motion safety.
+    pub motion: MotionConfig,
 }
 
 impl PleuraConfig {
@@ -156,6 +166,12 @@ impl PleuraConfig {
         cfg.options(RatioSet::REFERENCE_DEFAULT)?;
         cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
         cfg.pose.validate().map_err(|e| format!("[pose]: {e}"))?;
+        crate::motion::envelope::Envelope::new(cfg.motion.envelope)
+            .map_err(|e| format!("[motion.envelope]: {e}"))?;
+        cfg.motion
+            .approach
+            .validate()
+            .map_err(|e| format!("[motion.approach]: {e}"))?;
         Ok(cfg)
     }
 
@@ -211,6 +227,8 @@ mod tests {
             "[pose]\nmodel = \"nosuch\"\n",
             "[pose]\ndetector = \"blazepose-full\"\n",
             "[pose]\nthreads = 0\n",
+            "[motion.envelope]\nmax_speed_mps = 1.0\n",
+            "[motion.approach]\ncontact_force_n = 140.0\n",
             "[pose]\nhead_direction_in_base = [0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
             "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",

@@ -9,6 +9,7 @@ pub mod eval;
 pub mod geometry;
 pub mod ingest;
 pub mod method;
+pub mod motion;
 pub mod overlay;
 pub mod pose;
 pub mod scene;
