@@ -4,6 +4,7 @@
 //! [`envelope::ValidatedMove`]s.
 
 pub mod envelope;
+pub mod executor;
 pub mod plan;
 
 #[cfg(test)]

@@ -209,8 +209,8 @@ impl Robot for SimRobot {
     fn start_linear(&mut self, m: &LinearMove) -> Result<(), RobotError> {
         self.active()?;
         self.log.push(format!(
-            "moveL {:?} v={} a={}",
-            m.pose, m.speed_mps, m.accel_mps2
+            "t={:.3} moveL {:?} v={} a={}",
+            self.now_s, m.pose, m.speed_mps, m.accel_mps2
         ));
         self.kin.start_linear(m, self.now_s);
         Ok(())
@@ -219,8 +219,8 @@ impl Robot for SimRobot {
     fn start_contact(&mut self, c: &ContactSearch) -> Result<(), RobotError> {
         self.active()?;
         self.log.push(format!(
-            "moveUntilContact {:?} v={} F={}",
-            c.direction, c.speed_mps, c.force_limit_n
+            "t={:.3} moveUntilContact {:?} v={} F={}",
+            self.now_s, c.direction, c.speed_mps, c.force_limit_n
         ));
         self.kin.start_contact(c, self.now_s);
         Ok(())
@@ -231,7 +231,8 @@ impl Robot for SimRobot {
         if !self.connected {
             return Err(RobotError::ConnectionLost("simulated disconnect".into()));
         }
-        self.log.push(format!("stopL {decel_mps2}"));
+        self.log
+            .push(format!("t={:.3} stopL {decel_mps2}", self.now_s));
         self.kin.stop(decel_mps2, self.now_s);
         Ok(())
     }
