@@ -44,6 +44,8 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Time synth + fit + leave-one-out evaluation of N subjects in memory.
     BenchEval(cmd::bench_eval::Args),
+    /// Run the fake UR controller (dashboard, script and RTDE servers).
+    SimUr(cmd::sim_ur::Args),
     /// Run a pose model on an image or a capture's views.
     #[cfg(feature = "onnx")]
     Pose(cmd::pose::Args),
@@ -76,6 +78,7 @@ fn main() -> ExitCode {
         Command::Fit(a) => cmd::fit::run(&a, &cfg),
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
+        Command::SimUr(a) => cmd::sim_ur::run(&a),
         #[cfg(feature = "onnx")]
         Command::Pose(a) => cmd::pose::run(&a, &cfg),
         #[cfg(feature = "onnx")]

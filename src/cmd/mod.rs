@@ -13,6 +13,7 @@ pub mod pool;
 #[cfg(feature = "onnx")]
 pub mod pose;
 pub mod progress;
+pub mod sim_ur;
 pub mod synth;
 
 use std::path::Path;

@@ -10,6 +10,9 @@
 //! radians), as UR controllers speak them. Drivers do not validate poses:
 //! the core's safety envelope does, before any call here.
 
+#![allow(clippy::doc_markdown)] // ur_rtde, UR3e, URScript names are prose here
+
+pub mod fake_ur;
 pub mod motion;
 pub mod sim;
 

@@ -1,0 +1,472 @@
+//! The fake controller's sockets and threads: one listener per port, one
+//! thread per connection (plus one streaming thread per RTDE connection),
+//! and the physics thread ticking the controller every 2 ms. All named.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{IpAddr, Ipv4Addr, Shutdown, SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use super::controller::{Controller, ControllerSnapshot};
+use super::wire::{
+    self, input_type, names, output_type, read_package, write_package, DataType, Value,
+};
+use crate::sim::FaultPlan;
+use crate::Pose6;
+
+/// How the fake is set up.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FakeUrConfig {
+    /// Loopback address to bind (ur_rtde's ports are fixed, so parallel
+    /// fakes use 127.0.0.N).
+    pub host: IpAddr,
+    /// 0 = an ephemeral port (tests of the fake itself).
+    pub dashboard_port: u16,
+    pub script_port: u16,
+    pub rtde_port: u16,
+    pub start_pose: Pose6,
+    pub faults: FaultPlan,
+    /// UR3e reach (m).
+    pub reach_m: f64,
+    /// Force that ends `moveUntilContact` (N).
+    pub contact_threshold_n: f64,
+    /// Reported `major.minor.bugfix.build` (≥ 5.4 or ur_rtde drops registers).
+    pub version: [u32; 4],
+    pub serial: String,
+    pub tick_s: f64,
+}
+
+impl Default for FakeUrConfig {
+    fn default() -> Self {
+        Self {
+            host: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            dashboard_port: 29999,
+            script_port: 30003,
+            rtde_port: 30004,
+            start_pose: [0.3, 0.0, 0.3, std::f64::consts::PI, 0.0, 0.0],
+            faults: FaultPlan::default(),
+            reach_m: 0.5,
+            contact_threshold_n: 10.0,
+            version: [5, 11, 1, 108_318],
+            serial: "20235500001".into(),
+            tick_s: 0.002,
+        }
+    }
+}
+
+struct Shared {
+    ctrl: Mutex<Controller>,
+    changed: Condvar,
+    quit: AtomicBool,
+    streams: Mutex<Vec<TcpStream>>,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, Controller> {
+        self.ctrl
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn track(&self, s: &TcpStream) {
+        if let Ok(c) = s.try_clone() {
+            self.streams
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .push(c);
+        }
+    }
+
+    fn cut_all(&self) {
+        for s in self
+            .streams
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .drain(..)
+        {
+            let _ = s.shutdown(Shutdown::Both);
+        }
+    }
+}
+
+/// A running fake controller; dropping it stops every thread.
+pub struct FakeUr {
+    shared: Arc<Shared>,
+    threads: Vec<JoinHandle<()>>,
+    /// Where each server listens.
+    pub dashboard_addr: SocketAddr,
+    pub script_addr: SocketAddr,
+    pub rtde_addr: SocketAddr,
+}
+
+fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> std::io::Result<JoinHandle<()>> {
+    std::thread::Builder::new().name(name.into()).spawn(f)
+}
+
+impl FakeUr {
+    /// Bind the three ports and start.
+    pub fn start(cfg: &FakeUrConfig) -> std::io::Result<Self> {
+        let shared = Arc::new(Shared {
+            ctrl: Mutex::new(Controller::new(
+                cfg.start_pose,
+                cfg.faults.clone(),
+                cfg.reach_m,
+                cfg.contact_threshold_n,
+            )),
+            changed: Condvar::new(),
+            quit: AtomicBool::new(false),
+            streams: Mutex::new(Vec::new()),
+        });
+        let bind = |port| TcpListener::bind(SocketAddr::new(cfg.host, port));
+        let (dash, script, rtde) = (
+            bind(cfg.dashboard_port)?,
+            bind(cfg.script_port)?,
+            bind(cfg.rtde_port)?,
+        );
+        let (dashboard_addr, script_addr, rtde_addr) =
+            (dash.local_addr()?, script.local_addr()?, rtde.local_addr()?);
+        let mut threads = Vec::new();
+        {
+            let sh = shared.clone();
+            let tick = cfg.tick_s;
+            threads.push(spawn("fake-ur-physics", move || physics(&sh, tick))?);
+        }
+        let version = format!(
+            "{}.{}.{}.{}",
+            cfg.version[0], cfg.version[1], cfg.version[2], cfg.version[3]
+        );
+        for (listener, kind) in [(dash, "dashboard"), (script, "script"), (rtde, "rtde")] {
+            listener.set_nonblocking(true)?;
+            let sh = shared.clone();
+            let (version, serial, ver) = (version.clone(), cfg.serial.clone(), cfg.version);
+            threads.push(spawn(&format!("fake-ur-{kind}"), move || {
+                accept_loop(&listener, &sh, kind, &version, &serial, ver);
+            })?);
+        }
+        Ok(Self {
+            shared,
+            threads,
+            dashboard_addr,
+            script_addr,
+            rtde_addr,
+        })
+    }
+
+    /// The controller's state now.
+    #[must_use]
+    pub fn snapshot(&self) -> ControllerSnapshot {
+        self.shared.lock().snapshot()
+    }
+
+    /// Wait until `pred` holds (checked on every tick); `false` on timeout.
+    pub fn wait_for(
+        &self,
+        timeout: Duration,
+        mut pred: impl FnMut(&ControllerSnapshot) -> bool,
+    ) -> bool {
+        let deadline = Instant::now() + timeout;
+        let mut g = self.shared.lock();
+        loop {
+            if pred(&g.snapshot()) {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            g = self
+                .shared
+                .changed
+                .wait_timeout(g, deadline - now)
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .0;
+        }
+    }
+
+    /// Change the fault plan while running (times are controller time).
+    pub fn set_faults(&self, f: FaultPlan) {
+        self.shared.lock().faults = f;
+    }
+}
+
+impl Drop for FakeUr {
+    fn drop(&mut self) {
+        self.shared.quit.store(true, Ordering::SeqCst);
+        self.shared.cut_all();
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+fn physics(sh: &Shared, tick: f64) {
+    let start = Instant::now();
+    let mut n: u64 = 0;
+    while !sh.quit.load(Ordering::SeqCst) {
+        n += 1;
+        let due = start + Duration::from_secs_f64(tick * n as f64);
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let offline = {
+            let mut c = sh.lock();
+            c.tick(tick);
+            c.offline
+        };
+        if offline {
+            sh.cut_all();
+        }
+        sh.changed.notify_all();
+    }
+}
+
+fn accept_loop(
+    l: &TcpListener,
+    sh: &Arc<Shared>,
+    kind: &'static str,
+    version: &str,
+    serial: &str,
+    ver: [u32; 4],
+) {
+    while !sh.quit.load(Ordering::SeqCst) {
+        match l.accept() {
+            Ok((s, _)) => {
+                if sh.lock().offline {
+                    let _ = s.shutdown(Shutdown::Both);
+                    continue;
+                }
+                let _ = s.set_nonblocking(false);
+                let _ = s.set_nodelay(true);
+                sh.track(&s);
+                let sh = sh.clone();
+                let (version, serial) = (version.to_string(), serial.to_string());
+                let _ = spawn(&format!("fake-ur-{kind}-conn"), move || {
+                    let _ = match kind {
+                        "dashboard" => dashboard(s, &sh, &version, &serial),
+                        "script" => script(s, &sh),
+                        _ => rtde(s, &sh, ver),
+                    };
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(Duration::from_millis(2))
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(10)),
+        }
+    }
+}
+
+fn dashboard(s: TcpStream, sh: &Shared, version: &str, serial: &str) -> std::io::Result<()> {
+    let mut w = s.try_clone()?;
+    w.write_all(b"Connected: Universal Robots Dashboard Server\n")?;
+    for line in BufReader::new(s).lines() {
+        let line = line?;
+        let reply = sh.lock().dashboard(&line, serial, version);
+        w.write_all(reply.as_bytes())?;
+        w.write_all(b"\n")?;
+    }
+    Ok(())
+}
+
+fn script(mut s: TcpStream, sh: &Shared) -> std::io::Result<()> {
+    // A script is complete when the client pauses (50 ms) or closes.
+    s.set_read_timeout(Some(Duration::from_millis(50)))?;
+    let mut buf = Vec::new();
+    let mut chunk = vec![0u8; 65536];
+    loop {
+        match s.read(&mut chunk) {
+            Ok(0) => break,
+            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                if !buf.is_empty() {
+                    sh.lock().script_uploaded(buf.len());
+                    buf.clear();
+                }
+                if sh.quit.load(Ordering::SeqCst) {
+                    break;
+                }
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    if !buf.is_empty() {
+        sh.lock().script_uploaded(buf.len());
+    }
+    Ok(())
+}
+
+type Recipe = Vec<(String, DataType)>;
+
+fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
+    let writer = Arc::new(Mutex::new(s.try_clone()?));
+    let send = |kind: u8, payload: &[u8]| -> std::io::Result<()> {
+        let mut w = writer
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        write_package(&mut *w, kind, payload)
+    };
+    let mut reader = BufReader::new(s);
+    // Output and input recipes are numbered separately, each from 1.
+    let (mut next_output_id, mut next_input_id): (u8, u8) = (1, 1);
+    let mut inputs: Vec<(u8, Recipe)> = Vec::new();
+    let mut output: Option<(u8, Recipe, f64)> = None;
+    let streaming = Arc::new(AtomicBool::new(false));
+    let mut streamer: Option<JoinHandle<()>> = None;
+    while let Some((kind, p)) = read_package(&mut reader)? {
+        match kind {
+            wire::REQUEST_PROTOCOL_VERSION => {
+                let v = p.get(..2).map_or(0, |b| u16::from_be_bytes([b[0], b[1]]));
+                send(kind, &[u8::from(v == 2)])?;
+            }
+            wire::GET_URCONTROL_VERSION => {
+                let mut b = Vec::new();
+                for x in ver {
+                    b.extend_from_slice(&x.to_be_bytes());
+                }
+                send(kind, &b)?;
+            }
+            wire::SETUP_OUTPUTS => {
+                let freq = p.get(..8).map_or(125.0, |b| {
+                    f64::from_be_bytes(b.try_into().unwrap_or_default())
+                });
+                let vars = names(p.get(8..).unwrap_or_default());
+                let types: Vec<Option<DataType>> = vars.iter().map(|n| output_type(n)).collect();
+                let text: Vec<&str> = types
+                    .iter()
+                    .map(|t| t.map_or("NOT_FOUND", DataType::name))
+                    .collect();
+                let ok = types.iter().all(Option::is_some) && !vars.is_empty();
+                let id = if ok { next_output_id } else { 0 };
+                let mut reply = vec![id];
+                reply.extend_from_slice(text.join(",").as_bytes());
+                send(kind, &reply)?;
+                if ok {
+                    next_output_id = next_output_id.wrapping_add(1);
+                    let recipe = vars.into_iter().zip(types.into_iter().flatten()).collect();
+                    output = Some((id, recipe, freq.clamp(1.0, 500.0)));
+                }
+            }
+            wire::SETUP_INPUTS => {
+                let vars = names(&p);
+                let types: Vec<Option<DataType>> = vars.iter().map(|n| input_type(n)).collect();
+                let text: Vec<&str> = types
+                    .iter()
+                    .map(|t| t.map_or("NOT_FOUND", DataType::name))
+                    .collect();
+                let ok = types.iter().all(Option::is_some) && !vars.is_empty();
+                let id = if ok { next_input_id } else { 0 };
+                let mut reply = vec![id];
+                reply.extend_from_slice(text.join(",").as_bytes());
+                send(kind, &reply)?;
+                if ok {
+                    next_input_id = next_input_id.wrapping_add(1);
+                    inputs.push((
+                        id,
+                        vars.into_iter().zip(types.into_iter().flatten()).collect(),
+                    ));
+                }
+            }
+            wire::START => {
+                let ok = output.is_some();
+                send(kind, &[u8::from(ok)])?;
+                if let (true, Some((id, recipe, freq))) = (ok, output.clone()) {
+                    streaming.store(true, Ordering::SeqCst);
+                    if streamer.is_none() {
+                        let (sh, w, on) = (sh.clone(), writer.clone(), streaming.clone());
+                        streamer = Some(spawn("fake-ur-rtde-stream", move || {
+                            stream(&sh, &w, &on, id, &recipe, freq)
+                        })?);
+                    }
+                }
+            }
+            wire::PAUSE => {
+                streaming.store(false, Ordering::SeqCst);
+                send(kind, &[1])?;
+            }
+            wire::DATA_PACKAGE => {
+                let Some((&id, data)) = p.split_first() else {
+                    continue;
+                };
+                let Some((_, recipe)) = inputs.iter().find(|(i, _)| *i == id) else {
+                    send(
+                        wire::TEXT_MESSAGE,
+                        &text_message(&format!("unknown input recipe {id}")),
+                    )?;
+                    continue;
+                };
+                let mut at = 0usize;
+                let mut c = sh.lock();
+                tracing::debug!(target: "fake_ur", recipe = id, bytes = data.len(), "input package");
+                for (name, t) in recipe {
+                    let Some(v) = data.get(at..).and_then(|b| Value::decode(*t, b)) else {
+                        break;
+                    };
+                    c.input(name, &v);
+                    at += t.size();
+                }
+            }
+            _ => {}
+        }
+    }
+    streaming.store(false, Ordering::SeqCst);
+    let _ = writer
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .shutdown(Shutdown::Both);
+    if let Some(h) = streamer {
+        let _ = h.join();
+    }
+    Ok(())
+}
+
+fn text_message(msg: &str) -> Vec<u8> {
+    let (m, src) = (msg.as_bytes(), b"fake-ur");
+    let mut b = vec![u8::try_from(m.len().min(255)).unwrap_or(255)];
+    b.extend_from_slice(&m[..m.len().min(255)]);
+    b.push(u8::try_from(src.len()).unwrap_or(0));
+    b.extend_from_slice(src);
+    b.push(1); // warning level: info
+    b
+}
+
+fn stream(sh: &Shared, w: &Mutex<TcpStream>, on: &AtomicBool, id: u8, recipe: &Recipe, freq: f64) {
+    let period = Duration::from_secs_f64(1.0 / freq);
+    let start = Instant::now();
+    let mut n: u32 = 0;
+    while !sh.quit.load(Ordering::SeqCst) {
+        n += 1;
+        if let Some(wait) = (start + period * n).checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        if !on.load(Ordering::SeqCst) {
+            continue;
+        }
+        let (payload, messages, stopped) = {
+            let mut c = sh.lock();
+            let mut b = vec![id];
+            for (name, t) in recipe {
+                c.output(name, *t).encode(&mut b);
+            }
+            (b, std::mem::take(&mut c.messages), c.stream_stopped)
+        };
+        let mut g = w.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        for m in messages {
+            if write_package(&mut *g, wire::TEXT_MESSAGE, &text_message(&m)).is_err() {
+                return;
+            }
+        }
+        if stopped {
+            continue;
+        }
+        if write_package(&mut *g, wire::DATA_PACKAGE, &payload).is_err() {
+            return;
+        }
+    }
+}

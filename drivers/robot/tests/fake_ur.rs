@@ -1,0 +1,187 @@
+//! The fake UR controller at the wire level, with a minimal client written
+//! from the RTDE and dashboard protocol descriptions: version negotiation,
+//! recipes (NOT_FOUND refused, ids per direction), streaming at the
+//! requested rate, the script upload that starts the program, the register
+//! command protocol executing a moveL, the dashboard, and a dropped
+//! connection from the fault plan. (The real ur_rtde library is run against
+//! the same fake by the driver's integration tests.)
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+use pleura_robot::fake_ur::wire::{read_package, write_package, DataType, Value};
+use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
+use pleura_robot::sim::FaultPlan;
+
+fn fake(faults: FaultPlan) -> FakeUr {
+    FakeUr::start(&FakeUrConfig {
+        dashboard_port: 0,
+        script_port: 0,
+        rtde_port: 0,
+        faults,
+        ..FakeUrConfig::default()
+    })
+    .expect("fake starts")
+}
+
+fn ask(s: &mut TcpStream, kind: u8, payload: &[u8]) -> (u8, Vec<u8>) {
+    write_package(s, kind, payload).expect("send");
+    loop {
+        let (k, p) = read_package(s).expect("read").expect("open");
+        if k == kind {
+            return (k, p);
+        }
+    }
+}
+
+#[test]
+fn rtde_negotiates_streams_and_executes_a_move_through_the_registers() {
+    let f = fake(FaultPlan::default());
+    let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("timeout");
+    assert_eq!(ask(&mut s, b'V', &3u16.to_be_bytes()).1, [0]);
+    assert_eq!(ask(&mut s, b'V', &2u16.to_be_bytes()).1, [1]);
+    let v = ask(&mut s, b'v', &[]).1;
+    assert_eq!(u32::from_be_bytes(v[..4].try_into().expect("4")), 5);
+    assert!(u32::from_be_bytes(v[4..8].try_into().expect("4")) >= 4);
+    // An unknown variable: recipe 0 and NOT_FOUND named.
+    let mut o = 500f64.to_be_bytes().to_vec();
+    o.extend_from_slice(b"timestamp,no_such_variable");
+    let r = ask(&mut s, b'O', &o).1;
+    assert_eq!(r[0], 0);
+    assert_eq!(String::from_utf8_lossy(&r[1..]), "DOUBLE,NOT_FOUND");
+    let mut o = 500f64.to_be_bytes().to_vec();
+    o.extend_from_slice(b"timestamp,actual_TCP_pose,runtime_state,output_int_register_0,");
+    let r = ask(&mut s, b'O', &o).1;
+    assert_eq!(r[0], 1);
+    assert_eq!(
+        String::from_utf8_lossy(&r[1..]),
+        "DOUBLE,VECTOR6D,UINT32,INT32"
+    );
+    let clear = ask(&mut s, b'I', b"input_int_register_0").1;
+    let movel = ask(&mut s, b'I', b"input_int_register_0,input_double_register_0,input_double_register_1,input_double_register_2,input_double_register_3,input_double_register_4,input_double_register_5,input_double_register_6,input_double_register_7,input_int_register_1").1;
+    assert_eq!(
+        (clear[0], movel[0]),
+        (1, 2),
+        "input recipes numbered from 1"
+    );
+    assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
+    // Streaming at 500 Hz: count packages over 0.4 s.
+    let t0 = Instant::now();
+    let mut n = 0;
+    let mut last = None;
+    while t0.elapsed() < Duration::from_millis(400) {
+        let (k, p) = read_package(&mut s).expect("read").expect("open");
+        if k == b'U' {
+            assert_eq!(p[0], 1);
+            n += 1;
+            last = Some(p);
+        }
+    }
+    assert!((150..=230).contains(&n), "{n} packages in 0.4 s");
+    let p = last.expect("data");
+    let Some(Value::Uint32(runtime)) = Value::decode(DataType::Uint32, &p[1 + 8 + 48..]) else {
+        panic!("runtime_state")
+    };
+    assert_eq!(runtime, 1, "no program before the script");
+    // Upload the control script: the program runs and signals ready.
+    let mut sc = TcpStream::connect(f.script_addr).expect("script port");
+    sc.write_all(b"def rtde_control():\n  textmsg(\"hi\")\nend\n")
+        .expect("upload");
+    drop(sc);
+    assert!(f.wait_for(Duration::from_secs(2), |c| c.runtime_state == 2));
+    // moveL through the registers: command 3, pose, v, a, synchronous.
+    let mut u = vec![movel[0]];
+    Value::Int32(3).encode(&mut u);
+    for x in [0.3, 0.1, 0.2, std::f64::consts::PI, 0.0, 0.0, 0.1, 0.5] {
+        Value::Double(x).encode(&mut u);
+    }
+    Value::Int32(0).encode(&mut u);
+    write_package(&mut s, b'U', &u).expect("send command");
+    assert!(
+        f.wait_for(Duration::from_secs(5), |c| (c.tcp_pose[1] - 0.1).abs()
+            < 1e-9
+            && (c.tcp_pose[2] - 0.2).abs() < 1e-9),
+        "{:?}",
+        f.snapshot()
+    );
+    assert!(f.snapshot().commands.iter().any(|c| c.starts_with("moveL")));
+    // Done (2), then ready (1) again after the clear command.
+    let reg0 = |s: &mut TcpStream| loop {
+        let (k, p) = read_package(s).expect("read").expect("open");
+        if k == b'U' {
+            let Some(Value::Int32(r)) = Value::decode(DataType::Int32, &p[1 + 8 + 48 + 4..]) else {
+                panic!("reg")
+            };
+            return r;
+        }
+    };
+    // (The socket holds the packages streamed while we waited: read on.)
+    let t = Instant::now();
+    while reg0(&mut s) != 2 {
+        assert!(t.elapsed() < Duration::from_secs(3), "never done");
+    }
+    let mut c = vec![clear[0]];
+    Value::Int32(0).encode(&mut c);
+    write_package(&mut s, b'U', &c).expect("clear");
+    let t = Instant::now();
+    while reg0(&mut s) != 1 {
+        assert!(t.elapsed() < Duration::from_secs(1), "never ready again");
+    }
+}
+
+#[test]
+fn the_dashboard_answers_what_ur_rtde_asks() {
+    let f = fake(FaultPlan::default());
+    let s = TcpStream::connect(f.dashboard_addr).expect("connect");
+    let mut w = s.try_clone().expect("clone");
+    let mut r = BufReader::new(s);
+    let mut line = String::new();
+    r.read_line(&mut line).expect("greeting");
+    assert!(line.starts_with("Connected: Universal Robots Dashboard Server"));
+    for (cmd, want) in [
+        ("PolyscopeVersion", "URSoftware 5.11"),
+        ("get serial number", "20235500001"),
+        ("is in remote control", "true"),
+        ("stop", "Stopped"),
+        ("unlock protective stop", "Protective stop releasing"),
+        ("power on", "Powering on"),
+        ("brake release", "Brake releasing"),
+        ("fly", "could not understand"),
+    ] {
+        writeln!(w, "{cmd}").expect("send");
+        line.clear();
+        r.read_line(&mut line).expect("reply");
+        assert!(line.starts_with(want), "{cmd}: {line}");
+    }
+}
+
+#[test]
+fn a_dropped_connection_from_the_fault_plan_closes_the_stream() {
+    let f = fake(FaultPlan {
+        disconnect_at_s: Some(0.3),
+        ..FaultPlan::default()
+    });
+    let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(3)))
+        .expect("timeout");
+    let mut o = 500f64.to_be_bytes().to_vec();
+    o.extend_from_slice(b"timestamp");
+    assert_eq!(ask(&mut s, b'O', &o).1[0], 1);
+    assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
+    let t = Instant::now();
+    loop {
+        match read_package(&mut s) {
+            Ok(Some(_)) => assert!(t.elapsed() < Duration::from_secs(2), "still streaming"),
+            Ok(None) | Err(_) => break,
+        }
+    }
+    assert!(f.snapshot().offline);
+    // And new connections are refused (closed at once).
+    let mut s2 = TcpStream::connect(f.rtde_addr).expect("tcp accept");
+    s2.set_read_timeout(Some(Duration::from_secs(2)))
+        .expect("timeout");
+    assert!(matches!(read_package(&mut s2), Ok(None) | Err(_)));
+}
