@@ -1,3 +1,4 @@
+#![allow(clippy::doc_markdown)]
 //! The fake UR controller at the wire level, with a minimal client written
 //! from the RTDE and dashboard protocol descriptions: version negotiation,
 //! recipes (NOT_FOUND refused, ids per direction), streaming at the
@@ -172,11 +173,8 @@ fn a_dropped_connection_from_the_fault_plan_closes_the_stream() {
     assert_eq!(ask(&mut s, b'O', &o).1[0], 1);
     assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
     let t = Instant::now();
-    loop {
-        match read_package(&mut s) {
-            Ok(Some(_)) => assert!(t.elapsed() < Duration::from_secs(2), "still streaming"),
-            Ok(None) | Err(_) => break,
-        }
+    while let Ok(Some(_)) = read_package(&mut s) {
+        assert!(t.elapsed() < Duration::from_secs(2), "still streaming");
     }
     assert!(f.snapshot().offline);
     // And new connections are refused (closed at once).

@@ -251,7 +251,7 @@ fn accept_loop(
                 });
             }
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(2))
+                std::thread::sleep(Duration::from_millis(2));
             }
             Err(_) => std::thread::sleep(Duration::from_millis(10)),
         }
@@ -381,7 +381,7 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
                     if streamer.is_none() {
                         let (sh, w, on) = (sh.clone(), writer.clone(), streaming.clone());
                         streamer = Some(spawn("fake-ur-rtde-stream", move || {
-                            stream(&sh, &w, &on, id, &recipe, freq)
+                            stream(&sh, &w, &on, id, &recipe, freq);
                         })?);
                     }
                 }
