@@ -24,5 +24,6 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 1
 fi
 ./scripts/setup_models.sh
+./scripts/setup_ur.sh
 cargo build --release --locked
 ./target/release/pleura --config config/pleura.toml localize sim-fixtures/torso-01 --overlay target/overlay
