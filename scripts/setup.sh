@@ -14,6 +14,13 @@ command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 command -v python3 >/dev/null 2>&1 || need_apt+=(python3)
 python3 -c 'import ensurepip, venv' >/dev/null 2>&1 || need_apt+=(python3-venv)
 command -v npm >/dev/null 2>&1 || need_apt+=(npm)
+# The ur_rtde driver embeds CPython (pyo3): it links the interpreter's
+# shared library (Debian: python3-dev).
+python3 - <<'PY' >/dev/null 2>&1 || need_apt+=(python3-dev)
+import os, sysconfig
+lib = os.path.join(sysconfig.get_config_var("LIBDIR"), sysconfig.get_config_var("LDLIBRARY"))
+assert os.path.exists(lib) and lib.endswith(".so"), lib
+PY
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq "${need_apt[@]}"
   else sudo apt-get update -qq && sudo apt-get install -y -qq "${need_apt[@]}"; fi

@@ -44,6 +44,9 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Time synth + fit + leave-one-out evaluation of N subjects in memory.
     BenchEval(cmd::bench_eval::Args),
+    /// STOP latency: `ur_rtde` driver → fake UR controller, in control cycles.
+    #[cfg(feature = "ur-rtde")]
+    BenchStop(cmd::bench_stop::Args),
     /// Run the fake UR controller (dashboard, script and RTDE servers).
     SimUr(cmd::sim_ur::Args),
     /// Run a pose model on an image or a capture's views.
@@ -79,6 +82,8 @@ fn main() -> ExitCode {
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),
+        #[cfg(feature = "ur-rtde")]
+        Command::BenchStop(a) => cmd::bench_stop::run(&a),
         #[cfg(feature = "onnx")]
         Command::Pose(a) => cmd::pose::run(&a, &cfg),
         #[cfg(feature = "onnx")]

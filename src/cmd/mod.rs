@@ -4,6 +4,8 @@ pub mod bench;
 pub mod bench_eval;
 #[cfg(feature = "onnx")]
 pub mod bench_pose;
+#[cfg(feature = "ur-rtde")]
+pub mod bench_stop;
 pub mod dataset;
 pub mod eval;
 pub mod fit;

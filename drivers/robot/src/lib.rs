@@ -15,6 +15,8 @@
 pub mod fake_ur;
 pub mod motion;
 pub mod sim;
+#[cfg(feature = "ur-rtde")]
+pub mod ur_rtde;
 
 use serde::{Deserialize, Serialize};
 

@@ -48,6 +48,8 @@ pub struct ControllerSnapshot {
     pub offline: bool,
     pub streaming: bool,
     pub commands: Vec<String>,
+    /// Wall-clock instant each command was executed (same order).
+    pub command_instants: Vec<std::time::Instant>,
     pub script_uploads: usize,
 }
 
@@ -78,6 +80,7 @@ pub struct Controller {
     pub(crate) messages: Vec<String>,
     /// Every command executed, in order.
     pub(crate) commands: Vec<String>,
+    pub(crate) command_instants: Vec<std::time::Instant>,
     pub(crate) script_uploads: usize,
 }
 
@@ -111,6 +114,7 @@ impl Controller {
             stream_stopped: false,
             messages: Vec::new(),
             commands: Vec::new(),
+            command_instants: Vec::new(),
             script_uploads: 0,
         }
     }
@@ -128,6 +132,7 @@ impl Controller {
             offline: self.offline,
             streaming: !self.stream_stopped,
             commands: self.commands.clone(),
+            command_instants: self.command_instants.clone(),
             script_uploads: self.script_uploads,
         }
     }
@@ -135,6 +140,7 @@ impl Controller {
     fn log(&mut self, s: String) {
         tracing::info!(target: "fake_ur", "{s}");
         self.commands.push(s);
+        self.command_instants.push(std::time::Instant::now());
     }
 
     /// A control script arrived on the script port.

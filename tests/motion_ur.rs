@@ -1,0 +1,175 @@
+//! The motion task end to end on the real driver stack: the executor →
+//! the ur_rtde driver (pyo3, embedded ur_rtde 1.6.5) → the fake UR
+//! controller over loopback. A whole approach stops at the contact-force
+//! limit; STOP mid-approach stops and retracts; a protective stop
+//! mid-move latches a fault. Built with `--features ur-rtde`.
+#![cfg(feature = "ur-rtde")]
+#![allow(clippy::doc_markdown)]
+
+use std::net::{IpAddr, Ipv4Addr};
+use std::path::PathBuf;
+
+use nalgebra::{Point3, Vector3};
+use pleura::geometry::rotation::frame_from_z_and_x_hint;
+use pleura::motion::envelope::{Envelope, EnvelopeConfig};
+use pleura::motion::executor::{Executor, MotionError, Phase};
+use pleura::motion::plan::{ApproachConfig, TargetFix};
+use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
+use pleura_robot::motion::ContactModel;
+use pleura_robot::sim::FaultPlan;
+use pleura_robot::ur_rtde::{UrRtdeConfig, UrRtdeRobot};
+use pleura_robot::{Robot, SafetyMode};
+
+const SURFACE_Z: f64 = 0.05;
+
+fn venv() -> PathBuf {
+    std::env::var_os("PLEURA_UR_VENV").map_or_else(
+        || {
+            std::env::var_os("XDG_CACHE_HOME")
+                .filter(|d| !d.is_empty())
+                .map(PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+                .unwrap_or_default()
+                .join("pleura/ur-venv")
+        },
+        PathBuf::from,
+    )
+}
+
+fn setup(n: u8) -> (FakeUr, UrRtdeRobot) {
+    let fake = FakeUr::start(&FakeUrConfig {
+        host: IpAddr::V4(Ipv4Addr::new(127, 0, 0, n)),
+        faults: FaultPlan {
+            contact: Some(ContactModel {
+                surface_point: [0.3, 0.1, SURFACE_Z],
+                normal: [0.0, 0.0, 1.0],
+                stiffness_n_per_m: 25_000.0,
+            }),
+            ..FaultPlan::default()
+        },
+        ..FakeUrConfig::default()
+    })
+    .expect("fake");
+    let mut r = UrRtdeRobot::new(UrRtdeConfig {
+        host: format!("127.0.0.{n}"),
+        venv: venv(),
+        ..UrRtdeConfig::default()
+    });
+    r.connect().expect("connect");
+    r.activate().expect("activate");
+    (fake, r)
+}
+
+fn target() -> TargetFix {
+    TargetFix {
+        name: "T1".into(),
+        position_in_base: Some(Point3::new(0.3, 0.1, SURFACE_Z)),
+        normal_in_base: Some(Vector3::z()),
+        base_from_tool: frame_from_z_and_x_hint(&-Vector3::z(), &Vector3::y()),
+        refusal: None,
+        age_s: 1.0,
+    }
+}
+
+fn executor() -> Executor {
+    let mut e = Executor::new(
+        Envelope::new(EnvelopeConfig::default()).expect("envelope"),
+        ApproachConfig::default(),
+    );
+    e.hold_s = 0.2;
+    e
+}
+
+#[test]
+fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
+    let (fake, mut r) = setup(31);
+    let mut ex = executor();
+    let rep = ex
+        .run_approach(&mut r, &target(), &mut || false)
+        .expect("approach");
+    // 15 N on 25 N/mm is 0.6 mm in; one 2 ms cycle at 10 mm/s may add 20 µm,
+    // the RTDE round trip a few more.
+    assert!(
+        rep.contact_force_n >= 15.0 && rep.contact_force_n < 17.0,
+        "{rep:?}"
+    );
+    assert!((rep.contact_travel_m - 0.0506).abs() < 0.0002, "{rep:?}");
+    let s = fake.snapshot();
+    assert!(
+        (s.tcp_pose[2] - (SURFACE_Z + 0.05)).abs() < 1e-4,
+        "retracted to the stand-off: {:?}",
+        s.tcp_pose
+    );
+    assert!(
+        s.commands.iter().any(|c| c.starts_with("stopL")),
+        "contact ended by stopL"
+    );
+    r.shutdown();
+}
+
+#[test]
+fn stop_mid_approach_through_ur_rtde_stops_and_retracts() {
+    let (fake, mut r) = setup(32);
+    let mut ex = executor();
+    let mut stop = || {
+        let p = fake.snapshot().tcp_pose;
+        // In the slow approach, 2 cm above the skin.
+        (p[2] - SURFACE_Z) < 0.02
+    };
+    let e = ex
+        .run_approach(&mut r, &target(), &mut stop)
+        .expect_err("stopped");
+    assert!(
+        matches!(
+            e,
+            MotionError::Stopped {
+                phase: Phase::Approach,
+                retracted: true
+            }
+        ),
+        "{e}"
+    );
+    let s = fake.snapshot();
+    assert!(
+        (s.tcp_pose[2] - (SURFACE_Z + 0.05)).abs() < 1e-4,
+        "{:?}",
+        s.tcp_pose
+    );
+    assert!(s.force_n == 0.0);
+    r.shutdown();
+}
+
+#[test]
+fn a_protective_stop_mid_move_latches_a_fault() {
+    let (fake, mut r) = setup(33);
+    let t = fake.snapshot().time_s;
+    fake.set_faults(FaultPlan {
+        protective_stop_at_s: Some(t + 1.0),
+        contact: Some(ContactModel {
+            surface_point: [0.3, 0.1, SURFACE_Z],
+            normal: [0.0, 0.0, 1.0],
+            stiffness_n_per_m: 25_000.0,
+        }),
+        ..FaultPlan::default()
+    });
+    let mut ex = executor();
+    let e = ex
+        .run_approach(&mut r, &target(), &mut || false)
+        .expect_err("faulted");
+    assert!(
+        matches!(
+            e,
+            MotionError::Safety {
+                safety: SafetyMode::ProtectiveStop,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(ex.fault().is_some());
+    assert!(matches!(
+        ex.run_approach(&mut r, &target(), &mut || false),
+        Err(MotionError::Faulted(_))
+    ));
+    r.shutdown();
+}
