@@ -1,5 +1,5 @@
 //! The motion task end to end on the real driver stack: the executor →
-//! the ur_rtde driver (pyo3, embedded ur_rtde 1.6.5) → the fake UR
+//! the `ur_rtde` driver (pyo3, embedded `ur_rtde` 1.6.5) → the fake UR
 //! controller over loopback. A whole approach stops at the contact-force
 //! limit; STOP mid-approach stops and retracts; a protective stop
 //! mid-move latches a fault. Built with `--features ur-rtde`.
