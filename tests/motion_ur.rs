@@ -36,6 +36,17 @@ fn venv() -> PathBuf {
     )
 }
 
+/// One embedded interpreter serves every driver in a process and ur_rtde
+/// holds its lock inside calls (a control interface's connect takes about
+/// a second): the cases run one at a time, as one robot per process does.
+static ONE_ROBOT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_robot() -> std::sync::MutexGuard<'static, ()> {
+    ONE_ROBOT
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn setup(n: u8) -> (FakeUr, UrRtdeRobot) {
     let fake = FakeUr::start(&FakeUrConfig {
         host: IpAddr::V4(Ipv4Addr::new(127, 0, 0, n)),
@@ -82,6 +93,7 @@ fn executor() -> Executor {
 
 #[test]
 fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
+    let _one = one_robot();
     let (fake, mut r) = setup(31);
     let mut ex = executor();
     let rep = ex
@@ -109,6 +121,7 @@ fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
 
 #[test]
 fn stop_mid_approach_through_ur_rtde_stops_and_retracts() {
+    let _one = one_robot();
     let (fake, mut r) = setup(32);
     let mut ex = executor();
     let mut stop = || {
@@ -141,6 +154,7 @@ fn stop_mid_approach_through_ur_rtde_stops_and_retracts() {
 
 #[test]
 fn a_protective_stop_mid_move_latches_a_fault() {
+    let _one = one_robot();
     let (fake, mut r) = setup(33);
     let t = fake.snapshot().time_s;
     fake.set_faults(FaultPlan {
@@ -171,5 +185,57 @@ fn a_protective_stop_mid_move_latches_a_fault() {
         ex.run_approach(&mut r, &target(), &mut || false),
         Err(MotionError::Faulted(_))
     ));
+    r.shutdown();
+}
+
+#[test]
+fn a_lost_connection_reconnects_by_itself_but_motion_needs_a_new_activation() {
+    use pleura_robot::{Lifecycle, LinearMove, RobotError};
+    let _one = one_robot();
+    let (fake, mut r) = setup(34);
+    let t = fake.snapshot().time_s;
+    fake.set_faults(FaultPlan {
+        disconnect_at_s: Some(t + 0.3),
+        online_again_at_s: Some(t + 1.5),
+        ..FaultPlan::default()
+    });
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    let lost = loop {
+        match r.read_state() {
+            Ok(_) => assert!(
+                std::time::Instant::now() < deadline,
+                "the drop was never seen"
+            ),
+            Err(e) => break e,
+        }
+    };
+    assert!(matches!(lost, RobotError::ConnectionLost(_)), "{lost}");
+    assert_eq!(
+        r.lifecycle(),
+        Lifecycle::Connected,
+        "motion must be off once the link is lost"
+    );
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(15);
+    while r.read_state().is_err() {
+        assert!(std::time::Instant::now() < deadline, "never reconnected");
+    }
+    // Reconnected, still not allowed to move.
+    let m = LinearMove {
+        pose: [0.3, 0.05, 0.25, std::f64::consts::PI, 0.0, 0.0],
+        speed_mps: 0.1,
+        accel_mps2: 0.5,
+    };
+    assert!(matches!(
+        r.start_linear(&m),
+        Err(RobotError::WrongLifecycle(Lifecycle::Connected))
+    ));
+    r.activate().expect("an operator re-activates");
+    r.start_linear(&m).expect("moves again");
+    assert!(
+        fake.wait_for(std::time::Duration::from_secs(5), |s| (s.tcp_pose[1]
+            - 0.05)
+            .abs()
+            < 1e-9)
+    );
     r.shutdown();
 }

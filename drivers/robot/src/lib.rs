@@ -15,6 +15,7 @@
 pub mod fake_ur;
 pub mod motion;
 pub mod sim;
+pub mod stream;
 #[cfg(feature = "ur-rtde")]
 pub mod ur_rtde;
 

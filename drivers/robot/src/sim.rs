@@ -19,6 +19,9 @@ pub struct FaultPlan {
     pub refuse_program: bool,
     /// The connection drops at this time.
     pub disconnect_at_s: Option<f64>,
+    /// … and the controller accepts connections again at this time (fake
+    /// controller only; the simulator's disconnect is for good).
+    pub online_again_at_s: Option<f64>,
     /// The state stream stops (the connection stays open) at this time.
     pub stream_stops_at_s: Option<f64>,
     /// A protective stop at this time.

@@ -81,6 +81,8 @@ enum Call {
     Activate,
     Deactivate,
     Read,
+    /// Set the interfaces of a lost connection aside without calling them.
+    Forget,
     MoveL(LinearMove),
     StopL(f64),
     Shutdown,
@@ -91,6 +93,9 @@ type Reply = Result<Option<Raw>, RobotError>;
 struct Py3 {
     receive: Option<Py<PyAny>>,
     control: Option<Py<PyAny>>,
+    /// Interfaces of a lost connection: kept, not destroyed (ur_rtde's
+    /// destructors talk to the dead peer and can block), until shutdown.
+    graveyard: Vec<Py<PyAny>>,
 }
 
 fn py_err(e: &PyErr) -> String {
@@ -101,6 +106,7 @@ fn serve(cfg: &UrRtdeConfig, rx: &Receiver<(Call, SyncSender<Reply>)>) {
     let mut st = Py3 {
         receive: None,
         control: None,
+        graveyard: Vec::new(),
     };
     while let Ok((call, reply)) = rx.recv() {
         let r = Python::attach(|py| handle(py, cfg, &mut st, call));
@@ -142,7 +148,14 @@ fn handle(py: Python<'_>, cfg: &UrRtdeConfig, st: &mut Py3, call: Call) -> Reply
                 .getattr("RTDEReceiveInterface")
                 .and_then(|c| c.call1((cfg.host.as_str(), cfg.frequency_hz)))
                 .map_err(connect)?;
-            st.receive = Some(r.unbind());
+            if let Some(old) = st.receive.replace(r.unbind()) {
+                st.graveyard.push(old);
+            }
+            Ok(None)
+        }
+        Call::Forget => {
+            st.graveyard.extend(st.control.take());
+            st.graveyard.extend(st.receive.take());
             Ok(None)
         }
         Call::Activate => {
@@ -319,7 +332,12 @@ pub struct UrRtdeRobot {
     stop_requested: bool,
     last_timestamp: f64,
     last_change: Instant,
+    /// Since when the connection is lost, and when a reconnect was last tried.
+    lost: Option<(Instant, Instant)>,
 }
+
+/// How often a lost connection is retried (s).
+pub const RECONNECT_EVERY_S: f64 = 0.5;
 
 impl UrRtdeRobot {
     /// Construct (no I/O).
@@ -335,7 +353,57 @@ impl UrRtdeRobot {
             stop_requested: false,
             last_timestamp: f64::NAN,
             last_change: Instant::now(),
+            lost: None,
         }
+    }
+
+    /// The connection is gone: motion is no longer allowed (a new
+    /// `activate`, i.e. an operator command, is needed); reconnecting is
+    /// tried from `read_state`.
+    fn mark_lost(&mut self, why: &str) -> RobotError {
+        if self.lost.is_none() {
+            tracing::warn!(host = %self.cfg.host, "robot connection lost: {why}; reconnecting, motion stays off");
+            self.lost = Some((Instant::now(), Instant::now()));
+        }
+        if self.lifecycle == Lifecycle::Active {
+            self.lifecycle = Lifecycle::Connected;
+        }
+        self.status = MotionStatus::Idle;
+        self.contact = None;
+        RobotError::ConnectionLost(why.into())
+    }
+
+    /// Try to reconnect (bounded by the probe); `Ok` once connected again.
+    fn try_reconnect(&mut self) -> Result<(), RobotError> {
+        let Some((since, last_try)) = self.lost else {
+            return Ok(());
+        };
+        if last_try.elapsed().as_secs_f64() < RECONNECT_EVERY_S && last_try != since {
+            return Err(RobotError::ConnectionLost(format!(
+                "lost {:.1} s ago; reconnecting",
+                since.elapsed().as_secs_f64()
+            )));
+        }
+        self.lost = Some((since, Instant::now()));
+        probe_rtde(
+            &self.cfg.host,
+            Duration::from_secs_f64(self.cfg.probe_timeout_s),
+        )
+        .map_err(RobotError::ConnectionLost)?;
+        self.call(
+            Call::Forget,
+            self.cfg.call_timeout_s,
+            "setting the lost interfaces aside",
+        )?;
+        self.call(
+            Call::Connect,
+            self.cfg.connect_timeout_s,
+            "RTDEReceiveInterface",
+        )?;
+        tracing::info!(host = %self.cfg.host, "robot reconnected after {:.1} s; motion needs a new activation", since.elapsed().as_secs_f64());
+        self.lost = None;
+        self.last_change = Instant::now();
+        Ok(())
     }
 
     fn call(&mut self, c: Call, timeout_s: f64, what: &str) -> Reply {
@@ -344,8 +412,16 @@ impl UrRtdeRobot {
             .as_ref()
             .ok_or(RobotError::WrongLifecycle(self.lifecycle))?;
         let (rtx, rrx) = sync_channel(1);
-        tx.send((c, rtx))
-            .map_err(|_| RobotError::ConnectionLost("the ur-rtde thread has exited".into()))?;
+        // Never block on a busy thread: a full queue is a timeout.
+        tx.try_send((c, rtx)).map_err(|e| match e {
+            std::sync::mpsc::TrySendError::Full(_) => RobotError::Timeout {
+                what: format!("{what} (the ur-rtde thread is still busy)"),
+                after_s: 0.0,
+            },
+            std::sync::mpsc::TrySendError::Disconnected(_) => {
+                RobotError::ConnectionLost("the ur-rtde thread has exited".into())
+            }
+        })?;
         match rrx.recv_timeout(Duration::from_secs_f64(timeout_s)) {
             Ok(r) => r,
             Err(RecvTimeoutError::Timeout) => Err(RobotError::Timeout {
@@ -429,9 +505,10 @@ impl Robot for UrRtdeRobot {
             let _ = self.call(Call::Shutdown, self.cfg.connect_timeout_s, "disconnect");
         }
         self.tx = None;
-        if let Some(h) = self.thread.take() {
-            let _ = h.join();
-        }
+        // Not joined: the thread ends once its queue closes, but a lost
+        // connection's ur_rtde objects may take long to die with it, and
+        // shutdown must not wait on a dead peer.
+        drop(self.thread.take());
         self.lifecycle = Lifecycle::Finalized;
     }
 
@@ -448,13 +525,15 @@ impl Robot for UrRtdeRobot {
         }
         // Pace the loop at the control cycle.
         std::thread::sleep(Duration::from_secs_f64(self.cycle_s()));
-        let raw = self
-            .call(Call::Read, self.cfg.call_timeout_s, "reading the state")?
-            .ok_or_else(|| RobotError::ConnectionLost("no state".into()))?;
+        self.try_reconnect()?;
+        let raw = match self.call(Call::Read, self.cfg.call_timeout_s, "reading the state") {
+            Ok(Some(raw)) => raw,
+            Ok(None) => return Err(self.mark_lost("no state")),
+            Err(RobotError::ConnectionLost(why)) => return Err(self.mark_lost(&why)),
+            Err(e) => return Err(e),
+        };
         if !raw.connected {
-            return Err(RobotError::ConnectionLost(
-                "ur_rtde reports the RTDE connection lost".into(),
-            ));
+            return Err(self.mark_lost("ur_rtde reports the RTDE connection lost"));
         }
         // The controller's clock advances every cycle; equal means no new sample.
         if (raw.timestamp_s - self.last_timestamp).abs() > 0.0 || self.last_timestamp.is_nan() {

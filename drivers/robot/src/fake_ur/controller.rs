@@ -387,6 +387,14 @@ impl Controller {
             self.offline = true;
             self.log(format!("connections dropped at {t:.3} s (fault plan)"));
         }
+        if self.offline && self.faults.online_again_at_s.is_some_and(|d| t >= d) {
+            self.offline = false;
+            self.faults.disconnect_at_s = None;
+            self.runtime_state = RUNTIME_STOPPED;
+            self.log(format!(
+                "accepting connections again at {t:.3} s (fault plan)"
+            ));
+        }
         if self.faults.stream_stops_at_s.is_some_and(|d| t >= d) && !self.stream_stopped {
             self.stream_stopped = true;
             self.log(format!("RTDE stream stopped at {t:.3} s (fault plan)"));
