@@ -4,16 +4,16 @@
 //! a surface that is not where it was localized, and targets the
 //! localization does not support — refused before anything moves.
 
-use nalgebra::{Point3, Vector3};
-use pleura::geometry::rotation::frame_from_z_and_x_hint;
-use pleura::motion::envelope::{Envelope, EnvelopeConfig};
-use pleura::motion::executor::{Executor, MotionError, Phase};
-use pleura::motion::plan::{ApproachConfig, PlanError, TargetFix};
+mod common;
+
+use nalgebra::Point3;
+use pleura::motion::executor::{MotionError, Phase};
+use pleura::motion::plan::{PlanError, TargetFix};
 use pleura_robot::motion::ContactModel;
 use pleura_robot::sim::{FaultPlan, SimConfig, SimRobot};
 use pleura_robot::{Robot, RobotError, SafetyMode};
 
-const SURFACE_Z: f64 = 0.05;
+const SURFACE_Z: f64 = common::MOTION_SURFACE_Z;
 
 fn chest(z: f64) -> ContactModel {
     ContactModel {
@@ -36,26 +36,6 @@ fn robot(faults: &FaultPlan) -> SimRobot {
     r
 }
 
-fn target() -> TargetFix {
-    TargetFix {
-        name: "T1".into(),
-        position_in_base: Some(Point3::new(0.3, 0.1, SURFACE_Z)),
-        normal_in_base: Some(Vector3::z()),
-        base_from_tool: frame_from_z_and_x_hint(&-Vector3::z(), &Vector3::y()),
-        refusal: None,
-        age_s: 2.0,
-    }
-}
-
-fn executor() -> Executor {
-    let mut e = Executor::new(
-        Envelope::new(EnvelopeConfig::default()).expect("envelope"),
-        ApproachConfig::default(),
-    );
-    e.hold_s = 0.2;
-    e
-}
-
 fn z(r: &mut SimRobot) -> f64 {
     r.read_state().expect("state").tcp_pose[2]
 }
@@ -63,9 +43,9 @@ fn z(r: &mut SimRobot) -> f64 {
 #[test]
 fn a_whole_approach_stops_at_the_force_limit_and_retracts_to_the_standoff() {
     let mut r = robot(&FaultPlan::default());
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     let rep = ex
-        .run_approach(&mut r, &target(), &mut || false)
+        .run_approach(&mut r, &common::motion_target(), &mut || false)
         .expect("approach");
     // 15 N on 25 N/mm: 0.6 mm into the chest, from the 50 mm stand-off.
     assert!((rep.contact_travel_m - 0.0506).abs() < 5e-5, "{rep:?}");
@@ -91,14 +71,14 @@ fn a_whole_approach_stops_at_the_force_limit_and_retracts_to_the_standoff() {
 /// Run with STOP raised at poll `at`; return the error and the robot.
 fn stop_at(at: usize) -> (MotionError, SimRobot) {
     let mut r = robot(&FaultPlan::default());
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     let mut polls = 0usize;
     let mut stop = || {
         polls += 1;
         polls >= at
     };
     let e = ex
-        .run_approach(&mut r, &target(), &mut stop)
+        .run_approach(&mut r, &common::motion_target(), &mut stop)
         .expect_err("stopped");
     (e, r)
 }
@@ -179,9 +159,9 @@ fn faults_latch_until_an_operator_clears_them() {
         ),
     ] {
         let mut r = robot(&faults);
-        let mut ex = executor();
+        let mut ex = common::motion_executor();
         let e = ex
-            .run_approach(&mut r, &target(), &mut || false)
+            .run_approach(&mut r, &common::motion_target(), &mut || false)
             .expect_err("faulted");
         let ok = match what {
             "safety" => matches!(
@@ -211,7 +191,7 @@ fn faults_latch_until_an_operator_clears_them() {
         assert!(ex.fault().is_some());
         // No motion without a new operator command — even on a healthy arm.
         let mut healthy = robot(&FaultPlan::default());
-        let again = ex.run_approach(&mut healthy, &target(), &mut || false);
+        let again = ex.run_approach(&mut healthy, &common::motion_target(), &mut || false);
         assert!(
             matches!(again, Err(MotionError::Faulted(_))),
             "{what}: {again:?}"
@@ -222,7 +202,7 @@ fn faults_latch_until_an_operator_clears_them() {
             healthy.log
         );
         ex.clear_fault();
-        ex.run_approach(&mut healthy, &target(), &mut || false)
+        ex.run_approach(&mut healthy, &common::motion_target(), &mut || false)
             .expect("after clearing");
     }
 }
@@ -234,9 +214,9 @@ fn a_surface_that_is_not_there_ends_without_contact_and_retracts() {
         contact: Some(chest(SURFACE_Z - 0.03)),
         ..FaultPlan::default()
     });
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     let e = ex
-        .run_approach(&mut r, &target(), &mut || false)
+        .run_approach(&mut r, &common::motion_target(), &mut || false)
         .expect_err("no contact");
     assert!(
         matches!(e, MotionError::NoContact { travel_m } if (travel_m - 0.065).abs() < 1e-9),
@@ -247,26 +227,26 @@ fn a_surface_that_is_not_there_ends_without_contact_and_retracts() {
 
 #[test]
 fn unusable_localization_is_refused_before_anything_moves() {
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     for (fix, want) in [
         (
             TargetFix {
                 age_s: 120.0,
-                ..target()
+                ..common::motion_target()
             },
             "stale",
         ),
         (
             TargetFix {
                 refusal: Some("needs right_shoulder".into()),
-                ..target()
+                ..common::motion_target()
             },
             "refused",
         ),
         (
             TargetFix {
                 position_in_base: Some(Point3::new(0.3, 0.1, -0.4)),
-                ..target()
+                ..common::motion_target()
             },
             "envelope",
         ),

@@ -6,35 +6,19 @@
 #![cfg(feature = "ur-rtde")]
 #![allow(clippy::doc_markdown)]
 
-use std::net::{IpAddr, Ipv4Addr};
-use std::path::PathBuf;
+mod common;
 
-use nalgebra::{Point3, Vector3};
-use pleura::geometry::rotation::frame_from_z_and_x_hint;
-use pleura::motion::envelope::{Envelope, EnvelopeConfig};
-use pleura::motion::executor::{Executor, MotionError, Phase};
-use pleura::motion::plan::{ApproachConfig, TargetFix};
+use std::net::{IpAddr, Ipv4Addr};
+
+use pleura::motion::executor::{MotionError, Phase};
+
 use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
 use pleura_robot::motion::ContactModel;
 use pleura_robot::sim::FaultPlan;
 use pleura_robot::ur_rtde::{UrRtdeConfig, UrRtdeRobot};
 use pleura_robot::{Robot, SafetyMode};
 
-const SURFACE_Z: f64 = 0.05;
-
-fn venv() -> PathBuf {
-    std::env::var_os("PLEURA_UR_VENV").map_or_else(
-        || {
-            std::env::var_os("XDG_CACHE_HOME")
-                .filter(|d| !d.is_empty())
-                .map(PathBuf::from)
-                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-                .unwrap_or_default()
-                .join("pleura/ur-venv")
-        },
-        PathBuf::from,
-    )
-}
+const SURFACE_Z: f64 = common::MOTION_SURFACE_Z;
 
 /// One embedded interpreter serves every driver in a process and ur_rtde
 /// holds its lock inside calls (a control interface's connect takes about
@@ -63,7 +47,7 @@ fn setup(n: u8) -> (FakeUr, UrRtdeRobot) {
     .expect("fake");
     let mut r = UrRtdeRobot::new(UrRtdeConfig {
         host: format!("127.0.0.{n}"),
-        venv: venv(),
+        venv: pleura_robot::default_ur_venv(),
         ..UrRtdeConfig::default()
     });
     r.connect().expect("connect");
@@ -71,33 +55,13 @@ fn setup(n: u8) -> (FakeUr, UrRtdeRobot) {
     (fake, r)
 }
 
-fn target() -> TargetFix {
-    TargetFix {
-        name: "T1".into(),
-        position_in_base: Some(Point3::new(0.3, 0.1, SURFACE_Z)),
-        normal_in_base: Some(Vector3::z()),
-        base_from_tool: frame_from_z_and_x_hint(&-Vector3::z(), &Vector3::y()),
-        refusal: None,
-        age_s: 1.0,
-    }
-}
-
-fn executor() -> Executor {
-    let mut e = Executor::new(
-        Envelope::new(EnvelopeConfig::default()).expect("envelope"),
-        ApproachConfig::default(),
-    );
-    e.hold_s = 0.2;
-    e
-}
-
 #[test]
 fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
     let _one = one_robot();
     let (fake, mut r) = setup(31);
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     let rep = ex
-        .run_approach(&mut r, &target(), &mut || false)
+        .run_approach(&mut r, &common::motion_target(), &mut || false)
         .expect("approach");
     // 15 N on 25 N/mm is 0.6 mm in; one 2 ms cycle at 10 mm/s may add 20 µm,
     // the RTDE round trip a few more.
@@ -123,14 +87,14 @@ fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
 fn stop_mid_approach_through_ur_rtde_stops_and_retracts() {
     let _one = one_robot();
     let (fake, mut r) = setup(32);
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     let mut stop = || {
         let p = fake.snapshot().tcp_pose;
         // In the slow approach, 2 cm above the skin.
         (p[2] - SURFACE_Z) < 0.02
     };
     let e = ex
-        .run_approach(&mut r, &target(), &mut stop)
+        .run_approach(&mut r, &common::motion_target(), &mut stop)
         .expect_err("stopped");
     assert!(
         matches!(
@@ -166,9 +130,9 @@ fn a_protective_stop_mid_move_latches_a_fault() {
         }),
         ..FaultPlan::default()
     });
-    let mut ex = executor();
+    let mut ex = common::motion_executor();
     let e = ex
-        .run_approach(&mut r, &target(), &mut || false)
+        .run_approach(&mut r, &common::motion_target(), &mut || false)
         .expect_err("faulted");
     assert!(
         matches!(
@@ -182,7 +146,7 @@ fn a_protective_stop_mid_move_latches_a_fault() {
     );
     assert!(ex.fault().is_some());
     assert!(matches!(
-        ex.run_approach(&mut r, &target(), &mut || false),
+        ex.run_approach(&mut r, &common::motion_target(), &mut || false),
         Err(MotionError::Faulted(_))
     ));
     r.shutdown();

@@ -29,22 +29,6 @@ pub struct Args {
     pub ur_venv: Option<std::path::PathBuf>,
 }
 
-fn default_venv() -> std::path::PathBuf {
-    std::env::var_os("PLEURA_UR_VENV").map_or_else(
-        || {
-            std::env::var_os("XDG_CACHE_HOME")
-                .filter(|d| !d.is_empty())
-                .map(std::path::PathBuf::from)
-                .or_else(|| {
-                    std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache"))
-                })
-                .unwrap_or_default()
-                .join("pleura/ur-venv")
-        },
-        std::path::PathBuf::from,
-    )
-}
-
 pub fn run(args: &Args) -> Result<u8, Failure> {
     let fake = FakeUr::start(&FakeUrConfig {
         host: IpAddr::V4(args.host),
@@ -54,7 +38,10 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
     .map_err(|e| Failure::other(anyhow::anyhow!("fake controller on {}: {e}", args.host)))?;
     let mut robot = UrRtdeRobot::new(UrRtdeConfig {
         host: args.host.to_string(),
-        venv: args.ur_venv.clone().unwrap_or_else(default_venv),
+        venv: args
+            .ur_venv
+            .clone()
+            .unwrap_or_else(pleura_robot::default_ur_venv),
         ..UrRtdeConfig::default()
     });
     robot.connect().map_err(Failure::other)?;

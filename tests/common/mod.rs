@@ -52,3 +52,37 @@ pub fn angle_deg(a: [f64; 3], b: [f64; 3], up_to_sign: bool) -> f64 {
     let c = if up_to_sign { c.abs() } else { c };
     c.acos().to_degrees()
 }
+
+/// The chest surface height of the motion tests (m, base frame).
+pub const MOTION_SURFACE_Z: f64 = 0.05;
+
+/// A usable scan target on a horizontal chest at (0.3, 0.1, 0.05), probe
+/// straight down.
+pub fn motion_target() -> pleura::motion::plan::TargetFix {
+    use nalgebra::{Point3, Vector3};
+    pleura::motion::plan::TargetFix {
+        name: "T1".into(),
+        position_in_base: Some(Point3::new(0.3, 0.1, MOTION_SURFACE_Z)),
+        normal_in_base: Some(Vector3::z()),
+        base_from_tool: pleura::geometry::rotation::frame_from_z_and_x_hint(
+            &-Vector3::z(),
+            &Vector3::y(),
+        ),
+        refusal: None,
+        age_s: 2.0,
+    }
+}
+
+/// The executor with the default envelope and approach, a 0.2 s hold.
+pub fn motion_executor() -> pleura::motion::executor::Executor {
+    let mut e =
+        pleura::motion::executor::Executor::new(
+            pleura::motion::envelope::Envelope::new(
+                pleura::motion::envelope::EnvelopeConfig::default(),
+            )
+            .expect("envelope"),
+            pleura::motion::plan::ApproachConfig::default(),
+        );
+    e.hold_s = 0.2;
+    e
+}

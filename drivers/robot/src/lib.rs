@@ -21,6 +21,23 @@ pub mod ur_rtde;
 
 use serde::{Deserialize, Serialize};
 
+/// The venv holding ur_rtde (scripts/setup_ur.sh): `$PLEURA_UR_VENV`, else
+/// `${XDG_CACHE_HOME:-~/.cache}/pleura/ur-venv`.
+#[must_use]
+pub fn default_ur_venv() -> std::path::PathBuf {
+    use std::path::PathBuf;
+    if let Some(v) = std::env::var_os("PLEURA_UR_VENV").filter(|v| !v.is_empty()) {
+        return PathBuf::from(v);
+    }
+    std::env::var_os("XDG_CACHE_HOME")
+        .filter(|d| !d.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(|| PathBuf::from(".cache"))
+        .join("pleura")
+        .join("ur-venv")
+}
+
 /// `[x, y, z, rx, ry, rz]`: position (m) and rotation vector (rad) of the
 /// tool in the base frame.
 pub type Pose6 = [f64; 6];

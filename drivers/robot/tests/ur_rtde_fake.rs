@@ -18,17 +18,7 @@ use pleura_robot::motion::ContactModel;
 use pleura_robot::sim::FaultPlan;
 
 fn python() -> PathBuf {
-    let venv = std::env::var_os("PLEURA_UR_VENV").map_or_else(
-        || {
-            std::env::var_os("XDG_CACHE_HOME")
-                .filter(|d| !d.is_empty())
-                .map(PathBuf::from)
-                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-                .unwrap_or_else(|| PathBuf::from(".cache"))
-                .join("pleura/ur-venv")
-        },
-        PathBuf::from,
-    );
+    let venv = pleura_robot::default_ur_venv();
     let py = venv.join("bin/python");
     assert!(
         py.is_file(),
