@@ -189,6 +189,13 @@ fn faults_latch_until_an_operator_clears_them() {
         };
         assert!(ok, "{what}: {e}");
         assert!(ex.fault().is_some());
+        if what == "force" {
+            // Backed out along the normal to the stand-off.
+            assert!(
+                (z(&mut r) - (SURFACE_Z + 0.05)).abs() < 1e-6,
+                "not retracted after the force fault"
+            );
+        }
         // No motion without a new operator command — even on a healthy arm.
         let mut healthy = robot(&FaultPlan::default());
         let again = ex.run_approach(&mut healthy, &common::motion_target(), &mut || false);

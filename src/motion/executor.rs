@@ -180,6 +180,44 @@ impl Executor {
         })
     }
 
+    /// A cycle near the skin: on an excessive force the probe is also
+    /// backed out along the normal (best effort; the fault stays latched).
+    fn near_skin(
+        &mut self,
+        robot: &mut dyn Robot,
+        plan: &ApproachPlan,
+        phase: Phase,
+    ) -> Result<RobotState, MotionError> {
+        let r = self.cycle(robot, phase);
+        if let Err(MotionError::Force { .. }) = &r {
+            Self::retract_best_effort(robot, plan);
+        }
+        r
+    }
+
+    /// After a fault that leaves the arm able to move: wait for rest, then
+    /// retract to the stand-off (bounded; errors ignored: the fault is
+    /// what is reported).
+    fn retract_best_effort(robot: &mut dyn Robot, plan: &ApproachPlan) {
+        let limit = (10.0 / robot.cycle_s()) as usize;
+        for _ in 0..limit {
+            match robot.read_state() {
+                Ok(s) if s.motion == MotionStatus::Moving => {}
+                Ok(s) if s.safety == SafetyMode::Normal => break,
+                _ => return,
+            }
+        }
+        if robot.start_linear(&linear(&plan.retract)).is_err() {
+            return;
+        }
+        for _ in 0..limit {
+            match robot.read_state() {
+                Ok(s) if s.motion == MotionStatus::Moving && s.safety == SafetyMode::Normal => {}
+                _ => return,
+            }
+        }
+    }
+
     /// Bring the arm to rest after a STOP; retract when near the skin.
     fn on_stop(
         &mut self,
@@ -284,7 +322,7 @@ impl Executor {
                 let mut c = 0;
                 return Err(self.on_stop(robot, &plan, Phase::Approach, &mut c));
             }
-            let s = self.cycle(robot, Phase::Approach)?;
+            let s = self.near_skin(robot, &plan, Phase::Approach)?;
             n += 1;
             match s.motion {
                 MotionStatus::Moving if n < limit => {}
@@ -312,7 +350,7 @@ impl Executor {
                 let mut c = 0;
                 return Err(self.on_stop(robot, &plan, Phase::Hold, &mut c));
             }
-            self.cycle(robot, Phase::Hold)?;
+            self.near_skin(robot, &plan, Phase::Hold)?;
         }
         phases.push((Phase::Hold, hold));
 
