@@ -80,7 +80,7 @@ pub fn depth_tint(img: &mut ColorImage, depth_m: &[f32]) {
         let t = ((d - lo) / span).clamp(0.0, 1.0);
         let tint = [255.0 * (1.0 - t), 64.0, 255.0 * t];
         for (c, k) in px.iter_mut().zip(tint) {
-            *c = ((f32::from(*c) + k) / 2.0) as u8;
+            *c = f32::midpoint(f32::from(*c), k) as u8;
         }
     }
 }

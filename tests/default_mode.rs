@@ -22,9 +22,10 @@ fn default_mode_places_t1_t2_caudal_on_the_chest_and_refuses_t4() {
     };
     // The capture's source says the head is towards base +y (cam1 shows
     // the face): caudal is -y. Independent of our direction estimate.
-    let sh_y = (def.keypoints_in_base["left_shoulder"][1]
-        + def.keypoints_in_base["right_shoulder"][1])
-        / 2.0;
+    let sh_y = f64::midpoint(
+        def.keypoints_in_base["left_shoulder"][1],
+        def.keypoints_in_base["right_shoulder"][1],
+    );
     for name in ["T1", "T2"] {
         let d = &def.targets[name];
         assert!(d.ok, "{name} refused: {:?}", d.error);

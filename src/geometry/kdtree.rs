@@ -113,7 +113,7 @@ impl<const K: usize> KdTree<K> {
         let dim = (0..K)
             .max_by(|&a, &b| (hi_b[a] - lo_b[a]).total_cmp(&(hi_b[b] - lo_b[b])))
             .unwrap_or(0);
-        let mid = (lo + hi) / 2;
+        let mid = usize::midpoint(lo, hi);
         idx[lo..hi].select_nth_unstable_by(mid - lo, |&a, &b| {
             pts[a as usize][dim].total_cmp(&pts[b as usize][dim])
         });

@@ -80,7 +80,7 @@ fn ransac(
             .iter()
             .filter(|&&i| (n.dot(&points[i].coords) + d).abs() < opts.inlier_m)
             .count();
-        if best.map_or(true, |(_, k)| count > k) {
+        if best.is_none_or(|(_, k)| count > k) {
             best = Some((Plane { n, d }, count));
         }
     }

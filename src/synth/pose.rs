@@ -134,7 +134,7 @@ impl PoseModel {
                 self.key
             ));
         }
-        if self.quality.is_none() && self.coco_ap.map_or(true, |a| !(1.0..=99.9).contains(&a)) {
+        if self.quality.is_none() && self.coco_ap.is_none_or(|a| !(1.0..=99.9).contains(&a)) {
             return Err(format!(
                 "pose model {}: give quality ≥ 0 or coco_ap in [1, 99.9]",
                 self.key

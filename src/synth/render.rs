@@ -89,7 +89,7 @@ impl CellWorld<'_> {
         }
         if d.z < -1e-12 {
             let t = (self.floor_z - o.z) / d.z;
-            if t > 0.0 && best.map_or(true, |b| t < b.t) {
+            if t > 0.0 && best.is_none_or(|b| t < b.t) {
                 best = Some(Hit {
                     t,
                     point: o + d * t,
