@@ -62,7 +62,7 @@ fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
     let mut ex = common::motion_executor();
     let rep = ex
         .run_approach(&mut r, &common::motion_target(), &mut || false)
-        .expect("approach");
+        .unwrap_or_else(|e| panic!("approach: {e}: {:?}", fake.snapshot().commands));
     // 15 N on 25 N/mm is 0.6 mm in; one 2 ms cycle at 10 mm/s may add 20 µm,
     // the RTDE round trip a few more.
     assert!(
@@ -195,11 +195,9 @@ fn a_lost_connection_reconnects_by_itself_but_motion_needs_a_new_activation() {
     ));
     r.activate().expect("an operator re-activates");
     r.start_linear(&m).expect("moves again");
-    assert!(
-        fake.wait_for(std::time::Duration::from_secs(5), |s| (s.tcp_pose[1]
-            - 0.05)
-            .abs()
-            < 1e-9)
-    );
+    let moved = fake.wait_for(std::time::Duration::from_secs(5), |s| {
+        (s.tcp_pose[1] - 0.05).abs() < 1e-9
+    });
+    assert!(moved, "{:?}", fake.snapshot().commands);
     r.shutdown();
 }

@@ -7,14 +7,13 @@
 //! executor in a faulted state that refuses motion until an operator
 //! clears it. Pure: the clock is the robot's cycle; no I/O of its own.
 
-use nalgebra::Rotation3;
 use pleura_robot::{
     ContactSearch, LinearMove, MotionStatus, Robot, RobotError, RobotState, SafetyMode,
 };
 
 use super::envelope::{Envelope, ToolPose, ValidatedMove};
 use super::plan::{plan_approach, ApproachConfig, ApproachPlan, PlanError, TargetFix};
-use crate::geometry::rotation::matrix_from_rotvec;
+use crate::geometry::rotation::{matrix_from_rotvec, rotvec_from_matrix};
 
 /// Phases of an approach.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -91,7 +90,9 @@ fn tool_pose(s: &RobotState) -> ToolPose {
 pub fn linear(m: &ValidatedMove) -> LinearMove {
     let r = m.request();
     let p = r.target.position_in_base;
-    let rv = Rotation3::from_matrix_unchecked(r.target.base_from_tool).scaled_axis();
+    // Through a quaternion: the probe pointing down is a 180° rotation,
+    // where a direct matrix → axis-angle conversion loses the axis.
+    let rv = rotvec_from_matrix(&r.target.base_from_tool);
     LinearMove {
         pose: [p.x, p.y, p.z, rv.x, rv.y, rv.z],
         speed_mps: r.speed_mps,
@@ -394,5 +395,39 @@ fn e_requires_stop(e: &MotionError) -> bool {
         | MotionError::NoContact { .. }
         | MotionError::Stopped { .. }
         | MotionError::Overrun { .. } => true,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::rotation::frame_from_z_and_x_hint;
+    use crate::motion::envelope::{EnvelopeConfig, MoveKind, MoveRequest};
+    use nalgebra::{Point3, Vector3};
+
+    #[test]
+    fn driver_commands_keep_a_probe_pointing_straight_down() {
+        // Tool z = −base z is a 180° rotation: the command's rotation
+        // vector must give the same orientation back (it came out as zero,
+        // tool up, before).
+        let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
+        for hint in [Vector3::y(), Vector3::x(), Vector3::new(1.0, 1.0, 0.0)] {
+            let r = frame_from_z_and_x_hint(&-Vector3::z(), &hint).expect("frame");
+            let m = env
+                .validate(MoveRequest {
+                    kind: MoveKind::Transit,
+                    target: ToolPose {
+                        position_in_base: Point3::new(0.3, 0.1, 0.1),
+                        base_from_tool: r,
+                    },
+                    speed_mps: 0.05,
+                    accel_mps2: 0.3,
+                    normal_in_base: None,
+                })
+                .expect("valid");
+            let p = linear(&m).pose;
+            let back = matrix_from_rotvec(&nalgebra::Vector3::new(p[3], p[4], p[5]));
+            assert!((back - r).abs().max() < 1e-9, "{hint:?}: {p:?}");
+        }
     }
 }

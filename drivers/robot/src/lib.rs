@@ -16,6 +16,7 @@ pub mod fake_ur;
 pub mod motion;
 pub mod sim;
 pub mod stream;
+pub mod ur3e;
 #[cfg(feature = "ur-rtde")]
 pub mod ur_rtde;
 

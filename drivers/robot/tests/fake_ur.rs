@@ -183,3 +183,36 @@ fn a_dropped_connection_from_the_fault_plan_closes_the_stream() {
         .expect("timeout");
     assert!(matches!(read_package(&mut s2), Ok(None) | Err(_)));
 }
+
+#[test]
+fn streamed_joint_angles_are_the_ur3e_solution_of_the_streamed_pose() {
+    let f = fake(FaultPlan::default());
+    let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("timeout");
+    let mut o = 125f64.to_be_bytes().to_vec();
+    o.extend_from_slice(b"actual_q,actual_TCP_pose");
+    assert_eq!(ask(&mut s, b'O', &o).1[0], 1);
+    assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
+    let (k, p) = loop {
+        let (k, p) = read_package(&mut s).expect("read").expect("open");
+        if k == b'U' {
+            break (k, p);
+        }
+    };
+    assert_eq!(k, b'U');
+    let Some(Value::Vector6d(q)) = Value::decode(DataType::Vector6d, &p[1..]) else {
+        panic!("q")
+    };
+    let Some(Value::Vector6d(pose)) = Value::decode(DataType::Vector6d, &p[49..]) else {
+        panic!("pose")
+    };
+    let fk = pleura_robot::ur3e::forward(&q);
+    for i in 0..3 {
+        assert!((fk[i] - pose[i]).abs() < 1e-9, "{fk:?} vs {pose:?}");
+    }
+    assert!(q
+        .iter()
+        .zip(&pleura_robot::ur3e::LIMITS)
+        .all(|(a, l)| a.abs() <= *l));
+}

@@ -56,6 +56,8 @@ pub struct ControllerSnapshot {
 /// The controller.
 pub struct Controller {
     pub(crate) kin: Kinematics,
+    /// Joint angles of the current pose (UR3e inverse kinematics).
+    pub(crate) q: [f64; 6],
     pub(crate) time_s: f64,
     pub(crate) faults: FaultPlan,
     pub(crate) reach_m: f64,
@@ -92,8 +94,10 @@ impl Controller {
         reach_m: f64,
         contact_threshold_n: f64,
     ) -> Self {
+        let q = crate::ur3e::inverse_any(&start_pose).unwrap_or(crate::ur3e::HOME);
         Self {
             kin: Kinematics::new(start_pose),
+            q,
             time_s: 0.0,
             faults,
             reach_m,
@@ -244,6 +248,7 @@ impl Controller {
             "safety_status_bits" => Value::Uint32(if normal { 1 } else { 4 }),
             "speed_scaling" | "target_speed_fraction" => Value::Double(1.0),
             "joint_mode" => Value::Vector6Int32([253; 6]),
+            "actual_q" | "target_q" => Value::Vector6d(self.q),
             _ => match t {
                 DataType::Bool => Value::Bool(false),
                 DataType::Uint8 => Value::Uint8(0),
@@ -301,14 +306,22 @@ impl Controller {
                     "moveL to {pose:?} v={} a={} async={asynchronous}",
                     d[6], d[7]
                 ));
-                if reach > self.reach_m || !pose.iter().all(|v| v.is_finite()) {
+                let ik = if reach > self.reach_m || !pose.iter().all(|v| v.is_finite()) {
+                    Err(format!(
+                        "{reach:.3} m away, beyond the {:.3} m reach",
+                        self.reach_m
+                    ))
+                } else {
+                    crate::ur3e::inverse(&pose, &self.q)
+                        .or_else(|_| crate::ur3e::inverse_any(&pose))
+                        .map_err(|e| e.to_string())
+                };
+                if let Err(why) = ik {
                     // As the real controller: the program stops on an
                     // unreachable target.
-                    self.log(format!(
-                        "moveL target {reach:.3} m away is unreachable: program stopped"
-                    ));
+                    self.log(format!("moveL target unreachable ({why}): program stopped"));
                     self.messages
-                        .push("Inverse kinematics failed: target out of reach".into());
+                        .push(format!("Inverse kinematics failed: {why}"));
                     self.runtime_state = RUNTIME_STOPPED;
                     return;
                 }
@@ -412,6 +425,21 @@ impl Controller {
         }
         self.kin.step(t, self.faults.contact.as_ref());
         let p = self.kin.pose();
+        match crate::ur3e::inverse(&p, &self.q) {
+            Ok(q) => self.q = q,
+            Err(e) if self.safety_mode == SAFETY_NORMAL => {
+                // A joint at its limit (or a singular path): the real
+                // controller protective-stops.
+                self.safety_mode = SAFETY_PROTECTIVE_STOP;
+                self.kin.stop(10.0, t);
+                if self.runtime_state == RUNTIME_PLAYING {
+                    self.runtime_state = RUNTIME_PAUSED;
+                }
+                self.pending = None;
+                self.log(format!("protective stop at {t:.3} s: {e}"));
+            }
+            Err(_) => {}
+        }
         let pos = Vector3::new(p[0], p[1], p[2]);
         self.velocity = (pos - self.last_position) / dt;
         self.last_position = pos;
