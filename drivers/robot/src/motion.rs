@@ -3,7 +3,7 @@
 //! (orientation slerped along), contact searches against a linear-spring
 //! chest, and stops at a given deceleration.
 
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::{ContactSearch, LinearMove, MotionStatus, Pose6};
@@ -94,7 +94,7 @@ fn rotation(p: &Pose6) -> UnitQuaternion<f64> {
 }
 
 fn pose_from(pos: &Vector3<f64>, q: &UnitQuaternion<f64>) -> Pose6 {
-    let r = Rotation3::from(*q).scaled_axis();
+    let r = q.scaled_axis();
     [pos.x, pos.y, pos.z, r.x, r.y, r.z]
 }
 
@@ -304,6 +304,27 @@ mod tests {
                 assert!(sp <= v + 1e-12 && s + 1e-15 >= last);
                 last = s;
             }
+        }
+    }
+
+    #[test]
+    fn a_probe_pointing_down_keeps_its_orientation_along_a_move() {
+        // 180° rotations: the pose must keep its rotation vector of norm π.
+        let down = [std::f64::consts::PI, 0.0, 0.0];
+        let mut k = Kinematics::new([0.3, 0.0, 0.3, down[0], down[1], down[2]]);
+        k.start_linear(
+            &LinearMove {
+                pose: [0.3, 0.1, 0.2, down[0], down[1], down[2]],
+                speed_mps: 0.1,
+                accel_mps2: 0.5,
+            },
+            0.0,
+        );
+        for i in 1..200 {
+            k.step(f64::from(i) * 0.002, None);
+            let p = k.pose();
+            let n = (p[3] * p[3] + p[4] * p[4] + p[5] * p[5]).sqrt();
+            assert!((n - std::f64::consts::PI).abs() < 1e-9, "step {i}: {p:?}");
         }
     }
 
