@@ -220,19 +220,13 @@ impl Executor {
     }
 
     /// Bring the arm to rest after a STOP; retract when near the skin.
-    fn on_stop(
-        &mut self,
-        robot: &mut dyn Robot,
-        plan: &ApproachPlan,
-        phase: Phase,
-        stop_cycles: &mut usize,
-    ) -> MotionError {
+    fn on_stop(&mut self, robot: &mut dyn Robot, plan: &ApproachPlan, phase: Phase) -> MotionError {
         if let Err(source) = robot.stop(STOP_DECEL_MPS2) {
             return self.faulted(robot, MotionError::Robot { phase, source });
         }
         loop {
             match self.cycle(robot, Phase::Stopping) {
-                Ok(s) if s.motion == MotionStatus::Moving => *stop_cycles += 1,
+                Ok(s) if s.motion == MotionStatus::Moving => {}
                 Ok(_) => break,
                 Err(e) => return e,
             }
@@ -282,8 +276,7 @@ impl Executor {
         let mut n = 0usize;
         loop {
             if stop() {
-                let mut c = 0;
-                return Err(self.on_stop(robot, &plan, Phase::Transit, &mut c));
+                return Err(self.on_stop(robot, &plan, Phase::Transit));
             }
             let s = self.cycle(robot, Phase::Transit)?;
             n += 1;
@@ -320,8 +313,7 @@ impl Executor {
         let mut n = 0usize;
         let (travel, force) = loop {
             if stop() {
-                let mut c = 0;
-                return Err(self.on_stop(robot, &plan, Phase::Approach, &mut c));
+                return Err(self.on_stop(robot, &plan, Phase::Approach));
             }
             let s = self.near_skin(robot, &plan, Phase::Approach)?;
             n += 1;
@@ -329,8 +321,7 @@ impl Executor {
                 MotionStatus::Moving if n < limit => {}
                 MotionStatus::Contact { travel_m, force_n } => break (travel_m, force_n),
                 MotionStatus::NoContact { travel_m } => {
-                    let mut c = 0;
-                    let _ = self.on_stop(robot, &plan, Phase::Approach, &mut c);
+                    let _ = self.on_stop(robot, &plan, Phase::Approach);
                     return Err(MotionError::NoContact { travel_m });
                 }
                 _ => {
@@ -348,8 +339,7 @@ impl Executor {
         let hold = (self.hold_s / cycle).ceil() as usize;
         for _ in 0..hold {
             if stop() {
-                let mut c = 0;
-                return Err(self.on_stop(robot, &plan, Phase::Hold, &mut c));
+                return Err(self.on_stop(robot, &plan, Phase::Hold));
             }
             self.near_skin(robot, &plan, Phase::Hold)?;
         }

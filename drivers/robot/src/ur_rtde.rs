@@ -177,12 +177,7 @@ fn handle(py: Python<'_>, cfg: &UrRtdeConfig, st: &mut Py3, call: Call) -> Reply
             Ok(None)
         }
         Call::Deactivate => {
-            if let Some(c) = st.control.take() {
-                let c = c.bind(py);
-                let _ = c.call_method1("stopL", (2.0, false));
-                let _ = c.call_method0("stopScript");
-                let _ = c.call_method0("disconnect");
-            }
+            release_control(py, st);
             Ok(None)
         }
         Call::Read => {
@@ -263,17 +258,23 @@ fn handle(py: Python<'_>, cfg: &UrRtdeConfig, st: &mut Py3, call: Call) -> Reply
             Ok(None)
         }
         Call::Shutdown => {
-            if let Some(c) = st.control.take() {
-                let c = c.bind(py);
-                let _ = c.call_method1("stopL", (2.0, false));
-                let _ = c.call_method0("stopScript");
-                let _ = c.call_method0("disconnect");
-            }
+            release_control(py, st);
             if let Some(r) = st.receive.take() {
                 let _ = r.bind(py).call_method0("disconnect");
             }
             Ok(None)
         }
+    }
+}
+
+/// Stop, end the control script and disconnect (best effort: this runs on
+/// the way out).
+fn release_control(py: Python<'_>, st: &mut Py3) {
+    if let Some(c) = st.control.take() {
+        let c = c.bind(py);
+        let _ = c.call_method1("stopL", (2.0, false));
+        let _ = c.call_method0("stopScript");
+        let _ = c.call_method0("disconnect");
     }
 }
 

@@ -336,41 +336,21 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
                 let freq = p.get(..8).map_or(125.0, |b| {
                     f64::from_be_bytes(b.try_into().unwrap_or_default())
                 });
-                let vars = names(p.get(8..).unwrap_or_default());
-                let types: Vec<Option<DataType>> = vars.iter().map(|n| output_type(n)).collect();
-                let text: Vec<&str> = types
-                    .iter()
-                    .map(|t| t.map_or("NOT_FOUND", DataType::name))
-                    .collect();
-                let ok = types.iter().all(Option::is_some) && !vars.is_empty();
-                let id = if ok { next_output_id } else { 0 };
-                let mut reply = vec![id];
-                reply.extend_from_slice(text.join(",").as_bytes());
+                let (reply, recipe) = negotiate(
+                    p.get(8..).unwrap_or_default(),
+                    output_type,
+                    &mut next_output_id,
+                );
                 send(kind, &reply)?;
-                if ok {
-                    next_output_id = next_output_id.wrapping_add(1);
-                    let recipe = vars.into_iter().zip(types.into_iter().flatten()).collect();
-                    output = Some((id, recipe, freq.clamp(1.0, 500.0)));
+                if let Some(recipe) = recipe {
+                    output = Some((reply[0], recipe, freq.clamp(1.0, 500.0)));
                 }
             }
             wire::SETUP_INPUTS => {
-                let vars = names(&p);
-                let types: Vec<Option<DataType>> = vars.iter().map(|n| input_type(n)).collect();
-                let text: Vec<&str> = types
-                    .iter()
-                    .map(|t| t.map_or("NOT_FOUND", DataType::name))
-                    .collect();
-                let ok = types.iter().all(Option::is_some) && !vars.is_empty();
-                let id = if ok { next_input_id } else { 0 };
-                let mut reply = vec![id];
-                reply.extend_from_slice(text.join(",").as_bytes());
+                let (reply, recipe) = negotiate(&p, input_type, &mut next_input_id);
                 send(kind, &reply)?;
-                if ok {
-                    next_input_id = next_input_id.wrapping_add(1);
-                    inputs.push((
-                        id,
-                        vars.into_iter().zip(types.into_iter().flatten()).collect(),
-                    ));
+                if let Some(recipe) = recipe {
+                    inputs.push((reply[0], recipe));
                 }
             }
             wire::START => {
@@ -424,6 +404,34 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
         let _ = h.join();
     }
     Ok(())
+}
+
+/// A recipe request: the reply (recipe id, 0 when any name is unknown, and
+/// the types or `NOT_FOUND`) and the recipe when accepted; ids count up
+/// from `next_id`.
+fn negotiate(
+    payload: &[u8],
+    type_of: fn(&str) -> Option<DataType>,
+    next_id: &mut u8,
+) -> (Vec<u8>, Option<Recipe>) {
+    let vars = names(payload);
+    let types: Vec<Option<DataType>> = vars.iter().map(|n| type_of(n)).collect();
+    let text: Vec<&str> = types
+        .iter()
+        .map(|t| t.map_or("NOT_FOUND", DataType::name))
+        .collect();
+    let ok = types.iter().all(Option::is_some) && !vars.is_empty();
+    let id = if ok { *next_id } else { 0 };
+    let mut reply = vec![id];
+    reply.extend_from_slice(text.join(",").as_bytes());
+    if !ok {
+        return (reply, None);
+    }
+    *next_id = next_id.wrapping_add(1);
+    (
+        reply,
+        Some(vars.into_iter().zip(types.into_iter().flatten()).collect()),
+    )
 }
 
 fn text_message(msg: &str) -> Vec<u8> {
