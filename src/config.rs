@@ -142,6 +142,54 @@ pub struct MotionConfig {
     pub approach: crate::motion::plan::ApproachConfig,
 }
 
+/// Which arm driver the daemon runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RobotDriver {
+    /// The in-process simulator.
+    Sim,
+    /// The `UR3e` through `ur_rtde` (a build with the `ur-rtde` feature).
+    UrRtde,
+}
+
+/// `[robot]`: the arm driver and the checks every driver applies.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    pub driver: RobotDriver,
+    /// Start-pose and arrival tolerances, rest speed, start timeout, STOP
+    /// deceleration.
+    pub checks: pleura_robot::checks::MotionChecks,
+    pub sim: pleura_robot::sim::SimConfig,
+    pub ur_rtde: pleura_robot::UrRtdeConfig,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            driver: RobotDriver::Sim,
+            checks: pleura_robot::checks::MotionChecks::default(),
+            sim: pleura_robot::sim::SimConfig::default(),
+            ur_rtde: pleura_robot::UrRtdeConfig::default(),
+        }
+    }
+}
+
+impl RobotConfig {
+    /// Check every section; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        self.checks
+            .validate()
+            .map_err(|e| format!("[robot.checks] {e}"))?;
+        self.sim
+            .validate()
+            .map_err(|e| format!("[robot.sim] {e}"))?;
+        self.ur_rtde
+            .validate()
+            .map_err(|e| format!("[robot.ur_rtde] {e}"))
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -153,6 +201,8 @@ pub struct PleuraConfig {
     pub pose: PoseConfig,
     /// Motion safety.
     pub motion: MotionConfig,
+    /// The arm.
+    pub robot: RobotConfig,
 }
 
 impl PleuraConfig {
@@ -166,12 +216,21 @@ impl PleuraConfig {
         cfg.options(RatioSet::REFERENCE_DEFAULT)?;
         cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
         cfg.pose.validate().map_err(|e| format!("[pose]: {e}"))?;
-        crate::motion::envelope::Envelope::new(cfg.motion.envelope)
+        cfg.motion
+            .envelope
+            .validate()
             .map_err(|e| format!("[motion.envelope]: {e}"))?;
         cfg.motion
             .approach
             .validate()
             .map_err(|e| format!("[motion.approach]: {e}"))?;
+        if cfg.motion.approach.contact_force_n > cfg.motion.envelope.max_contact_force_n {
+            return Err(format!(
+                "[motion.approach] contact_force_n = {} exceeds [motion.envelope] max_contact_force_n = {}",
+                cfg.motion.approach.contact_force_n, cfg.motion.envelope.max_contact_force_n
+            ));
+        }
+        cfg.robot.validate()?;
         Ok(cfg)
     }
 
@@ -215,6 +274,30 @@ mod tests {
     }
 
     #[test]
+    fn robot_and_motion_errors_name_the_key() {
+        for (bad, key) in [
+            (
+                "[robot.ur_rtde]\nfrequency_hz = 0.0\n",
+                "[robot.ur_rtde] frequency_hz",
+            ),
+            (
+                "[robot.ur_rtde]\nread_timeout_s = inf\n",
+                "[robot.ur_rtde] read_timeout_s",
+            ),
+            ("[robot.sim]\ncycle_s = -1.0\n", "[robot.sim] cycle_s"),
+            (
+                "[robot.checks]\nat_rest_mps = 1.0\n",
+                "[robot.checks] at_rest_mps",
+            ),
+            ("[motion.envelope]\nreach_m = 0.9\n", "reach_m"),
+            ("[motion.approach]\nhold_s = 0.0\n", "hold_s"),
+        ] {
+            let e = PleuraConfig::from_toml(bad).expect_err(bad);
+            assert!(e.contains(key), "{bad}: {e}");
+        }
+    }
+
+    #[test]
     fn bad_values_are_rejected_not_clamped() {
         for bad in [
             "[localize]\nmode = \"fast\"\n",
@@ -229,6 +312,18 @@ mod tests {
             "[pose]\nthreads = 0\n",
             "[motion.envelope]\nmax_speed_mps = 1.0\n",
             "[motion.approach]\ncontact_force_n = 140.0\n",
+            "[motion.approach]\ncontact_force_n = 40.0\n",
+            "[motion.envelope]\nshoulder_height_m = -1.0\n",
+            "[robot]\ndriver = \"ur5\"\n",
+            "[robot.ur_rtde]\nfrequency_hz = 0.0\n",
+            "[robot.ur_rtde]\nfrequency_hz = nan\n",
+            "[robot.ur_rtde]\nwatchdog_hz = 1000.0\n",
+            "[robot.ur_rtde]\nstop_timeout_s = -1.0\n",
+            "[robot.ur_rtde]\nhost = \"\"\n",
+            "[robot.sim]\ncycle_s = 0.0\n",
+            "[robot.checks]\nstop_decel_mps2 = 0.0\n",
+            "[robot.checks.start_tolerance]\nposition_m = 0.5\nangle_deg = 1.0\n",
+            "[robot]\nunknown = 1\n",
             "[pose]\nhead_direction_in_base = [0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
             "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",

@@ -83,7 +83,7 @@ fn main() -> ExitCode {
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),
         #[cfg(feature = "ur-rtde")]
-        Command::BenchStop(a) => cmd::bench_stop::run(&a),
+        Command::BenchStop(a) => cmd::bench_stop::run(&a, &cfg),
         #[cfg(feature = "onnx")]
         Command::Pose(a) => cmd::pose::run(&a, &cfg),
         #[cfg(feature = "onnx")]

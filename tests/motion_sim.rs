@@ -1,19 +1,22 @@
-//! The motion task on the in-process simulated arm: a whole approach, STOP
-//! in every phase (reaching the driver in the same cycle, then retracting
-//! when near the skin), faults that latch until an operator clears them,
-//! a surface that is not where it was localized, and targets the
-//! localization does not support — refused before anything moves.
+//! The motion state machine on the in-process simulated arm, through the
+//! runner: a whole approach; STOP in every phase (reaching the driver at
+//! the cycle it is seen, then retracting when near the skin); abort;
+//! faults that latch until an operator clears them (protective stop and
+//! emergency stop told apart); a stop that fails or is ignored escalates
+//! to a halt; a blind arm is stopped then halted; a surface that is not
+//! where it was localized; targets the planner refuses before anything
+//! moves.
 
 mod common;
 
+use common::{current_phase, run_motion, Run, MOTION_SURFACE_Z};
 use nalgebra::Point3;
-use pleura::motion::executor::{MotionError, Phase};
+use pleura::motion::events::{MotionError, MotionFault, OperatorInput, Outcome, Phase};
 use pleura::motion::plan::{PlanError, TargetFix};
+use pleura_robot::checks::MotionChecks;
 use pleura_robot::motion::ContactModel;
-use pleura_robot::sim::{FaultPlan, SimConfig, SimRobot};
-use pleura_robot::{Robot, RobotError, SafetyMode};
-
-const SURFACE_Z: f64 = common::MOTION_SURFACE_Z;
+use pleura_robot::sim::{FaultPlan, SimConfig, SimRobot, StopFault};
+use pleura_robot::{ContactSource, Robot, RobotError, SafetyMode};
 
 fn chest(z: f64) -> ContactModel {
     ContactModel {
@@ -24,76 +27,126 @@ fn chest(z: f64) -> ContactModel {
 }
 
 fn robot(faults: &FaultPlan) -> SimRobot {
-    let mut r = SimRobot::new(SimConfig {
-        faults: FaultPlan {
-            contact: faults.contact.or(Some(chest(SURFACE_Z))),
-            ..faults.clone()
+    let mut r = SimRobot::new(
+        SimConfig {
+            faults: FaultPlan {
+                contact: faults.contact.or(Some(chest(SURFACE_Z))),
+                ..faults.clone()
+            },
+            ..SimConfig::default()
         },
-        ..SimConfig::default()
-    });
+        MotionChecks::default(),
+    )
+    .expect("sim");
     r.connect().expect("connect");
     r.activate().expect("activate");
     r
 }
 
+const SURFACE_Z: f64 = MOTION_SURFACE_Z;
+
 fn z(r: &mut SimRobot) -> f64 {
     r.read_state().expect("state").tcp_pose[2]
+}
+
+fn run(
+    r: &mut SimRobot,
+    input: &mut dyn FnMut(usize, &[pleura::motion::events::Event]) -> OperatorInput,
+) -> Run {
+    let mut ex = common::motion_executor();
+    run_motion(&mut ex, r, &common::motion_target(), input, &mut || {}).expect("begun")
+}
+
+fn commands(r: &SimRobot) -> Vec<String> {
+    r.log
+        .iter()
+        .map(|l| l.split(' ').nth(1).unwrap_or("").to_string())
+        .collect()
 }
 
 #[test]
 fn a_whole_approach_stops_at_the_force_limit_and_retracts_to_the_standoff() {
     let mut r = robot(&FaultPlan::default());
     let mut ex = common::motion_executor();
-    let rep = ex
-        .run_approach(&mut r, &common::motion_target(), &mut || false)
-        .expect("approach");
+    let run = run_motion(
+        &mut ex,
+        &mut r,
+        &common::motion_target(),
+        &mut |_, _| OperatorInput::None,
+        &mut || {},
+    )
+    .expect("begun");
+    let Outcome::Completed(rep) = &run.outcome else {
+        panic!("{:?}", run.outcome);
+    };
     // 15 N on 25 N/mm: 0.6 mm into the chest, from the 50 mm stand-off.
     assert!((rep.contact_travel_m - 0.0506).abs() < 5e-5, "{rep:?}");
     assert!(
         rep.contact_force_n >= 15.0 && rep.contact_force_n < 15.6,
         "{rep:?}"
     );
+    assert_eq!(rep.detected_by, ContactSource::Host);
     let phases: Vec<Phase> = rep.phases.iter().map(|p| p.0).collect();
     assert_eq!(
         phases,
-        [Phase::Transit, Phase::Approach, Phase::Hold, Phase::Retract]
+        [
+            Phase::Transit,
+            Phase::ContactSearch,
+            Phase::Hold,
+            Phase::Retract
+        ]
+    );
+    // The hold lasted its 0.2 s of controller time.
+    assert!((rep.phases[2].1 - 0.2).abs() < 0.005, "{:?}", rep.phases);
+    assert_eq!(
+        run.phases(),
+        [
+            Phase::Transit,
+            Phase::ContactSearch,
+            Phase::Hold,
+            Phase::Retract,
+            Phase::Done
+        ]
     );
     assert!((z(&mut r) - (SURFACE_Z + 0.05)).abs() < 1e-9);
-    let cmds: Vec<&str> = r
-        .log
-        .iter()
-        .map(|l| l.split(' ').nth(1).unwrap_or(""))
-        .collect();
-    assert_eq!(cmds, ["moveL", "moveUntilContact", "moveL"]);
+    assert_eq!(commands(&r), ["moveL", "contact", "moveL"]);
     assert!(ex.fault().is_none());
-}
-
-/// Run with STOP raised at poll `at`; return the error and the robot.
-fn stop_at(at: usize) -> (MotionError, SimRobot) {
-    let mut r = robot(&FaultPlan::default());
-    let mut ex = common::motion_executor();
-    let mut polls = 0usize;
-    let mut stop = || {
-        polls += 1;
-        polls >= at
-    };
-    let e = ex
-        .run_approach(&mut r, &common::motion_target(), &mut stop)
-        .expect_err("stopped");
-    (e, r)
+    assert_eq!(ex.phase(), Phase::Idle);
 }
 
 #[test]
-fn stop_reaches_the_driver_in_the_same_cycle_and_retracts_near_the_skin() {
-    // Polls: transit ≈ 1 200 cycles, approach ≈ 2 600, hold 100.
-    for (at, phase, retracts) in [(300, Phase::Transit, false), (2500, Phase::Approach, true)] {
-        let (e, mut r) = stop_at(at);
-        assert!(
-            matches!(e, MotionError::Stopped { phase: p, retracted } if p == phase && retracted == retracts),
-            "{e}"
+fn stop_works_in_every_phase_at_the_cycle_it_is_seen() {
+    for (phase, retracts) in [
+        (Phase::Transit, false),
+        (Phase::ContactSearch, true),
+        (Phase::Hold, true),
+        (Phase::Retract, false),
+    ] {
+        let mut r = robot(&FaultPlan::default());
+        // STOP the 20th poll into the phase.
+        let mut since = None;
+        let mut stop_poll = 0;
+        let run = run(&mut r, &mut |poll, ev| {
+            if current_phase(ev) == phase {
+                let s = *since.get_or_insert(poll);
+                if poll == s + 20 {
+                    stop_poll = poll;
+                    return OperatorInput::Stop;
+                }
+            }
+            OperatorInput::None
+        });
+        assert_eq!(
+            run.outcome,
+            Outcome::Stopped {
+                phase,
+                retracted: retracts
+            },
+            "{phase:?}"
         );
         // The stopL went out at the simulated time of the poll that saw
-        // STOP: no state read (no cycle) in between.
+        // STOP: poll k comes after k reads of 2 ms, and no read came
+        // between the poll and the stop.
         let stop_line = r
             .log
             .iter()
@@ -104,20 +157,68 @@ fn stop_reaches_the_driver_in_the_same_cycle_and_retracts_near_the_skin() {
             .next()
             .and_then(|t| t.parse().ok())
             .expect("time");
-        let cycles_before_stop = (t_stop / 0.002).round() as usize;
-        // One state read per poll from the first transit cycle on.
         assert!(
-            cycles_before_stop <= at + 1,
-            "{t_stop} s for STOP at poll {at}"
+            (t_stop - stop_poll as f64 * 0.002).abs() < 1e-6,
+            "{phase:?}: stop at {t_stop} s for poll {stop_poll}"
         );
-        let zz = z(&mut r);
+        let s = r.read_state().expect("state");
+        assert!(s.tcp_speed_mps == 0.0, "{phase:?}: still moving");
         if retracts {
             assert!(
-                (zz - (SURFACE_Z + 0.05)).abs() < 1e-6,
-                "not retracted: z {zz}"
+                (s.tcp_pose[2] - (SURFACE_Z + 0.05)).abs() < 1e-6,
+                "{phase:?}: not retracted: z {}",
+                s.tcp_pose[2]
             );
+            assert!(s.force_n() == 0.0);
         }
-        assert!(r.read_state().expect("state").tcp_speed_mps == 0.0);
+    }
+}
+
+#[test]
+fn abort_retracts_from_the_skin_and_lets_a_retract_finish() {
+    for (phase, want) in [
+        (
+            Phase::Hold,
+            Outcome::Aborted {
+                phase: Phase::Hold,
+                retracted: true,
+            },
+        ),
+        (
+            Phase::Retract,
+            Outcome::Aborted {
+                phase: Phase::Retract,
+                retracted: true,
+            },
+        ),
+        (
+            Phase::Transit,
+            Outcome::Aborted {
+                phase: Phase::Transit,
+                retracted: false,
+            },
+        ),
+    ] {
+        let mut r = robot(&FaultPlan::default());
+        let mut sent = false;
+        let run = run(&mut r, &mut |_, ev| {
+            if current_phase(ev) == phase && !sent {
+                sent = true;
+                return OperatorInput::Abort;
+            }
+            OperatorInput::None
+        });
+        assert_eq!(run.outcome, want, "{phase:?}");
+        if phase != Phase::Transit {
+            assert!((z(&mut r) - (SURFACE_Z + 0.05)).abs() < 1e-6, "{phase:?}");
+        }
+    }
+}
+
+fn faulted(run: &Run) -> &MotionFault {
+    match &run.outcome {
+        Outcome::Faulted(f) => f,
+        other => panic!("not faulted: {other:?}"),
     }
 }
 
@@ -129,7 +230,14 @@ fn faults_latch_until_an_operator_clears_them() {
                 protective_stop_at_s: Some(1.0),
                 ..FaultPlan::default()
             },
-            "safety",
+            "protective",
+        ),
+        (
+            FaultPlan {
+                emergency_stop_at_s: Some(1.0),
+                ..FaultPlan::default()
+            },
+            "emergency",
         ),
         (
             FaultPlan {
@@ -148,7 +256,7 @@ fn faults_latch_until_an_operator_clears_them() {
         (
             FaultPlan {
                 // A chest far stiffer than modelled: the force spikes past
-                // twice the limit within one cycle.
+                // the 30 N hard limit within one cycle.
                 contact: Some(ContactModel {
                     stiffness_n_per_m: 5.0e6,
                     ..chest(SURFACE_Z)
@@ -160,35 +268,56 @@ fn faults_latch_until_an_operator_clears_them() {
     ] {
         let mut r = robot(&faults);
         let mut ex = common::motion_executor();
-        let e = ex
-            .run_approach(&mut r, &common::motion_target(), &mut || false)
-            .expect_err("faulted");
+        let run = run_motion(
+            &mut ex,
+            &mut r,
+            &common::motion_target(),
+            &mut |_, _| OperatorInput::None,
+            &mut || {},
+        )
+        .expect("begun");
+        // The outcome is faulted; the latched fault is the first cause.
+        faulted(&run);
+        let f = ex.fault().expect("latched").clone();
         let ok = match what {
-            "safety" => matches!(
-                e,
-                MotionError::Safety {
-                    safety: SafetyMode::ProtectiveStop,
+            "protective" => matches!(
+                f,
+                MotionFault::Safety {
+                    mode: SafetyMode::ProtectiveStop,
+                    ..
+                }
+            ),
+            "emergency" => matches!(
+                f,
+                MotionFault::Safety {
+                    mode: SafetyMode::RobotEmergencyStop,
                     ..
                 }
             ),
             "lost" => matches!(
-                e,
-                MotionError::Robot {
-                    source: RobotError::ConnectionLost(_),
+                f,
+                MotionFault::Robot {
+                    error: RobotError::ConnectionLost(_),
                     ..
                 }
             ),
             "stream" => matches!(
-                e,
-                MotionError::Robot {
-                    source: RobotError::StreamLost { .. },
+                f,
+                MotionFault::Robot {
+                    error: RobotError::StreamLost { .. },
                     ..
                 }
             ),
-            _ => matches!(e, MotionError::Force { .. }),
+            _ => matches!(f, MotionFault::Force { .. }),
         };
-        assert!(ok, "{what}: {e}");
-        assert!(ex.fault().is_some());
+        assert!(ok, "{what}: {f}");
+        assert!(
+            run.events
+                .iter()
+                .any(|e| *e == pleura::motion::events::Event::Fault(f.clone())),
+            "{what}: reported"
+        );
+        assert_eq!(ex.phase(), Phase::Faulted);
         if what == "force" {
             // Backed out along the normal to the stand-off.
             assert!(
@@ -198,19 +327,107 @@ fn faults_latch_until_an_operator_clears_them() {
         }
         // No motion without a new operator command — even on a healthy arm.
         let mut healthy = robot(&FaultPlan::default());
-        let again = ex.run_approach(&mut healthy, &common::motion_target(), &mut || false);
+        let again = run_motion(
+            &mut ex,
+            &mut healthy,
+            &common::motion_target(),
+            &mut |_, _| OperatorInput::None,
+            &mut || {},
+        );
         assert!(
             matches!(again, Err(MotionError::Faulted(_))),
-            "{what}: {again:?}"
+            "{what}: moved while faulted"
         );
         assert!(
             healthy.log.is_empty(),
             "{what}: moved while faulted: {:?}",
             healthy.log
         );
-        ex.clear_fault();
-        ex.run_approach(&mut healthy, &common::motion_target(), &mut || false)
-            .expect("after clearing");
+        assert!(ex.clear_fault());
+        let run = run_motion(
+            &mut ex,
+            &mut healthy,
+            &common::motion_target(),
+            &mut |_, _| OperatorInput::None,
+            &mut || {},
+        )
+        .expect("after clearing");
+        assert!(matches!(run.outcome, Outcome::Completed(_)), "{what}");
+    }
+}
+
+#[test]
+fn a_stop_that_fails_or_is_ignored_escalates_to_a_halt() {
+    for (stop_fault, halt_fails) in [
+        (StopFault::Refuse, false),
+        (StopFault::Hang, false),
+        (StopFault::Ignore, false),
+        (StopFault::Ignore, true),
+    ] {
+        let mut r = robot(&FaultPlan {
+            stop_fault: Some(stop_fault),
+            halt_fails,
+            ..FaultPlan::default()
+        });
+        let mut ex = common::motion_executor();
+        let mut sent = false;
+        let run = run_motion(
+            &mut ex,
+            &mut r,
+            &common::motion_target(),
+            &mut |_, ev| {
+                if current_phase(ev) == Phase::Transit && !sent {
+                    sent = true;
+                    return OperatorInput::Stop;
+                }
+                OperatorInput::None
+            },
+            &mut || {},
+        )
+        .expect("begun");
+        let f = faulted(&run).clone();
+        let case = format!("{stop_fault:?}, halt fails {halt_fails}");
+        match (stop_fault, halt_fails) {
+            (StopFault::Refuse | StopFault::Hang, false) => {
+                assert!(matches!(f, MotionFault::StopFailed { .. }), "{case}: {f}");
+                // Tried twice on the ordinary path, then halted.
+                let stops = r.log.iter().filter(|l| l.contains("stopL")).count();
+                assert_eq!(stops, 2, "{case}: {:?}", r.log);
+            }
+            (StopFault::Ignore, false) => {
+                assert!(
+                    matches!(f, MotionFault::StopIneffective { .. }),
+                    "{case}: {f}"
+                );
+            }
+            _ => {
+                assert!(matches!(f, MotionFault::HaltFailed { .. }), "{case}: {f}");
+            }
+        }
+        // Latched: the first cause (an ignored stop is found ineffective
+        // before the halt fails).
+        let first = ex.fault().expect("latched");
+        if halt_fails {
+            assert!(
+                matches!(first, MotionFault::StopIneffective { .. }),
+                "{case}: {first}"
+            );
+        } else {
+            assert_eq!(first, &f, "{case}");
+        }
+        let s = r.read_state().expect("state");
+        if halt_fails {
+            // Nothing stopped it: the loud fault is all the host can do (on
+            // the real arm the starved watchdog stops the program).
+            assert!(s.tcp_speed_mps > 0.0, "{case}");
+        } else {
+            assert!(
+                r.log.iter().any(|l| l.contains("halt: protective stop")),
+                "{case}"
+            );
+            assert_eq!(s.safety, SafetyMode::ProtectiveStop, "{case}");
+            assert!(s.tcp_speed_mps == 0.0, "{case}");
+        }
     }
 }
 
@@ -221,13 +438,11 @@ fn a_surface_that_is_not_there_ends_without_contact_and_retracts() {
         contact: Some(chest(SURFACE_Z - 0.03)),
         ..FaultPlan::default()
     });
-    let mut ex = common::motion_executor();
-    let e = ex
-        .run_approach(&mut r, &common::motion_target(), &mut || false)
-        .expect_err("no contact");
+    let run = run(&mut r, &mut |_, _| OperatorInput::None);
     assert!(
-        matches!(e, MotionError::NoContact { travel_m } if (travel_m - 0.065).abs() < 1e-9),
-        "{e}"
+        matches!(run.outcome, Outcome::NoContact { travel_m, retracted: true } if (travel_m - 0.065).abs() < 1e-6),
+        "{:?}",
+        run.outcome
     );
     assert!((z(&mut r) - (SURFACE_Z + 0.05)).abs() < 1e-6);
 }
@@ -238,36 +453,35 @@ fn unusable_localization_is_refused_before_anything_moves() {
     for (fix, want) in [
         (
             TargetFix {
-                age_s: 120.0,
+                captured_at_s: common::MOTION_NOW_S - 120.0,
                 ..common::motion_target()
             },
             "stale",
         ),
         (
             TargetFix {
-                refusal: Some("needs right_shoulder".into()),
-                ..common::motion_target()
-            },
-            "refused",
-        ),
-        (
-            TargetFix {
-                position_in_base: Some(Point3::new(0.3, 0.1, -0.4)),
+                position_in_base: Point3::new(0.3, 0.1, -0.4),
                 ..common::motion_target()
             },
             "envelope",
         ),
     ] {
         let mut r = robot(&FaultPlan::default());
-        let e = ex
-            .run_approach(&mut r, &fix, &mut || false)
-            .expect_err("refused");
+        let e = run_motion(
+            &mut ex,
+            &mut r,
+            &fix,
+            &mut |_, _| OperatorInput::None,
+            &mut || {},
+        )
+        .err()
+        .expect("refused");
         let ok = match want {
             "stale" => matches!(e, MotionError::Plan(PlanError::Stale { .. })),
-            "refused" => matches!(e, MotionError::Plan(PlanError::Refused { .. })),
             _ => matches!(e, MotionError::Plan(PlanError::Envelope { .. })),
         };
         assert!(ok, "{want}: {e}");
         assert!(r.log.is_empty(), "{want}: {:?}", r.log);
+        assert!(ex.fault().is_none(), "a refusal is not a fault");
     }
 }

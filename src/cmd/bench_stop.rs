@@ -1,18 +1,22 @@
 #![allow(clippy::doc_markdown)] // ur_rtde is prose here
 //! `pleura bench-stop`: STOP latency on the real driver stack against the
-//! fake UR controller over loopback. Each trial starts a transit move
-//! through the ur_rtde driver, runs the control loop for a random time, then
-//! calls `stop`; the latency is from that call to the moment the fake
-//! controller executes the stopL (its 2 ms tick included), reported in ms
-//! and in control cycles against the goal of one cycle.
+//! fake UR controller over loopback. Each trial validates a transit move
+//! through the envelope, starts it through the ur_rtde driver, runs the
+//! control loop (paced at the control cycle) for a random time, then calls
+//! `stop`; the latency is from that call to the moment the fake controller
+//! executes the stopL (its 2 ms tick included), reported in ms and in
+//! control cycles against the goal of one cycle. Every wait is bounded.
 
 use std::net::{IpAddr, Ipv4Addr};
 use std::time::{Duration, Instant};
 
+use nalgebra::Point3;
+use pleura::config::PleuraConfig;
+use pleura::motion::envelope::{Envelope, MoveKind, MoveRequest, ToolPose};
 use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
 use pleura_robot::sim::FaultPlan;
 use pleura_robot::ur_rtde::{UrRtdeConfig, UrRtdeRobot};
-use pleura_robot::{LinearMove, Robot};
+use pleura_robot::Robot;
 
 use super::Failure;
 
@@ -29,46 +33,85 @@ pub struct Args {
     pub ur_venv: Option<std::path::PathBuf>,
 }
 
-pub fn run(args: &Args) -> Result<u8, Failure> {
+/// Sleeps to the next cycle boundary (the loop owner's pacing).
+struct Pacer {
+    next: Instant,
+    period: Duration,
+}
+
+impl Pacer {
+    fn new(cycle_s: f64) -> Self {
+        let period = Duration::try_from_secs_f64(cycle_s).unwrap_or(Duration::from_millis(2));
+        Self {
+            next: Instant::now() + period,
+            period,
+        }
+    }
+    fn pace(&mut self) {
+        let now = Instant::now();
+        if let Some(w) = self.next.checked_duration_since(now) {
+            std::thread::sleep(w);
+            self.next += self.period;
+        } else {
+            self.next = now + self.period;
+        }
+    }
+}
+
+pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let fake = FakeUr::start(&FakeUrConfig {
         host: IpAddr::V4(args.host),
         faults: FaultPlan::default(),
         ..FakeUrConfig::default()
     })
     .map_err(|e| Failure::other(anyhow::anyhow!("fake controller on {}: {e}", args.host)))?;
-    let mut robot = UrRtdeRobot::new(UrRtdeConfig {
-        host: args.host.to_string(),
-        venv: args
-            .ur_venv
-            .clone()
-            .unwrap_or_else(pleura_robot::default_ur_venv),
-        ..UrRtdeConfig::default()
-    });
+    let mut robot = UrRtdeRobot::new(
+        UrRtdeConfig {
+            host: args.host.to_string(),
+            venv: args.ur_venv.clone().unwrap_or_default(),
+            ..cfg.robot.ur_rtde.clone()
+        },
+        cfg.robot.checks,
+    )
+    .map_err(Failure::config)?;
+    let env = Envelope::new(cfg.motion.envelope).map_err(Failure::config)?;
     robot.connect().map_err(Failure::other)?;
     robot.activate().map_err(Failure::other)?;
     let cycle_ms = robot.cycle_s() * 1e3;
+    let mut pacer = Pacer::new(robot.cycle_s());
+    let rest_cycles = (5.0 / robot.cycle_s()) as usize;
     let mut lat = Vec::new();
     let mut call = Vec::new();
     let mut seed = 0x9e37_79b9_u64;
     for i in 0..args.runs.max(1) {
+        let s = robot.read_state().map_err(Failure::other)?;
+        let from = ToolPose::from_pose6(&s.tcp_pose);
         let y = if i % 2 == 0 { 0.15 } else { -0.15 };
-        robot
-            .start_linear(&LinearMove {
-                pose: [0.3, y, 0.3, std::f64::consts::PI, 0.0, 0.0],
-                speed_mps: 0.1,
-                accel_mps2: 0.5,
+        let m = env
+            .validate_move(MoveRequest {
+                kind: MoveKind::Transit,
+                from,
+                target: ToolPose {
+                    position_in_base: Point3::new(0.3, y, 0.3),
+                    ..from
+                },
+                speed_mps: env.speed_limit(MoveKind::Transit),
+                accel_mps2: env.config().max_accel_mps2,
+                normal_in_base: None,
             })
             .map_err(Failure::other)?;
+        robot.start_linear(&m).map_err(Failure::other)?;
         seed ^= seed << 13;
         seed ^= seed >> 7;
         seed ^= seed << 17;
         let cycles = 50 + (seed % 100) as usize;
         for _ in 0..cycles {
+            pacer.pace();
             robot.read_state().map_err(Failure::other)?;
         }
         let before = fake.snapshot().commands.len();
         let t0 = Instant::now();
-        robot.stop(2.0).map_err(Failure::other)?;
+        robot.stop().map_err(Failure::other)?;
         call.push(t0.elapsed().as_secs_f64() * 1e3);
         if !fake.wait_for(Duration::from_secs(2), |s| {
             s.commands[before..].iter().any(|c| c.starts_with("stopL"))
@@ -87,7 +130,19 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
                 .as_secs_f64()
                 * 1e3,
         );
-        while robot.read_state().map_err(Failure::other)?.tcp_speed_mps > 0.0 {}
+        let mut at_rest = false;
+        for _ in 0..rest_cycles {
+            pacer.pace();
+            if robot.read_state().map_err(Failure::other)?.tcp_speed_mps == 0.0 {
+                at_rest = true;
+                break;
+            }
+        }
+        if !at_rest {
+            return Err(Failure::other(anyhow::anyhow!(
+                "the arm did not come to rest within 5 s of the stop"
+            )));
+        }
     }
     robot.shutdown();
     lat.sort_by(f64::total_cmp);
@@ -107,7 +162,7 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
         q(&lat, 1.0) / cycle_ms
     );
     println!(
-        "  stop() call itself (driver thread + ur_rtde send): median {:.2} ms, max {:.2} ms",
+        "  stop() call itself (priority lane + ur_rtde send): median {:.2} ms, max {:.2} ms",
         q(&call, 0.5),
         q(&call, 1.0)
     );

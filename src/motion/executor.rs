@@ -1,423 +1,656 @@
-//! Executing an approach on a robot, one control cycle at a time: transit
-//! to the stand-off, contact search along −normal, hold, retract. The loop
-//! reads the arm once per cycle and checks STOP every cycle, so a STOP
-//! reaches the driver within one cycle whatever phase it is in; after a
-//! STOP near the skin the probe retracts along the normal. A protective
-//! stop, a lost connection or stream, or an excessive force puts the
-//! executor in a faulted state that refuses motion until an operator
-//! clears it. Pure: the clock is the robot's cycle; no I/O of its own.
+//! The approach as a state machine the loop owner steps once per control
+//! cycle: `step(observation, operator_input) -> commands + events`. Pure:
+//! no driver calls, no sleeping, no clock but the controller's timestamps
+//! in the observations; every wait is a deadline in that clock, and a
+//! deadline that passes is a fault, never a hang. STOP works in every
+//! phase; a stop that fails or does not stop the arm is retried, then
+//! escalated to a halt; every fault is latched until an operator clears it.
 
-use pleura_robot::{
-    ContactSearch, LinearMove, MotionStatus, Robot, RobotError, RobotState, SafetyMode,
+use pleura_robot::{MotionStatus, RobotError, RobotState};
+
+use super::envelope::{Envelope, ToolPose};
+use super::events::{
+    ApproachReport, Command, CommandKind, Event, MotionError, MotionFault, Observation,
+    OperatorInput, Outcome, Phase, Step,
 };
+use super::plan::{plan_approach, ApproachConfig, ApproachPlan, TargetFix};
 
-use super::envelope::{Envelope, ToolPose, ValidatedMove};
-use super::plan::{plan_approach, ApproachConfig, ApproachPlan, PlanError, TargetFix};
-use crate::geometry::rotation::{matrix_from_rotvec, rotvec_from_matrix};
+/// Below this TCP speed a stopped arm is at rest (m/s).
+const AT_REST_MPS: f64 = 1e-3;
 
-/// Phases of an approach.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Phase {
-    Transit,
-    Approach,
-    Hold,
-    Retract,
-    Stopping,
+/// What follows once a stop has brought the arm to rest.
+#[derive(Debug, Clone, PartialEq)]
+enum After {
+    /// Back out along the normal, then finish with this.
+    Retract(Outcome),
+    Finish(Outcome),
 }
 
-/// Why an approach ended without reaching its hold.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum MotionError {
-    #[error(transparent)]
-    Plan(#[from] PlanError),
-    #[error("motion is faulted ({0}); an operator must clear it before the arm moves again")]
-    Faulted(String),
-    #[error("robot fault during {phase:?}: {source}")]
-    Robot { phase: Phase, source: RobotError },
-    #[error("the controller reports {safety:?} during {phase:?}")]
-    Safety { phase: Phase, safety: SafetyMode },
-    #[error("force {force_n:.1} N during {phase:?} exceeds the {limit_n:.1} N hard limit")]
-    Force {
-        phase: Phase,
-        force_n: f64,
-        limit_n: f64,
+#[derive(Debug, Clone, PartialEq)]
+enum Stage {
+    Transit {
+        deadline_s: f64,
     },
-    #[error("no contact after {travel_m:.4} m of approach (the surface is not where it was localized); retracted")]
-    NoContact { travel_m: f64 },
-    #[error("stopped by the operator during {phase:?}{}", if *.retracted { "; retracted along the normal" } else { "" })]
-    Stopped { phase: Phase, retracted: bool },
-    #[error("{phase:?} did not finish within {limit_s:.1} s")]
-    Overrun { phase: Phase, limit_s: f64 },
+    ContactSearch {
+        deadline_s: f64,
+    },
+    Hold {
+        until_s: f64,
+    },
+    Retract {
+        deadline_s: f64,
+        then: Outcome,
+    },
+    /// Waiting for rest after a stop (`tries` stop commands sent so far).
+    Stopping {
+        deadline_s: Option<f64>,
+        then: After,
+        tries: u32,
+    },
+    Halting {
+        deadline_s: Option<f64>,
+        then: Outcome,
+    },
 }
 
-/// What a finished approach did.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct ApproachReport {
-    pub target: String,
-    /// Travel of the contact search and the force that ended it.
-    pub contact_travel_m: f64,
-    pub contact_force_n: f64,
-    /// Cycles spent per phase, in order.
-    pub phases: Vec<(Phase, usize)>,
+#[derive(Debug, Clone)]
+struct Run {
+    plan: ApproachPlan,
+    stage: Stage,
+    phase: Phase,
+    phase_since_s: f64,
+    phases: Vec<(Phase, f64)>,
+    contact: Option<(f64, f64, pleura_robot::ContactSource)>,
+    last_s: f64,
+    /// Consecutive failed reads.
+    blind: u32,
 }
-
-/// Deceleration of a STOP (m/s²).
-pub const STOP_DECEL_MPS2: f64 = 2.0;
 
 /// The motion task's state across commands.
 #[derive(Debug, Clone)]
 pub struct Executor {
-    pub envelope: Envelope,
-    pub approach: ApproachConfig,
-    /// Hold at contact this long (s).
-    pub hold_s: f64,
-    /// A force above `hard_force_factor × contact_force_n` at any time is a fault.
-    pub hard_force_factor: f64,
-    fault: Option<String>,
+    envelope: Envelope,
+    cfg: ApproachConfig,
+    /// Deceleration the driver stops at (to bound how long a stop takes).
+    stop_decel_mps2: f64,
+    fault: Option<MotionFault>,
+    run: Option<Run>,
 }
 
 fn tool_pose(s: &RobotState) -> ToolPose {
-    let p = s.tcp_pose;
-    ToolPose {
-        position_in_base: nalgebra::Point3::new(p[0], p[1], p[2]),
-        base_from_tool: matrix_from_rotvec(&nalgebra::Vector3::new(p[3], p[4], p[5])),
-    }
+    ToolPose::from_pose6(&s.tcp_pose)
 }
 
-/// The driver command of a validated move.
-#[must_use]
-pub fn linear(m: &ValidatedMove) -> LinearMove {
-    let r = m.request();
-    let p = r.target.position_in_base;
-    // Through a quaternion: the probe pointing down is a 180° rotation,
-    // where a direct matrix → axis-angle conversion loses the axis.
-    let rv = rotvec_from_matrix(&r.target.base_from_tool);
-    LinearMove {
-        pose: [p.x, p.y, p.z, rv.x, rv.y, rv.z],
-        speed_mps: r.speed_mps,
-        accel_mps2: r.accel_mps2,
-    }
-}
-
-fn force_norm(s: &RobotState) -> f64 {
-    s.tcp_force[..3].iter().map(|f| f * f).sum::<f64>().sqrt()
+/// How long a straight move of `len` at `v`, `a` takes, plus a margin (s).
+fn move_budget(len: f64, v: f64, a: f64, margin: f64) -> f64 {
+    len / v + v / a + margin
 }
 
 impl Executor {
-    #[must_use]
-    pub fn new(envelope: Envelope, approach: ApproachConfig) -> Self {
-        Self {
-            envelope,
-            approach,
-            hold_s: 1.0,
-            hard_force_factor: 2.0,
-            fault: None,
+    /// An idle executor; the configuration is checked.
+    pub fn new(
+        envelope: Envelope,
+        cfg: ApproachConfig,
+        stop_decel_mps2: f64,
+    ) -> Result<Self, String> {
+        cfg.validate()?;
+        if cfg.contact_force_n > envelope.config().max_contact_force_n {
+            return Err(format!(
+                "contact_force_n = {} exceeds the envelope's max_contact_force_n = {}",
+                cfg.contact_force_n,
+                envelope.config().max_contact_force_n
+            ));
         }
+        if !(stop_decel_mps2.is_finite() && stop_decel_mps2 > 0.0) {
+            return Err(format!("stop deceleration {stop_decel_mps2} must be > 0"));
+        }
+        Ok(Self {
+            envelope,
+            cfg,
+            stop_decel_mps2,
+            fault: None,
+            run: None,
+        })
+    }
+
+    #[must_use]
+    pub fn envelope(&self) -> &Envelope {
+        &self.envelope
+    }
+
+    #[must_use]
+    pub fn config(&self) -> &ApproachConfig {
+        &self.cfg
     }
 
     /// The fault that blocks motion, if any.
     #[must_use]
-    pub fn fault(&self) -> Option<&str> {
-        self.fault.as_deref()
+    pub fn fault(&self) -> Option<&MotionFault> {
+        self.fault.as_ref()
+    }
+
+    /// The phase now.
+    #[must_use]
+    pub fn phase(&self) -> Phase {
+        match (&self.run, &self.fault) {
+            (Some(r), _) => r.phase,
+            (None, Some(_)) => Phase::Faulted,
+            (None, None) => Phase::Idle,
+        }
     }
 
     /// An operator command clears the fault (the arm still does not move
-    /// until the next approach is commanded).
-    pub fn clear_fault(&mut self) {
+    /// until the next approach is commanded). Refused while an approach is
+    /// still winding down.
+    pub fn clear_fault(&mut self) -> bool {
+        if self.run.is_some() {
+            return false;
+        }
         self.fault = None;
+        true
     }
 
-    fn faulted(&mut self, robot: &mut dyn Robot, e: MotionError) -> MotionError {
-        // Try to bring the arm to rest whatever went wrong; the original
-        // error is what is reported.
-        let _ = robot.stop(STOP_DECEL_MPS2);
-        self.fault = Some(e.to_string());
-        e
-    }
-
-    /// One cycle: read the state, check faults and force.
-    fn cycle(&mut self, robot: &mut dyn Robot, phase: Phase) -> Result<RobotState, MotionError> {
-        let s = match robot.read_state() {
-            Ok(s) => s,
-            Err(source) => {
-                let e = MotionError::Robot { phase, source };
-                return Err(self.faulted(robot, e));
-            }
-        };
-        if s.safety != SafetyMode::Normal {
-            let e = MotionError::Safety {
-                phase,
-                safety: s.safety,
-            };
-            return Err(self.faulted(robot, e));
-        }
-        let limit = self.hard_force_factor * self.approach.contact_force_n;
-        let f = force_norm(&s);
-        if f > limit {
-            let e = MotionError::Force {
-                phase,
-                force_n: f,
-                limit_n: limit,
-            };
-            return Err(self.faulted(robot, e));
-        }
-        Ok(s)
-    }
-
-    fn start(
+    /// Plan and begin the approach to `fix` from the arm's state `s`, at
+    /// wall time `now_s` (s since the Unix epoch). Refused — nothing
+    /// commanded — when faulted, busy, the arm is not operational, or the
+    /// plan is refused.
+    pub fn begin(
         &mut self,
-        robot: &mut dyn Robot,
-        phase: Phase,
-        r: Result<(), RobotError>,
-    ) -> Result<(), MotionError> {
-        r.map_err(|source| {
-            let e = MotionError::Robot { phase, source };
-            if e_requires_stop(&e) {
-                self.faulted(robot, e)
-            } else {
-                e
-            }
-        })
-    }
-
-    /// A cycle near the skin: on an excessive force the probe is also
-    /// backed out along the normal (best effort; the fault stays latched).
-    fn near_skin(
-        &mut self,
-        robot: &mut dyn Robot,
-        plan: &ApproachPlan,
-        phase: Phase,
-    ) -> Result<RobotState, MotionError> {
-        let r = self.cycle(robot, phase);
-        if let Err(MotionError::Force { .. }) = &r {
-            Self::retract_best_effort(robot, plan);
-        }
-        r
-    }
-
-    /// After a fault that leaves the arm able to move: wait for rest, then
-    /// retract to the stand-off (bounded; errors ignored: the fault is
-    /// what is reported).
-    fn retract_best_effort(robot: &mut dyn Robot, plan: &ApproachPlan) {
-        let limit = (10.0 / robot.cycle_s()) as usize;
-        for _ in 0..limit {
-            match robot.read_state() {
-                Ok(s) if s.motion == MotionStatus::Moving => {}
-                Ok(s) if s.safety == SafetyMode::Normal => break,
-                _ => return,
-            }
-        }
-        if robot.start_linear(&linear(&plan.retract)).is_err() {
-            return;
-        }
-        for _ in 0..limit {
-            match robot.read_state() {
-                Ok(s) if s.motion == MotionStatus::Moving && s.safety == SafetyMode::Normal => {}
-                _ => return,
-            }
-        }
-    }
-
-    /// Bring the arm to rest after a STOP; retract when near the skin.
-    fn on_stop(&mut self, robot: &mut dyn Robot, plan: &ApproachPlan, phase: Phase) -> MotionError {
-        if let Err(source) = robot.stop(STOP_DECEL_MPS2) {
-            return self.faulted(robot, MotionError::Robot { phase, source });
-        }
-        loop {
-            match self.cycle(robot, Phase::Stopping) {
-                Ok(s) if s.motion == MotionStatus::Moving => {}
-                Ok(_) => break,
-                Err(e) => return e,
-            }
-        }
-        let near_skin = matches!(phase, Phase::Approach | Phase::Hold);
-        if near_skin {
-            let m = linear(&plan.retract);
-            let started = robot.start_linear(&m);
-            if let Err(e) = self.start(robot, Phase::Retract, started) {
-                return e;
-            }
-            loop {
-                match self.cycle(robot, Phase::Retract) {
-                    Ok(s) if s.motion == MotionStatus::Moving => {}
-                    Ok(_) => break,
-                    Err(e) => return e,
-                }
-            }
-        }
-        MotionError::Stopped {
-            phase,
-            retracted: near_skin,
-        }
-    }
-
-    /// Run the whole approach to `fix`. `stop` is polled once per cycle.
-    pub fn run_approach(
-        &mut self,
-        robot: &mut dyn Robot,
         fix: &TargetFix,
-        stop: &mut dyn FnMut() -> bool,
-    ) -> Result<ApproachReport, MotionError> {
+        s: &RobotState,
+        now_s: f64,
+    ) -> Result<Step, MotionError> {
         if let Some(f) = &self.fault {
             return Err(MotionError::Faulted(f.clone()));
         }
-        let s = self.cycle(robot, Phase::Transit)?;
-        let plan = plan_approach(fix, &tool_pose(&s), &self.envelope, &self.approach)?;
-        let cycle = robot.cycle_s();
-        let mut phases = Vec::new();
-        let budget = |len_m: f64, speed: f64| ((len_m / speed + 5.0) / cycle) as usize;
-
-        // Transit to the stand-off.
-        let m = linear(&plan.standoff);
-        let started = robot.start_linear(&m);
-        self.start(robot, Phase::Transit, started)?;
-        let limit = budget(1.0, m.speed_mps);
-        let mut n = 0usize;
-        loop {
-            if stop() {
-                return Err(self.on_stop(robot, &plan, Phase::Transit));
-            }
-            let s = self.cycle(robot, Phase::Transit)?;
-            n += 1;
-            match s.motion {
-                MotionStatus::Moving if n < limit => {}
-                MotionStatus::Reached => break,
-                _ => {
-                    let e = MotionError::Overrun {
-                        phase: Phase::Transit,
-                        limit_s: limit as f64 * cycle,
-                    };
-                    return Err(self.faulted(robot, e));
-                }
-            }
+        if self.run.is_some() {
+            return Err(MotionError::Busy);
         }
-        phases.push((Phase::Transit, n));
-
-        // Contact search along −normal.
-        let c = plan.contact;
-        let search = ContactSearch {
-            direction: [
-                c.direction_in_base.x,
-                c.direction_in_base.y,
-                c.direction_in_base.z,
-            ],
-            speed_mps: c.limit.request().speed_mps,
-            accel_mps2: c.limit.request().accel_mps2,
-            max_travel_m: c.max_travel_m,
-            force_limit_n: c.force_limit_n,
-        };
-        let started = robot.start_contact(&search);
-        self.start(robot, Phase::Approach, started)?;
-        let limit = budget(c.max_travel_m, search.speed_mps);
-        let mut n = 0usize;
-        let (travel, force) = loop {
-            if stop() {
-                return Err(self.on_stop(robot, &plan, Phase::Approach));
-            }
-            let s = self.near_skin(robot, &plan, Phase::Approach)?;
-            n += 1;
-            match s.motion {
-                MotionStatus::Moving if n < limit => {}
-                MotionStatus::Contact { travel_m, force_n } => break (travel_m, force_n),
-                MotionStatus::NoContact { travel_m } => {
-                    let _ = self.on_stop(robot, &plan, Phase::Approach);
-                    return Err(MotionError::NoContact { travel_m });
-                }
-                _ => {
-                    let e = MotionError::Overrun {
-                        phase: Phase::Approach,
-                        limit_s: limit as f64 * cycle,
-                    };
-                    return Err(self.faulted(robot, e));
-                }
-            }
-        };
-        phases.push((Phase::Approach, n));
-
-        // Hold.
-        let hold = (self.hold_s / cycle).ceil() as usize;
-        for _ in 0..hold {
-            if stop() {
-                return Err(self.on_stop(robot, &plan, Phase::Hold));
-            }
-            self.near_skin(robot, &plan, Phase::Hold)?;
+        if !s.safety.allows_motion() || !s.robot_mode.allows_motion() || !s.program_running {
+            return Err(MotionError::NotReady(format!(
+                "safety {:?}, robot mode {:?}, program running {}",
+                s.safety, s.robot_mode, s.program_running
+            )));
         }
-        phases.push((Phase::Hold, hold));
-
-        // Retract to the stand-off.
-        let m = linear(&plan.retract);
-        let started = robot.start_linear(&m);
-        self.start(robot, Phase::Retract, started)?;
-        let mut n = 0usize;
-        loop {
-            // STOP while retracting: stop (moving away from the skin anyway).
-            if stop() {
-                let _ = robot.stop(STOP_DECEL_MPS2);
-                return Err(MotionError::Stopped {
-                    phase: Phase::Retract,
-                    retracted: false,
-                });
-            }
-            let s = self.cycle(robot, Phase::Retract)?;
-            n += 1;
-            if s.motion != MotionStatus::Moving {
-                break;
-            }
+        if s.motion == MotionStatus::Moving {
+            return Err(MotionError::NotReady("the arm is still moving".into()));
         }
-        phases.push((Phase::Retract, n));
-        Ok(ApproachReport {
-            target: plan.target,
-            contact_travel_m: travel,
-            contact_force_n: force,
-            phases,
+        let plan = plan_approach(fix, &tool_pose(s), &self.envelope, &self.cfg, now_s)?;
+        let t = s.timestamp_s;
+        let m = plan.transit;
+        let deadline_s = t + move_budget(
+            m.length_m(),
+            m.speed_mps(),
+            m.accel_mps2(),
+            self.cfg.phase_margin_s,
+        );
+        self.run = Some(Run {
+            plan,
+            stage: Stage::Transit { deadline_s },
+            phase: Phase::Transit,
+            phase_since_s: t,
+            phases: Vec::new(),
+            contact: None,
+            last_s: t,
+            blind: 0,
+        });
+        Ok(Step {
+            commands: vec![Command::Linear(m)],
+            events: vec![Event::Phase {
+                phase: Phase::Transit,
+                at_s: t,
+            }],
         })
     }
-}
 
-fn e_requires_stop(e: &MotionError) -> bool {
-    match e {
-        MotionError::Robot { source, .. } => source.requires_safe_stop(),
-        MotionError::Plan(_)
-        | MotionError::Faulted(_)
-        | MotionError::Safety { .. }
-        | MotionError::Force { .. }
-        | MotionError::NoContact { .. }
-        | MotionError::Stopped { .. }
-        | MotionError::Overrun { .. } => true,
+    /// One step.
+    pub fn step(&mut self, obs: &Observation, input: OperatorInput) -> Step {
+        let mut out = Step::default();
+        let Some(mut run) = self.run.take() else {
+            // Idle: a STOP is still passed on (harmless on a resting arm).
+            if input == OperatorInput::Stop {
+                out.commands.push(Command::Stop);
+            }
+            return out;
+        };
+        let keep = self.advance(&mut run, obs, input, &mut out);
+        if keep {
+            self.run = Some(run);
+        }
+        out
+    }
+
+    fn latch(&mut self, f: MotionFault, out: &mut Step) {
+        tracing::error!("motion fault: {f}");
+        out.events.push(Event::Fault(f.clone()));
+        if self.fault.is_none() {
+            self.fault = Some(f);
+        }
+    }
+
+    fn set_phase(run: &mut Run, p: Phase, out: &mut Step) {
+        if run.phase != p {
+            run.phases.push((run.phase, run.last_s - run.phase_since_s));
+            run.phase = p;
+            run.phase_since_s = run.last_s;
+            out.events.push(Event::Phase {
+                phase: p,
+                at_s: run.last_s,
+            });
+        }
+    }
+
+    /// Stop now; what comes after depends on where the arm is.
+    fn begin_stop(run: &mut Run, then: After, out: &mut Step) {
+        out.commands.push(Command::Stop);
+        run.stage = Stage::Stopping {
+            deadline_s: None,
+            then,
+            tries: 1,
+        };
+        Self::set_phase(run, Phase::Stopping, out);
+    }
+
+    fn begin_halt(run: &mut Run, then: Outcome, out: &mut Step) {
+        out.commands.push(Command::Halt);
+        run.stage = Stage::Halting {
+            deadline_s: None,
+            then,
+        };
+        Self::set_phase(run, Phase::Halting, out);
+    }
+
+    fn finish(&mut self, run: &mut Run, o: Outcome, out: &mut Step) -> bool {
+        let p = if matches!(o, Outcome::Faulted(_)) || self.fault.is_some() {
+            Phase::Faulted
+        } else {
+            Phase::Done
+        };
+        Self::set_phase(run, p, out);
+        out.events.push(Event::Finished(o));
+        false
+    }
+
+    fn near_skin(stage: &Stage) -> bool {
+        matches!(stage, Stage::ContactSearch { .. } | Stage::Hold { .. })
+    }
+
+    /// Advance; `false` when the approach is over.
+    fn advance(
+        &mut self,
+        run: &mut Run,
+        obs: &Observation,
+        input: OperatorInput,
+        out: &mut Step,
+    ) -> bool {
+        let phase = run.phase;
+        // Commands that failed: stops escalate, the rest fault and stop.
+        if let Observation::CommandFailed { command, error } = obs {
+            return self.command_failed(run, *command, error, out);
+        }
+        // STOP (and abort) act before anything else, with or without a read.
+        match input {
+            OperatorInput::Stop => {
+                if !matches!(run.stage, Stage::Stopping { .. } | Stage::Halting { .. }) {
+                    // Near the skin the probe then backs out; in transit or
+                    // in a retract it just stops.
+                    let retract = Self::near_skin(&run.stage);
+                    let stopped = Outcome::Stopped {
+                        phase,
+                        retracted: retract,
+                    };
+                    let then = if retract {
+                        After::Retract(stopped)
+                    } else {
+                        After::Finish(stopped)
+                    };
+                    Self::begin_stop(run, then, out);
+                }
+                if matches!(obs, Observation::NoRead) {
+                    return true;
+                }
+            }
+            OperatorInput::Abort => {
+                let aborted = |retracted| Outcome::Aborted { phase, retracted };
+                match &run.stage {
+                    Stage::Transit { .. } => {
+                        Self::begin_stop(run, After::Finish(aborted(false)), out);
+                    }
+                    Stage::ContactSearch { .. } | Stage::Hold { .. } => {
+                        Self::begin_stop(run, After::Retract(aborted(true)), out);
+                    }
+                    Stage::Retract { deadline_s, .. } => {
+                        run.stage = Stage::Retract {
+                            deadline_s: *deadline_s,
+                            then: aborted(true),
+                        };
+                    }
+                    Stage::Stopping { .. } | Stage::Halting { .. } => {}
+                }
+            }
+            OperatorInput::None => {}
+        }
+        let s = match obs {
+            Observation::State(s) => {
+                run.blind = 0;
+                run.last_s = s.timestamp_s;
+                s
+            }
+            Observation::NoRead | Observation::CommandFailed { .. } => return true,
+            Observation::ReadFailed(e) => return self.read_failed(run, e, out),
+        };
+        if let Some(keep) = self.check_faults(run, s, out) {
+            return keep;
+        }
+        self.on_state(run, s, out)
+    }
+
+    fn command_failed(
+        &mut self,
+        run: &mut Run,
+        command: CommandKind,
+        error: &RobotError,
+        out: &mut Step,
+    ) -> bool {
+        let phase = run.phase;
+        match command {
+            CommandKind::Linear | CommandKind::Contact => {
+                let f = MotionFault::Robot {
+                    phase,
+                    error: error.clone(),
+                };
+                self.latch(f.clone(), out);
+                Self::begin_stop(run, After::Finish(Outcome::Faulted(f)), out);
+                true
+            }
+            CommandKind::Stop => {
+                let tries = match &run.stage {
+                    Stage::Stopping { tries, .. } => *tries,
+                    _ => 1,
+                };
+                out.events
+                    .push(Event::Warning(format!("stop failed ({error})")));
+                if tries < 2 {
+                    // One retry on the same path, then the escalation.
+                    out.commands.push(Command::Stop);
+                    if let Stage::Stopping { tries, .. } = &mut run.stage {
+                        *tries += 1;
+                    }
+                    return true;
+                }
+                let f = MotionFault::StopFailed {
+                    phase,
+                    error: error.clone(),
+                };
+                self.latch(f.clone(), out);
+                Self::begin_halt(run, Outcome::Faulted(f), out);
+                true
+            }
+            CommandKind::Halt => {
+                let f = MotionFault::HaltFailed {
+                    error: error.clone(),
+                };
+                self.latch(f.clone(), out);
+                self.finish(run, Outcome::Faulted(f), out)
+            }
+        }
+    }
+
+    /// The arm cannot be seen: stop; if it stays unseen, halt.
+    fn read_failed(&mut self, run: &mut Run, e: &RobotError, out: &mut Step) -> bool {
+        run.blind += 1;
+        let f = MotionFault::Robot {
+            phase: run.phase,
+            error: e.clone(),
+        };
+        if run.blind == 1 {
+            self.latch(f.clone(), out);
+            if !matches!(run.stage, Stage::Halting { .. }) {
+                Self::begin_stop(run, After::Finish(Outcome::Faulted(f)), out);
+            }
+            return true;
+        }
+        if !matches!(run.stage, Stage::Halting { .. }) {
+            Self::begin_halt(run, Outcome::Faulted(f), out);
+            return true;
+        }
+        // Blind through the halt too: nothing more can be done from here.
+        self.finish(run, Outcome::Faulted(f), out)
+    }
+
+    /// Safety mode, program, force: `Some(keep)` when they ended the step.
+    fn check_faults(&mut self, run: &mut Run, s: &RobotState, out: &mut Step) -> Option<bool> {
+        let phase = run.phase;
+        let halting = matches!(run.stage, Stage::Halting { .. });
+        if !s.safety.allows_motion() {
+            // The controller has stopped the arm itself. After a halt this
+            // is its confirmation.
+            if halting {
+                return None;
+            }
+            let f = MotionFault::Safety {
+                phase,
+                mode: s.safety,
+            };
+            self.latch(f.clone(), out);
+            return Some(self.finish(run, Outcome::Faulted(f), out));
+        }
+        if !s.program_running && !halting {
+            let f = MotionFault::ProgramStopped { phase };
+            self.latch(f.clone(), out);
+            return Some(self.finish(run, Outcome::Faulted(f), out));
+        }
+        let limit = self.envelope.config().max_contact_force_n;
+        let force = s.force_n();
+        let over = force > limit || force.is_nan();
+        if over && self.fault.is_none() {
+            let f = MotionFault::Force {
+                phase,
+                force_n: force,
+                limit_n: limit,
+            };
+            self.latch(f.clone(), out);
+            // Back the probe out along the normal (best effort; latched).
+            Self::begin_stop(run, After::Retract(Outcome::Faulted(f)), out);
+            return Some(true);
+        }
+        None
+    }
+
+    fn on_state(&mut self, run: &mut Run, s: &RobotState, out: &mut Step) -> bool {
+        let t = s.timestamp_s;
+        let phase = run.phase;
+        let overrun = |limit_s: f64| MotionFault::Overrun { phase, limit_s };
+        match run.stage.clone() {
+            Stage::Transit { deadline_s } => match s.motion {
+                MotionStatus::Moving if t <= deadline_s => true,
+                MotionStatus::Reached => {
+                    let c = run.plan.contact;
+                    let budget = move_budget(
+                        c.max_travel_m(),
+                        c.speed_mps(),
+                        c.accel_mps2(),
+                        self.cfg.phase_margin_s,
+                    );
+                    out.commands.push(Command::Contact(c));
+                    run.stage = Stage::ContactSearch {
+                        deadline_s: t + budget,
+                    };
+                    Self::set_phase(run, Phase::ContactSearch, out);
+                    true
+                }
+                MotionStatus::Moving => {
+                    self.fault_and_stop(run, overrun(deadline_s - run.phase_since_s), out)
+                }
+                other => self.fault_and_stop(run, unexpected(phase, other), out),
+            },
+            Stage::ContactSearch { deadline_s } => match s.motion {
+                MotionStatus::Moving if t <= deadline_s => true,
+                MotionStatus::Contact {
+                    travel_m,
+                    force_n,
+                    detected_by,
+                } => {
+                    run.contact = Some((travel_m, force_n, detected_by));
+                    out.events.push(Event::Contact {
+                        travel_m,
+                        force_n,
+                        detected_by,
+                    });
+                    run.stage = Stage::Hold {
+                        until_s: t + self.cfg.hold_s,
+                    };
+                    Self::set_phase(run, Phase::Hold, out);
+                    true
+                }
+                MotionStatus::NoContact { travel_m } => {
+                    out.events.push(Event::Warning(format!(
+                        "no contact after {:.1} mm: the surface is not where it was localized",
+                        travel_m * 1e3
+                    )));
+                    self.retract(
+                        run,
+                        s,
+                        Outcome::NoContact {
+                            travel_m,
+                            retracted: true,
+                        },
+                        out,
+                    )
+                }
+                MotionStatus::Moving => {
+                    self.fault_and_stop(run, overrun(deadline_s - run.phase_since_s), out)
+                }
+                other => self.fault_and_stop(run, unexpected(phase, other), out),
+            },
+            Stage::Hold { until_s } => {
+                if t < until_s {
+                    return true;
+                }
+                let (travel, force, by) =
+                    run.contact
+                        .unwrap_or((0.0, 0.0, pleura_robot::ContactSource::Host));
+                let report = ApproachReport {
+                    target: run.plan.target.clone(),
+                    contact_travel_m: travel,
+                    contact_force_n: force,
+                    detected_by: by,
+                    phases: Vec::new(),
+                };
+                self.retract(run, s, Outcome::Completed(report), out)
+            }
+            Stage::Retract { deadline_s, then } => match s.motion {
+                MotionStatus::Moving if t <= deadline_s => true,
+                MotionStatus::Reached => {
+                    let then = match then {
+                        Outcome::Completed(mut r) => {
+                            run.phases.push((run.phase, t - run.phase_since_s));
+                            run.phase_since_s = t;
+                            r.phases.clone_from(&run.phases);
+                            Outcome::Completed(r)
+                        }
+                        o => o,
+                    };
+                    self.finish(run, then, out)
+                }
+                MotionStatus::Moving => {
+                    self.fault_and_stop(run, overrun(deadline_s - run.phase_since_s), out)
+                }
+                other => self.fault_and_stop(run, unexpected(phase, other), out),
+            },
+            Stage::Stopping {
+                deadline_s,
+                then,
+                tries,
+            } => {
+                let deadline = deadline_s.unwrap_or_else(|| {
+                    t + s.tcp_speed_mps / self.stop_decel_mps2 + self.cfg.stop_margin_s
+                });
+                run.stage = Stage::Stopping {
+                    deadline_s: Some(deadline),
+                    then: then.clone(),
+                    tries,
+                };
+                if s.motion != MotionStatus::Moving && s.tcp_speed_mps < AT_REST_MPS {
+                    return match then {
+                        After::Finish(o) => self.finish(run, o, out),
+                        After::Retract(o) => self.retract(run, s, o, out),
+                    };
+                }
+                if t > deadline {
+                    let f = MotionFault::StopIneffective {
+                        phase: run.phases.last().map_or(Phase::Transit, |p| p.0),
+                        speed_mps: s.tcp_speed_mps,
+                    };
+                    self.latch(f.clone(), out);
+                    Self::begin_halt(run, Outcome::Faulted(f), out);
+                }
+                true
+            }
+            Stage::Halting { deadline_s, then } => {
+                let deadline = deadline_s.unwrap_or(t + 1.0 + self.cfg.stop_margin_s);
+                run.stage = Stage::Halting {
+                    deadline_s: Some(deadline),
+                    then: then.clone(),
+                };
+                // By speed alone: a halted controller need not report the
+                // interrupted operation as ended.
+                if s.tcp_speed_mps < AT_REST_MPS {
+                    return self.finish(run, then, out);
+                }
+                if t > deadline {
+                    let f = MotionFault::DoesNotStop {
+                        speed_mps: s.tcp_speed_mps,
+                    };
+                    self.latch(f.clone(), out);
+                    return self.finish(run, Outcome::Faulted(f), out);
+                }
+                true
+            }
+        }
+    }
+
+    fn fault_and_stop(&mut self, run: &mut Run, f: MotionFault, out: &mut Step) -> bool {
+        self.latch(f.clone(), out);
+        let then = if Self::near_skin(&run.stage) {
+            After::Retract(Outcome::Faulted(f))
+        } else {
+            After::Finish(Outcome::Faulted(f))
+        };
+        Self::begin_stop(run, then, out);
+        true
+    }
+
+    /// Back out to the stand-off from where the arm is, validated now.
+    fn retract(&mut self, run: &mut Run, s: &RobotState, then: Outcome, out: &mut Step) -> bool {
+        match run.plan.retract_from(&self.envelope, tool_pose(s)) {
+            Ok(m) => {
+                let budget = move_budget(
+                    m.length_m(),
+                    m.speed_mps(),
+                    m.accel_mps2(),
+                    self.cfg.phase_margin_s,
+                );
+                out.commands.push(Command::Linear(m));
+                run.stage = Stage::Retract {
+                    deadline_s: s.timestamp_s + budget,
+                    then,
+                };
+                Self::set_phase(run, Phase::Retract, out);
+                true
+            }
+            Err(e) => {
+                let f = MotionFault::RetractRefused(e);
+                self.latch(f.clone(), out);
+                self.finish(run, Outcome::Faulted(f), out)
+            }
+        }
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::geometry::rotation::frame_from_z_and_x_hint;
-    use crate::motion::envelope::{EnvelopeConfig, MoveKind, MoveRequest};
-    use nalgebra::{Point3, Vector3};
-
-    #[test]
-    fn driver_commands_keep_a_probe_pointing_straight_down() {
-        // Tool z = −base z is a 180° rotation: the command's rotation
-        // vector must give the same orientation back (it came out as zero,
-        // tool up, before).
-        let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
-        for hint in [Vector3::y(), Vector3::x(), Vector3::new(1.0, 1.0, 0.0)] {
-            let r = frame_from_z_and_x_hint(&-Vector3::z(), &hint).expect("frame");
-            let m = env
-                .validate(MoveRequest {
-                    kind: MoveKind::Transit,
-                    target: ToolPose {
-                        position_in_base: Point3::new(0.3, 0.1, 0.1),
-                        base_from_tool: r,
-                    },
-                    speed_mps: 0.05,
-                    accel_mps2: 0.3,
-                    normal_in_base: None,
-                })
-                .expect("valid");
-            let p = linear(&m).pose;
-            let back = matrix_from_rotvec(&nalgebra::Vector3::new(p[3], p[4], p[5]));
-            assert!((back - r).abs().max() < 1e-9, "{hint:?}: {p:?}");
-        }
+fn unexpected(phase: Phase, status: MotionStatus) -> MotionFault {
+    MotionFault::Unexpected {
+        phase,
+        status: format!("{status:?}"),
     }
 }

@@ -1,14 +1,20 @@
 //! The approach to one scan target, planned before anything moves: a
-//! transit to a stand-off pose on the surface normal, a slow linear
-//! approach along −normal that stops at the contact-force limit or past
-//! the planned depth, a hold, and a retract back to the stand-off. Every
-//! pose on the way (and the straight segments between them) passes the
-//! [`Envelope`]; the localization must be usable, fresh and consistent.
+//! transit from where the arm is to a stand-off pose on the surface
+//! normal, a contact search along −normal that stops at the contact force
+//! or at the deepest pose allowed past the localized skin, a hold, and a
+//! retract back to the stand-off. Every command is a validated one: the
+//! transit and the contact search here, the retract when it is needed
+//! (from wherever the arm then is; checked here from the deepest pose, so
+//! a plan whose retract the envelope would refuse is refused up front).
+//! The localization must be fresh and consistent.
 
 use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::envelope::{Envelope, EnvelopeError, MoveKind, MoveRequest, ToolPose, ValidatedMove};
+use super::envelope::{
+    ContactRequest, Envelope, EnvelopeError, MoveKind, MoveRequest, ToolPose, ValidatedContact,
+    ValidatedMove,
+};
 
 /// `[motion.approach]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -16,8 +22,8 @@ use super::envelope::{Envelope, EnvelopeError, MoveKind, MoveRequest, ToolPose, 
 pub struct ApproachConfig {
     /// Stand-off distance along the normal (m).
     pub standoff_m: f64,
-    /// Contact force that ends the approach (N): well under the ISO/TS
-    /// 15066 quasi-static chest limit of 140 N.
+    /// Contact force that ends the approach (N); at most the envelope's
+    /// `max_contact_force_n`, which is also the hard limit at any time.
     pub contact_force_n: f64,
     /// How far past the localized surface the approach may go before it
     /// gives up without contact (m).
@@ -27,6 +33,14 @@ pub struct ApproachConfig {
     pub approach_accel_mps2: f64,
     /// A localization older than this is not moved on (s).
     pub max_localization_age_s: f64,
+    /// The probe rests on the skin this long (s).
+    pub hold_s: f64,
+    /// A phase may take this much longer than its motion needs before it is
+    /// an overrun (s, controller time).
+    pub phase_margin_s: f64,
+    /// A stop may take this much longer than its deceleration needs before
+    /// it is escalated (s).
+    pub stop_margin_s: f64,
 }
 
 impl Default for ApproachConfig {
@@ -38,47 +52,60 @@ impl Default for ApproachConfig {
             transit_accel_mps2: 0.3,
             approach_accel_mps2: 0.1,
             max_localization_age_s: 30.0,
+            hold_s: 1.0,
+            phase_margin_s: 2.0,
+            stop_margin_s: 0.3,
         }
     }
 }
 
-/// ISO/TS 15066 quasi-static limit for the chest (N).
-pub const ISO_TS_15066_CHEST_N: f64 = 140.0;
-
-/// One localized target as the planner takes it.
+/// One usable localized target, as the planner takes it (made from a
+/// localizer result by `TryFrom`, which refuses unusable ones).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TargetFix {
     pub name: String,
-    /// `None` when the localizer refused it (with `refusal`).
-    pub position_in_base: Option<Point3<f64>>,
-    pub normal_in_base: Option<Vector3<f64>>,
+    pub position_in_base: Point3<f64>,
+    /// Outward surface normal.
+    pub normal_in_base: Vector3<f64>,
     /// The probe orientation at the target (tool z = −normal).
-    pub base_from_tool: Option<Matrix3<f64>>,
-    pub refusal: Option<String>,
-    /// Seconds since the capture it came from.
-    pub age_s: f64,
-}
-
-/// The slow approach along −normal.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ContactMove {
-    /// Unit direction of travel (−normal).
-    pub direction_in_base: Vector3<f64>,
-    /// The deepest pose allowed (surface + `max_depth_m` in), validated.
-    pub limit: ValidatedMove,
-    /// Travel from the stand-off to `limit` (m).
-    pub max_travel_m: f64,
-    /// Stop when the force along the tool axis reaches this (N).
-    pub force_limit_n: f64,
+    pub base_from_tool: Matrix3<f64>,
+    /// When the views it came from were captured (s since the Unix epoch,
+    /// injected by whoever captured them).
+    pub captured_at_s: f64,
 }
 
 /// The whole approach to one target.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ApproachPlan {
     pub target: String,
-    pub standoff: ValidatedMove,
-    pub contact: ContactMove,
-    pub retract: ValidatedMove,
+    /// The stand-off pose, where the approach starts and the retract ends.
+    pub standoff: ToolPose,
+    /// Unit outward normal.
+    pub normal_in_base: Vector3<f64>,
+    /// From where the arm was when planned to the stand-off.
+    pub transit: ValidatedMove,
+    /// From the stand-off towards the deepest pose allowed.
+    pub contact: ValidatedContact,
+    pub retract_speed_mps: f64,
+    pub retract_accel_mps2: f64,
+}
+
+impl ApproachPlan {
+    /// The retract to the stand-off from wherever the arm is, validated.
+    pub fn retract_from(
+        &self,
+        env: &Envelope,
+        at: ToolPose,
+    ) -> Result<ValidatedMove, EnvelopeError> {
+        env.validate_move(MoveRequest {
+            kind: MoveKind::Retract,
+            from: at,
+            target: self.standoff,
+            speed_mps: self.retract_speed_mps,
+            accel_mps2: self.retract_accel_mps2,
+            normal_in_base: Some(self.normal_in_base),
+        })
+    }
 }
 
 /// Why a target is not approached.
@@ -86,8 +113,6 @@ pub struct ApproachPlan {
 pub enum PlanError {
     #[error("bad approach configuration: {0}")]
     Config(String),
-    #[error("target {target} was refused by the localizer: {reason}")]
-    Refused { target: String, reason: String },
     #[error("target {target}: localization is {age_s:.1} s old (limit {limit_s:.1} s)")]
     Stale {
         target: String,
@@ -105,73 +130,63 @@ pub enum PlanError {
 }
 
 impl ApproachConfig {
-    pub fn validate(&self) -> Result<(), PlanError> {
-        let bad = |m: &str| Err(PlanError::Config(m.into()));
-        if !(self.standoff_m > 0.0 && self.standoff_m <= 0.2) {
-            return bad("standoff_m not in (0, 0.2]");
-        }
-        if !(self.contact_force_n > 0.0 && self.contact_force_n <= 0.5 * ISO_TS_15066_CHEST_N) {
-            return bad("contact_force_n not in (0, 70] N (half the ISO/TS 15066 chest limit)");
-        }
-        if !(self.max_depth_m > 0.0 && self.max_depth_m <= 0.03) {
-            return bad("max_depth_m not in (0, 0.03]");
-        }
-        if !(self.transit_accel_mps2 > 0.0 && self.approach_accel_mps2 > 0.0) {
-            return bad("accelerations must be > 0");
-        }
-        if !(self.max_localization_age_s > 0.0 && self.max_localization_age_s.is_finite()) {
-            return bad("max_localization_age_s must be > 0");
-        }
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |name: &str, v: f64, max: f64| {
+            if v > 0.0 && v <= max {
+                Ok(())
+            } else {
+                Err(format!("{name} = {v} not in (0, {max}]"))
+            }
+        };
+        positive("standoff_m", self.standoff_m, 0.2)?;
+        positive(
+            "contact_force_n",
+            self.contact_force_n,
+            0.5 * super::envelope::ISO_TS_15066_CHEST_N,
+        )?;
+        positive("max_depth_m", self.max_depth_m, 0.03)?;
+        positive("transit_accel_mps2", self.transit_accel_mps2, 2.0)?;
+        positive("approach_accel_mps2", self.approach_accel_mps2, 2.0)?;
+        positive("max_localization_age_s", self.max_localization_age_s, 600.0)?;
+        positive("hold_s", self.hold_s, 60.0)?;
+        positive("phase_margin_s", self.phase_margin_s, 30.0)?;
+        positive("stop_margin_s", self.stop_margin_s, 5.0)?;
         Ok(())
     }
 }
 
-fn pose_at(p: Point3<f64>, r: Matrix3<f64>) -> ToolPose {
-    ToolPose {
-        position_in_base: p,
-        base_from_tool: r,
-    }
-}
-
-/// Plan the approach to `t`, starting from the current tool pose `from`.
+/// Plan the approach to `t`, starting from the arm's pose `from`, at wall
+/// time `now_s` (s since the Unix epoch; the caller's clock).
 pub fn plan_approach(
     t: &TargetFix,
     from: &ToolPose,
     env: &Envelope,
     cfg: &ApproachConfig,
+    now_s: f64,
 ) -> Result<ApproachPlan, PlanError> {
-    cfg.validate()?;
-    let name = t.name.clone();
-    if let Some(reason) = &t.refusal {
-        return Err(PlanError::Refused {
-            target: name,
-            reason: reason.clone(),
-        });
-    }
+    cfg.validate().map_err(PlanError::Config)?;
     let inconsistent = |reason: &str| PlanError::Inconsistent {
         target: t.name.clone(),
         reason: reason.into(),
     };
-    if !(t.age_s.is_finite() && t.age_s >= 0.0) {
+    let age_s = now_s - t.captured_at_s;
+    if !(age_s.is_finite() && age_s >= 0.0) {
         return Err(inconsistent("capture time unknown or in the future"));
     }
-    if t.age_s > cfg.max_localization_age_s {
+    if age_s > cfg.max_localization_age_s {
         return Err(PlanError::Stale {
-            target: name,
-            age_s: t.age_s,
+            target: t.name.clone(),
+            age_s,
             limit_s: cfg.max_localization_age_s,
         });
     }
-    let (Some(p), Some(n), Some(r)) = (t.position_in_base, t.normal_in_base, t.base_from_tool)
-    else {
-        return Err(inconsistent(
-            "marked usable but missing position, normal or orientation",
-        ));
-    };
-    let n = n
+    let n = t
+        .normal_in_base
         .try_normalize(1e-9)
         .filter(|n| n.iter().all(|v| v.is_finite()))
         .ok_or_else(|| inconsistent("zero or non-finite normal"))?;
+    let p = t.position_in_base;
+    let r = t.base_from_tool;
     let envelope = |step: &'static str| {
         let target = t.name.clone();
         move |source| PlanError::Envelope {
@@ -180,48 +195,42 @@ pub fn plan_approach(
             source,
         }
     };
-    let standoff_p = p + n * cfg.standoff_m;
-    let deepest_p = p - n * cfg.max_depth_m;
-    let transit = MoveRequest {
-        kind: MoveKind::Transit,
-        target: pose_at(standoff_p, r),
-        speed_mps: env.speed_limit(MoveKind::Transit),
-        accel_mps2: cfg.transit_accel_mps2,
-        normal_in_base: Some(n),
+    let pose = |p: Point3<f64>| ToolPose {
+        position_in_base: p,
+        base_from_tool: r,
     };
-    env.check_segment(&from.position_in_base, &standoff_p)
-        .map_err(envelope("transit to the stand-off"))?;
-    let standoff = env.validate(transit).map_err(envelope("stand-off pose"))?;
-    let approach = MoveRequest {
-        kind: MoveKind::Approach,
-        target: pose_at(deepest_p, r),
-        speed_mps: env.speed_limit(MoveKind::Approach),
-        accel_mps2: cfg.approach_accel_mps2,
-        normal_in_base: Some(n),
-    };
-    env.check_segment(&standoff_p, &deepest_p)
-        .map_err(envelope("approach"))?;
-    let limit = env
-        .validate(approach)
-        .map_err(envelope("deepest approach pose"))?;
-    let retract = env
-        .validate(MoveRequest {
-            kind: MoveKind::Retract,
-            target: pose_at(standoff_p, r),
-            speed_mps: env.speed_limit(MoveKind::Retract),
-            accel_mps2: cfg.approach_accel_mps2,
+    let standoff = pose(p + n * cfg.standoff_m);
+    let deepest = pose(p - n * cfg.max_depth_m);
+    let transit = env
+        .validate_move(MoveRequest {
+            kind: MoveKind::Transit,
+            from: *from,
+            target: standoff,
+            speed_mps: env.speed_limit(MoveKind::Transit),
+            accel_mps2: cfg.transit_accel_mps2,
             normal_in_base: Some(n),
         })
-        .map_err(envelope("retract pose"))?;
-    Ok(ApproachPlan {
-        target: name,
-        standoff,
-        contact: ContactMove {
-            direction_in_base: -n,
-            limit,
-            max_travel_m: cfg.standoff_m + cfg.max_depth_m,
+        .map_err(envelope("transit to the stand-off"))?;
+    let contact = env
+        .validate_contact(ContactRequest {
+            from: standoff,
+            deepest,
+            normal_in_base: n,
+            speed_mps: env.speed_limit(MoveKind::Approach),
+            accel_mps2: cfg.approach_accel_mps2,
             force_limit_n: cfg.contact_force_n,
-        },
-        retract,
-    })
+        })
+        .map_err(envelope("contact search"))?;
+    let plan = ApproachPlan {
+        target: t.name.clone(),
+        standoff,
+        normal_in_base: n,
+        transit,
+        contact,
+        retract_speed_mps: env.speed_limit(MoveKind::Retract),
+        retract_accel_mps2: cfg.approach_accel_mps2,
+    };
+    plan.retract_from(env, deepest)
+        .map_err(envelope("retract from the deepest pose"))?;
+    Ok(plan)
 }

@@ -1,13 +1,16 @@
-//! Property tests of the envelope and the planner: random targets, normals,
-//! orientations, start poses and configurations never yield a command
-//! outside the envelope. Each accepted command is re-checked here by an
-//! independent, deliberately plain implementation of the limits (and by
-//! dense sampling of every straight segment), so a bug in the validator
-//! cannot hide behind itself.
+//! Property tests of the envelope and the planner: random moves, contact
+//! searches, targets, normals, orientations, start poses and
+//! configurations never yield a command outside the envelope. Each
+//! accepted command is re-checked here by an independent, deliberately
+//! plain implementation of the limits (and by dense sampling of every
+//! straight path), so a bug in the validator cannot hide behind itself.
 
 use nalgebra::{Matrix3, Point3, Vector3};
 
-use super::envelope::{Envelope, EnvelopeConfig, MoveKind, MoveRequest, ToolPose, ValidatedMove};
+use super::envelope::{
+    ContactRequest, Envelope, EnvelopeConfig, MoveKind, MoveRequest, ToolPose, ValidatedContact,
+    ValidatedMove,
+};
 use super::plan::{plan_approach, ApproachConfig, PlanError, TargetFix};
 use crate::geometry::rotation::frame_from_z_and_x_hint;
 use crate::synth::rng::Rng;
@@ -41,8 +44,9 @@ fn unit(rng: &mut Rng) -> Vector3<f64> {
 /// The limits, restated independently.
 fn inside(cfg: &EnvelopeConfig, p: &Point3<f64>) -> bool {
     let tol = 1e-12;
+    let h = p.z - cfg.shoulder_height_m;
     (0..3).all(|i| p[i] >= cfg.workspace_min_m[i] - tol && p[i] <= cfg.workspace_max_m[i] + tol)
-        && (p.x * p.x + p.y * p.y + p.z * p.z).sqrt() <= cfg.reach_m + tol
+        && (p.x * p.x + p.y * p.y + h * h).sqrt() <= cfg.reach_m + tol
         && (p.x * p.x + p.y * p.y).sqrt() >= cfg.keep_out_m - tol
 }
 
@@ -53,41 +57,67 @@ fn segment_inside(cfg: &EnvelopeConfig, a: &Point3<f64>, b: &Point3<f64>) -> boo
     })
 }
 
+fn is_rotation(r: &Matrix3<f64>) -> bool {
+    (r.determinant() - 1.0).abs() < 1e-6 && (r.transpose() * r - Matrix3::identity()).norm() < 1e-5
+}
+
+fn angle_to_minus(z: &Vector3<f64>, n: &Vector3<f64>) -> f64 {
+    (z.dot(&-n.normalize())).clamp(-1.0, 1.0).acos()
+}
+
 fn command_ok(cfg: &EnvelopeConfig, m: &ValidatedMove) -> bool {
-    let r = m.request();
-    let limit = match r.kind {
+    let limit = match m.kind() {
         MoveKind::Transit => cfg.transit_speed_mps,
         MoveKind::Approach => cfg.approach_speed_mps,
         MoveKind::Retract => cfg.retract_speed_mps,
     };
-    let rot = &r.target.base_from_tool;
-    let is_rotation = (rot.determinant() - 1.0).abs() < 1e-6
-        && (rot.transpose() * rot - Matrix3::identity()).norm() < 1e-5;
-    let cone_ok = match r.normal_in_base {
-        Some(n) => {
-            let n = n.normalize();
-            let z = rot.column(2);
-            (z.dot(&-n)).clamp(-1.0, 1.0).acos() <= cfg.cone_half_angle_rad + 1e-9
-        }
-        None => r.kind == MoveKind::Transit,
+    let (from, to) = (m.from(), m.target());
+    let near_skin = m.kind() != MoveKind::Transit;
+    let cone_ok = match m.normal_in_base() {
+        Some(n) => angle_to_minus(&to.tool_z_in_base(), &n) <= cfg.cone_half_angle_rad + 1e-9,
+        None => !near_skin,
     };
-    inside(cfg, &r.target.position_in_base)
-        && r.speed_mps > 0.0
-        && r.speed_mps <= limit
-        && r.speed_mps <= cfg.max_speed_mps
-        && r.accel_mps2 > 0.0
-        && r.accel_mps2 <= cfg.max_accel_mps2
-        && is_rotation
+    let still = !near_skin || (from.base_from_tool - to.base_from_tool).amax() < 2e-3;
+    segment_inside(cfg, &from.position_in_base, &to.position_in_base)
+        && m.speed_mps() > 0.0
+        && m.speed_mps() <= limit
+        && m.speed_mps() <= cfg.max_speed_mps
+        && m.accel_mps2() > 0.0
+        && m.accel_mps2() <= cfg.max_accel_mps2
+        && is_rotation(&to.base_from_tool)
         && cone_ok
+        && still
+}
+
+fn contact_ok(cfg: &EnvelopeConfig, c: &ValidatedContact) -> bool {
+    let (a, b) = (c.from().position_in_base, c.deepest().position_in_base);
+    let d = b - a;
+    let n = c.normal_in_base();
+    segment_inside(cfg, &a, &b)
+        && d.norm() <= cfg.max_contact_travel_m + 1e-12
+        && (d.normalize() + n.normalize()).norm() < 2e-3
+        && c.speed_mps() > 0.0
+        && c.speed_mps() <= cfg.approach_speed_mps
+        && c.force_limit_n() > 0.0
+        && c.force_limit_n() <= cfg.max_contact_force_n
+        && angle_to_minus(&c.deepest().tool_z_in_base(), &n) <= cfg.cone_half_angle_rad + 1e-9
+        && (c.from().base_from_tool - c.deepest().base_from_tool).amax() < 2e-3
+}
+
+fn pose(p: Point3<f64>, r: Matrix3<f64>) -> ToolPose {
+    ToolPose {
+        position_in_base: p,
+        base_from_tool: r,
+    }
 }
 
 #[test]
-fn random_moves_are_accepted_only_inside_the_envelope() {
+fn random_moves_and_contact_searches_are_accepted_only_inside_the_envelope() {
     let cfg = EnvelopeConfig::default();
     let env = Envelope::new(cfg).expect("valid");
     let mut rng = Rng::new(&[0x5afe, 1]);
-    let (mut accepted, mut refused) = (0, 0);
-    for _ in 0..20_000 {
+    let (mut accepted, mut refused, mut contacts) = (0, 0, 0);
+    for _ in 0..30_000 {
         let p = point(&mut rng);
         let n = unit(&mut rng);
         // Tool axis near −n or anywhere.
@@ -99,30 +129,53 @@ fn random_moves_are_accepted_only_inside_the_envelope() {
         let Some(r) = frame_from_z_and_x_hint(&z, &unit(&mut rng)) else {
             continue;
         };
+        let from_p = if rng.chance(0.6) {
+            p + n * rng.uniform(0.0, 0.12)
+        } else {
+            point(&mut rng)
+        };
+        let from_r = if rng.chance(0.5) {
+            r
+        } else {
+            frame_from_z_and_x_hint(&unit(&mut rng), &unit(&mut rng)).unwrap_or(r)
+        };
         let kind = [MoveKind::Transit, MoveKind::Approach, MoveKind::Retract]
             [(rng.next_u64() % 3) as usize];
         let m = MoveRequest {
             kind,
-            target: ToolPose {
-                position_in_base: p,
-                base_from_tool: r,
-            },
+            from: pose(from_p, from_r),
+            target: pose(p, r),
             speed_mps: rng.uniform(-0.01, 0.15),
             accel_mps2: rng.uniform(-0.1, 0.8),
             normal_in_base: if rng.chance(0.9) { Some(n) } else { None },
         };
-        match env.validate(m) {
+        match env.validate_move(m) {
             Ok(v) => {
                 accepted += 1;
                 assert!(command_ok(&cfg, &v), "accepted outside the envelope: {m:?}");
             }
             Err(_) => refused += 1,
         }
+        let c = ContactRequest {
+            from: pose(from_p, r),
+            deepest: pose(p, r),
+            normal_in_base: n,
+            speed_mps: rng.uniform(-0.001, 0.02),
+            accel_mps2: rng.uniform(0.01, 0.6),
+            force_limit_n: rng.uniform(-5.0, 50.0),
+        };
+        if let Ok(v) = env.validate_contact(c) {
+            contacts += 1;
+            assert!(
+                contact_ok(&cfg, &v),
+                "contact accepted outside the envelope: {c:?}"
+            );
+        }
     }
-    // Both outcomes exercised.
+    // Every outcome exercised.
     assert!(
-        accepted > 500 && refused > 5000,
-        "{accepted} accepted, {refused} refused"
+        accepted > 500 && refused > 5000 && contacts > 50,
+        "{accepted} accepted, {refused} refused, {contacts} contacts"
     );
 }
 
@@ -130,17 +183,19 @@ fn random_moves_are_accepted_only_inside_the_envelope() {
 fn random_targets_never_plan_a_command_outside_the_envelope() {
     let mut rng = Rng::new(&[0x5afe, 2]);
     let (mut planned, mut refused) = (0, 0);
+    let now = 1.8e9;
     for case in 0..10_000u32 {
         // Random but valid configurations too.
         let cfg = EnvelopeConfig {
             reach_m: rng.uniform(0.3, 0.5),
             keep_out_m: rng.uniform(0.0, 0.15),
             cone_half_angle_rad: rng.uniform(1.0, 30.0).to_radians(),
+            shoulder_height_m: rng.uniform(0.0, 0.2),
             ..EnvelopeConfig::default()
         };
         let env = Envelope::new(cfg).expect("valid");
         let acfg = ApproachConfig {
-            standoff_m: rng.uniform(0.01, 0.2),
+            standoff_m: rng.uniform(0.01, 0.1),
             max_depth_m: rng.uniform(0.001, 0.03),
             ..ApproachConfig::default()
         };
@@ -158,60 +213,64 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
         let z = (-n + unit(&mut rng) * tilt)
             .try_normalize(1e-9)
             .unwrap_or_else(Vector3::z);
-        let r = frame_from_z_and_x_hint(&z, &unit(&mut rng));
+        let Some(r) = frame_from_z_and_x_hint(&z, &unit(&mut rng)) else {
+            continue;
+        };
+        let age = rng.uniform(-1.0, 40.0);
         let t = TargetFix {
             name: format!("T{case}"),
-            position_in_base: Some(p),
-            normal_in_base: Some(n),
+            position_in_base: p,
+            normal_in_base: n,
             base_from_tool: r,
-            refusal: None,
-            age_s: rng.uniform(-1.0, 40.0),
+            captured_at_s: now - age,
         };
         let from_p = Point3::new(
             rng.uniform(-0.5, 0.5),
             rng.uniform(-0.5, 0.5),
             rng.uniform(-0.3, 0.5),
         );
-        let from = ToolPose {
-            position_in_base: from_p,
-            base_from_tool: Matrix3::identity(),
-        };
-        match plan_approach(&t, &from, &env, &acfg) {
+        let from = pose(from_p, Matrix3::identity());
+        match plan_approach(&t, &from, &env, &acfg, now) {
             Ok(plan) => {
                 planned += 1;
-                for m in [&plan.standoff, &plan.contact.limit, &plan.retract] {
-                    assert!(command_ok(&cfg, m), "case {case}: {m:?}");
-                }
-                let s = plan.standoff.request().target.position_in_base;
-                let d = plan.contact.limit.request().target.position_in_base;
+                assert!(
+                    command_ok(&cfg, &plan.transit),
+                    "case {case}: {:?}",
+                    plan.transit
+                );
+                assert!(
+                    contact_ok(&cfg, &plan.contact),
+                    "case {case}: {:?}",
+                    plan.contact
+                );
+                let s = plan.transit.target().position_in_base;
+                assert!((plan.transit.from().position_in_base - from_p).norm() < 1e-15);
                 assert!(
                     segment_inside(&cfg, &from_p, &s),
                     "case {case}: transit leaves the envelope"
                 );
-                assert!(
-                    segment_inside(&cfg, &s, &d),
-                    "case {case}: approach leaves the envelope"
-                );
                 // On the normal, at the stand-off, towards −normal.
                 let n = n.normalize();
                 assert!(((s - p) - n * acfg.standoff_m).norm() < 1e-9);
-                assert!((plan.contact.direction_in_base + n).norm() < 1e-12);
+                assert!((plan.contact.direction_in_base() + n).norm() < 1e-9);
                 assert!(
-                    (plan.contact.max_travel_m - (acfg.standoff_m + acfg.max_depth_m)).abs()
-                        < 1e-12
+                    (plan.contact.max_travel_m() - (acfg.standoff_m + acfg.max_depth_m)).abs()
+                        < 1e-9
                 );
-                assert!(plan.contact.force_limit_n < super::plan::ISO_TS_15066_CHEST_N);
-                assert_eq!(plan.standoff.request().kind, MoveKind::Transit);
-                assert_eq!(plan.contact.limit.request().kind, MoveKind::Approach);
-                assert!(t.age_s <= acfg.max_localization_age_s && t.age_s >= 0.0);
+                assert!(plan.contact.force_limit_n() <= cfg.max_contact_force_n);
+                // The retract from anywhere on the approach line is allowed.
+                let mid = pose(p + n * rng.uniform(-acfg.max_depth_m, acfg.standoff_m), r);
+                let back = plan.retract_from(&env, mid).expect("retract");
+                assert!(command_ok(&cfg, &back), "case {case}: retract {back:?}");
+                assert!((0.0..=acfg.max_localization_age_s).contains(&age));
             }
             Err(e) => {
                 refused += 1;
                 // Stale and inconsistent fixes are refused for that reason.
-                if t.age_s > acfg.max_localization_age_s {
+                if age > acfg.max_localization_age_s {
                     assert!(matches!(e, PlanError::Stale { .. }), "{e}");
                 }
-                if n.norm() == 0.0 && t.age_s >= 0.0 && t.age_s <= acfg.max_localization_age_s {
+                if n.norm() == 0.0 && (0.0..=acfg.max_localization_age_s).contains(&age) {
                     assert!(matches!(e, PlanError::Inconsistent { .. }), "{e}");
                 }
             }
@@ -224,54 +283,63 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
 }
 
 #[test]
-fn refused_and_incomplete_targets_are_not_planned() {
+fn stale_future_and_degenerate_fixes_are_not_planned() {
     let env = Envelope::new(EnvelopeConfig::default()).expect("valid");
-    let from = ToolPose {
-        position_in_base: Point3::new(0.3, 0.0, 0.3),
-        base_from_tool: Matrix3::identity(),
-    };
+    let r = frame_from_z_and_x_hint(&-Vector3::z(), &Vector3::y()).expect("frame");
+    let from = pose(Point3::new(0.3, 0.0, 0.3), r);
+    let now = 1.8e9;
     let good = TargetFix {
         name: "T1".into(),
-        position_in_base: Some(Point3::new(0.3, 0.1, 0.05)),
-        normal_in_base: Some(Vector3::z()),
-        base_from_tool: frame_from_z_and_x_hint(&-Vector3::z(), &Vector3::y()),
-        refusal: None,
-        age_s: 1.0,
+        position_in_base: Point3::new(0.3, 0.1, 0.05),
+        normal_in_base: Vector3::z(),
+        base_from_tool: r,
+        captured_at_s: now - 1.0,
     };
     let cfg = ApproachConfig::default();
-    let plan = plan_approach(&good, &from, &env, &cfg).expect("planned");
-    assert!((plan.standoff.request().target.position_in_base.z - 0.10).abs() < 1e-12);
-    let refused = TargetFix {
-        refusal: Some("needs right_shoulder".into()),
-        ..good.clone()
-    };
-    assert!(matches!(
-        plan_approach(&refused, &from, &env, &cfg),
-        Err(PlanError::Refused { .. })
-    ));
-    let incomplete = TargetFix {
-        normal_in_base: None,
-        ..good.clone()
-    };
-    assert!(matches!(
-        plan_approach(&incomplete, &from, &env, &cfg),
-        Err(PlanError::Inconsistent { .. })
-    ));
-    let bad_cfg = ApproachConfig {
-        contact_force_n: 100.0,
-        ..cfg
-    };
-    assert!(matches!(
-        plan_approach(&good, &from, &env, &bad_cfg),
-        Err(PlanError::Config(_))
-    ));
+    let plan = plan_approach(&good, &from, &env, &cfg, now).expect("planned");
+    assert!((plan.standoff.position_in_base.z - 0.10).abs() < 1e-12);
+    assert!((plan.contact.deepest().position_in_base.z - 0.035).abs() < 1e-12);
+    for (fix, want) in [
+        (
+            TargetFix {
+                captured_at_s: now - 31.0,
+                ..good.clone()
+            },
+            "stale",
+        ),
+        (
+            TargetFix {
+                captured_at_s: now + 5.0,
+                ..good.clone()
+            },
+            "inconsistent",
+        ),
+        (
+            TargetFix {
+                captured_at_s: f64::NAN,
+                ..good.clone()
+            },
+            "inconsistent",
+        ),
+        (
+            TargetFix {
+                normal_in_base: Vector3::zeros(),
+                ..good.clone()
+            },
+            "inconsistent",
+        ),
+    ] {
+        let e = plan_approach(&fix, &from, &env, &cfg, now).expect_err(want);
+        let ok = match want {
+            "stale" => matches!(e, PlanError::Stale { .. }),
+            _ => matches!(e, PlanError::Inconsistent { .. }),
+        };
+        assert!(ok, "{want}: {e}");
+    }
     // A transit that would sweep through the base's column is refused.
-    let behind = ToolPose {
-        position_in_base: Point3::new(-0.3, -0.1, 0.1),
-        ..from
-    };
+    let behind = pose(Point3::new(-0.3, -0.1, 0.1), r);
     assert!(matches!(
-        plan_approach(&good, &behind, &env, &cfg),
+        plan_approach(&good, &behind, &env, &cfg, now),
         Err(PlanError::Envelope {
             step: "transit to the stand-off",
             ..

@@ -56,33 +56,105 @@ pub fn angle_deg(a: [f64; 3], b: [f64; 3], up_to_sign: bool) -> f64 {
 /// The chest surface height of the motion tests (m, base frame).
 pub const MOTION_SURFACE_Z: f64 = 0.05;
 
+/// Wall time of the motion tests (s since the Unix epoch).
+pub const MOTION_NOW_S: f64 = 1.8e9;
+
 /// A usable scan target on a horizontal chest at (0.3, 0.1, 0.05), probe
-/// straight down.
+/// straight down, captured 2 s ago.
 pub fn motion_target() -> pleura::motion::plan::TargetFix {
     use nalgebra::{Point3, Vector3};
     pleura::motion::plan::TargetFix {
         name: "T1".into(),
-        position_in_base: Some(Point3::new(0.3, 0.1, MOTION_SURFACE_Z)),
-        normal_in_base: Some(Vector3::z()),
+        position_in_base: Point3::new(0.3, 0.1, MOTION_SURFACE_Z),
+        normal_in_base: Vector3::z(),
         base_from_tool: pleura::geometry::rotation::frame_from_z_and_x_hint(
             &-Vector3::z(),
             &Vector3::y(),
-        ),
-        refusal: None,
-        age_s: 2.0,
+        )
+        .expect("frame"),
+        captured_at_s: MOTION_NOW_S - 2.0,
     }
 }
 
 /// The executor with the default envelope and approach, a 0.2 s hold.
 pub fn motion_executor() -> pleura::motion::executor::Executor {
-    let mut e =
-        pleura::motion::executor::Executor::new(
-            pleura::motion::envelope::Envelope::new(
-                pleura::motion::envelope::EnvelopeConfig::default(),
-            )
+    pleura::motion::executor::Executor::new(
+        pleura::motion::envelope::Envelope::new(pleura::motion::envelope::EnvelopeConfig::default())
             .expect("envelope"),
-            pleura::motion::plan::ApproachConfig::default(),
-        );
-    e.hold_s = 0.2;
-    e
+        pleura::motion::plan::ApproachConfig {
+            hold_s: 0.2,
+            ..pleura::motion::plan::ApproachConfig::default()
+        },
+        pleura_robot::checks::MotionChecks::default().stop_decel_mps2,
+    )
+    .expect("executor")
+}
+
+/// What one run did.
+pub struct Run {
+    pub outcome: pleura::motion::events::Outcome,
+    pub events: Vec<pleura::motion::events::Event>,
+    /// Operator polls made (one per cycle, before each read).
+    pub polls: usize,
+}
+
+impl Run {
+    /// The phases entered, in order.
+    pub fn phases(&self) -> Vec<pleura::motion::events::Phase> {
+        self.events
+            .iter()
+            .filter_map(|e| match e {
+                pleura::motion::events::Event::Phase { phase, .. } => Some(*phase),
+                _ => None,
+            })
+            .collect()
+    }
+}
+
+/// Run an approach with the runner: `input(poll, events so far)` is the
+/// operator; `pace` waits for the next cycle.
+pub fn run_motion(
+    ex: &mut pleura::motion::executor::Executor,
+    robot: &mut dyn pleura_robot::Robot,
+    fix: &pleura::motion::plan::TargetFix,
+    input: &mut dyn FnMut(
+        usize,
+        &[pleura::motion::events::Event],
+    ) -> pleura::motion::events::OperatorInput,
+    pace: &mut dyn FnMut(),
+) -> Result<Run, pleura::motion::events::MotionError> {
+    use std::cell::RefCell;
+    let events = RefCell::new(Vec::new());
+    let mut polls = 0usize;
+    let outcome = {
+        let mut inp = || {
+            polls += 1;
+            let ev = events.borrow();
+            input(polls, &ev)
+        };
+        let mut ev = |e: &pleura::motion::events::Event| events.borrow_mut().push(e.clone());
+        let mut hooks = pleura::motion::runner::Hooks {
+            input: &mut inp,
+            pace,
+            event: &mut ev,
+        };
+        pleura::motion::runner::run_approach(ex, robot, fix, MOTION_NOW_S, &mut hooks)?
+    };
+    Ok(Run {
+        outcome,
+        events: events.into_inner(),
+        polls,
+    })
+}
+
+/// The phase the last event put the approach in.
+pub fn current_phase(events: &[pleura::motion::events::Event]) -> pleura::motion::events::Phase {
+    events
+        .iter()
+        .rev()
+        .find_map(|e| match e {
+            pleura::motion::events::Event::Phase { phase, .. } => Some(*phase),
+            _ => None,
+        })
+        .unwrap_or(pleura::motion::events::Phase::Idle)
 }

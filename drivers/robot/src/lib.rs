@@ -3,22 +3,71 @@
 //! → deactivate → shutdown; and [`sim::SimRobot`], a pure in-process
 //! kinematic simulator with a typed fault plan for the layers above.
 //!
+//! The trait's motion methods take only the envelope's validated commands
+//! ([`ValidatedMove`], [`ValidatedContact`]); a driver commands exactly
+//! their poses and refuses one whose validated start is not where the arm
+//! is ([`checks::MotionChecks`]). A raw pose does not compile:
+//!
+//! ```compile_fail
+//! use pleura_robot::{Robot, sim::{SimConfig, SimRobot}};
+//! let mut r = SimRobot::new(SimConfig::default(), pleura_robot::checks::MotionChecks::default()).unwrap();
+//! r.start_linear(&[0.3, 0.0, 0.3, 3.14159, 0.0, 0.0]);
+//! ```
+//!
+//! ```compile_fail
+//! // Nor does a request the envelope has not seen.
+//! use nalgebra::{Matrix3, Point3};
+//! use pleura_envelope::{MoveKind, MoveRequest, ToolPose};
+//! use pleura_robot::{Robot, sim::{SimConfig, SimRobot}};
+//! let mut r = SimRobot::new(SimConfig::default(), pleura_robot::checks::MotionChecks::default()).unwrap();
+//! let p = ToolPose { position_in_base: Point3::new(0.3, 0.0, 0.3), base_from_tool: Matrix3::identity() };
+//! let m = MoveRequest { kind: MoveKind::Transit, from: p, target: p, speed_mps: 0.1, accel_mps2: 0.5, normal_in_base: None };
+//! r.start_linear(&m);
+//! ```
+//!
+//! Only this compiles (and runs):
+//!
+//! ```
+//! use nalgebra::{Matrix3, Point3};
+//! use pleura_envelope::{Envelope, EnvelopeConfig, MoveKind, MoveRequest, ToolPose};
+//! use pleura_robot::{Robot, sim::{SimConfig, SimRobot}};
+//! let mut r = SimRobot::new(SimConfig::default(), pleura_robot::checks::MotionChecks::default()).unwrap();
+//! r.connect().unwrap();
+//! r.activate().unwrap();
+//! let here = ToolPose::from_pose6(&r.read_state().unwrap().tcp_pose);
+//! let there = ToolPose { position_in_base: Point3::new(0.3, 0.05, 0.3), ..here };
+//! let env = Envelope::new(EnvelopeConfig::default()).unwrap();
+//! let m = env.validate_move(MoveRequest { kind: MoveKind::Transit, from: here, target: there, speed_mps: 0.1, accel_mps2: 0.5, normal_in_base: None }).unwrap();
+//! r.start_linear(&m).unwrap();
+//! ```
+//!
 //! The trait is cycle-based: a motion is *started* (never a blocking call)
-//! and the caller's control loop reads the state once per cycle, so a STOP
-//! can reach the arm within one cycle whatever the arm is doing. Poses are
-//! `[x, y, z, rx, ry, rz]` in the base frame (metres, rotation vector in
-//! radians), as UR controllers speak them. Drivers do not validate poses:
-//! the core's safety envelope does, before any call here.
+//! and the loop owner reads the state once per cycle, so a STOP can reach
+//! the arm within one cycle whatever the arm is doing. Drivers never sleep
+//! or reconnect inside [`Robot::read_state`]: pacing belongs to the loop
+//! owner, reconnection runs beside it. Poses are `[x, y, z, rx, ry, rz]` in
+//! the base frame (metres, rotation vector in radians), as UR controllers
+//! speak them.
 
 #![allow(clippy::doc_markdown)] // ur_rtde, UR3e, URScript names are prose here
 
+pub mod checks;
+pub mod dashboard;
+mod error;
 pub mod fake_ur;
+mod modes;
 pub mod motion;
 pub mod sim;
 pub mod stream;
 pub mod ur3e;
+mod ur_config;
 #[cfg(feature = "ur-rtde")]
 pub mod ur_rtde;
+
+pub use error::RobotError;
+pub use modes::{RobotMode, SafetyClass, SafetyMode};
+pub use pleura_envelope::{Pose6, ValidatedContact, ValidatedMove};
+pub use ur_config::UrRtdeConfig;
 
 use serde::{Deserialize, Serialize};
 
@@ -39,10 +88,6 @@ pub fn default_ur_venv() -> std::path::PathBuf {
         .join("ur-venv")
 }
 
-/// `[x, y, z, rx, ry, rz]`: position (m) and rotation vector (rad) of the
-/// tool in the base frame.
-pub type Pose6 = [f64; 6];
-
 /// Lifecycle states (`ros2_control`'s, reduced).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -57,42 +102,44 @@ pub enum Lifecycle {
     Finalized,
 }
 
-/// The controller's safety state.
+/// Who ended a contact search on the force.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum SafetyMode {
-    Normal,
-    ProtectiveStop,
-    EmergencyStop,
-    Fault,
+pub enum ContactSource {
+    /// The host's per-cycle force watch (the configured contact force).
+    Host,
+    /// The controller's own contact detection, which stops the arm even
+    /// when the host is frozen (and backs it to where contact began).
+    Controller,
 }
 
 /// What the arm is doing with the last motion command.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
+#[serde(rename_all = "snake_case", tag = "status")]
 pub enum MotionStatus {
     /// No motion commanded since the last one finished.
     Idle,
     Moving,
-    /// The last linear move reached its pose.
+    /// The last linear move is confirmed at its pose, at rest.
     Reached,
-    /// The contact search met the force limit after travelling this far (m).
+    /// The contact search met the force after travelling this far (m).
     Contact {
         travel_m: f64,
         force_n: f64,
+        detected_by: ContactSource,
     },
-    /// The contact search travelled its whole length without contact.
+    /// The contact search reached its deepest pose without contact.
     NoContact {
         travel_m: f64,
     },
-    /// Stopped by `stop` before finishing.
+    /// Stopped by `stop` (or `halt`) before finishing, and at rest.
     Stopped,
 }
 
 /// One cycle's state.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RobotState {
-    /// Controller time (s).
+    /// Controller time (s): the clock the motion task measures with.
     pub timestamp_s: f64,
     pub tcp_pose: Pose6,
     /// TCP speed (m/s).
@@ -101,105 +148,34 @@ pub struct RobotState {
     /// Force/torque at the TCP, base frame (N, N·m).
     pub tcp_force: [f64; 6],
     pub safety: SafetyMode,
+    pub robot_mode: RobotMode,
     /// The controller's program (the motion server) is running.
     pub program_running: bool,
     pub motion: MotionStatus,
 }
 
-/// A straight-line move of the tool.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LinearMove {
-    pub pose: Pose6,
-    pub speed_mps: f64,
-    pub accel_mps2: f64,
-}
-
-/// A slow move along a direction until the force along it reaches a limit.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ContactSearch {
-    /// Unit direction of travel in the base frame.
-    pub direction: [f64; 3],
-    pub speed_mps: f64,
-    pub accel_mps2: f64,
-    /// Give up after this much travel (m).
-    pub max_travel_m: f64,
-    /// Stop when the force opposing the motion reaches this (N).
-    pub force_limit_n: f64,
-}
-
-/// Why a driver call failed.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum RobotError {
-    #[error("the driver is {0:?}; that call needs it connected/active")]
-    WrongLifecycle(Lifecycle),
-    #[error("cannot connect to the controller at {address}: {reason}")]
-    Connect { address: String, reason: String },
-    #[error("connection to the controller lost: {0}")]
-    ConnectionLost(String),
-    #[error("the controller's state stream stopped {silent_s:.3} s ago")]
-    StreamLost { silent_s: f64 },
-    #[error("protective stop: {0}")]
-    ProtectiveStop(String),
-    #[error("emergency stop")]
-    EmergencyStop,
-    #[error("the controller refused the motion program: {0}")]
-    ProgramRefused(String),
-    #[error("the controller's program is not running")]
-    ProgramNotRunning,
-    #[error("the controller rejected the command: {0}")]
-    Rejected(String),
-    #[error("{what} did not answer within {after_s:.3} s")]
-    Timeout { what: String, after_s: f64 },
-}
-
-impl RobotError {
-    /// Whether reconnecting may clear it (motion still needs a new
-    /// operator command).
+impl RobotState {
+    /// The force's magnitude (N).
     #[must_use]
-    pub fn is_retryable(&self) -> bool {
-        match self {
-            Self::Connect { .. }
-            | Self::ConnectionLost(_)
-            | Self::StreamLost { .. }
-            | Self::Timeout { .. } => true,
-            Self::WrongLifecycle(_)
-            | Self::ProtectiveStop(_)
-            | Self::EmergencyStop
-            | Self::ProgramRefused(_)
-            | Self::ProgramNotRunning
-            | Self::Rejected(_) => false,
-        }
-    }
-
-    /// Whether the motion task must treat the arm as faulted (stop what it
-    /// does, report, and never resume without a new operator command).
-    #[must_use]
-    pub fn requires_safe_stop(&self) -> bool {
-        match self {
-            Self::ConnectionLost(_)
-            | Self::StreamLost { .. }
-            | Self::ProtectiveStop(_)
-            | Self::EmergencyStop
-            | Self::ProgramNotRunning
-            | Self::Timeout { .. } => true,
-            Self::WrongLifecycle(_)
-            | Self::Connect { .. }
-            | Self::ProgramRefused(_)
-            | Self::Rejected(_) => false,
-        }
+    pub fn force_n(&self) -> f64 {
+        self.tcp_force[..3]
+            .iter()
+            .map(|f| f * f)
+            .sum::<f64>()
+            .sqrt()
     }
 }
 
 /// A robot arm driver. All calls are quick (no call blocks for a motion);
-/// the caller's loop calls [`Robot::read_state`] once per
-/// [`Robot::cycle_s`].
+/// the loop owner calls [`Robot::read_state`] once per [`Robot::cycle_s`].
 pub trait Robot: Send {
     /// Short name for logs.
     fn name(&self) -> &str;
     fn lifecycle(&self) -> Lifecycle;
     /// Open the connection(s) and start the state stream.
     fn connect(&mut self) -> Result<(), RobotError>;
-    /// Allow motion (start the controller's motion program).
+    /// Allow motion (start the controller's motion program and arm its
+    /// watchdog).
     fn activate(&mut self) -> Result<(), RobotError>;
     /// Stop any motion and refuse further motion.
     fn deactivate(&mut self) -> Result<(), RobotError>;
@@ -207,12 +183,23 @@ pub trait Robot: Send {
     fn shutdown(&mut self);
     /// The control cycle (s).
     fn cycle_s(&self) -> f64;
-    /// The latest state; waits at most one cycle for a fresh one.
+    /// The latest state, at once: no sleeping, no reconnecting. While
+    /// active this read is also the heartbeat of the controller-side
+    /// watchdog: a loop owner that stops reading lets the controller stop
+    /// the arm.
     fn read_state(&mut self) -> Result<RobotState, RobotError>;
-    /// Start a linear move; returns at once.
-    fn start_linear(&mut self, m: &LinearMove) -> Result<(), RobotError>;
-    /// Start a contact search; returns at once.
-    fn start_contact(&mut self, c: &ContactSearch) -> Result<(), RobotError>;
-    /// Decelerate to standstill at `decel_mps2`; returns at once.
-    fn stop(&mut self, decel_mps2: f64) -> Result<(), RobotError>;
+    /// Start a validated linear move; returns at once. Refused when the
+    /// arm is not at the move's validated start.
+    fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError>;
+    /// Start a validated contact search; returns at once. Refused when the
+    /// arm is not at the search's validated start.
+    fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError>;
+    /// Decelerate to standstill at the configured deceleration; returns at
+    /// once. Never queued behind anything else the driver does.
+    fn stop(&mut self) -> Result<(), RobotError>;
+    /// The escalation when `stop` failed or did not stop the arm: the
+    /// strongest stop the driver has by a path `stop` does not use (a
+    /// protective stop on the controller, the dashboard's program stop),
+    /// and no more watchdog heartbeats. Motion needs a new activation.
+    fn halt(&mut self) -> Result<(), RobotError>;
 }

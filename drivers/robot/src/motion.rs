@@ -1,12 +1,34 @@
 //! The kinematic model of the tool shared by the simulator and the fake
 //! UR controller: straight-line moves with a trapezoidal speed profile
 //! (orientation slerped along), contact searches against a linear-spring
-//! chest, and stops at a given deceleration.
+//! chest, and stops at a given deceleration. These are the controller's
+//! side of a command (what an arm executes), not a driver's API: drivers
+//! take only the envelope's validated commands.
 
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::{ContactSearch, LinearMove, MotionStatus, Pose6};
+use crate::{ContactSource, MotionStatus, Pose6};
+
+/// A straight-line move of the tool, as a controller executes it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinearPath {
+    pub pose: Pose6,
+    pub speed_mps: f64,
+    pub accel_mps2: f64,
+}
+
+/// A straight move towards `to` that ends when the force opposing it
+/// reaches `force_limit_n`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactPath {
+    pub to: Pose6,
+    pub speed_mps: f64,
+    pub accel_mps2: f64,
+    pub force_limit_n: f64,
+    /// Reported as who detected the contact.
+    pub detected_by: ContactSource,
+}
 
 /// A trapezoidal (or triangular) speed profile over a path of `length_m`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -108,7 +130,8 @@ enum Segment {
     },
     Contact {
         from: Pose6,
-        search: ContactSearch,
+        search: ContactPath,
+        dir: Vector3<f64>,
         profile: Trapezoid,
         t0: f64,
     },
@@ -162,7 +185,7 @@ impl Kinematics {
     }
 
     /// Start a linear move at time `now` (replaces any motion).
-    pub fn start_linear(&mut self, m: &LinearMove, now: f64) {
+    pub fn start_linear(&mut self, m: &LinearPath, now: f64) {
         let length = (position(&m.pose) - position(&self.pose)).norm();
         self.segment = Some(Segment::Linear {
             from: self.pose,
@@ -174,14 +197,22 @@ impl Kinematics {
     }
 
     /// Start a contact search at time `now`.
-    pub fn start_contact(&mut self, c: &ContactSearch, now: f64) {
+    pub fn start_contact(&mut self, c: &ContactPath, now: f64) {
+        let d = position(&c.to) - position(&self.pose);
         self.segment = Some(Segment::Contact {
             from: self.pose,
             search: *c,
-            profile: Trapezoid::new(c.max_travel_m, c.speed_mps, c.accel_mps2),
+            dir: d.try_normalize(1e-12).unwrap_or_else(Vector3::zeros),
+            profile: Trapezoid::new(d.norm(), c.speed_mps, c.accel_mps2),
             t0: now,
         });
         self.status = MotionStatus::Moving;
+    }
+
+    /// A segment is running.
+    #[must_use]
+    pub fn is_moving(&self) -> bool {
+        self.status == MotionStatus::Moving
     }
 
     /// Decelerate to standstill from wherever the tool is.
@@ -193,7 +224,7 @@ impl Kinematics {
             Some(Segment::Linear { from, to, .. }) => {
                 (position(&to) - position(&from)).try_normalize(1e-12)
             }
-            Some(Segment::Contact { search, .. }) => Some(Vector3::from(search.direction)),
+            Some(Segment::Contact { dir, .. }) => Some(dir),
             _ => None,
         };
         self.segment = Some(Segment::Stopping {
@@ -237,10 +268,10 @@ impl Kinematics {
             Some(Segment::Contact {
                 from,
                 search,
+                dir,
                 profile,
                 t0,
             }) => {
-                let dir = Vector3::from(search.direction);
                 let (s, v) = profile.at(now - t0);
                 let p = position(&from) + dir * s;
                 let force = force_at(&p);
@@ -254,6 +285,7 @@ impl Kinematics {
                     self.status = MotionStatus::Contact {
                         travel_m: s,
                         force_n: opposing,
+                        detected_by: search.detected_by,
                     };
                 } else if now - t0 >= profile.duration_s() {
                     self.speed_mps = 0.0;
@@ -313,7 +345,7 @@ mod tests {
         let down = [std::f64::consts::PI, 0.0, 0.0];
         let mut k = Kinematics::new([0.3, 0.0, 0.3, down[0], down[1], down[2]]);
         k.start_linear(
-            &LinearMove {
+            &LinearPath {
                 pose: [0.3, 0.1, 0.2, down[0], down[1], down[2]],
                 speed_mps: 0.1,
                 accel_mps2: 0.5,
@@ -337,12 +369,12 @@ mod tests {
         };
         let mut k = Kinematics::new([0.3, 0.0, 0.05, std::f64::consts::PI, 0.0, 0.0]);
         k.start_contact(
-            &ContactSearch {
-                direction: [0.0, 0.0, -1.0],
+            &ContactPath {
+                to: [0.3, 0.0, 0.05 - 0.065, std::f64::consts::PI, 0.0, 0.0],
                 speed_mps: 0.01,
                 accel_mps2: 0.1,
-                max_travel_m: 0.065,
                 force_limit_n: 15.0,
+                detected_by: ContactSource::Host,
             },
             0.0,
         );
@@ -351,7 +383,10 @@ mod tests {
             t += 0.002;
             k.step(t, Some(&chest));
         }
-        let MotionStatus::Contact { travel_m, force_n } = k.status() else {
+        let MotionStatus::Contact {
+            travel_m, force_n, ..
+        } = k.status()
+        else {
             panic!("{:?}", k.status());
         };
         // 15 N at 25 N/mm: 0.6 mm in, one 2 ms cycle at 10 mm/s of overshoot at most.

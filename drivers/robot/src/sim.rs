@@ -1,15 +1,32 @@
 //! A pure in-process robot: the shared [`Kinematics`] stepped one control
 //! cycle per [`Robot::read_state`] on its own simulated clock (no sockets,
-//! no sleeps, deterministic), with a typed [`FaultPlan`].
+//! no sleeps, deterministic), with a typed [`FaultPlan`]. It applies the
+//! same [`MotionChecks`] as the real driver: a command whose validated
+//! start is not where the arm is gets refused, and "reached" is confirmed.
 
 use serde::{Deserialize, Serialize};
 
-use crate::motion::{ContactModel, Kinematics};
+use crate::checks::{linear_progress, MotionChecks, MoveObservation, MoveProgress};
+use crate::motion::{ContactModel, ContactPath, Kinematics, LinearPath};
 use crate::{
-    ContactSearch, Lifecycle, LinearMove, Pose6, Robot, RobotError, RobotState, SafetyMode,
+    ContactSource, Lifecycle, MotionStatus, Pose6, Robot, RobotError, RobotMode, RobotState,
+    SafetyMode, ValidatedContact, ValidatedMove,
 };
 
-/// Faults to inject, at simulated times (s since connect).
+/// How a stop command goes wrong (fault plans).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopFault {
+    /// The stop is refused with an error.
+    Refuse,
+    /// The stop is acknowledged and ignored: the arm keeps moving.
+    Ignore,
+    /// The stop is never acknowledged (the controller hangs on it; the
+    /// real ur_rtde then blocks its caller).
+    Hang,
+}
+
+/// Faults to inject, at simulated (controller) times (s since start).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FaultPlan {
@@ -26,6 +43,15 @@ pub struct FaultPlan {
     pub stream_stops_at_s: Option<f64>,
     /// A protective stop at this time.
     pub protective_stop_at_s: Option<f64>,
+    /// Someone presses the emergency stop at this time.
+    pub emergency_stop_at_s: Option<f64>,
+    /// Stop commands go wrong.
+    pub stop_fault: Option<StopFault>,
+    /// The escalation (protective stop) fails too.
+    pub halt_fails: bool,
+    /// Fake controller: the delay between accepting an asynchronous move
+    /// and beginning it (the control script's move thread starting), s.
+    pub progress_delay_s: f64,
     /// The chest the probe meets.
     pub contact: Option<ContactModel>,
 }
@@ -52,32 +78,71 @@ impl Default for SimConfig {
     }
 }
 
+impl SimConfig {
+    /// Check every number; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !self.start_pose.iter().all(|v| v.is_finite()) {
+            return Err("start_pose must be 6 finite numbers".into());
+        }
+        if !(self.cycle_s >= 0.0005 && self.cycle_s <= 0.1) {
+            return Err(format!(
+                "cycle_s = {} must be in [0.0005, 0.1] s",
+                self.cycle_s
+            ));
+        }
+        if !(self.stream_timeout_s >= self.cycle_s && self.stream_timeout_s <= 1.0) {
+            return Err(format!(
+                "stream_timeout_s = {} must be in [cycle_s, 1] s",
+                self.stream_timeout_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the simulated arm was last told.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Command {
+    None,
+    Linear { target: Pose6, sent_s: f64 },
+    Contact,
+    Stop,
+}
+
 /// The simulated arm.
 pub struct SimRobot {
     cfg: SimConfig,
+    checks: MotionChecks,
     lifecycle: Lifecycle,
     kin: Kinematics,
     now_s: f64,
     safety: SafetyMode,
     connected: bool,
+    command: Command,
     /// Commands executed, for tests and logs.
     pub log: Vec<String>,
 }
 
 impl SimRobot {
-    /// Construct (no I/O, nothing starts).
-    #[must_use]
-    pub fn new(cfg: SimConfig) -> Self {
+    /// Construct (no I/O, nothing starts); the configuration is checked.
+    pub fn new(cfg: SimConfig, checks: MotionChecks) -> Result<Self, RobotError> {
+        cfg.validate()
+            .map_err(|e| RobotError::Config(format!("robot.sim.{e}")))?;
+        checks
+            .validate()
+            .map_err(|e| RobotError::Config(format!("robot.{e}")))?;
         let kin = Kinematics::new(cfg.start_pose);
-        Self {
+        Ok(Self {
             cfg,
+            checks,
             lifecycle: Lifecycle::Unconfigured,
             kin,
             now_s: 0.0,
             safety: SafetyMode::Normal,
             connected: false,
+            command: Command::None,
             log: Vec::new(),
-        }
+        })
     }
 
     /// Simulated time (s).
@@ -90,14 +155,10 @@ impl SimRobot {
         if !self.connected {
             return Err(RobotError::ConnectionLost("simulated disconnect".into()));
         }
-        match self.safety {
-            SafetyMode::Normal => Ok(()),
-            SafetyMode::ProtectiveStop => Err(RobotError::ProtectiveStop(format!(
-                "simulated at {:.3} s",
-                self.now_s
-            ))),
-            SafetyMode::EmergencyStop => Err(RobotError::EmergencyStop),
-            SafetyMode::Fault => Err(RobotError::Rejected("controller fault".into())),
+        if self.safety.allows_motion() {
+            Ok(())
+        } else {
+            Err(RobotError::Safety(self.safety))
         }
     }
 
@@ -106,6 +167,32 @@ impl SimRobot {
             self.live()
         } else {
             Err(RobotError::WrongLifecycle(self.lifecycle))
+        }
+    }
+
+    fn status(&mut self) -> Result<MotionStatus, RobotError> {
+        let k = self.kin.status();
+        match (self.command, k) {
+            (Command::Linear { target, sent_s }, MotionStatus::Moving | MotionStatus::Reached) => {
+                let p = linear_progress(
+                    &self.checks,
+                    &target,
+                    &MoveObservation {
+                        pose: self.kin.pose(),
+                        speed_mps: self.kin.speed_mps(),
+                        begun: true,
+                        running: self.kin.is_moving(),
+                        since_sent_s: self.now_s - sent_s,
+                    },
+                )?;
+                Ok(match p {
+                    MoveProgress::Moving => MotionStatus::Moving,
+                    MoveProgress::Reached => MotionStatus::Reached,
+                })
+            }
+            (Command::Stop, MotionStatus::Moving) => Ok(MotionStatus::Moving),
+            (Command::Stop, _) => Ok(MotionStatus::Stopped),
+            _ => Ok(k),
         }
     }
 }
@@ -150,14 +237,14 @@ impl Robot for SimRobot {
 
     fn deactivate(&mut self) -> Result<(), RobotError> {
         if self.lifecycle == Lifecycle::Active {
-            self.kin.stop(1.0, self.now_s);
+            self.kin.stop(self.checks.stop_decel_mps2, self.now_s);
             self.lifecycle = Lifecycle::Connected;
         }
         Ok(())
     }
 
     fn shutdown(&mut self) {
-        self.kin.stop(1.0, self.now_s);
+        self.kin.stop(self.checks.stop_decel_mps2, self.now_s);
         self.connected = false;
         self.lifecycle = Lifecycle::Finalized;
     }
@@ -174,187 +261,148 @@ impl Robot for SimRobot {
             return Err(RobotError::WrongLifecycle(self.lifecycle));
         }
         self.now_s += self.cfg.cycle_s;
+        let now = self.now_s;
         let f = self.cfg.faults.clone();
-        if f.disconnect_at_s.is_some_and(|t| self.now_s >= t) {
+        if f.disconnect_at_s.is_some_and(|t| now >= t) {
             self.connected = false;
         }
-        if f.protective_stop_at_s.is_some_and(|t| self.now_s >= t)
-            && self.safety == SafetyMode::Normal
-        {
-            // The controller stops the arm hard.
-            self.safety = SafetyMode::ProtectiveStop;
-            self.kin.stop(10.0, self.now_s);
+        for (at, mode) in [
+            (f.protective_stop_at_s, SafetyMode::ProtectiveStop),
+            (f.emergency_stop_at_s, SafetyMode::RobotEmergencyStop),
+        ] {
+            if at.is_some_and(|t| now >= t) && self.safety.allows_motion() {
+                // The controller stops the arm hard.
+                self.safety = mode;
+                self.kin.stop(10.0, now);
+            }
         }
-        self.kin.step(self.now_s, f.contact.as_ref());
+        self.kin.step(now, f.contact.as_ref());
         if !self.connected {
             return Err(RobotError::ConnectionLost("simulated disconnect".into()));
         }
         if let Some(t) = f.stream_stops_at_s {
-            let silent = self.now_s - t;
+            let silent = now - t;
             if silent >= self.cfg.stream_timeout_s {
                 return Err(RobotError::StreamLost { silent_s: silent });
             }
         }
+        let motion = self.status()?;
         let force = self.kin.force();
         Ok(RobotState {
-            timestamp_s: self.now_s,
+            timestamp_s: now,
             tcp_pose: self.kin.pose(),
             tcp_speed_mps: self.kin.speed_mps(),
             joint_positions_rad: [0.0; 6],
             tcp_force: [force[0], force[1], force[2], 0.0, 0.0, 0.0],
             safety: self.safety,
-            program_running: self.lifecycle == Lifecycle::Active
-                && self.safety == SafetyMode::Normal,
-            motion: self.kin.status(),
+            robot_mode: RobotMode::Running,
+            program_running: self.lifecycle == Lifecycle::Active && self.safety.allows_motion(),
+            motion,
         })
     }
 
-    fn start_linear(&mut self, m: &LinearMove) -> Result<(), RobotError> {
+    fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
         self.active()?;
+        self.checks.check_start(&self.kin.pose(), &m.from_pose6())?;
+        let pose = m.target_pose6();
         self.log.push(format!(
-            "t={:.3} moveL {:?} v={} a={}",
-            self.now_s, m.pose, m.speed_mps, m.accel_mps2
+            "t={:.3} moveL {pose:?} v={} a={}",
+            self.now_s,
+            m.speed_mps(),
+            m.accel_mps2()
         ));
-        self.kin.start_linear(m, self.now_s);
+        self.kin.start_linear(
+            &LinearPath {
+                pose,
+                speed_mps: m.speed_mps(),
+                accel_mps2: m.accel_mps2(),
+            },
+            self.now_s,
+        );
+        self.command = Command::Linear {
+            target: pose,
+            sent_s: self.now_s,
+        };
         Ok(())
     }
 
-    fn start_contact(&mut self, c: &ContactSearch) -> Result<(), RobotError> {
+    fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {
         self.active()?;
+        self.checks.check_start(&self.kin.pose(), &c.from_pose6())?;
+        let to = c.deepest_pose6();
         self.log.push(format!(
-            "t={:.3} moveUntilContact {:?} v={} F={}",
-            self.now_s, c.direction, c.speed_mps, c.force_limit_n
+            "t={:.3} contact towards {to:?} v={} F={}",
+            self.now_s,
+            c.speed_mps(),
+            c.force_limit_n()
         ));
-        self.kin.start_contact(c, self.now_s);
+        self.kin.start_contact(
+            &ContactPath {
+                to,
+                speed_mps: c.speed_mps(),
+                accel_mps2: c.accel_mps2(),
+                force_limit_n: c.force_limit_n(),
+                detected_by: ContactSource::Host,
+            },
+            self.now_s,
+        );
+        self.command = Command::Contact;
         Ok(())
     }
 
-    fn stop(&mut self, decel_mps2: f64) -> Result<(), RobotError> {
+    fn stop(&mut self) -> Result<(), RobotError> {
         // Stopping is always allowed while the arm listens.
         if !self.connected {
             return Err(RobotError::ConnectionLost("simulated disconnect".into()));
         }
+        let decel = self.checks.stop_decel_mps2;
+        match self.cfg.faults.stop_fault {
+            Some(StopFault::Refuse) => {
+                self.log
+                    .push(format!("t={:.3} stopL refused (fault plan)", self.now_s));
+                return Err(RobotError::Rejected("stopL refused (fault plan)".into()));
+            }
+            Some(StopFault::Hang) => {
+                self.log
+                    .push(format!("t={:.3} stopL hangs (fault plan)", self.now_s));
+                return Err(RobotError::Timeout {
+                    what: "stopL".into(),
+                    after_s: 0.1,
+                });
+            }
+            Some(StopFault::Ignore) => {
+                self.log
+                    .push(format!("t={:.3} stopL ignored (fault plan)", self.now_s));
+                return Ok(());
+            }
+            None => {}
+        }
+        self.log.push(format!("t={:.3} stopL {decel}", self.now_s));
+        self.kin.stop(decel, self.now_s);
+        self.command = Command::Stop;
+        Ok(())
+    }
+
+    fn halt(&mut self) -> Result<(), RobotError> {
+        if !self.connected {
+            return Err(RobotError::ConnectionLost("simulated disconnect".into()));
+        }
+        if self.cfg.faults.halt_fails {
+            self.log
+                .push(format!("t={:.3} halt failed (fault plan)", self.now_s));
+            return Err(RobotError::StopFailed(
+                "protective stop refused (fault plan)".into(),
+            ));
+        }
         self.log
-            .push(format!("t={:.3} stopL {decel_mps2}", self.now_s));
-        self.kin.stop(decel_mps2, self.now_s);
+            .push(format!("t={:.3} halt: protective stop", self.now_s));
+        self.safety = SafetyMode::ProtectiveStop;
+        self.kin.stop(10.0, self.now_s);
+        self.command = Command::Stop;
+        self.lifecycle = Lifecycle::Connected;
         Ok(())
     }
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::MotionStatus;
-
-    #[test]
-    fn lifecycle_gates_motion_and_moves_complete() {
-        let mut r = SimRobot::new(SimConfig::default());
-        let m = LinearMove {
-            pose: [0.3, 0.1, 0.2, std::f64::consts::PI, 0.0, 0.0],
-            speed_mps: 0.1,
-            accel_mps2: 0.5,
-        };
-        assert!(matches!(
-            r.start_linear(&m),
-            Err(RobotError::WrongLifecycle(Lifecycle::Unconfigured))
-        ));
-        r.connect().expect("connect");
-        assert!(matches!(
-            r.start_linear(&m),
-            Err(RobotError::WrongLifecycle(Lifecycle::Connected))
-        ));
-        r.activate().expect("activate");
-        r.start_linear(&m).expect("start");
-        let mut s = r.read_state().expect("state");
-        while s.motion == MotionStatus::Moving {
-            assert!(s.tcp_speed_mps <= 0.1 + 1e-12);
-            s = r.read_state().expect("state");
-        }
-        assert_eq!(s.motion, MotionStatus::Reached);
-        assert!((s.tcp_pose[1] - 0.1).abs() < 1e-12 && (s.tcp_pose[2] - 0.2).abs() < 1e-12);
-        r.shutdown();
-        assert!(matches!(
-            r.read_state(),
-            Err(RobotError::WrongLifecycle(Lifecycle::Finalized))
-        ));
-    }
-
-    #[test]
-    fn faults_are_typed() {
-        let mk = |faults: FaultPlan| {
-            let mut r = SimRobot::new(SimConfig {
-                faults,
-                ..SimConfig::default()
-            });
-            r.connect().map(|()| r)
-        };
-        assert!(matches!(
-            mk(FaultPlan {
-                refuse_connect: true,
-                ..FaultPlan::default()
-            }),
-            Err(RobotError::Connect { .. })
-        ));
-        let mut r = mk(FaultPlan {
-            refuse_program: true,
-            ..FaultPlan::default()
-        })
-        .expect("connects");
-        assert!(matches!(r.activate(), Err(RobotError::ProgramRefused(_))));
-        for (plan, want) in [
-            (
-                FaultPlan {
-                    protective_stop_at_s: Some(0.01),
-                    ..FaultPlan::default()
-                },
-                "protective",
-            ),
-            (
-                FaultPlan {
-                    disconnect_at_s: Some(0.01),
-                    ..FaultPlan::default()
-                },
-                "lost",
-            ),
-            (
-                FaultPlan {
-                    stream_stops_at_s: Some(0.01),
-                    ..FaultPlan::default()
-                },
-                "stream",
-            ),
-        ] {
-            let mut r = mk(plan).expect("connects");
-            r.activate().expect("active");
-            let mut seen = None;
-            for _ in 0..200 {
-                match r.read_state() {
-                    Ok(s) if s.safety == SafetyMode::ProtectiveStop => {
-                        seen = Some("protective".to_string());
-                        assert!(matches!(
-                            r.start_linear(&LinearMove {
-                                pose: s.tcp_pose,
-                                speed_mps: 0.1,
-                                accel_mps2: 0.1
-                            }),
-                            Err(RobotError::ProtectiveStop(_))
-                        ));
-                        break;
-                    }
-                    Ok(_) => {}
-                    Err(RobotError::ConnectionLost(_)) => {
-                        seen = Some("lost".into());
-                        break;
-                    }
-                    Err(RobotError::StreamLost { silent_s }) => {
-                        assert!(silent_s >= 0.1);
-                        seen = Some("stream".into());
-                        break;
-                    }
-                    Err(e) => panic!("{e}"),
-                }
-            }
-            assert_eq!(seen.as_deref(), Some(want));
-        }
-    }
-}
+mod tests;

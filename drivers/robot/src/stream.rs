@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use std::sync::{Arc, Condvar, Mutex, Weak};
 use std::time::Duration;
 
-use crate::{ContactSearch, Lifecycle, LinearMove, Robot, RobotError, RobotState};
+use crate::{Lifecycle, Robot, RobotError, RobotState, ValidatedContact, ValidatedMove};
 
 struct Queue {
     samples: VecDeque<RobotState>,
@@ -148,25 +148,31 @@ impl<R: Robot> Robot for Streaming<R> {
         self.publish(&s);
         Ok(s)
     }
-    fn start_linear(&mut self, m: &LinearMove) -> Result<(), RobotError> {
+    fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
         self.inner.start_linear(m)
     }
-    fn start_contact(&mut self, c: &ContactSearch) -> Result<(), RobotError> {
+    fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {
         self.inner.start_contact(c)
     }
-    fn stop(&mut self, decel_mps2: f64) -> Result<(), RobotError> {
-        self.inner.stop(decel_mps2)
+    fn stop(&mut self) -> Result<(), RobotError> {
+        self.inner.stop()
+    }
+    fn halt(&mut self) -> Result<(), RobotError> {
+        self.inner.halt()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::checks::MotionChecks;
     use crate::sim::{SimConfig, SimRobot};
 
     #[test]
     fn subscribers_get_every_state_or_count_what_they_missed() {
-        let mut r = Streaming::new(SimRobot::new(SimConfig::default()));
+        let mut r = Streaming::new(
+            SimRobot::new(SimConfig::default(), MotionChecks::default()).expect("sim"),
+        );
         r.connect().expect("connect");
         let fast = r.subscribe(1000);
         let slow = r.subscribe(4);

@@ -127,16 +127,23 @@ print(json.dumps(out))
         .sqrt();
     assert!(v < 1e-6, "still moving at {v} m/s");
     assert_eq!(r["contact"], true, "{r}");
-    // 10 N on 25 N/mm: 0.4 mm into the surface at z = 0.1.
+    // 10 N on 25 N/mm is 0.4 mm into the surface at z = 0.1; the control
+    // script then backs off to where the contact began: the surface.
     let z = f(&r["contact_pose"], 2);
-    assert!((z - (0.1 - 0.0004)).abs() < 0.0002, "contact at z {z}");
-    assert!((f(&r["force"], 2) - 10.0).abs() < 1.5, "{r}");
+    assert!((z - 0.1).abs() < 0.00005, "backed off to z {z}");
+    assert!(f(&r["force"], 2).abs() < 0.5, "{r}");
+    let peak = fk.snapshot().peak_force_n;
+    assert!(
+        (10.0..11.0).contains(&peak),
+        "stopped at the contact force: {peak} N"
+    );
     let cmds = fk.snapshot().commands;
     for want in [
         "script of",
         "moveL",
         "stopL",
         "moveUntilContact",
+        "contact detected",
         "stop script",
     ] {
         assert!(
@@ -209,4 +216,96 @@ print(json.dumps({'first': first, 'connected': r.isConnected(), 'after_s': time.
     // The drop happens 1.5 s after the fake starts; ur_rtde notices within
     // its receive timeout.
     assert!(r["after_s"].as_f64().expect("s") < 5.0, "{r}");
+}
+
+#[test]
+fn the_controller_side_nets_work_as_ur_rtde_drives_them() {
+    // Contact detection stops an asynchronous move on its own; the RTDE
+    // watchdog stops the program when the client stops writing;
+    // triggerProtectiveStop protective-stops.
+    let fk = FakeUr::start(&FakeUrConfig {
+        host: IpAddr::V4(Ipv4Addr::new(127, 0, 0, 24)),
+        tool_contact_n: 20.0,
+        faults: FaultPlan {
+            contact: Some(ContactModel {
+                surface_point: [0.3, 0.0, 0.1],
+                normal: [0.0, 0.0, 1.0],
+                stiffness_n_per_m: 25_000.0,
+            }),
+            ..FaultPlan::default()
+        },
+        ..FakeUrConfig::default()
+    })
+    .expect("fake");
+    let r = run(
+        24,
+        r"
+import json, time, rtde_control, rtde_receive
+r = rtde_receive.RTDEReceiveInterface(HOST)
+c = rtde_control.RTDEControlInterface(HOST)
+out = {}
+c.moveL([0.3, 0.0, 0.13, 3.14159, 0, 0], 0.1, 0.5)
+out['started'] = c.startContactDetection([0, 0, -1, 0, 0, 0])
+c.moveL([0.3, 0.0, 0.08, 3.14159, 0, 0], 0.01, 0.1, True)
+t0 = time.time()
+while time.time() - t0 < 8 and not (c.getAsyncOperationProgressEx().isAsyncOperationRunning() is False and r.getActualTCPPose()[2] < 0.1005 and abs(r.getActualTCPSpeed()[2]) < 1e-6):
+    time.sleep(0.01)
+time.sleep(0.2)
+out['after_contact'] = r.getActualTCPPose()
+out['detected'] = c.readContactDetection()
+out['stopped'] = c.stopContactDetection()
+c.moveL([0.3, 0.0, 0.2, 3.14159, 0, 0], 0.1, 0.5)
+out['watchdog'] = c.setWatchdog(20.0)
+for i in range(20):
+    c.kickWatchdog()
+    time.sleep(0.01)
+out['running_while_kicked'] = c.isProgramRunning()
+time.sleep(0.3)
+out['running_after_silence'] = c.isProgramRunning()
+print(json.dumps(out))
+",
+    );
+    assert_eq!(r["started"], true, "{r}");
+    let z = f(&r["after_contact"], 2);
+    assert!(
+        (z - 0.1).abs() < 0.0001,
+        "stopped and backed off to the surface: {z}"
+    );
+    assert_eq!(r["detected"], true, "{r}");
+    let s = fk.snapshot();
+    assert!(
+        (20.0..21.0).contains(&s.peak_force_n),
+        "the controller stopped at its contact force: {}",
+        s.peak_force_n
+    );
+    assert_eq!(r["watchdog"], true, "{r}");
+    assert_eq!(r["running_while_kicked"], true, "{r}");
+    assert_eq!(r["running_after_silence"], false, "{r}");
+    assert!(
+        s.commands.iter().any(|c| c.contains("RTDE watchdog")),
+        "{:?}",
+        s.commands
+    );
+    let fk2 = fake(25, FaultPlan::default());
+    let r = run(
+        25,
+        r"
+import json, time, rtde_control, rtde_receive
+r = rtde_receive.RTDEReceiveInterface(HOST)
+c = rtde_control.RTDEControlInterface(HOST)
+c.moveL([0.3, 0.1, 0.2, 3.14159, 0, 0], 0.1, 0.5, True)
+time.sleep(0.3)
+c.triggerProtectiveStop()
+time.sleep(0.2)
+print(json.dumps({'protective': r.isProtectiveStopped(), 'mode': r.getSafetyMode(), 'speed': r.getActualTCPSpeed()}))
+",
+    );
+    assert_eq!(r["protective"], true, "{r}");
+    assert_eq!(r["mode"], 3, "{r}");
+    assert!(f(&r["speed"], 1).abs() < 1e-9, "{r}");
+    assert!(fk2
+        .snapshot()
+        .commands
+        .iter()
+        .any(|c| c.contains("triggerProtectiveStop")));
 }

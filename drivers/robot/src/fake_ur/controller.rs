@@ -1,12 +1,16 @@
 //! The fake controller's state and its 2 ms tick: kinematics, registers,
-//! the control-script command protocol and the fault plan.
+//! the fault plan and the joint model. The control script's command
+//! protocol that runs on top of it is `script.rs`.
+
+use std::collections::HashMap;
 
 use nalgebra::Vector3;
 
+use super::script::Script;
 use super::wire::{register, DataType, Value};
 use crate::motion::Kinematics;
 use crate::sim::FaultPlan;
-use crate::{ContactSearch, LinearMove, MotionStatus, Pose6};
+use crate::Pose6;
 
 /// `runtime_state` values.
 pub const RUNTIME_STOPPED: u32 = 1;
@@ -15,26 +19,9 @@ pub const RUNTIME_PAUSED: u32 = 4;
 /// `safety_mode` values.
 pub const SAFETY_NORMAL: i32 = 1;
 pub const SAFETY_PROTECTIVE_STOP: i32 = 3;
+pub const SAFETY_ROBOT_EMERGENCY_STOP: i32 = 7;
 /// `robot_mode` RUNNING.
 pub const ROBOT_MODE_RUNNING: i32 = 7;
-
-/// ur_rtde control-script command ids the fake executes.
-pub mod cmd {
-    pub const MOVE_L: i32 = 3;
-    pub const ZERO_FT_SENSOR: i32 = 8;
-    pub const STOP_L: i32 = 33;
-    pub const MOVE_UNTIL_CONTACT: i32 = 51;
-    pub const STOP_SCRIPT: i32 = 255;
-}
-
-/// A command that finishes later.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Pending {
-    /// A synchronous move or stop: done when the tool is at rest.
-    UntilRest,
-    /// An asynchronous move: progress register until at rest.
-    Async,
-}
 
 /// What tests and the CLI can read at once.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,10 +30,16 @@ pub struct ControllerSnapshot {
     pub tcp_pose: Pose6,
     pub tcp_speed_mps: f64,
     pub force_n: f64,
+    /// The largest force the tool has felt since the controller started (N).
+    pub peak_force_n: f64,
     pub runtime_state: u32,
     pub safety_mode: i32,
     pub offline: bool,
     pub streaming: bool,
+    /// The RTDE watchdog's minimum frequency while one is armed (Hz).
+    pub watchdog_hz: Option<f64>,
+    /// The control script's contact detection is running.
+    pub contact_detection: bool,
     pub commands: Vec<String>,
     /// Wall-clock instant each command was executed (same order).
     pub command_instants: Vec<std::time::Instant>,
@@ -61,19 +54,21 @@ pub struct Controller {
     pub(crate) time_s: f64,
     pub(crate) faults: FaultPlan,
     pub(crate) reach_m: f64,
-    pub(crate) contact_threshold_n: f64,
+    /// The force `tool_contact` reports a contact at (N).
+    pub(crate) tool_contact_n: f64,
     pub(crate) safety_mode: i32,
     pub(crate) runtime_state: u32,
     pub(crate) in_int: [i32; 48],
     pub(crate) in_double: [f64; 48],
     pub(crate) out_int: [i32; 48],
     pub(crate) out_double: [f64; 48],
-    executing: bool,
-    pending: Option<Pending>,
-    async_count: i32,
-    async_op: i32,
+    /// Controller time each input variable was last written by a client
+    /// (what `rtde_set_watchdog` watches).
+    pub(crate) input_updated_s: HashMap<String, f64>,
+    pub(crate) script: Script,
     last_position: Vector3<f64>,
-    velocity: Vector3<f64>,
+    pub(crate) velocity: Vector3<f64>,
+    peak_force_n: f64,
     /// Connections are cut and new ones refused.
     pub(crate) offline: bool,
     /// RTDE output streaming has stopped (connections stay open).
@@ -88,12 +83,7 @@ pub struct Controller {
 
 impl Controller {
     #[must_use]
-    pub fn new(
-        start_pose: Pose6,
-        faults: FaultPlan,
-        reach_m: f64,
-        contact_threshold_n: f64,
-    ) -> Self {
+    pub fn new(start_pose: Pose6, faults: FaultPlan, reach_m: f64, tool_contact_n: f64) -> Self {
         let q = crate::ur3e::inverse_any(&start_pose).unwrap_or(crate::ur3e::HOME);
         Self {
             kin: Kinematics::new(start_pose),
@@ -101,19 +91,18 @@ impl Controller {
             time_s: 0.0,
             faults,
             reach_m,
-            contact_threshold_n,
+            tool_contact_n,
             safety_mode: SAFETY_NORMAL,
             runtime_state: RUNTIME_STOPPED,
             in_int: [0; 48],
             in_double: [0.0; 48],
             out_int: [0; 48],
             out_double: [0.0; 48],
-            executing: false,
-            pending: None,
-            async_count: 0,
-            async_op: 0,
+            input_updated_s: HashMap::new(),
+            script: Script::default(),
             last_position: Vector3::new(start_pose[0], start_pose[1], start_pose[2]),
             velocity: Vector3::zeros(),
+            peak_force_n: 0.0,
             offline: false,
             stream_stopped: false,
             messages: Vec::new(),
@@ -125,26 +114,57 @@ impl Controller {
 
     #[must_use]
     pub fn snapshot(&self) -> ControllerSnapshot {
-        let f = self.kin.force();
         ControllerSnapshot {
             time_s: self.time_s,
             tcp_pose: self.kin.pose(),
             tcp_speed_mps: self.kin.speed_mps(),
-            force_n: (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt(),
+            force_n: self.force_n(),
+            peak_force_n: self.peak_force_n,
             runtime_state: self.runtime_state,
             safety_mode: self.safety_mode,
             offline: self.offline,
             streaming: !self.stream_stopped,
+            watchdog_hz: self.script.watchdog_hz(),
+            contact_detection: self.script.contact_detection(),
             commands: self.commands.clone(),
             command_instants: self.command_instants.clone(),
             script_uploads: self.script_uploads,
         }
     }
 
-    fn log(&mut self, s: String) {
+    pub(crate) fn force_n(&self) -> f64 {
+        let f = self.kin.force();
+        (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+    }
+
+    pub(crate) fn log(&mut self, s: String) {
         tracing::info!(target: "fake_ur", "{s}");
         self.commands.push(s);
         self.command_instants.push(std::time::Instant::now());
+    }
+
+    /// The program stops (the control script ends): the arm decelerates.
+    pub(crate) fn stop_program(&mut self, why: &str) {
+        self.log(format!("program stopped: {why}"));
+        self.kin.stop(3.0, self.time_s);
+        self.runtime_state = RUNTIME_STOPPED;
+        self.out_int[0] = 0;
+        self.script = Script::default();
+    }
+
+    /// A stop by the safety system: the arm stops hard, the program pauses.
+    pub(crate) fn safety_stop(&mut self, mode: i32, why: &str) {
+        self.safety_mode = mode;
+        self.kin.stop(10.0, self.time_s);
+        if self.runtime_state == RUNTIME_PLAYING {
+            self.runtime_state = RUNTIME_PAUSED;
+        }
+        self.script.interrupted();
+        self.log(format!(
+            "{} at {:.3} s: {why}",
+            safety_name(mode),
+            self.time_s
+        ));
     }
 
     /// A control script arrived on the script port.
@@ -157,13 +177,15 @@ impl Controller {
             return;
         }
         if self.safety_mode != SAFETY_NORMAL {
-            self.log(format!("script of {bytes} bytes ignored: protective stop"));
+            self.log(format!(
+                "script of {bytes} bytes ignored: {}",
+                safety_name(self.safety_mode)
+            ));
             return;
         }
         self.log(format!("script of {bytes} bytes started"));
         self.runtime_state = RUNTIME_PLAYING;
-        self.executing = false;
-        self.pending = None;
+        self.script = Script::default();
         self.out_int[0] = 1;
     }
 
@@ -176,12 +198,9 @@ impl Controller {
             "get serial number" => serial.to_string(),
             "is in remote control" => "true".into(),
             "robotmode" => "Robotmode: RUNNING".into(),
-            "safetystatus" | "safetymode" => if self.safety_mode == SAFETY_NORMAL {
-                "Safetystatus: NORMAL"
-            } else {
-                "Safetystatus: PROTECTIVE_STOP"
+            "safetystatus" | "safetymode" => {
+                format!("Safetystatus: {}", safety_name(self.safety_mode))
             }
-            .into(),
             "programState" => if self.runtime_state == RUNTIME_PLAYING {
                 "PLAYING rtde_control"
             } else {
@@ -190,9 +209,11 @@ impl Controller {
             .into(),
             "running" => format!("Program running: {}", self.runtime_state == RUNTIME_PLAYING),
             "stop" => {
-                self.kin.stop(2.0, self.time_s);
-                self.runtime_state = RUNTIME_STOPPED;
-                self.out_int[0] = 0;
+                if self.runtime_state == RUNTIME_PLAYING {
+                    self.stop_program("dashboard stop");
+                } else {
+                    self.kin.stop(3.0, self.time_s);
+                }
                 "Stopped".into()
             }
             "unlock protective stop" => {
@@ -229,6 +250,8 @@ impl Controller {
         let v = self.velocity;
         let playing = self.runtime_state == RUNTIME_PLAYING;
         let normal = self.safety_mode == SAFETY_NORMAL;
+        let protective = self.safety_mode == SAFETY_PROTECTIVE_STOP;
+        let estop = self.safety_mode == SAFETY_ROBOT_EMERGENCY_STOP;
         match name {
             "timestamp" => Value::Double(self.time_s),
             "actual_TCP_pose" | "target_TCP_pose" => Value::Vector6d(p),
@@ -238,14 +261,17 @@ impl Controller {
             "actual_TCP_force" | "ft_raw_wrench" => {
                 Value::Vector6d([f[0], f[1], f[2], 0.0, 0.0, 0.0])
             }
-            "tcp_force_scalar" => Value::Double((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()),
+            "tcp_force_scalar" => Value::Double(self.force_n()),
             "robot_mode" => Value::Int32(ROBOT_MODE_RUNNING),
             "safety_mode" | "safety_status" => Value::Int32(self.safety_mode),
             "runtime_state" => Value::Uint32(self.runtime_state),
             // bit 0 power on, bit 1 program running.
             "robot_status_bits" => Value::Uint32(1 | if playing { 2 } else { 0 }),
-            // bit 0 normal mode, bit 2 protective stopped.
-            "safety_status_bits" => Value::Uint32(if normal { 1 } else { 4 }),
+            // bit 0 normal mode, bit 2 protective stopped, bit 7 robot
+            // emergency stopped (UR's RTDE guide).
+            "safety_status_bits" => Value::Uint32(
+                u32::from(normal) | if protective { 4 } else { 0 } | if estop { 128 } else { 0 },
+            ),
             "speed_scaling" | "target_speed_fraction" => Value::Double(1.0),
             "joint_mode" => Value::Vector6Int32([253; 6]),
             "actual_q" | "target_q" => Value::Vector6d(self.q),
@@ -266,6 +292,7 @@ impl Controller {
 
     /// An input variable written by a client.
     pub(crate) fn input(&mut self, name: &str, v: &Value) {
+        self.input_updated_s.insert(name.to_string(), self.time_s);
         match v {
             Value::Int32(x) => {
                 if let Some(i) = register(name, "input_int_register_") {
@@ -281,121 +308,30 @@ impl Controller {
         }
     }
 
-    fn async_progress(&mut self, running: bool) {
-        self.async_count = (self.async_count + 1) % 128;
-        let mut reg = self.async_count * 65536 + self.async_op * 16_777_216;
-        if running {
-            reg += 32768;
-        }
-        self.out_int[2] = reg;
-    }
-
-    fn start_command(&mut self, c: i32) {
-        // A new command ends a running asynchronous one's progress report.
-        if self.pending == Some(Pending::Async) {
-            self.pending = None;
-            self.async_progress(false);
-        }
-        let d = self.in_double;
-        let asynchronous = self.in_int[1] != 0;
-        match c {
-            cmd::MOVE_L => {
-                let pose = [d[0], d[1], d[2], d[3], d[4], d[5]];
-                let reach = (pose[0] * pose[0] + pose[1] * pose[1] + pose[2] * pose[2]).sqrt();
-                self.log(format!(
-                    "moveL to {pose:?} v={} a={} async={asynchronous}",
-                    d[6], d[7]
-                ));
-                let ik = if reach > self.reach_m || !pose.iter().all(|v| v.is_finite()) {
-                    Err(format!(
-                        "{reach:.3} m away, beyond the {:.3} m reach",
-                        self.reach_m
-                    ))
-                } else {
-                    crate::ur3e::inverse(&pose, &self.q)
-                        .or_else(|_| crate::ur3e::inverse_any(&pose))
-                        .map_err(|e| e.to_string())
-                };
-                if let Err(why) = ik {
-                    // As the real controller: the program stops on an
-                    // unreachable target.
-                    self.log(format!("moveL target unreachable ({why}): program stopped"));
-                    self.messages
-                        .push(format!("Inverse kinematics failed: {why}"));
-                    self.runtime_state = RUNTIME_STOPPED;
-                    return;
-                }
-                self.kin.start_linear(
-                    &LinearMove {
-                        pose,
-                        speed_mps: d[6],
-                        accel_mps2: d[7],
-                    },
-                    self.time_s,
-                );
-                self.finish_or_wait(asynchronous);
-            }
-            cmd::STOP_L => {
-                self.log(format!("stopL a={} async={asynchronous}", d[0]));
-                self.kin.stop(d[0].max(0.01), self.time_s);
-                self.finish_or_wait(asynchronous);
-            }
-            cmd::MOVE_UNTIL_CONTACT => {
-                let xd = Vector3::new(d[0], d[1], d[2]);
-                let speed = xd.norm();
-                self.log(format!(
-                    "moveUntilContact xd={:?} a={}",
-                    [d[0], d[1], d[2]],
-                    d[12]
-                ));
-                let Some(dir) = xd.try_normalize(1e-12) else {
-                    self.out_int[0] = 2;
-                    return;
-                };
-                self.kin.start_contact(
-                    &ContactSearch {
-                        direction: [dir.x, dir.y, dir.z],
-                        speed_mps: speed,
-                        accel_mps2: d[12].max(0.01),
-                        max_travel_m: 0.3,
-                        force_limit_n: self.contact_threshold_n,
-                    },
-                    self.time_s,
-                );
-                self.pending = Some(Pending::UntilRest);
-            }
-            cmd::ZERO_FT_SENSOR => {
-                self.log("zeroFtSensor".into());
-                self.out_int[0] = 2;
-            }
-            cmd::STOP_SCRIPT => {
-                self.log("stop script".into());
-                self.kin.stop(2.0, self.time_s);
-                self.out_int[0] = 2;
-                self.runtime_state = RUNTIME_STOPPED;
-            }
-            other => {
-                self.log(format!("command {other} acknowledged, not simulated"));
-                self.out_int[0] = 2;
-            }
-        }
-    }
-
-    fn finish_or_wait(&mut self, asynchronous: bool) {
-        if asynchronous {
-            self.async_op = (self.async_op + 1) % 128;
-            self.async_progress(true);
-            self.pending = Some(Pending::Async);
-            self.out_int[0] = 2;
-        } else {
-            self.pending = Some(Pending::UntilRest);
-        }
-    }
-
     /// One tick of `dt` seconds.
     pub(crate) fn tick(&mut self, dt: f64) {
         self.time_s += dt;
         let t = self.time_s;
+        self.fault_plan_tick(t);
+        self.kin.step(t, self.faults.contact.as_ref());
+        self.peak_force_n = self.peak_force_n.max(self.force_n());
+        let p = self.kin.pose();
+        match crate::ur3e::inverse(&p, &self.q) {
+            Ok(q) => self.q = q,
+            Err(e) if self.safety_mode == SAFETY_NORMAL => {
+                // A joint at its limit (or a singular path): the real
+                // controller protective-stops.
+                self.safety_stop(SAFETY_PROTECTIVE_STOP, &e.to_string());
+            }
+            Err(_) => {}
+        }
+        let pos = Vector3::new(p[0], p[1], p[2]);
+        self.velocity = (pos - self.last_position) / dt;
+        self.last_position = pos;
+        self.script_tick();
+    }
+
+    fn fault_plan_tick(&mut self, t: f64) {
         if self.faults.disconnect_at_s.is_some_and(|d| t >= d) && !self.offline {
             self.offline = true;
             self.log(format!("connections dropped at {t:.3} s (fault plan)"));
@@ -412,73 +348,22 @@ impl Controller {
             self.stream_stopped = true;
             self.log(format!("RTDE stream stopped at {t:.3} s (fault plan)"));
         }
-        if self.faults.protective_stop_at_s.is_some_and(|d| t >= d)
-            && self.safety_mode == SAFETY_NORMAL
-        {
-            self.safety_mode = SAFETY_PROTECTIVE_STOP;
-            self.kin.stop(10.0, t);
-            if self.runtime_state == RUNTIME_PLAYING {
-                self.runtime_state = RUNTIME_PAUSED;
+        if self.safety_mode == SAFETY_NORMAL {
+            if self.faults.protective_stop_at_s.is_some_and(|d| t >= d) {
+                self.safety_stop(SAFETY_PROTECTIVE_STOP, "fault plan");
+            } else if self.faults.emergency_stop_at_s.is_some_and(|d| t >= d) {
+                self.safety_stop(SAFETY_ROBOT_EMERGENCY_STOP, "fault plan");
             }
-            self.pending = None;
-            self.log(format!("protective stop at {t:.3} s (fault plan)"));
-        }
-        self.kin.step(t, self.faults.contact.as_ref());
-        let p = self.kin.pose();
-        match crate::ur3e::inverse(&p, &self.q) {
-            Ok(q) => self.q = q,
-            Err(e) if self.safety_mode == SAFETY_NORMAL => {
-                // A joint at its limit (or a singular path): the real
-                // controller protective-stops.
-                self.safety_mode = SAFETY_PROTECTIVE_STOP;
-                self.kin.stop(10.0, t);
-                if self.runtime_state == RUNTIME_PLAYING {
-                    self.runtime_state = RUNTIME_PAUSED;
-                }
-                self.pending = None;
-                self.log(format!("protective stop at {t:.3} s: {e}"));
-            }
-            Err(_) => {}
-        }
-        let pos = Vector3::new(p[0], p[1], p[2]);
-        self.velocity = (pos - self.last_position) / dt;
-        self.last_position = pos;
-        let at_rest = self.kin.status() != MotionStatus::Moving;
-        match self.pending {
-            Some(Pending::UntilRest) if at_rest => {
-                self.pending = None;
-                self.out_int[0] = 2;
-            }
-            Some(Pending::Async) if at_rest => {
-                self.pending = None;
-                self.async_progress(false);
-            }
-            _ => {}
-        }
-        if self.runtime_state != RUNTIME_PLAYING {
-            return;
-        }
-        let c = self.in_int[0];
-        if c == 0 {
-            if self.executing {
-                self.executing = false;
-            }
-            if self.pending.is_none_or_async() {
-                self.out_int[0] = 1;
-            }
-        } else if !self.executing {
-            self.executing = true;
-            self.start_command(c);
         }
     }
 }
 
-trait PendingExt {
-    fn is_none_or_async(&self) -> bool;
-}
-
-impl PendingExt for Option<Pending> {
-    fn is_none_or_async(&self) -> bool {
-        matches!(self, None | Some(Pending::Async))
+/// UR's name of a safety mode (the dashboard's words).
+fn safety_name(mode: i32) -> &'static str {
+    match mode {
+        SAFETY_NORMAL => "NORMAL",
+        SAFETY_PROTECTIVE_STOP => "PROTECTIVE_STOP",
+        SAFETY_ROBOT_EMERGENCY_STOP => "ROBOT_EMERGENCY_STOP",
+        _ => "FAULT",
     }
 }

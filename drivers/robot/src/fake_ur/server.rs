@@ -30,8 +30,11 @@ pub struct FakeUrConfig {
     pub faults: FaultPlan,
     /// UR3e reach (m).
     pub reach_m: f64,
-    /// Force that ends `moveUntilContact` (N).
-    pub contact_threshold_n: f64,
+    /// The force at which the controller's `tool_contact` reports a
+    /// contact (N): ends `moveUntilContact` and fires contact detection.
+    /// A real UR3e's is fixed and low (first touch); tests set it above the
+    /// host's contact force to exercise both.
+    pub tool_contact_n: f64,
     /// Reported `major.minor.bugfix.build` (≥ 5.4 or ur_rtde drops registers).
     pub version: [u32; 4],
     pub serial: String,
@@ -48,7 +51,7 @@ impl Default for FakeUrConfig {
             start_pose: [0.3, 0.0, 0.3, std::f64::consts::PI, 0.0, 0.0],
             faults: FaultPlan::default(),
             reach_m: 0.5,
-            contact_threshold_n: 10.0,
+            tool_contact_n: 10.0,
             version: [5, 11, 1, 108_318],
             serial: "20235500001".into(),
             tick_s: 0.002,
@@ -113,7 +116,7 @@ impl FakeUr {
                 cfg.start_pose,
                 cfg.faults.clone(),
                 cfg.reach_m,
-                cfg.contact_threshold_n,
+                cfg.tool_contact_n,
             )),
             changed: Condvar::new(),
             quit: AtomicBool::new(false),
@@ -333,23 +336,31 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
                 send(kind, &b)?;
             }
             wire::SETUP_OUTPUTS => {
-                let freq = p.get(..8).map_or(125.0, |b| {
+                let freq = p.get(..8).map_or(f64::NAN, |b| {
                     f64::from_be_bytes(b.try_into().unwrap_or_default())
                 });
-                let (reply, recipe) = negotiate(
+                // A frequency the controller cannot stream at is refused
+                // (recipe 0), as is NaN.
+                let ok_freq = (1.0..=500.0).contains(&freq);
+                let (mut reply, recipe) = negotiate(
                     p.get(8..).unwrap_or_default(),
                     output_type,
                     &mut next_output_id,
                 );
+                if !ok_freq {
+                    reply[0] = 0;
+                    tracing::warn!(target: "fake_ur", "output recipe refused: frequency {freq} Hz not in [1, 500]");
+                }
                 send(kind, &reply)?;
-                if let Some(recipe) = recipe {
-                    output = Some((reply[0], recipe, freq.clamp(1.0, 500.0)));
+                if let (Some(recipe), true) = (recipe, ok_freq) {
+                    output = Some((reply[0], recipe, freq));
                 }
             }
             wire::SETUP_INPUTS => {
                 let (reply, recipe) = negotiate(&p, input_type, &mut next_input_id);
                 send(kind, &reply)?;
                 if let Some(recipe) = recipe {
+                    tracing::debug!(target: "fake_ur", id = reply[0], ?recipe, "input recipe");
                     inputs.push((reply[0], recipe));
                 }
             }
