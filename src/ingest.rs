@@ -25,6 +25,8 @@ pub fn camera_from_meta(k: &IntrinsicsMeta) -> PinholeCamera {
 }
 
 /// Build a scene from a capture; keypoints come from its `keypoints.json`.
+/// A capture folder carries no capture time: the scene's `captured_at_s`
+/// is `None` unless the caller, who knows when it captured, sets it.
 #[must_use]
 pub fn scene_from_capture(capture: &Capture) -> Scene {
     let views = capture
@@ -68,5 +70,6 @@ pub fn scene_from_capture(capture: &Capture) -> Scene {
         },
         views,
         keypoint_model: capture.keypoints.as_ref().map(|k| k.model.clone()),
+        captured_at_s: None,
     }
 }

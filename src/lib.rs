@@ -4,6 +4,7 @@
 //! hardware, no file I/O. `ingest` converts the replay driver's captures
 //! into scenes. See `ARCHITECTURE.md`.
 
+pub mod clock;
 pub mod config;
 pub mod eval;
 pub mod geometry;

@@ -56,4 +56,8 @@ pub struct Scene {
     pub views: Vec<SceneView>,
     /// Name of the pose model that produced the keypoints.
     pub keypoint_model: Option<String>,
+    /// When the views were captured (s since the Unix epoch), injected by
+    /// whoever captured them; `None` for a capture of unknown time (a
+    /// replay folder), whose targets are then never moved on.
+    pub captured_at_s: Option<f64>,
 }

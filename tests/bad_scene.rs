@@ -3,7 +3,7 @@
 
 mod common;
 
-use pleura::method::{localize, LocalizeError, LocalizeOptions, Mode};
+use pleura::method::{localize, LocalizeError, LocalizeOptions, Mode, TargetRefusal};
 use pleura::scene::{Keypoint2d, Scene};
 
 fn scene() -> Scene {
@@ -58,7 +58,7 @@ fn one_camera_without_depth_still_localizes_from_the_other() {
     let mut s = scene();
     s.views[1].depth_raw.iter_mut().for_each(|d| *d = 0);
     let loc = run(&s).expect("localizes");
-    assert!(loc.targets["T1"].ok, "{:?}", loc.targets["T1"].error);
+    assert!(loc.targets["T1"].usable, "{:?}", loc.targets["T1"].refusals);
 }
 
 #[test]
@@ -82,12 +82,23 @@ fn a_missing_keypoint_refuses_only_the_targets_that_need_it() {
         hip.problems
     );
     let t4l = &loc.targets["T4L"];
-    assert!(!t4l.ok && t4l.error.as_deref().is_some_and(|e| e.contains("left_hip")));
+    assert!(
+        !t4l.usable
+            && matches!(
+                t4l.refusals[..],
+                [TargetRefusal::UnusableKeypoint {
+                    joint: "left_hip",
+                    ..
+                }]
+            ),
+        "{:?}",
+        t4l.refusals
+    );
     for name in ["T1", "T2", "T1L", "T2L", "T4"] {
         assert!(
-            loc.targets[name].ok,
+            loc.targets[name].usable,
             "{name}: {:?}",
-            loc.targets[name].error
+            loc.targets[name].refusals
         );
     }
 }
@@ -104,14 +115,8 @@ fn swapped_left_right_labels_are_caught_by_the_hips() {
     let loc = run(&s).expect("localizes");
     for name in ["T1", "T2"] {
         let t = &loc.targets[name];
-        assert!(!t.ok, "{name} accepted with swapped shoulders");
-        assert!(
-            t.error
-                .as_deref()
-                .is_some_and(|e| e.contains("inconsistent")),
-            "{:?}",
-            t.error
-        );
+        assert!(!t.usable, "{name} accepted with swapped shoulders");
+        assert_eq!(t.refusals, [TargetRefusal::HipsNotCaudal], "{name}");
     }
 }
 
@@ -123,17 +128,19 @@ fn a_target_off_the_observed_surface_is_refused() {
     opts.ratios.t2.r2 = 1.9;
     let loc = localize(&s, &opts).expect("localizes");
     let t2 = &loc.targets["T2"];
-    assert!(!t2.ok);
+    assert!(!t2.usable);
     assert!(
-        t2.error.as_deref().is_some_and(|e| e.contains("outside")),
+        t2.refusals
+            .iter()
+            .any(|r| matches!(r, TargetRefusal::OutsideSurface { .. })),
         "{:?}",
-        t2.error
+        t2.refusals
     );
     // Paper mode places it anyway and warns.
     let mut paper = LocalizeOptions::new(Mode::Paper);
     paper.ratios = opts.ratios;
     let p = localize(&s, &paper).expect("localizes");
-    assert!(p.targets["T2"].ok && !p.targets["T2"].warnings.is_empty());
+    assert!(p.targets["T2"].usable && !p.targets["T2"].warnings.is_empty());
 }
 
 #[test]

@@ -61,7 +61,11 @@ fn localize_json_has_the_stable_fields() {
         );
     }
     let t1 = &v["targets"]["T1"];
-    assert_eq!(t1["ok"], true);
+    assert_eq!(t1["usable"], true);
+    assert_eq!(t1["refusals"], serde_json::json!([]));
+    assert_eq!(t1["name"], "T1");
+    // A replay folder has no capture time: nothing may move on it.
+    assert!(t1["captured_at_s"].is_null());
     for f in ["position_before_nn", "position_in_base", "normal_in_base"] {
         assert_eq!(t1[f].as_array().map(Vec::len), Some(3), "{f}");
     }

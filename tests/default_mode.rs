@@ -28,7 +28,7 @@ fn default_mode_places_t1_t2_caudal_on_the_chest_and_refuses_t4() {
     );
     for name in ["T1", "T2"] {
         let d = &def.targets[name];
-        assert!(d.ok, "{name} refused: {:?}", d.error);
+        assert!(d.usable, "{name} refused: {:?}", d.refusals);
         let p = d.position_in_base.expect("placed");
         assert!(
             p[1] < sh_y - 0.02,
@@ -50,14 +50,18 @@ fn default_mode_places_t1_t2_caudal_on_the_chest_and_refuses_t4() {
         assert!(pp[1] > sh_y, "paper {name} expected cranial");
     }
     let t4 = &def.targets["T4"];
-    assert!(!t4.ok);
-    let why = t4.error.as_deref().expect("reason");
+    assert!(!t4.usable);
+    let why = pleura::method::refusal::joined(&t4.refusals);
+    // In the JSON: a stable kind plus the message.
+    let json = serde_json::to_value(&t4.refusals).expect("json");
+    assert_eq!(json[0]["kind"], "unusable_keypoint", "{json}");
+    assert_eq!(json[0]["message"], why.as_str());
     assert!(
         why.contains("right_hip") && why.contains("cam1") && why.contains("confidence"),
         "{why}"
     );
     // Paper mode computes it anyway, on the bad hip.
-    assert!(paper.targets["T4"].ok);
+    assert!(paper.targets["T4"].usable);
     assert!(paper.targets["T4"]
         .warnings
         .iter()
@@ -94,5 +98,5 @@ fn gates_refuse_the_hidden_hips_for_every_reason_they_fail() {
         "{:?}",
         k.problems
     );
-    assert!(!loc.targets["T4"].ok);
+    assert!(!loc.targets["T4"].usable);
 }

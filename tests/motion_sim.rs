@@ -485,3 +485,65 @@ fn unusable_localization_is_refused_before_anything_moves() {
         assert!(ex.fault().is_none(), "a refusal is not a fault");
     }
 }
+
+#[test]
+fn a_localized_target_becomes_a_fix_and_is_approached_end_to_end() {
+    use pleura::method::{localize, LocalizeOptions, Mode};
+    use pleura::motion::plan::FixRefusal;
+    let capture = pleura_camera::read_capture(&common::sim_fixture("torso-01")).expect("reads");
+    let mut scene = pleura::ingest::scene_from_capture(&capture);
+    // Without a capture time nothing may move on it.
+    let loc = localize(&scene, &LocalizeOptions::new(Mode::Default)).expect("localizes");
+    let untimed = TargetFix::try_from(&loc.targets["T1"]);
+    assert!(
+        matches!(untimed, Err(FixRefusal::CaptureTimeUnknown { .. })),
+        "{untimed:?}"
+    );
+    scene.captured_at_s = Some(common::MOTION_NOW_S - 1.0);
+    let loc = localize(&scene, &LocalizeOptions::new(Mode::Default)).expect("localizes");
+    let t1 = &loc.targets["T1"];
+    let fix = TargetFix::try_from(t1).expect("usable");
+    assert_eq!(fix.name, "T1");
+    let p = t1.position_in_base.expect("placed");
+    assert!((fix.position_in_base - Point3::from(p)).norm() < 1e-12);
+    assert!((fix.normal_in_base.norm() - 1.0).abs() < 1e-12);
+    assert!((fix.base_from_tool.column(2).dot(&-fix.normal_in_base) - 1.0).abs() < 1e-9);
+    // Paper mode's results are for comparison only.
+    let paper = localize(&scene, &LocalizeOptions::new(Mode::Paper)).expect("localizes");
+    assert!(matches!(
+        TargetFix::try_from(&paper.targets["T1"]),
+        Err(FixRefusal::PaperMode { .. })
+    ));
+    // A refused target carries its typed refusals across.
+    let mut refused = t1.clone();
+    refused.refusals = vec![pleura::method::TargetRefusal::NotVisible];
+    refused.usable = false;
+    assert!(matches!(
+        TargetFix::try_from(&refused),
+        Err(FixRefusal::Refused { refusals, .. }) if refusals == [pleura::method::TargetRefusal::NotVisible]
+    ));
+    // The fix, approached on the simulated arm against a chest where it was
+    // localized.
+    let n = fix.normal_in_base;
+    let mut r = robot(&FaultPlan {
+        contact: Some(ContactModel {
+            surface_point: p,
+            normal: [n.x, n.y, n.z],
+            stiffness_n_per_m: 25_000.0,
+        }),
+        ..FaultPlan::default()
+    });
+    let mut ex = common::motion_executor();
+    let run = run_motion(
+        &mut ex,
+        &mut r,
+        &fix,
+        &mut |_, _| OperatorInput::None,
+        &mut || {},
+    )
+    .expect("planned");
+    let Outcome::Completed(rep) = &run.outcome else {
+        panic!("{:?}", run.outcome);
+    };
+    assert!((15.0..15.6).contains(&rep.contact_force_n), "{rep:?}");
+}

@@ -21,7 +21,7 @@ fn default_mode_recovers_analytic_truth() {
     assert_eq!(loc.targets.len(), 6);
     for (name, t) in &truth.targets {
         let got = &loc.targets[name];
-        assert!(got.ok, "{name}: {:?}", got.error);
+        assert!(got.usable, "{name}: {:?}", got.refusals);
         let e = dist(got.position_in_base.expect("placed"), t.position_in_base);
         let a = angle_deg(got.normal_in_base.expect("normal"), t.normal_in_base, false);
         // Noise-free depth: what is left is fusion and 1 mm quantisation.
@@ -44,8 +44,8 @@ fn roi_fusion_gives_the_same_targets_as_the_full_volume() {
     );
     for (name, a) in &roi.targets {
         let b = &full.targets[name];
-        assert_eq!(a.ok, b.ok, "{name}");
-        if a.ok {
+        assert_eq!(a.usable, b.usable, "{name}");
+        if a.usable {
             assert!(
                 dist(
                     a.position_in_base.expect("p"),

@@ -229,14 +229,19 @@ fn a_target_beyond_the_body_edge_is_refused_not_placed_on_the_stretcher() {
     let scene = pleura::ingest::scene_from_capture(&sc.capture);
     let mut opts = LocalizeOptions::new(Mode::Default);
     let ok = localize(&scene, &opts).expect("localizes");
-    assert!(ok.targets["T4"].ok, "{:?}", ok.targets["T4"].error);
+    assert!(ok.targets["T4"].usable, "{:?}", ok.targets["T4"].refusals);
     // Pushed 0.8·|S1S3| laterally: beyond the chest wall, onto the stretcher
     // (regression: it used to be placed there, 0.2 m below the skin).
     opts.ratios.t4 = Ratios { r1: 0.35, r2: -0.8 };
     let loc = localize(&scene, &opts).expect("localizes");
     let t = &loc.targets["T4"];
-    let err = t.error.clone().unwrap_or_default();
-    assert!(!t.ok && err.contains("off the body"), "{t:?}");
+    assert!(
+        !t.usable
+            && t.refusals
+                .iter()
+                .any(|r| matches!(r, pleura::method::TargetRefusal::OffBody { .. })),
+        "{t:?}"
+    );
     let z = t.position_in_base.expect("placed before the check")[2];
     assert!(
         (z - cfg.cell.patient_origin_in_base[2]).abs() < 0.02,

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use pleura::config::PleuraConfig;
-use pleura::method::{localize, Mode};
+use pleura::method::{localize_timed, Mode};
 
 use super::Failure;
 
@@ -50,7 +50,8 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let mut last = None;
     for _ in 0..runs {
         let t = std::time::Instant::now();
-        let loc = localize(&scene, &opts).map_err(Failure::data)?;
+        let loc =
+            localize_timed(&scene, &opts, Some(&super::WallClock::new())).map_err(Failure::data)?;
         totals.push(t.elapsed().as_secs_f64() * 1e3);
         last = Some(loc);
     }

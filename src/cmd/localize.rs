@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use pleura::config::PleuraConfig;
 use pleura::geometry::registration::register_depth_to_color;
-use pleura::method::{localize, Localization, Mode};
+use pleura::method::refusal::joined;
+use pleura::method::{localize_timed, Localization, Mode};
 use pleura::overlay;
 
 use super::Failure;
@@ -96,7 +97,8 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         pose_warnings = keypoints_from_model(args, cfg, &capture, &mut scene)?;
         pose_ms = Some(t.elapsed().as_secs_f64() * 1e3);
     }
-    let mut loc = localize(&scene, &opts).map_err(Failure::data)?;
+    let mut loc =
+        localize_timed(&scene, &opts, Some(&super::WallClock::new())).map_err(Failure::data)?;
     loc.timing_ms.insert("load".to_owned(), load_ms);
     if let Some(ms) = pose_ms {
         loc.timing_ms.insert("pose".to_owned(), ms);
@@ -106,8 +108,8 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         tracing::warn!("{w}");
     }
     for (name, t) in &loc.targets {
-        if let Some(e) = &t.error {
-            tracing::warn!(target = %name, "refused: {e}");
+        if !t.refusals.is_empty() {
+            tracing::warn!(target = %name, "refused: {}", joined(&t.refusals));
         }
     }
     if let Some(dir) = &args.overlay {
@@ -121,7 +123,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     } else {
         print!("{}", text_report(&loc));
     }
-    let refused = loc.targets.values().any(|t| !t.ok);
+    let refused = loc.targets.values().any(|t| !t.usable);
     Ok(if refused { crate::EXIT_REFUSED } else { 0 })
 }
 
@@ -164,7 +166,7 @@ fn text_report(loc: &Localization) -> String {
     }
     let _ = writeln!(s, "targets:");
     for (name, t) in &loc.targets {
-        if t.ok {
+        if t.usable {
             let p = t.probe_pose.unwrap_or_default();
             let _ = writeln!(
                 s,
@@ -180,11 +182,7 @@ fn text_report(loc: &Localization) -> String {
                 p[5]
             );
         } else {
-            let _ = writeln!(
-                s,
-                "  {name:<4} REFUSED: {}",
-                t.error.as_deref().unwrap_or("?")
-            );
+            let _ = writeln!(s, "  {name:<4} REFUSED: {}", joined(&t.refusals));
         }
         for w in &t.warnings {
             let _ = writeln!(s, "       warning: {w}");
@@ -223,7 +221,7 @@ fn write_overlays(
         }
         for t in loc.targets.values() {
             if let Some(px) = t.pixels.get(name) {
-                let c = if t.ok { overlay::OK } else { overlay::BAD };
+                let c = if t.usable { overlay::OK } else { overlay::BAD };
                 overlay::disc(&mut img, px[0], px[1], 5.0, c);
                 overlay::ring(&mut img, px[0], px[1], 10.0, c);
             }

@@ -24,6 +24,22 @@ use anyhow::Context;
 use pleura::config::PleuraConfig;
 use pleura::method::{LocalizeOptions, Mode, RatioSet};
 
+/// The binary's clock, injected into the core for stage timings.
+pub struct WallClock(std::time::Instant);
+
+impl WallClock {
+    #[must_use]
+    pub fn new() -> Self {
+        Self(std::time::Instant::now())
+    }
+}
+
+impl pleura::clock::Clock for WallClock {
+    fn now_s(&self) -> f64 {
+        self.0.elapsed().as_secs_f64()
+    }
+}
+
 /// An error with the exit code it maps to.
 pub struct Failure {
     pub error: anyhow::Error,

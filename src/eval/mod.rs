@@ -542,8 +542,9 @@ pub fn score_case(case: &Case, opts: &LocalizeOptions) -> Vec<TargetScore> {
                 case: case.id.clone(),
                 subject: case.subject.clone(),
                 target: name.clone(),
-                ok: t.ok && pos.is_some(),
-                error: t.error.clone(),
+                ok: t.usable && pos.is_some(),
+                error: (!t.refusals.is_empty())
+                    .then(|| crate::method::refusal::joined(&t.refusals)),
                 position_error_mm,
                 planar_error_mm,
                 orientation_error_deg,

@@ -2,15 +2,16 @@
 //! each mode does and why.
 
 use std::collections::BTreeMap;
-use std::time::Instant;
 
 use nalgebra::{Matrix3, Point2, Point3, Vector3};
 use serde::Serialize;
 
 use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
 use super::options::{LocalizeOptions, Mode};
+use super::refusal::TargetRefusal;
 use super::surface::{build_surface, depth_poses, Surface, SurfaceStats};
 use super::targets::{front_target, side_target, ModelTrace, SignRule};
+use crate::clock::{Clock, Stopwatch};
 use crate::geometry::rotation::{
     frame_from_z_and_x_hint, matrix_from_rotvec, rotvec_from_matrix, smallest_rotation,
 };
@@ -55,12 +56,18 @@ pub struct Intermediate {
 /// One scan target.
 #[derive(Debug, Clone, Serialize)]
 pub struct TargetResult {
-    /// True when the target may be used (always true in paper mode once it
-    /// could be computed).
-    pub ok: bool,
-    /// Why it was refused.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
+    pub name: String,
+    /// The method that placed it (paper mode is for comparison only).
+    pub mode: Mode,
+    /// When the views it came from were captured (s since the Unix epoch),
+    /// as the scene's capturer injected it.
+    pub captured_at_s: Option<f64>,
+    /// True when the target may be used: nothing refused it and it has a
+    /// position, a normal and a probe pose (paper mode reports its gate
+    /// findings as warnings, not refusals).
+    pub usable: bool,
+    /// Why it was refused (empty when usable).
+    pub refusals: Vec<TargetRefusal>,
     pub ratios: [f64; 2],
     /// Keypoints the model used.
     pub inputs: [&'static str; 2],
@@ -133,8 +140,18 @@ fn is_left(name: &str) -> bool {
 
 /// Localize the scan targets in one scene.
 pub fn localize(scene: &Scene, opts: &LocalizeOptions) -> Result<Localization, LocalizeError> {
-    let prepared = prepare(scene, opts)?;
-    Ok(finish(&prepared, scene, opts))
+    localize_timed(scene, opts, None)
+}
+
+/// [`localize`], with stage timings measured on the caller's clock.
+pub fn localize_timed(
+    scene: &Scene,
+    opts: &LocalizeOptions,
+    clock: Option<&dyn Clock>,
+) -> Result<Localization, LocalizeError> {
+    let watch = Stopwatch::new(clock);
+    let prepared = prepare_timed(scene, opts, watch)?;
+    Ok(finish_timed(&prepared, scene, opts, watch))
 }
 
 /// Everything of a localization that does not depend on the ratios: the
@@ -149,12 +166,22 @@ pub struct Prepared {
     /// Depth-sensor origins in the base frame (anterior = towards them).
     pub viewpoints: Vec<Point3<f64>>,
     pub warnings: Vec<String>,
+    /// Stage durations, when the caller injected a clock.
     pub timing_ms: BTreeMap<String, f64>,
 }
 
 /// Steps 1–3 of [`localize`]: triangulate, fuse, depth-correct.
 pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, LocalizeError> {
-    let t_start = Instant::now();
+    prepare_timed(scene, opts, Stopwatch::off())
+}
+
+/// [`prepare`], timed.
+pub fn prepare_timed(
+    scene: &Scene,
+    opts: &LocalizeOptions,
+    watch: Stopwatch<'_>,
+) -> Result<Prepared, LocalizeError> {
+    let t_start = watch.mark();
     opts.validate().map_err(LocalizeError::Options)?;
     if scene.views.len() < 2 {
         return Err(LocalizeError::TooFewViews(scene.views.len()));
@@ -167,7 +194,7 @@ pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, Locali
     let paper = opts.mode == Mode::Paper;
 
     // 1. Triangulate the four torso keypoints.
-    let t0 = Instant::now();
+    let t0 = watch.mark();
     let mut obs = Vec::new();
     for v in &scene.views {
         if v.keypoints.as_ref().is_some_and(|k| k.len() != 17) {
@@ -193,7 +220,7 @@ pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, Locali
         .iter()
         .map(|&j| (j.name(), triangulate_joint(j, &obs, gate, !paper)))
         .collect();
-    timing.insert("triangulate".to_owned(), t0.elapsed().as_secs_f64() * 1e3);
+    watch.record(&mut timing, "triangulate", t0);
 
     // 2. Fuse the surface (default mode: only the region of interest).
     let names = target_names(opts.mode, scene.posture);
@@ -216,7 +243,15 @@ pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, Locali
         }
         roi
     };
-    let surface = build_surface(scene, &poses, opts.mode, &opts.surface, roi, opts.threads)?;
+    let surface = build_surface(
+        scene,
+        &poses,
+        opts.mode,
+        &opts.surface,
+        roi,
+        opts.threads,
+        watch,
+    )?;
     for (k, v) in &surface.stats.timing_ms {
         timing.insert(k.clone(), *v);
     }
@@ -228,7 +263,7 @@ pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, Locali
     for kp in keypoints.values_mut() {
         update_keypoint(kp, &surface, opts);
     }
-    timing.insert("prepare".to_owned(), t_start.elapsed().as_secs_f64() * 1e3);
+    watch.record(&mut timing, "prepare", t_start);
     Ok(Prepared {
         mode: opts.mode,
         posture: scene.posture,
@@ -245,7 +280,18 @@ pub fn prepare(scene: &Scene, opts: &LocalizeOptions) -> Result<Prepared, Locali
 /// its depth images are not read.
 #[must_use]
 pub fn finish(prepared: &Prepared, scene: &Scene, opts: &LocalizeOptions) -> Localization {
-    let t4 = Instant::now();
+    finish_timed(prepared, scene, opts, Stopwatch::off())
+}
+
+/// [`finish`], timed.
+#[must_use]
+pub fn finish_timed(
+    prepared: &Prepared,
+    scene: &Scene,
+    opts: &LocalizeOptions,
+    watch: Stopwatch<'_>,
+) -> Localization {
+    let t4 = watch.mark();
     let mut timing = prepared.timing_ms.clone();
     let mut targets = BTreeMap::new();
     for name in target_names(prepared.mode, prepared.posture) {
@@ -256,14 +302,16 @@ pub fn finish(prepared: &Prepared, scene: &Scene, opts: &LocalizeOptions) -> Loc
             &prepared.viewpoints,
             scene,
             opts,
-        );
+        )
+        .sealed(name, prepared.mode, scene.captured_at_s);
         targets.insert(name.to_owned(), t);
     }
-    let t_targets = t4.elapsed().as_secs_f64() * 1e3;
-    timing.insert("targets".to_owned(), t_targets);
-    let total = timing.get("prepare").copied().unwrap_or(0.0) + t_targets;
+    if let Some(t_targets) = watch.since_ms(t4) {
+        timing.insert("targets".to_owned(), t_targets);
+        let total = timing.get("prepare").copied().unwrap_or(0.0) + t_targets;
+        timing.insert("total".to_owned(), total);
+    }
     timing.remove("prepare");
-    timing.insert("total".to_owned(), total);
 
     let keypoints_in_base = prepared
         .keypoints
@@ -397,8 +445,11 @@ impl TargetResult {
     /// A target not (yet) placed.
     fn unplaced(ratios: [f64; 2], inputs: [&'static str; 2]) -> Self {
         Self {
-            ok: false,
-            error: None,
+            name: String::new(),
+            mode: Mode::Default,
+            captured_at_s: None,
+            usable: false,
+            refusals: Vec::new(),
             ratios,
             inputs,
             position_before_nn: None,
@@ -414,11 +465,24 @@ impl TargetResult {
     }
 
     /// A target refused before it could be placed.
-    fn refused(ratios: [f64; 2], inputs: [&'static str; 2], why: String) -> Self {
+    fn refused(ratios: [f64; 2], inputs: [&'static str; 2], why: TargetRefusal) -> Self {
         Self {
-            error: Some(why),
+            refusals: vec![why],
             ..Self::unplaced(ratios, inputs)
         }
+    }
+
+    /// Stamp it with where it came from and settle `usable`: the one place
+    /// that decides it.
+    fn sealed(mut self, name: &str, mode: Mode, captured_at_s: Option<f64>) -> Self {
+        name.clone_into(&mut self.name);
+        self.mode = mode;
+        self.captured_at_s = captured_at_s;
+        self.usable = self.refusals.is_empty()
+            && self.position_in_base.is_some()
+            && self.normal_in_base.is_some()
+            && self.probe_pose.is_some();
+        self
     }
 }
 
@@ -440,7 +504,11 @@ fn compute_target(
     let mut pts = Vec::new();
     for j in [ja, jb] {
         let Some(k) = keypoints.get(j.name()) else {
-            return TargetResult::refused(ratios, inputs, format!("{} missing", j.name()));
+            return TargetResult::refused(
+                ratios,
+                inputs,
+                TargetRefusal::MissingKeypoint { joint: j.name() },
+            );
         };
         match (k.ok, point(k.after_nn_in_base)) {
             (true, Some(p)) => pts.push(p),
@@ -460,7 +528,10 @@ fn compute_target(
                 return TargetResult::refused(
                     ratios,
                     inputs,
-                    format!("needs {}, which is unusable: {why}", j.name()),
+                    TargetRefusal::UnusableKeypoint {
+                        joint: j.name(),
+                        why,
+                    },
                 );
             }
         }
@@ -498,11 +569,10 @@ fn compute_target(
         return TargetResult::refused(
             ratios,
             inputs,
-            format!(
-                "{} and {} coincide or are vertically aligned",
-                ja.name(),
-                jb.name()
-            ),
+            TargetRefusal::DegenerateInputs {
+                a: ja.name(),
+                b: jb.name(),
+            },
         );
     };
     place_on_surface(&m, ratios, inputs, surface, scene, opts, cranial, warnings)
@@ -516,9 +586,9 @@ fn anatomical_rule(
     p2: &Point3<f64>,
     keypoints: &BTreeMap<&'static str, KeypointResult>,
     viewpoints: &[Point3<f64>],
-) -> Result<(SignRule, Option<Vector3<f64>>), String> {
+) -> Result<(SignRule, Option<Vector3<f64>>), TargetRefusal> {
     let mid = Point3::from((p1.coords + p2.coords) / 2.0);
-    let a = anterior(&mid, viewpoints).ok_or("no camera pose to tell anterior from posterior")?;
+    let a = anterior(&mid, viewpoints).ok_or(TargetRefusal::NoAnterior)?;
     let good = |j: Joint| {
         keypoints
             .get(j.name())
@@ -536,13 +606,13 @@ fn anatomical_rule(
         let (r_sh, l_sh) = if is_left(name) { (p2, p1) } else { (p1, p2) };
         let caudal = (l_sh - r_sh).cross(&a);
         if caudal.norm() < 1e-9 {
-            return Err("shoulder line points at the cameras: cannot tell caudal".into());
+            return Err(TargetRefusal::AmbiguousCaudal);
         }
         let caudal = caudal.normalize();
         if let (Some(lh), Some(rh)) = (good(Joint::LeftHip), good(Joint::RightHip)) {
             let hips = Point3::from((lh.coords + rh.coords) / 2.0);
             if (hips - mid).dot(&caudal) <= 0.0 {
-                return Err("inconsistent keypoints: the hips are not caudal of the shoulders given the left/right labels".into());
+                return Err(TargetRefusal::HipsNotCaudal);
             }
         }
         Ok((SignRule::Towards(caudal), Some(-caudal)))
@@ -570,7 +640,7 @@ fn place_on_surface(
         t2: varr(&m.t2),
     });
     let Some(hit) = surface.nearest_xy(&m.target) else {
-        t.error = Some("no surface".into());
+        t.refusals.push(TargetRefusal::NoSurface);
         return t;
     };
     let pos = Point3::new(m.target.x, m.target.y, hit.z);
@@ -580,21 +650,19 @@ fn place_on_surface(
     t.nn_xy_distance_m = Some(hit.xy_distance_m);
     let mut problems = Vec::new();
     if hit.xy_distance_m > opts.gates.max_nn_xy_m {
-        problems.push(format!(
-            "nearest surface point is {:.0} mm away in XY (limit {:.0} mm): the target is outside the observed surface",
-            hit.xy_distance_m * 1e3,
-            opts.gates.max_nn_xy_m * 1e3
-        ));
+        problems.push(TargetRefusal::OutsideSurface {
+            distance_m: hit.xy_distance_m,
+            limit_m: opts.gates.max_nn_xy_m,
+        });
     }
     let skin = m.p1.z.min(m.p2.z);
     if pos.z < skin - opts.gates.max_target_drop_m {
-        problems.push(format!(
-            "the surface there lies {:.0} mm below the skin at {} and {} (limit {:.0} mm): off the body",
-            (skin - pos.z) * 1e3,
-            inputs[0],
-            inputs[1],
-            opts.gates.max_target_drop_m * 1e3
-        ));
+        problems.push(TargetRefusal::OffBody {
+            drop_m: skin - pos.z,
+            limit_m: opts.gates.max_target_drop_m,
+            a: inputs[0],
+            b: inputs[1],
+        });
     }
     let mut visible = 0;
     for v in &scene.views {
@@ -617,7 +685,7 @@ fn place_on_surface(
         }
     }
     if visible == 0 {
-        problems.push("outside every camera image: nobody can check it".into());
+        problems.push(TargetRefusal::NotVisible);
     }
     // Probe pose: tool Z = −normal.
     let tool_z = -hit.query_normal;
@@ -633,16 +701,14 @@ fn place_on_surface(
     if let Some(rot) = rot {
         let rv = rotvec_from_matrix(&Matrix3::from(rot));
         t.probe_pose = Some([at.x, at.y, at.z, rv.x, rv.y, rv.z]);
+    } else {
+        problems.push(TargetRefusal::NoOrientation);
     }
     if paper {
-        warnings.extend(problems);
-    } else if !problems.is_empty() {
-        t.ok = false;
-        t.error = Some(problems.join("; "));
-        t.warnings = warnings;
-        return t;
+        warnings.extend(problems.iter().map(ToString::to_string));
+    } else {
+        t.refusals = problems;
     }
-    t.ok = true;
     t.warnings = warnings;
     t
 }

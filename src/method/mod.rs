@@ -7,11 +7,14 @@
 pub mod keypoints;
 pub mod localize;
 pub mod options;
+pub mod refusal;
 pub mod surface;
 pub mod targets;
 
 pub use localize::{
-    finish, localize, prepare, Localization, LocalizeError, Prepared, TargetResult,
+    finish, finish_timed, localize, localize_timed, prepare, prepare_timed, Localization,
+    LocalizeError, Prepared, TargetResult,
 };
 pub use options::{Gates, LocalizeOptions, Mode, SurfaceOptions};
+pub use refusal::TargetRefusal;
 pub use targets::{RatioSet, Ratios};

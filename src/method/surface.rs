@@ -6,6 +6,7 @@ use nalgebra::{Matrix4, Point3, Vector3};
 use serde::Serialize;
 
 use super::options::{Mode, SurfaceOptions};
+use crate::clock::Stopwatch;
 use crate::geometry::cloud::{
     estimate_normals, neighbourhood, orient_towards_nearest, point_tree, voxel_down_sample,
     GridAnchor, LocalQuadric, NormalFit,
@@ -36,6 +37,7 @@ pub struct SurfaceStats {
     pub points: usize,
     /// The region fused, if restricted: `[min_x, min_y, min_z, max_x, max_y, max_z]`.
     pub roi: Option<[f64; 6]>,
+    /// Stage durations, when the caller injected a clock.
     pub timing_ms: Vec<(String, f64)>,
 }
 
@@ -81,10 +83,6 @@ pub fn depth_poses(scene: &Scene, mode: Mode) -> (Vec<Matrix4<f64>>, Vec<String>
     (poses, warnings)
 }
 
-fn ms(t: std::time::Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
-}
-
 /// Fuse the scene's depth maps and build the down-sampled, normal-bearing
 /// cloud. `roi` restricts fusion to an XY box.
 pub fn build_surface(
@@ -94,9 +92,15 @@ pub fn build_surface(
     opts: &SurfaceOptions,
     roi: Option<RoiBox>,
     threads: usize,
+    watch: Stopwatch<'_>,
 ) -> Result<Surface, TsdfError> {
     let mut timing = Vec::new();
-    let t0 = std::time::Instant::now();
+    let lap = |timing: &mut Vec<(String, f64)>, name: &str, t: f64| {
+        if let Some(ms) = watch.since_ms(t) {
+            timing.push((name.to_owned(), ms));
+        }
+    };
+    let t0 = watch.mark();
     let mut tsdf = Tsdf::new(opts.tsdf)?;
     let mut viewpoints = Vec::new();
     for (view, pose) in scene.views.iter().zip(base_from_depth) {
@@ -113,18 +117,18 @@ pub fn build_surface(
             threads,
         )?;
     }
-    timing.push(("tsdf_integrate".to_owned(), ms(t0)));
-    let t1 = std::time::Instant::now();
+    lap(&mut timing, "tsdf_integrate", t0);
+    let t1 = watch.mark();
     let raw = tsdf.extract_points(threads);
-    timing.push(("tsdf_extract".to_owned(), ms(t1)));
-    let t2 = std::time::Instant::now();
+    lap(&mut timing, "tsdf_extract", t1);
+    let t2 = watch.mark();
     let anchor = match mode {
         Mode::Paper => GridAnchor::MinBound,
         Mode::Default => GridAnchor::Lattice,
     };
     let points = voxel_down_sample(&raw, opts.downsample_m, anchor);
-    timing.push(("downsample".to_owned(), ms(t2)));
-    let t3 = std::time::Instant::now();
+    lap(&mut timing, "downsample", t2);
+    let t3 = watch.mark();
     // Paper: Open3D's plane fit. Default: the quadric fit (no curvature bias).
     let fit = match mode {
         Mode::Paper => NormalFit::Plane,
@@ -163,7 +167,7 @@ pub fn build_surface(
             }
         })
         .collect();
-    timing.push(("normals".to_owned(), ms(t3)));
+    lap(&mut timing, "normals", t3);
     let xy = KdTree::new(points.iter().map(|p| [p.x, p.y]).collect());
     let stats = SurfaceStats {
         blocks: tsdf.block_count(),

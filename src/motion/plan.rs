@@ -11,6 +11,8 @@
 use nalgebra::{Matrix3, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::method::{Mode, TargetRefusal, TargetResult};
+
 use super::envelope::{
     ContactRequest, Envelope, EnvelopeError, MoveKind, MoveRequest, ToolPose, ValidatedContact,
     ValidatedMove,
@@ -72,6 +74,94 @@ pub struct TargetFix {
     /// When the views it came from were captured (s since the Unix epoch,
     /// injected by whoever captured them).
     pub captured_at_s: f64,
+}
+
+/// Why a localizer result cannot be moved on.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FixRefusal {
+    #[error(
+        "target {target} was refused by the localizer: {}",
+        crate::method::refusal::joined(refusals)
+    )]
+    Refused {
+        target: String,
+        refusals: Vec<TargetRefusal>,
+    },
+    #[error("target {target} comes from paper mode, which is for comparison only")]
+    PaperMode { target: String },
+    #[error("target {target}: the time its views were captured is unknown")]
+    CaptureTimeUnknown { target: String },
+    #[error("target {target}: {what}")]
+    Inconsistent { target: String, what: &'static str },
+}
+
+impl FixRefusal {
+    /// The stable name of the kind.
+    #[must_use]
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Refused { .. } => "refused",
+            Self::PaperMode { .. } => "paper_mode",
+            Self::CaptureTimeUnknown { .. } => "capture_time_unknown",
+            Self::Inconsistent { .. } => "inconsistent",
+        }
+    }
+}
+
+impl TryFrom<&TargetResult> for TargetFix {
+    type Error = FixRefusal;
+
+    /// Only a usable default-mode target of known capture time, with a
+    /// finite position, a unit normal and a rotation that points the probe
+    /// along −normal, becomes a fix.
+    fn try_from(t: &TargetResult) -> Result<Self, FixRefusal> {
+        let target = t.name.clone();
+        if !t.refusals.is_empty() {
+            return Err(FixRefusal::Refused {
+                target,
+                refusals: t.refusals.clone(),
+            });
+        }
+        if t.mode != Mode::Default {
+            return Err(FixRefusal::PaperMode { target });
+        }
+        let bad = |what| FixRefusal::Inconsistent {
+            target: t.name.clone(),
+            what,
+        };
+        if !t.usable {
+            return Err(bad("not usable, with no refusal"));
+        }
+        let captured_at_s = t.captured_at_s.filter(|c| c.is_finite()).ok_or_else(|| {
+            FixRefusal::CaptureTimeUnknown {
+                target: t.name.clone(),
+            }
+        })?;
+        let p = t.position_in_base.ok_or_else(|| bad("no position"))?;
+        let n = t.normal_in_base.ok_or_else(|| bad("no normal"))?;
+        let pose = t.probe_pose.ok_or_else(|| bad("no probe pose"))?;
+        if !(p.iter().chain(&n).chain(&pose).all(|v| v.is_finite())) {
+            return Err(bad("a non-finite number"));
+        }
+        let n = Vector3::from(n)
+            .try_normalize(1e-9)
+            .ok_or_else(|| bad("a zero normal"))?;
+        let probe = ToolPose::from_pose6(&pose);
+        // The probe pose must sit at the target and point along −normal.
+        if (probe.position_in_base - Point3::from(p)).norm() > 1e-6 {
+            return Err(bad("a probe pose away from the target"));
+        }
+        if probe.tool_z_in_base().dot(&-n) < (1e-3f64).cos() {
+            return Err(bad("a probe axis off −normal"));
+        }
+        Ok(Self {
+            name: target,
+            position_in_base: Point3::from(p),
+            normal_in_base: n,
+            base_from_tool: probe.base_from_tool,
+            captured_at_s,
+        })
+    }
 }
 
 /// The whole approach to one target.
