@@ -547,3 +547,39 @@ fn a_localized_target_becomes_a_fix_and_is_approached_end_to_end() {
     };
     assert!((15.0..15.6).contains(&rep.contact_force_n), "{rep:?}");
 }
+
+#[test]
+fn a_stop_after_a_fault_does_not_hide_the_fault() {
+    // Regression (found by the soak): a force fault, then STOP during the
+    // retract from it, ended as "stopped" although the fault was latched.
+    let mut r = robot(&FaultPlan {
+        contact: Some(ContactModel {
+            stiffness_n_per_m: 5.0e6,
+            ..chest(SURFACE_Z)
+        }),
+        ..FaultPlan::default()
+    });
+    let mut ex = common::motion_executor();
+    let mut sent = false;
+    let run = run_motion(
+        &mut ex,
+        &mut r,
+        &common::motion_target(),
+        &mut |_, ev| {
+            if !sent && current_phase(ev) == Phase::Retract {
+                sent = true;
+                return OperatorInput::Stop;
+            }
+            OperatorInput::None
+        },
+        &mut || {},
+    )
+    .expect("begun");
+    assert!(sent, "the retract after the force fault ran");
+    assert!(
+        matches!(run.outcome, Outcome::Faulted(MotionFault::Force { .. })),
+        "{:?}",
+        run.outcome
+    );
+    assert_eq!(ex.phase(), Phase::Faulted);
+}

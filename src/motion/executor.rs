@@ -10,10 +10,14 @@ use pleura_robot::{MotionStatus, RobotError, RobotState};
 
 use super::envelope::{Envelope, ToolPose};
 use super::events::{
-    ApproachReport, Command, CommandKind, Event, MotionError, MotionFault, Observation,
-    OperatorInput, Outcome, Phase, Step,
+    Command, CommandKind, Event, MotionError, MotionFault, Observation, OperatorInput, Outcome,
+    Phase, Step,
 };
 use super::plan::{plan_approach, ApproachConfig, ApproachPlan, TargetFix};
+
+/// How long a stopped program may wait for its cause to show in the safety
+/// mode before it is reported as a program stop (s, controller time).
+const PROGRAM_STOP_GRACE_S: f64 = 0.02;
 
 /// Below this TCP speed a stopped arm is at rest (m/s).
 const AT_REST_MPS: f64 = 1e-3;
@@ -64,6 +68,10 @@ struct Run {
     last_s: f64,
     /// Consecutive failed reads.
     blind: u32,
+    /// When the controller's program was first seen stopped with the
+    /// safety mode still normal (the two arrive on different RTDE streams:
+    /// the cause may show a cycle later).
+    program_stopped_since: Option<f64>,
 }
 
 /// The motion task's state across commands.
@@ -193,6 +201,7 @@ impl Executor {
             contact: None,
             last_s: t,
             blind: 0,
+            program_stopped_since: None,
         });
         Ok(Step {
             commands: vec![Command::Linear(m)],
@@ -261,7 +270,17 @@ impl Executor {
     }
 
     fn finish(&mut self, run: &mut Run, o: Outcome, out: &mut Step) -> bool {
-        let p = if matches!(o, Outcome::Faulted(_)) || self.fault.is_some() {
+        // A fault latched during this run is how it ended, whatever came
+        // after (an operator STOP during the retract from a force fault).
+        let o = match (&o, &self.fault) {
+            (Outcome::Faulted(_), _) | (_, None) => o,
+            (_, Some(f)) => {
+                out.events
+                    .push(Event::Warning(format!("ended after the fault: {o:?}")));
+                Outcome::Faulted(f.clone())
+            }
+        };
+        let p = if matches!(o, Outcome::Faulted(_)) {
             Phase::Faulted
         } else {
             Phase::Done
@@ -436,10 +455,16 @@ impl Executor {
             return Some(self.finish(run, Outcome::Faulted(f), out));
         }
         if !s.program_running && !halting {
+            let since = *run.program_stopped_since.get_or_insert(s.timestamp_s);
+            if s.timestamp_s - since < PROGRAM_STOP_GRACE_S {
+                // The controller stops the arm itself; wait for the cause.
+                return Some(true);
+            }
             let f = MotionFault::ProgramStopped { phase };
             self.latch(f.clone(), out);
             return Some(self.finish(run, Outcome::Faulted(f), out));
         }
+        run.program_stopped_since = None;
         let limit = self.envelope.config().max_contact_force_n;
         let force = s.force_n();
         let over = force > limit || force.is_nan();
@@ -456,196 +481,6 @@ impl Executor {
         }
         None
     }
-
-    fn on_state(&mut self, run: &mut Run, s: &RobotState, out: &mut Step) -> bool {
-        let t = s.timestamp_s;
-        let phase = run.phase;
-        let overrun = |limit_s: f64| MotionFault::Overrun { phase, limit_s };
-        match run.stage.clone() {
-            Stage::Transit { deadline_s } => match s.motion {
-                MotionStatus::Moving if t <= deadline_s => true,
-                MotionStatus::Reached => {
-                    let c = run.plan.contact;
-                    let budget = move_budget(
-                        c.max_travel_m(),
-                        c.speed_mps(),
-                        c.accel_mps2(),
-                        self.cfg.phase_margin_s,
-                    );
-                    out.commands.push(Command::Contact(c));
-                    run.stage = Stage::ContactSearch {
-                        deadline_s: t + budget,
-                    };
-                    Self::set_phase(run, Phase::ContactSearch, out);
-                    true
-                }
-                MotionStatus::Moving => {
-                    self.fault_and_stop(run, overrun(deadline_s - run.phase_since_s), out)
-                }
-                other => self.fault_and_stop(run, unexpected(phase, other), out),
-            },
-            Stage::ContactSearch { deadline_s } => match s.motion {
-                MotionStatus::Moving if t <= deadline_s => true,
-                MotionStatus::Contact {
-                    travel_m,
-                    force_n,
-                    detected_by,
-                } => {
-                    run.contact = Some((travel_m, force_n, detected_by));
-                    out.events.push(Event::Contact {
-                        travel_m,
-                        force_n,
-                        detected_by,
-                    });
-                    run.stage = Stage::Hold {
-                        until_s: t + self.cfg.hold_s,
-                    };
-                    Self::set_phase(run, Phase::Hold, out);
-                    true
-                }
-                MotionStatus::NoContact { travel_m } => {
-                    out.events.push(Event::Warning(format!(
-                        "no contact after {:.1} mm: the surface is not where it was localized",
-                        travel_m * 1e3
-                    )));
-                    self.retract(
-                        run,
-                        s,
-                        Outcome::NoContact {
-                            travel_m,
-                            retracted: true,
-                        },
-                        out,
-                    )
-                }
-                MotionStatus::Moving => {
-                    self.fault_and_stop(run, overrun(deadline_s - run.phase_since_s), out)
-                }
-                other => self.fault_and_stop(run, unexpected(phase, other), out),
-            },
-            Stage::Hold { until_s } => {
-                if t < until_s {
-                    return true;
-                }
-                let (travel, force, by) =
-                    run.contact
-                        .unwrap_or((0.0, 0.0, pleura_robot::ContactSource::Host));
-                let report = ApproachReport {
-                    target: run.plan.target.clone(),
-                    contact_travel_m: travel,
-                    contact_force_n: force,
-                    detected_by: by,
-                    phases: Vec::new(),
-                };
-                self.retract(run, s, Outcome::Completed(report), out)
-            }
-            Stage::Retract { deadline_s, then } => match s.motion {
-                MotionStatus::Moving if t <= deadline_s => true,
-                MotionStatus::Reached => {
-                    let then = match then {
-                        Outcome::Completed(mut r) => {
-                            run.phases.push((run.phase, t - run.phase_since_s));
-                            run.phase_since_s = t;
-                            r.phases.clone_from(&run.phases);
-                            Outcome::Completed(r)
-                        }
-                        o => o,
-                    };
-                    self.finish(run, then, out)
-                }
-                MotionStatus::Moving => {
-                    self.fault_and_stop(run, overrun(deadline_s - run.phase_since_s), out)
-                }
-                other => self.fault_and_stop(run, unexpected(phase, other), out),
-            },
-            Stage::Stopping {
-                deadline_s,
-                then,
-                tries,
-            } => {
-                let deadline = deadline_s.unwrap_or_else(|| {
-                    t + s.tcp_speed_mps / self.stop_decel_mps2 + self.cfg.stop_margin_s
-                });
-                run.stage = Stage::Stopping {
-                    deadline_s: Some(deadline),
-                    then: then.clone(),
-                    tries,
-                };
-                if s.motion != MotionStatus::Moving && s.tcp_speed_mps < AT_REST_MPS {
-                    return match then {
-                        After::Finish(o) => self.finish(run, o, out),
-                        After::Retract(o) => self.retract(run, s, o, out),
-                    };
-                }
-                if t > deadline {
-                    let f = MotionFault::StopIneffective {
-                        phase: run.phases.last().map_or(Phase::Transit, |p| p.0),
-                        speed_mps: s.tcp_speed_mps,
-                    };
-                    self.latch(f.clone(), out);
-                    Self::begin_halt(run, Outcome::Faulted(f), out);
-                }
-                true
-            }
-            Stage::Halting { deadline_s, then } => {
-                let deadline = deadline_s.unwrap_or(t + 1.0 + self.cfg.stop_margin_s);
-                run.stage = Stage::Halting {
-                    deadline_s: Some(deadline),
-                    then: then.clone(),
-                };
-                // By speed alone: a halted controller need not report the
-                // interrupted operation as ended.
-                if s.tcp_speed_mps < AT_REST_MPS {
-                    return self.finish(run, then, out);
-                }
-                if t > deadline {
-                    let f = MotionFault::DoesNotStop {
-                        speed_mps: s.tcp_speed_mps,
-                    };
-                    self.latch(f.clone(), out);
-                    return self.finish(run, Outcome::Faulted(f), out);
-                }
-                true
-            }
-        }
-    }
-
-    fn fault_and_stop(&mut self, run: &mut Run, f: MotionFault, out: &mut Step) -> bool {
-        self.latch(f.clone(), out);
-        let then = if Self::near_skin(&run.stage) {
-            After::Retract(Outcome::Faulted(f))
-        } else {
-            After::Finish(Outcome::Faulted(f))
-        };
-        Self::begin_stop(run, then, out);
-        true
-    }
-
-    /// Back out to the stand-off from where the arm is, validated now.
-    fn retract(&mut self, run: &mut Run, s: &RobotState, then: Outcome, out: &mut Step) -> bool {
-        match run.plan.retract_from(&self.envelope, tool_pose(s)) {
-            Ok(m) => {
-                let budget = move_budget(
-                    m.length_m(),
-                    m.speed_mps(),
-                    m.accel_mps2(),
-                    self.cfg.phase_margin_s,
-                );
-                out.commands.push(Command::Linear(m));
-                run.stage = Stage::Retract {
-                    deadline_s: s.timestamp_s + budget,
-                    then,
-                };
-                Self::set_phase(run, Phase::Retract, out);
-                true
-            }
-            Err(e) => {
-                let f = MotionFault::RetractRefused(e);
-                self.latch(f.clone(), out);
-                self.finish(run, Outcome::Faulted(f), out)
-            }
-        }
-    }
 }
 
 fn unexpected(phase: Phase, status: MotionStatus) -> MotionFault {
@@ -654,3 +489,7 @@ fn unexpected(phase: Phase, status: MotionStatus) -> MotionFault {
         status: format!("{status:?}"),
     }
 }
+
+mod stages;
+#[cfg(test)]
+mod tests;

@@ -142,6 +142,9 @@ enum Segment {
         decel: f64,
         t0: f64,
         orientation: UnitQuaternion<f64>,
+        /// Where the interrupted path ended: a stop decelerates along the
+        /// path and never runs past its end (as a controller's stopl).
+        end: Vector3<f64>,
     },
 }
 
@@ -220,20 +223,32 @@ impl Kinematics {
         if self.status != MotionStatus::Moving {
             return;
         }
-        let dir = match self.segment {
-            Some(Segment::Linear { from, to, .. }) => {
-                (position(&to) - position(&from)).try_normalize(1e-12)
+        let here = position(&self.pose);
+        let (dir, end) = match self.segment {
+            Some(Segment::Linear { from, to, .. }) => (
+                (position(&to) - position(&from)).try_normalize(1e-12),
+                position(&to),
+            ),
+            Some(Segment::Contact { dir, search, .. }) => (Some(dir), position(&search.to)),
+            Some(Segment::Stopping {
+                dir, end, decel, ..
+            }) => {
+                if decel >= decel_mps2 {
+                    // Already stopping at least as hard.
+                    return;
+                }
+                (Some(dir), end)
             }
-            Some(Segment::Contact { dir, .. }) => Some(dir),
-            _ => None,
+            None => (None, here),
         };
         self.segment = Some(Segment::Stopping {
-            from: position(&self.pose),
+            from: here,
             dir: dir.unwrap_or_else(Vector3::zeros),
             v0: self.speed_mps,
             decel: decel_mps2.max(1e-6),
             t0: now,
             orientation: rotation(&self.pose),
+            end,
         });
     }
 
@@ -300,9 +315,10 @@ impl Kinematics {
                 decel,
                 t0,
                 orientation,
+                end,
             }) => {
                 let t = (now - t0).min(v0 / decel);
-                let s = v0 * t - 0.5 * decel * t * t;
+                let s = (v0 * t - 0.5 * decel * t * t).min((end - from).norm());
                 self.pose = pose_from(&(from + dir * s), &orientation);
                 self.speed_mps = (v0 - decel * t).max(0.0);
                 if self.speed_mps <= 0.0 {

@@ -177,14 +177,41 @@ mod tests {
     use super::*;
 
     #[test]
-    fn home_is_where_the_dh_parameters_put_it_and_ik_inverts_fk() {
-        // At q = 0 the UR3e is stretched out along −x of the base.
+    fn forward_kinematics_matches_poses_worked_out_by_hand() {
+        // Universal Robots' published UR3e DH table, written out here as
+        // literals (not the module's constants): d1 0.15185, a2 −0.24355,
+        // a3 −0.2132, d4 0.13105, d5 0.08535, d6 0.0921. At q = 0 the arm
+        // lies stretched along −x: x = a2 + a3, y = −(d4 + d6), z = d1 − d5,
+        // and the flange is turned by α1 + α4 + α5 = +90° about x.
         let p = forward(&[0.0; 6]);
-        assert!((p[0] - (A[1] + A[2])).abs() < 1e-12, "{p:?}");
-        assert!((p[1] - -(D[3] + D[5])).abs() < 1e-12, "{p:?}");
-        assert!((p[2] - (D[0] - D[4])).abs() < 1e-12, "{p:?}");
-        // IK from home reaches a working pose above the stretcher, and
-        // FK of the answer is that pose.
+        let want = [-0.45675, -0.22315, 0.0665];
+        for i in 0..3 {
+            assert!((p[i] - want[i]).abs() < 1e-12, "{p:?}");
+        }
+        assert!(
+            (p[3] - std::f64::consts::FRAC_PI_2).abs() < 1e-12
+                && p[4].abs() < 1e-12
+                && p[5].abs() < 1e-12,
+            "{p:?}"
+        );
+        // The base joint at +90° turns all of that about z: (x, y) → (−y, x).
+        let p = forward(&[std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let want = [0.22315, -0.45675, 0.0665];
+        for i in 0..3 {
+            assert!((p[i] - want[i]).abs() < 1e-12, "{p:?}");
+        }
+        // Shoulder at −90°: upper arm and forearm stand straight up (z =
+        // d1 + |a2| + |a3|); frame by frame, d4 then runs along −y, d5 along
+        // −x and d6 along −y: the flange at (−d5, −(d4 + d6), 0.6086).
+        let p = forward(&[0.0, -std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0]);
+        let want = [-0.08535, -0.22315, 0.15185 + 0.24355 + 0.2132];
+        for i in 0..3 {
+            assert!((p[i] - want[i]).abs() < 1e-12, "{p:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn ik_inverts_fk_at_a_working_pose_and_follows_small_steps() {
         let target = [0.3, 0.0, 0.3, std::f64::consts::PI, 0.0, 0.0];
         let q = inverse_any(&target).expect("reachable");
         let back = forward(&q);

@@ -194,13 +194,15 @@ fn streamed_joint_angles_are_the_ur3e_solution_of_the_streamed_pose() {
     o.extend_from_slice(b"actual_q,actual_TCP_pose");
     assert_eq!(ask(&mut s, b'O', &o).1[0], 1);
     assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
-    let (k, p) = loop {
+    let p = loop {
         let (k, p) = read_package(&mut s).expect("read").expect("open");
         if k == b'U' {
-            break (k, p);
+            break p;
         }
     };
-    assert_eq!(k, b'U');
+    // Recipe 1, then two VECTOR6D (6 × 8 bytes each) in the order asked.
+    assert_eq!(p[0], 1, "the recipe id negotiated");
+    assert_eq!(p.len(), 1 + 48 + 48, "the recipe's layout");
     let Some(Value::Vector6d(q)) = Value::decode(DataType::Vector6d, &p[1..]) else {
         panic!("q")
     };
@@ -215,4 +217,28 @@ fn streamed_joint_angles_are_the_ur3e_solution_of_the_streamed_pose() {
         .iter()
         .zip(&pleura_robot::ur3e::LIMITS)
         .all(|(a, l)| a.abs() <= *l));
+}
+
+#[test]
+fn an_output_frequency_the_controller_cannot_stream_at_is_refused_not_a_panic() {
+    // Regression: NaN went through `clamp` into `Duration::from_secs_f64`
+    // and panicked the connection's thread.
+    let f = fake(FaultPlan::default());
+    let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("timeout");
+    for freq in [f64::NAN, 0.0, -5.0, 501.0, f64::INFINITY] {
+        let mut o = freq.to_be_bytes().to_vec();
+        o.extend_from_slice(b"timestamp");
+        assert_eq!(ask(&mut s, b'O', &o).1[0], 0, "{freq} Hz accepted");
+    }
+    assert_eq!(ask(&mut s, b'S', &[]).1, [0], "nothing to stream");
+    let mut o = 125f64.to_be_bytes().to_vec();
+    o.extend_from_slice(b"timestamp");
+    assert_ne!(
+        ask(&mut s, b'O', &o).1[0],
+        0,
+        "the same connection still works"
+    );
+    assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
 }

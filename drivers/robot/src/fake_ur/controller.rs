@@ -267,10 +267,12 @@ impl Controller {
             "runtime_state" => Value::Uint32(self.runtime_state),
             // bit 0 power on, bit 1 program running.
             "robot_status_bits" => Value::Uint32(1 | if playing { 2 } else { 0 }),
-            // bit 0 normal mode, bit 2 protective stopped, bit 7 robot
-            // emergency stopped (UR's RTDE guide).
+            // bit 0 normal mode, bit 2 protective stopped, bit 6 robot
+            // emergency stopped, bit 7 emergency stopped (UR's RTDE guide).
             "safety_status_bits" => Value::Uint32(
-                u32::from(normal) | if protective { 4 } else { 0 } | if estop { 128 } else { 0 },
+                u32::from(normal)
+                    | if protective { 4 } else { 0 }
+                    | if estop { 64 | 128 } else { 0 },
             ),
             "speed_scaling" | "target_speed_fraction" => Value::Double(1.0),
             "joint_mode" => Value::Vector6Int32([253; 6]),

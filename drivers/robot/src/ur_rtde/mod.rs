@@ -21,6 +21,7 @@
 
 mod lane;
 mod python;
+mod status;
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
@@ -31,13 +32,14 @@ use std::time::{Duration, Instant};
 
 use lane::{Lane, Priority};
 use python::{Answer, Call, Raw, Reply};
+use status::{ContactRun, Pending};
 
-use crate::checks::{linear_progress, MotionChecks, MoveObservation, MoveProgress};
+use crate::checks::MotionChecks;
 use crate::ur_config::secs;
 pub use crate::ur_config::UrRtdeConfig;
 use crate::{
-    ContactSource, Lifecycle, MotionStatus, Pose6, Robot, RobotError, RobotMode, RobotState,
-    SafetyMode, ValidatedContact, ValidatedMove,
+    Lifecycle, MotionStatus, Robot, RobotError, RobotMode, RobotState, SafetyMode,
+    ValidatedContact, ValidatedMove,
 };
 
 /// Probe the RTDE port: TCP connect and a protocol-version handshake, both
@@ -62,32 +64,6 @@ pub fn probe_rtde(host: &str, timeout: Duration) -> Result<(), String> {
     } else {
         Err(format!("unexpected RTDE reply {b:?}"))
     }
-}
-
-/// Deceleration of the stop that ends a contact search on the force (m/s²).
-const CONTACT_STOP_DECEL_MPS2: f64 = 10.0;
-
-#[derive(Debug, Clone, Copy)]
-struct ContactRun {
-    from: Pose6,
-    deepest: Pose6,
-    dir: [f64; 3],
-    force_limit_n: f64,
-    op_before: i32,
-    sent_s: f64,
-}
-
-/// The command the driver is following.
-#[derive(Debug, Clone, Copy)]
-enum Pending {
-    None,
-    Linear {
-        target: Pose6,
-        op_before: i32,
-        sent_s: f64,
-    },
-    Contact(ContactRun),
-    Stopping,
 }
 
 /// A lost link and its reconnection, which runs on the `ur-rtde` thread
@@ -259,119 +235,6 @@ impl UrRtdeRobot {
             )?;
             self.contact_detection = false;
         }
-        Ok(())
-    }
-
-    /// Follow the pending command with this cycle's readings.
-    fn update_status(&mut self, raw: &Raw, speed: f64) -> Result<(), RobotError> {
-        let op = raw.op;
-        match self.pending {
-            Pending::None => {}
-            Pending::Linear {
-                target,
-                op_before,
-                sent_s,
-            } => {
-                let (begun, running) =
-                    op.map_or((false, false), |o| (o.id != op_before, o.running));
-                let o = MoveObservation {
-                    pose: raw.pose,
-                    speed_mps: speed,
-                    begun,
-                    running,
-                    since_sent_s: raw.timestamp_s - sent_s,
-                };
-                match linear_progress(&self.checks, &target, &o) {
-                    Ok(MoveProgress::Moving) => self.status = MotionStatus::Moving,
-                    Ok(MoveProgress::Reached) => {
-                        self.status = MotionStatus::Reached;
-                        self.pending = Pending::None;
-                    }
-                    Err(e) => {
-                        self.status = MotionStatus::Idle;
-                        self.pending = Pending::None;
-                        return Err(e);
-                    }
-                }
-            }
-            Pending::Contact(run) => self.contact_status(raw, speed, run)?,
-            Pending::Stopping => {
-                let running = op.is_some_and(|o| o.running);
-                if speed < self.checks.at_rest_mps && !running {
-                    self.status = MotionStatus::Stopped;
-                    self.pending = Pending::None;
-                } else {
-                    self.status = MotionStatus::Moving;
-                }
-            }
-        }
-        Ok(())
-    }
-
-    fn contact_status(&mut self, raw: &Raw, speed: f64, run: ContactRun) -> Result<(), RobotError> {
-        let d = run.dir;
-        let along = |v: &[f64]| v[0] * d[0] + v[1] * d[1] + v[2] * d[2];
-        let travel = along(&[
-            raw.pose[0] - run.from[0],
-            raw.pose[1] - run.from[1],
-            raw.pose[2] - run.from[2],
-        ])
-        .max(0.0);
-        let opposing = -along(&raw.force);
-        if opposing >= run.force_limit_n {
-            self.stop_call(CONTACT_STOP_DECEL_MPS2)?;
-            self.pending = Pending::None;
-            self.status = MotionStatus::Contact {
-                travel_m: travel,
-                force_n: opposing,
-                detected_by: ContactSource::Host,
-            };
-            return Ok(());
-        }
-        let (begun, running) = raw
-            .op
-            .map_or((false, false), |o| (o.id != run.op_before, o.running));
-        if !begun {
-            let since = raw.timestamp_s - run.sent_s;
-            if since > self.checks.start_timeout_s {
-                self.pending = Pending::None;
-                return Err(RobotError::NotStarted { after_s: since });
-            }
-            self.status = MotionStatus::Moving;
-            return Ok(());
-        }
-        if running || speed >= self.checks.at_rest_mps {
-            self.status = MotionStatus::Moving;
-            return Ok(());
-        }
-        // The move ended and the host did not stop it: the controller's
-        // contact detection did, or the search reached its deepest pose.
-        self.pending = Pending::None;
-        let detected = matches!(
-            self.call(
-                Call::ReadContactDetection,
-                Priority::Normal,
-                self.cfg.call_timeout_s,
-                "readContactDetection",
-            )?,
-            Answer::Flag(true)
-        );
-        self.status = if detected {
-            MotionStatus::Contact {
-                travel_m: travel,
-                force_n: opposing,
-                detected_by: ContactSource::Controller,
-            }
-        } else if self.checks.arrival_tolerance.holds(&raw.pose, &run.deepest) {
-            MotionStatus::NoContact { travel_m: travel }
-        } else {
-            let (position_m, angle) = pleura_envelope::pose_distance(&raw.pose, &run.deepest);
-            self.status = MotionStatus::Idle;
-            return Err(RobotError::NotReached {
-                position_m,
-                angle_deg: angle.to_degrees(),
-            });
-        };
         Ok(())
     }
 
