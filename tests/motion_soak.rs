@@ -533,7 +533,8 @@ fn soak_through_ur_rtde_and_the_fake_controller() {
                 let latched = ex.fault().expect("latched");
                 assert!(
                     fault_matches(inj, latched),
-                    "case {case} ({inj:?}): {latched}"
+                    "case {case} ({inj:?}): {latched}: {:?}",
+                    s.commands
                 );
             }
             (o, _) => panic!("case {case} ({inj:?}): {o:?}: {:?}", s.commands),

@@ -285,13 +285,14 @@ fn a_host_frozen_in_transit_is_stopped_by_the_watchdog() {
     let before = frozen_at.expect("froze");
     let s = cell.fake.snapshot();
     assert!(logged(&cell, "RTDE watchdog:"), "{:?}", s.commands);
-    // 20 Hz: silent > 50 ms stops the program; at 0.1 m/s the arm coasts
-    // ≤ 5 mm + its 3 m/s² stop (1.7 mm) + a cycle.
+    // 10 Hz: silent > 100 ms stops the program; at 0.1 m/s the arm coasts
+    // ≤ 10 mm (less the time since the last kick) + its 3 m/s² stop
+    // (1.7 mm) + a cycle.
     let moved = ((s.tcp_pose[0] - before.tcp_pose[0]).powi(2)
         + (s.tcp_pose[1] - before.tcp_pose[1]).powi(2)
         + (s.tcp_pose[2] - before.tcp_pose[2]).powi(2))
     .sqrt();
-    assert!(moved < 0.008, "moved {moved} m after the freeze");
+    assert!(moved < 0.013, "moved {moved} m after the freeze");
     assert!(s.tcp_speed_mps == 0.0);
     assert!(
         matches!(fault(&run), MotionFault::ProgramStopped { .. }),

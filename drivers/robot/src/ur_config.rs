@@ -41,7 +41,7 @@ impl Default for UrRtdeConfig {
             host: "127.0.0.1".into(),
             venv: PathBuf::new(),
             frequency_hz: 500.0,
-            watchdog_hz: 20.0,
+            watchdog_hz: 10.0,
             probe_timeout_s: 1.0,
             connect_timeout_s: 10.0,
             call_timeout_s: 1.0,

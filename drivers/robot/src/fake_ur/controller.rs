@@ -298,6 +298,9 @@ impl Controller {
         match v {
             Value::Int32(x) => {
                 if let Some(i) = register(name, "input_int_register_") {
+                    if i == 0 && self.in_int[0] != *x {
+                        tracing::trace!(target: "fake_ur", "command register {} -> {x}", self.in_int[0]);
+                    }
                     self.in_int[i] = *x;
                 }
             }

@@ -88,6 +88,8 @@ pub struct UrRtdeRobot {
     /// After a halt: no more watchdog kicks, so the controller's watchdog
     /// stops the program even if the halt's own paths failed.
     starved: bool,
+    /// Reads since the last kick.
+    since_kick: u32,
     last_timestamp: f64,
     last_change: Instant,
     lost: Option<Lost>,
@@ -111,6 +113,7 @@ impl UrRtdeRobot {
             pending: Pending::None,
             contact_detection: false,
             starved: false,
+            since_kick: 0,
             last_timestamp: f64::NAN,
             last_change: Instant::now(),
             lost: None,
@@ -195,7 +198,18 @@ impl UrRtdeRobot {
 
     /// One state read (and watchdog kick while active).
     fn read_raw(&mut self) -> Result<Raw, RobotError> {
-        let kick = self.lifecycle == Lifecycle::Active && !self.starved;
+        // The watchdog is kicked every few reads, at four times its minimum
+        // rate: a kick on every read left a packet in flight on the control
+        // socket that ur_rtde's Nagle-buffered next send (a STOP) had to
+        // wait behind (measured: +1 ms median STOP latency,
+        // docs/benchmarks.md).
+        self.since_kick += 1;
+        let kick = self.lifecycle == Lifecycle::Active
+            && !self.starved
+            && self.since_kick >= self.kick_every();
+        if kick {
+            self.since_kick = 0;
+        }
         let r = self.call(
             Call::Read { kick },
             Priority::Normal,
@@ -212,6 +226,11 @@ impl UrRtdeRobot {
             return Err(self.mark_lost("ur_rtde reports the RTDE connection lost"));
         }
         Ok(raw)
+    }
+
+    /// Reads per watchdog kick: four kicks per watchdog period.
+    fn kick_every(&self) -> u32 {
+        ((self.cfg.frequency_hz / (4.0 * self.cfg.watchdog_hz)).floor() as u32).max(1)
     }
 
     fn stop_call(&mut self, decel: f64) -> Result<(), RobotError> {
