@@ -122,6 +122,23 @@ fn bad_config_exits_64() {
     ]);
     assert_exit(&out, 64);
     assert!(String::from_utf8_lossy(&out.stderr).contains("min_confidence"));
+    // The arm's section too: refused with the key named, never a panic.
+    for (bad, key) in [
+        ("[robot.ur_rtde]\nfrequency_hz = 0.0\n", "frequency_hz"),
+        ("[robot.sim]\ncycle_s = nan\n", "cycle_s"),
+        ("[robot]\ndriver = \"ur10\"\n", "driver"),
+    ] {
+        std::fs::write(&cfg, bad).expect("write");
+        let out = pleura([
+            OsStr::new("--config"),
+            cfg.as_os_str(),
+            OsStr::new("localize"),
+            sim().as_os_str(),
+        ]);
+        assert_exit(&out, 64);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(key) && !err.contains("panicked"), "{bad}: {err}");
+    }
     let out = pleura([
         OsStr::new("localize"),
         OsStr::new("--ratios"),

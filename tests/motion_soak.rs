@@ -492,8 +492,7 @@ fn soak_through_ur_rtde_and_the_fake_controller() {
         let stop_at =
             matches!(inj, Injected::Stop(..)).then_some(150 + (rng.next_u64() % 300) as usize);
         let t0 = Instant::now();
-        let period = Duration::from_millis(2);
-        let mut next = Instant::now() + period;
+        let mut pace = common::pacer();
         let run = common::run_motion(
             &mut ex,
             &mut r,
@@ -505,15 +504,7 @@ fn soak_through_ur_rtde_and_the_fake_controller() {
                     OperatorInput::None
                 }
             },
-            &mut || {
-                let now = Instant::now();
-                if let Some(w) = next.checked_duration_since(now) {
-                    std::thread::sleep(w);
-                    next += period;
-                } else {
-                    next = now + period;
-                }
-            },
+            &mut pace,
         )
         .expect("planned");
         assert!(t0.elapsed() < Duration::from_secs(30), "case {case}: slow");

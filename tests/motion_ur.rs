@@ -15,7 +15,7 @@ mod common;
 use std::net::{IpAddr, Ipv4Addr};
 use std::time::{Duration, Instant};
 
-use common::{current_phase, run_motion, Run, MOTION_SURFACE_Z};
+use common::{current_phase, pacer, run_motion, Run, MOTION_SURFACE_Z};
 use nalgebra::Point3;
 use pleura::motion::envelope::{Envelope, EnvelopeConfig, MoveKind, MoveRequest, ToolPose};
 use pleura::motion::events::{MotionFault, OperatorInput, Outcome, Phase};
@@ -74,21 +74,6 @@ fn setup(n: u8, faults: &FaultPlan, tweak: impl FnOnce(&mut UrRtdeConfig)) -> Ce
     robot.connect().expect("connect");
     robot.activate().expect("activate");
     Cell { fake, robot }
-}
-
-/// The loop owner's pacing: the next 2 ms boundary.
-fn pacer() -> impl FnMut() {
-    let period = Duration::from_millis(2);
-    let mut next = Instant::now() + period;
-    move || {
-        let now = Instant::now();
-        if let Some(w) = next.checked_duration_since(now) {
-            std::thread::sleep(w);
-            next += period;
-        } else {
-            next = now + period;
-        }
-    }
 }
 
 fn approach(

@@ -158,3 +158,19 @@ pub fn current_phase(events: &[pleura::motion::events::Event]) -> pleura::motion
         })
         .unwrap_or(pleura::motion::events::Phase::Idle)
 }
+
+/// The loop owner's pacing on the real arm: sleep to the next 2 ms boundary.
+pub fn pacer() -> impl FnMut() {
+    use std::time::{Duration, Instant};
+    let period = Duration::from_millis(2);
+    let mut next = Instant::now() + period;
+    move || {
+        let now = Instant::now();
+        if let Some(w) = next.checked_duration_since(now) {
+            std::thread::sleep(w);
+            next += period;
+        } else {
+            next = now + period;
+        }
+    }
+}
