@@ -137,7 +137,10 @@ fn bad_config_exits_64() {
         ]);
         assert_exit(&out, 64);
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(key) && !err.contains("panicked"), "{bad}: {err}");
+        assert!(
+            err.contains(key) && !err.contains("panicked"),
+            "{bad}: {err}"
+        );
     }
     let out = pleura([
         OsStr::new("localize"),

@@ -182,6 +182,31 @@ fn an_image_without_a_person_is_reported_not_guessed() {
 }
 
 #[test]
+fn a_truncated_or_special_image_file_is_an_error_not_keypoints() {
+    // Regression: a JPEG cut in half was decoded leniently (grey fill) and
+    // `pleura pose` returned keypoints for it with exit 0.
+    let d = tmp("half");
+    let jpg = d.join("half.jpg");
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+        .encode_image(&image::RgbImage::from_fn(320, 240, |x, y| {
+            image::Rgb([(x % 256) as u8, (y % 256) as u8, 90])
+        }))
+        .expect("jpeg");
+    std::fs::write(&jpg, &bytes[..bytes.len() / 2]).expect("write");
+    let out = pleura(&["pose", jpg.to_str().expect("utf-8"), "--json"]);
+    assert_eq!(out.status.code(), Some(65), "{}", text(&out));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("end-of-image"),
+        "{}",
+        text(&out)
+    );
+    let out = pleura(&["pose", "/dev/zero"]);
+    assert_eq!(out.status.code(), Some(65), "{}", text(&out));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a regular file"));
+}
+
+#[test]
 fn missing_model_and_wrong_input_shape_exit_64_naming_the_cause() {
     let d = tmp("badmodel");
     let png = d.join("img.png");

@@ -67,13 +67,19 @@ impl Failure {
     }
 }
 
+/// A text file the user names (configuration, ratios, fault plan): a
+/// regular file under the size cap, read once.
+pub fn read_text_file(path: &Path, what: &str) -> anyhow::Result<String> {
+    pleura_camera::read::read_text_bounded(path)
+        .map_err(|e| anyhow::anyhow!("reading {what} {}: {}", path.display(), e.problem))
+}
+
 /// Load the configuration file, or the defaults without one.
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<PleuraConfig> {
     let Some(path) = path else {
         return Ok(PleuraConfig::default());
     };
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = read_text_file(path, "configuration")?;
     PleuraConfig::from_toml(&text)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("in {}", path.display()))
@@ -92,9 +98,7 @@ pub fn options(
     let ratios = match ratio_path {
         None => RatioSet::REFERENCE_DEFAULT,
         Some(p) => {
-            let text = std::fs::read_to_string(&p)
-                .with_context(|| format!("reading ratios file {}", p.display()))
-                .map_err(Failure::config)?;
+            let text = read_text_file(&p, "ratios file").map_err(Failure::config)?;
             RatioSet::parse(&text)
                 .map_err(anyhow::Error::msg)
                 .with_context(|| format!("ratios file {}", p.display()))

@@ -305,8 +305,8 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             done.push((v.meta.name.clone(), v.color.clone(), r, w));
         }
     } else {
-        let img = image::open(&args.input)
-            .with_context(|| format!("reading image {}", args.input.display()))
+        let img = pleura_camera::read::read_image(&args.input, None)
+            .map_err(|e| anyhow::anyhow!("{e}"))
             .map_err(Failure::data)?
             .to_rgb8();
         let color = ColorImage {

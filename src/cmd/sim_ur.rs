@@ -29,8 +29,7 @@ pub struct Args {
 
 /// Parse a fault plan file.
 pub fn read_fault_plan(path: &std::path::Path) -> anyhow::Result<FaultPlan> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = super::read_text_file(path, "fault plan")?;
     config::Config::builder()
         .add_source(config::File::from_str(&text, config::FileFormat::Toml))
         .build()

@@ -9,6 +9,10 @@ use std::path::PathBuf;
 pub enum Problem {
     #[error("file is missing")]
     MissingFile,
+    #[error("not a regular file (a FIFO, a device or a folder is never read)")]
+    NotARegularFile,
+    #[error("file is {size} bytes, more than the {limit} bytes allowed")]
+    TooLarge { size: u64, limit: u64 },
     #[error("cannot read: {0}")]
     Io(String),
     #[error("not valid JSON for this file: {0}")]

@@ -9,6 +9,7 @@
 pub mod error;
 pub mod format;
 pub mod frame;
+pub mod read;
 pub mod replay;
 pub mod source;
 

@@ -31,35 +31,15 @@ pub struct Capture {
 }
 
 fn read_text(path: &Path) -> Result<String, CaptureError> {
-    std::fs::read_to_string(path).map_err(|e| {
-        let problem = if e.kind() == std::io::ErrorKind::NotFound {
-            Problem::MissingFile
-        } else {
-            Problem::Io(e.to_string())
-        };
-        CaptureError::new(path, "", problem)
-    })
+    crate::read::read_text_bounded(path)
 }
 
 fn read_optional_text(path: &Path) -> Result<Option<String>, CaptureError> {
-    match std::fs::read_to_string(path) {
-        Ok(t) => Ok(Some(t)),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(CaptureError::new(path, "", Problem::Io(e.to_string()))),
-    }
+    crate::read::read_optional_text_bounded(path)
 }
 
-fn open_image(path: &Path) -> Result<DynamicImage, CaptureError> {
-    if !path.exists() {
-        return Err(CaptureError::new(path, "", Problem::MissingFile));
-    }
-    let reader = image::ImageReader::open(path)
-        .map_err(|e| CaptureError::new(path, "", Problem::Io(e.to_string())))?
-        .with_guessed_format()
-        .map_err(|e| CaptureError::new(path, "", Problem::Io(e.to_string())))?;
-    reader
-        .decode()
-        .map_err(|e| CaptureError::new(path, "", Problem::Decode(e.to_string())))
+fn open_image(path: &Path, width: u32, height: u32) -> Result<DynamicImage, CaptureError> {
+    crate::read::read_image(path, Some((width, height)))
 }
 
 fn check_size(path: &Path, w: u32, h: u32, ew: u32, eh: u32) -> Result<(), CaptureError> {
@@ -85,7 +65,7 @@ fn color_type_name(img: &DynamicImage) -> String {
 
 /// Read a colour image; it must be 8-bit RGB of the given size.
 pub fn read_color(path: &Path, width: u32, height: u32) -> Result<ColorImage, CaptureError> {
-    let img = open_image(path)?;
+    let img = open_image(path, width, height)?;
     let DynamicImage::ImageRgb8(rgb) = img else {
         return Err(CaptureError::new(
             path,
@@ -111,7 +91,7 @@ pub fn read_depth(
     height: u32,
     scale_m: f64,
 ) -> Result<DepthImage, CaptureError> {
-    let img = open_image(path)?;
+    let img = open_image(path, width, height)?;
     let DynamicImage::ImageLuma16(d) = img else {
         return Err(CaptureError::new(
             path,

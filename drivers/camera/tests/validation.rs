@@ -320,3 +320,58 @@ fn replay_source_lifecycle() {
     let mut bad = ReplaySource::new(vec![tmp("nothing")]);
     assert!(bad.connect().is_err());
 }
+
+#[test]
+fn special_files_oversized_files_and_truncated_images_are_refused_naming_the_file() {
+    // capture.json that is /dev/zero: refused without reading.
+    let d = written("devzero");
+    std::fs::remove_file(d.join("capture.json")).expect("rm");
+    std::os::unix::fs::symlink("/dev/zero", d.join("capture.json")).expect("symlink");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("capture.json"));
+    assert_eq!(e.problem, Problem::NotARegularFile);
+    // A FIFO as keypoints.json: refused at once (opening it would block).
+    let d = written("fifo");
+    std::fs::remove_file(d.join("keypoints.json")).expect("rm");
+    let made = std::process::Command::new("mkfifo")
+        .arg(d.join("keypoints.json"))
+        .status();
+    if made.is_ok_and(|s| s.success()) {
+        let t = std::time::Instant::now();
+        let e = read_capture(&d).expect_err("must fail");
+        assert!(e.file.ends_with("keypoints.json"), "{e}");
+        assert_eq!(e.problem, Problem::NotARegularFile);
+        assert!(t.elapsed() < std::time::Duration::from_secs(2));
+    }
+    // An oversized capture.json.
+    let d = written("big");
+    std::fs::write(d.join("capture.json"), vec![b' '; 17 << 20]).expect("write");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(matches!(e.problem, Problem::TooLarge { .. }), "{e}");
+    // A depth PNG larger than its intrinsics: refused from its header.
+    let d = written("huge");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(4000, 3000)
+        .save(d.join("cam0_depth.png"))
+        .expect("save");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("cam0_depth.png"));
+    assert!(
+        matches!(e.problem, Problem::WrongSize { found_w: 4000, .. }),
+        "{e}"
+    );
+    // A colour JPEG truncated to half its bytes.
+    let d = written("jpeg");
+    let mut jpg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
+        .encode_image(&image::RgbImage::from_fn(8, 6, |x, y| {
+            image::Rgb([(x * 30) as u8, (y * 40) as u8, 9])
+        }))
+        .expect("jpeg");
+    std::fs::write(d.join("cam0_color.png"), &jpg[..jpg.len() / 2]).expect("write");
+    let e = read_capture(&d).expect_err("must fail");
+    assert!(e.file.ends_with("cam0_color.png"));
+    assert!(matches!(e.problem, Problem::Decode(_)), "{e}");
+    // The whole JPEG reads.
+    std::fs::write(d.join("cam0_color.png"), &jpg).expect("write");
+    read_capture(&d).expect("a whole JPEG reads");
+}
