@@ -117,18 +117,16 @@ pub fn decode_image(
             "{w}x{h} is not a camera image (sides 1 to {MAX_IMAGE_SIDE})"
         )));
     }
-    match format {
-        ImageFormat::Jpeg => decode_jpeg_strict(bytes, w, h).map_err(decode),
-        _ => {
-            let mut r = image::ImageReader::with_format(Cursor::new(bytes), format);
-            let mut limits = image::Limits::default();
-            limits.max_image_width = Some(MAX_IMAGE_SIDE);
-            limits.max_image_height = Some(MAX_IMAGE_SIDE);
-            limits.max_alloc = Some(MAX_IMAGE_BYTES * 4);
-            r.limits(limits);
-            r.decode().map_err(|e| decode(e.to_string()))
-        }
+    if format == ImageFormat::Jpeg {
+        return decode_jpeg_strict(bytes, w, h).map_err(decode);
     }
+    let mut r = image::ImageReader::with_format(Cursor::new(bytes), format);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_IMAGE_BYTES * 4);
+    r.limits(limits);
+    r.decode().map_err(|e| decode(e.to_string()))
 }
 
 /// A JPEG decoded in strict mode to 8-bit RGB: a truncated stream (no
