@@ -6,6 +6,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::method::{Gates, LocalizeOptions, Mode, RatioSet, SurfaceOptions};
 
+/// Parse TOML into `T` strictly: no coercion (a string is not a bool, a
+/// float is not an integer), unknown keys refused where `T` says so; the
+/// message names the line, the column and the key.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, String> {
+    toml::from_str(text).map_err(|e| e.to_string())
+}
+
 /// `[localize]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -105,8 +112,8 @@ impl PoseConfig {
                 self.detector
             ));
         }
-        if self.threads == 0 {
-            return Err("pose.threads must be ≥ 1".into());
+        if !(1..=64).contains(&self.threads) {
+            return Err(format!("pose.threads = {} not in [1, 64]", self.threads));
         }
         if !(0.0..=1.0).contains(&self.min_shoulder_confidence) {
             return Err("pose.min_shoulder_confidence must be in [0, 1]".into());
@@ -208,11 +215,7 @@ pub struct PleuraConfig {
 impl PleuraConfig {
     /// Parse TOML text and validate it.
     pub fn from_toml(text: &str) -> Result<Self, String> {
-        let cfg: Self = config::Config::builder()
-            .add_source(config::File::from_str(text, config::FileFormat::Toml))
-            .build()
-            .and_then(config::Config::try_deserialize)
-            .map_err(|e| e.to_string())?;
+        let cfg: Self = parse_toml(text)?;
         cfg.options(RatioSet::REFERENCE_DEFAULT)?;
         cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
         cfg.pose.validate().map_err(|e| format!("[pose]: {e}"))?;
@@ -324,6 +327,16 @@ mod tests {
             "[robot.checks]\nstop_decel_mps2 = 0.0\n",
             "[robot.checks.start_tolerance]\nposition_m = 0.5\nangle_deg = 1.0\n",
             "[robot]\nunknown = 1\n",
+            // No coercion: a string is not a bool, a float not an integer.
+            "[localize.surface]\nuse_roi = \"yes\"\n",
+            "[localize]\nthreads = 2.5\n",
+            "[localize]\nthreads = \"4\"\n",
+            "[pose]\nthreads = 100000\n",
+            // Safety limits that an edge value used to switch off.
+            "[motion.envelope]\nkeep_out_m = 0.0\n",
+            "[motion.approach]\nmax_localization_age_s = 1e12\n",
+            "[synth.cell]\ncamera_pullback_m = -100.0\n",
+            "[synth.cell]\ncamera_pullback_m = nan\n",
             "[pose]\nhead_direction_in_base = [0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
             "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",

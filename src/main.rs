@@ -65,7 +65,16 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .init();
-    let cli = Cli::parse();
+    // A usage error (an unknown flag, a number out of range, NaN) is exit
+    // 64 like a bad configuration; help and version are not errors.
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_CONFIG } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
     let cfg = match cmd::load_config(cli.config.as_deref()) {
         Ok(c) => c,
         Err(e) => {

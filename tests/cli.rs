@@ -351,6 +351,91 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
     ]);
     assert_exit(&none, 65);
     assert!(String::from_utf8_lossy(&none.stdout).contains("keypoints-nosuch.json"));
+
+    // Regressions of the documented exit codes.
+    // fit with every truth.json corrupt: 65, and no ratios written.
+    let bad = d.join("all-corrupt");
+    for case in ["s000-front", "s001-front"] {
+        let to = bad.join(case);
+        std::fs::create_dir_all(&to).expect("dir");
+        for f in std::fs::read_dir(set.join(case)).expect("ls") {
+            let f = f.expect("entry").path();
+            std::fs::copy(&f, to.join(f.file_name().expect("name"))).expect("copy");
+        }
+        std::fs::write(to.join("truth.json"), "{corrupt").expect("write");
+    }
+    let r2 = d.join("ratios-from-nothing.json");
+    let fit = pleura([
+        OsStr::new("fit"),
+        bad.as_os_str(),
+        OsStr::new("--out"),
+        r2.as_os_str(),
+    ]);
+    assert_exit(&fit, 65);
+    assert!(!r2.exists(), "starting ratios written as if fitted");
+    // eval of one subject: leave-one-out would train on nothing.
+    let one = d.join("one-subject");
+    for case in ["s000-front", "s000-side"] {
+        let to = one.join(case);
+        std::fs::create_dir_all(&to).expect("dir");
+        for f in std::fs::read_dir(set.join(case)).expect("ls") {
+            let f = f.expect("entry").path();
+            std::fs::copy(&f, to.join(f.file_name().expect("name"))).expect("copy");
+        }
+    }
+    let ev = pleura([OsStr::new("eval"), one.as_os_str()]);
+    assert_exit(&ev, 65);
+    assert!(String::from_utf8_lossy(&ev.stderr).contains("at least two subjects"));
+    // eval --out onto a file: refused before any work.
+    let file = d.join("a-file");
+    std::fs::write(&file, "x").expect("write");
+    let t = std::time::Instant::now();
+    let ev = pleura([
+        OsStr::new("eval"),
+        set.as_os_str(),
+        OsStr::new("--out"),
+        file.as_os_str(),
+    ]);
+    assert_exit(&ev, 64);
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(5),
+        "checked before the work"
+    );
+}
+
+#[test]
+fn numbers_out_of_range_are_usage_errors_exit_64() {
+    for args in [
+        vec![
+            "synth",
+            "--subjects",
+            "2",
+            "--first",
+            "18446744073709551615",
+            "--out",
+            "/tmp/x",
+        ],
+        vec!["synth", "--subjects", "0", "--out", "/tmp/x"],
+        vec!["sim-ur", "--seconds", "NaN"],
+        vec!["sim-ur", "--seconds", "-1"],
+        vec!["bench", "--runs", "0"],
+        vec!["eval", "/tmp", "--click-noise-px", "NaN"],
+        vec!["bench-eval", "--subjects", "1"],
+        vec!["localize", "--no-such-flag"],
+    ] {
+        let out = pleura(&args);
+        assert_exit(&out, 64);
+        assert!(
+            !String::from_utf8_lossy(&out.stderr).contains("panicked"),
+            "{args:?}"
+        );
+    }
+    // The fake controller listens on loopback only unless asked.
+    let out = pleura(["sim-ur", "--host", "0.0.0.0", "--seconds", "1"]);
+    assert_exit(&out, 64);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("loopback"));
+    // Help is not an error.
+    assert_exit(&pleura(["--help"]), 0);
 }
 
 #[test]

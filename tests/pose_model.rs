@@ -179,6 +179,15 @@ fn an_image_without_a_person_is_reported_not_guessed() {
     assert!(err.contains("no person found"), "{err}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert!(v["error"].as_str().is_some(), "{v}");
+    // `--box x,y,w,h` as the help writes it (it used not to parse) …
+    let p = png.to_str().expect("utf-8");
+    let out = pleura(&["pose", p, "--box", "10,20,200,150"]);
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
+    // … and a box that is not one is a usage error.
+    for bad in ["NaN,1,2,3", "1,2,3", "1,2,-3,4"] {
+        let out = pleura(&["pose", p, "--box", bad]);
+        assert_eq!(out.status.code(), Some(64), "{bad}: {}", text(&out));
+    }
 }
 
 #[test]

@@ -118,9 +118,11 @@ impl EnvelopeConfig {
         if self.reach_m <= 0.0 || self.reach_m > 0.5 {
             return Err(format!("reach_m = {} not in (0, 0.5] (UR3e)", self.reach_m));
         }
-        if self.keep_out_m < 0.0 || self.keep_out_m >= self.reach_m {
+        // The keep-out cannot be switched off: the arm must never work
+        // inside its own column (the UR3e's base is 64 mm in radius).
+        if self.keep_out_m < 0.05 || self.keep_out_m >= self.reach_m {
             return Err(format!(
-                "keep_out_m = {} not in [0, reach_m)",
+                "keep_out_m = {} not in [0.05, reach_m) (the arm's own column)",
                 self.keep_out_m
             ));
         }

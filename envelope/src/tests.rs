@@ -259,6 +259,11 @@ fn bad_configurations_are_rejected_not_clamped() {
             keep_out_m: 0.6,
             ..d
         },
+        // The keep-out cannot be switched off.
+        EnvelopeConfig {
+            keep_out_m: 0.0,
+            ..d
+        },
         EnvelopeConfig {
             cone_half_angle_rad: f64::NAN,
             ..d

@@ -15,8 +15,9 @@ pub struct Args {
     /// Capture folder; default: the real capture in ../shared/fixtures if
     /// present, else the project's own synthetic capture.
     pub capture: Option<PathBuf>,
-    #[arg(long, default_value_t = 20)]
-    pub runs: usize,
+    /// Timed runs, 1 to 10 000.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub runs: u32,
     #[arg(long)]
     pub mode: Option<Mode>,
 }
@@ -45,7 +46,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let dir = args.capture.clone().unwrap_or_else(default_capture);
     let capture = pleura_camera::read_capture(&dir).map_err(Failure::data)?;
     let scene = pleura::ingest::scene_from_capture(&capture);
-    let runs = args.runs.max(1);
+    let runs = args.runs as usize;
     let mut totals = Vec::with_capacity(runs);
     let mut last = None;
     for _ in 0..runs {

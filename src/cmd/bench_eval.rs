@@ -18,7 +18,8 @@ const GOAL_S: f64 = 60.0;
 
 #[derive(clap::Args)]
 pub struct Args {
-    #[arg(long, default_value_t = 300)]
+    /// Subjects, 2 to 10 000.
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(2..=10_000))]
     pub subjects: u64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,

@@ -21,8 +21,8 @@ pub struct Args {
     #[arg(default_value = "sim-fixtures/torso-01")]
     pub capture: PathBuf,
     /// Timed runs per model (after one warm-up).
-    #[arg(long, default_value_t = 10)]
-    pub runs: usize,
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub runs: u32,
     /// Models to time (comma-separated; default all configured).
     #[arg(long, value_delimiter = ',')]
     pub models: Vec<String>,
@@ -56,7 +56,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         let mut infer_ms = Vec::new();
         let mut failure = None;
         let mut no_person = 0usize;
-        for run in 0..=args.runs.max(1) {
+        for run in 0..=args.runs {
             let t = Instant::now();
             for (v, h) in capture.views.iter().zip(&hints) {
                 let t1 = Instant::now();

@@ -22,9 +22,9 @@ use super::Failure;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Trials.
-    #[arg(long, default_value_t = 20)]
-    pub runs: usize,
+    /// Trials, 1 to 1 000.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    pub runs: u32,
     /// Loopback address for the fake (its ports are fixed).
     #[arg(long, default_value = "127.0.0.41")]
     pub host: Ipv4Addr,
@@ -83,7 +83,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let mut lat = Vec::new();
     let mut call = Vec::new();
     let mut seed = 0x9e37_79b9_u64;
-    for i in 0..args.runs.max(1) {
+    for i in 0..args.runs {
         let s = robot.read_state().map_err(Failure::other)?;
         let from = ToolPose::from_pose6(&s.tcp_pose);
         let y = if i % 2 == 0 { 0.15 } else { -0.15 };

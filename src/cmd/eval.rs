@@ -14,7 +14,7 @@ pub struct Args {
     pub set: super::dataset::SetArgs,
     /// Simulated annotation noise on the truth pixels for the single- vs
     /// two-view comparison (px RMS per axis; use 0 for annotated data).
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(long, default_value_t = 1.5, value_parser = super::args::pixels)]
     pub click_noise_px: f64,
     /// Output folder (default `<DIR>/eval-<mode>-<keypoints>`).
     #[arg(long)]
@@ -187,12 +187,26 @@ pub fn write_outputs(
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
-    if !(args.click_noise_px >= 0.0 && args.click_noise_px <= 50.0) {
+    let opts = super::options(cfg, args.set.mode, None)?;
+    let label = args
+        .set
+        .keypoints
+        .clone()
+        .unwrap_or_else(|| "keypoints".to_owned());
+    let out = args.out.clone().unwrap_or_else(|| {
+        args.set
+            .dir
+            .join(format!("eval-{}-{}", opts.mode.name(), label))
+    });
+    // The output folder before the work, not after it.
+    if out.exists() && !out.is_dir() {
         return Err(Failure::config(anyhow::anyhow!(
-            "--click-noise-px must be in [0, 50]"
+            "--out {} exists and is not a folder",
+            out.display()
         )));
     }
-    let opts = super::options(cfg, args.set.mode, None)?;
+    std::fs::create_dir_all(&out)
+        .map_err(|e| Failure::config(anyhow::anyhow!("creating {}: {e}", out.display())))?;
     let solver = args
         .set
         .side_solver
@@ -210,18 +224,18 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             args.set.dir.display()
         )));
     }
+    let subjects: std::collections::BTreeSet<&str> =
+        loaded.cases.iter().map(|c| c.subject.as_str()).collect();
+    if subjects.len() < 2 {
+        // Leave-one-out of one subject trains on nothing.
+        return Err(Failure::data(anyhow::anyhow!(
+            "leave-one-out needs captures of at least two subjects; {} has {}",
+            args.set.dir.display(),
+            subjects.len()
+        )));
+    }
     let report = evaluate(&loaded.cases, &opts, solver);
     print_report(&report, loaded.skipped.len());
-    let label = args
-        .set
-        .keypoints
-        .clone()
-        .unwrap_or_else(|| "keypoints".to_owned());
-    let out = args.out.clone().unwrap_or_else(|| {
-        args.set
-            .dir
-            .join(format!("eval-{}-{}", opts.mode.name(), label))
-    });
     write_outputs(&out, &report, &loaded.skipped, &label)?;
     println!("wrote {}", out.display());
     Ok(0)

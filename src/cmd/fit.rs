@@ -55,15 +55,6 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         .set
         .side_solver
         .unwrap_or_else(|| SideSolver::for_mode(opts.mode));
-    let loaded = super::dataset::load(&args.set.dir, args.set.keypoints.as_deref(), &opts, 0.0)?;
-    super::eval::print_skipped(&loaded.skipped);
-    let samples: Vec<_> = loaded
-        .cases
-        .iter()
-        .flat_map(|c| case_samples(c, &opts))
-        .collect();
-    let rep = fit_ratios(&samples, &opts.ratios, solver);
-    print_fit(&rep);
     let out = args.out.clone().unwrap_or_else(|| {
         args.set.dir.join(format!(
             "ratios-{}-{}.json",
@@ -71,6 +62,35 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             args.set.keypoints.as_deref().unwrap_or("keypoints")
         ))
     });
+    if out.is_dir() {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--out {} is a folder; it names the ratios file to write",
+            out.display()
+        )));
+    }
+    let loaded = super::dataset::load(&args.set.dir, args.set.keypoints.as_deref(), &opts, 0.0)?;
+    super::eval::print_skipped(&loaded.skipped);
+    if loaded.cases.is_empty() {
+        // Writing the starting ratios as if fitted would be a silent
+        // wrong answer.
+        return Err(Failure::data(anyhow::anyhow!(
+            "no usable capture in {}: nothing to fit",
+            args.set.dir.display()
+        )));
+    }
+    let samples: Vec<_> = loaded
+        .cases
+        .iter()
+        .flat_map(|c| case_samples(c, &opts))
+        .collect();
+    if samples.is_empty() {
+        return Err(Failure::data(anyhow::anyhow!(
+            "no capture in {} gave a sample to fit (no placed keypoints with truth)",
+            args.set.dir.display()
+        )));
+    }
+    let rep = fit_ratios(&samples, &opts.ratios, solver);
+    print_fit(&rep);
     write(&out, &ratios_json(&rep.ratios))?;
     let report = out.with_extension("report.json");
     write(

@@ -1,5 +1,6 @@
 //! Subcommands of the `pleura` binary.
 
+pub mod args;
 pub mod bench;
 pub mod bench_eval;
 #[cfg(feature = "onnx")]

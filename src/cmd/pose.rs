@@ -36,8 +36,8 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     /// The person's box `x,y,w,h` in pixels (images only; default: the whole image).
-    #[arg(long, value_delimiter = ',', num_args = 4)]
-    pub r#box: Option<Vec<f64>>,
+    #[arg(long, value_parser = super::args::pixel_box, allow_hyphen_values = true)]
+    pub r#box: Option<[f64; 4]>,
 }
 
 /// The model directory: config, else the default (see
@@ -315,7 +315,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             rgb: img.into_raw(),
         };
         let hint = PersonHint {
-            bbox: args.r#box.as_ref().map(|b| [b[0], b[1], b[2], b[3]]),
+            bbox: args.r#box,
             ..PersonHint::default()
         };
         let (hint, warning) = detect(&worker, cfg, &color, hint);

@@ -23,17 +23,19 @@ pub struct Args {
     #[arg(long)]
     pub fault_plan: Option<PathBuf>,
     /// Stop after this many seconds (default: run until killed).
-    #[arg(long)]
+    #[arg(long, value_parser = super::args::seconds)]
     pub seconds: Option<f64>,
+    /// Listen on a non-loopback address (off by default: a fake controller
+    /// reachable from a network is a hazard).
+    #[arg(long)]
+    pub allow_non_loopback: bool,
 }
 
 /// Parse a fault plan file.
 pub fn read_fault_plan(path: &std::path::Path) -> anyhow::Result<FaultPlan> {
     let text = super::read_text_file(path, "fault plan")?;
-    config::Config::builder()
-        .add_source(config::File::from_str(&text, config::FileFormat::Toml))
-        .build()
-        .and_then(config::Config::try_deserialize)
+    pleura::config::parse_toml(&text)
+        .map_err(anyhow::Error::msg)
         .with_context(|| format!("fault plan {}", path.display()))
 }
 
@@ -42,9 +44,16 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
         Some(p) => read_fault_plan(p).map_err(Failure::config)?,
         None => FaultPlan::default(),
     };
+    if !args.host.is_loopback() && !args.allow_non_loopback {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--host {} is not a loopback address (add --allow-non-loopback to mean it)",
+            args.host
+        )));
+    }
     let fake = FakeUr::start(&FakeUrConfig {
         host: args.host,
         faults,
+        allow_non_loopback: args.allow_non_loopback,
         ..FakeUrConfig::default()
     })
     .with_context(|| format!("binding the fake controller's ports on {}", args.host))

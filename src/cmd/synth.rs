@@ -12,8 +12,8 @@ use super::Failure;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Number of subjects (each written in both postures).
-    #[arg(long, default_value_t = 30)]
+    /// Number of subjects (each written in both postures), 1 to 100 000.
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     pub subjects: u64,
     /// Seed: subject i of seed S is the same whatever --subjects says.
     #[arg(long, default_value_t = 1)]
@@ -21,8 +21,8 @@ pub struct Args {
     /// Output folder (one capture folder per subject and posture).
     #[arg(long)]
     pub out: PathBuf,
-    /// First subject index (to extend a set).
-    #[arg(long, default_value_t = 0)]
+    /// First subject index (to extend a set), at most 1 000 000.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     pub first: u64,
 }
 

@@ -72,13 +72,7 @@ impl RatioSet {
         let map: BTreeMap<String, [f64; 2]> = if text.trim_start().starts_with('{') {
             serde_json::from_str(text).map_err(|e| format!("not a JSON ratios file: {e}"))?
         } else {
-            let v: config::Value = config::Config::builder()
-                .add_source(config::File::from_str(text, config::FileFormat::Toml))
-                .build()
-                .map_err(|e| format!("not a TOML ratios file: {e}"))?
-                .try_deserialize()
-                .map_err(|e| format!("not a TOML ratios file: {e}"))?;
-            v.try_deserialize()
+            crate::config::parse_toml(text)
                 .map_err(|e| format!("ratios must map T1/T2/T4 to [r1, r2]: {e}"))?
         };
         let get = |k: &str| -> Result<Ratios, String> {

@@ -237,7 +237,9 @@ impl ApproachConfig {
         positive("max_depth_m", self.max_depth_m, 0.03)?;
         positive("transit_accel_mps2", self.transit_accel_mps2, 2.0)?;
         positive("approach_accel_mps2", self.approach_accel_mps2, 2.0)?;
-        positive("max_localization_age_s", self.max_localization_age_s, 600.0)?;
+        // The staleness check cannot be switched off: a patient breathes
+        // and moves; two minutes is the most any site may allow.
+        positive("max_localization_age_s", self.max_localization_age_s, 120.0)?;
         positive("hold_s", self.hold_s, 60.0)?;
         positive("phase_margin_s", self.phase_margin_s, 30.0)?;
         positive("stop_margin_s", self.stop_margin_s, 5.0)?;

@@ -188,7 +188,7 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
         // Random but valid configurations too.
         let cfg = EnvelopeConfig {
             reach_m: rng.uniform(0.3, 0.5),
-            keep_out_m: rng.uniform(0.0, 0.15),
+            keep_out_m: rng.uniform(0.05, 0.15),
             cone_half_angle_rad: rng.uniform(1.0, 30.0).to_radians(),
             shoulder_height_m: rng.uniform(0.0, 0.2),
             ..EnvelopeConfig::default()

@@ -110,6 +110,58 @@ impl Default for Cell {
 }
 
 impl Cell {
+    /// Check the numbers and that every camera, pulled back, still looks
+    /// down on the patient from above.
+    pub fn validate(&self) -> Result<(), String> {
+        let c = "synth.cell";
+        if !(0.0..=2.0).contains(&self.camera_pullback_m) {
+            return Err(format!(
+                "{c}.camera_pullback_m = {} not in [0, 2] m",
+                self.camera_pullback_m
+            ));
+        }
+        if !self.patient_yaw_deg.is_finite() || self.patient_yaw_deg.abs() > 360.0 {
+            return Err(format!(
+                "{c}.patient_yaw_deg = {} not in [-360, 360]",
+                self.patient_yaw_deg
+            ));
+        }
+        if !(0.1..=1.0).contains(&self.stretcher_half_width_m) {
+            return Err(format!(
+                "{c}.stretcher_half_width_m = {} not in [0.1, 1] m",
+                self.stretcher_half_width_m
+            ));
+        }
+        if !(0.1..=3.0).contains(&self.floor_below_m) {
+            return Err(format!(
+                "{c}.floor_below_m = {} not in [0.1, 3] m",
+                self.floor_below_m
+            ));
+        }
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !finite(&self.patient_origin_in_base) || !finite(&self.light_in_base) {
+            return Err(format!(
+                "{c}: patient_origin_in_base and light_in_base must be finite"
+            ));
+        }
+        if self.light_in_base.iter().all(|v| *v == 0.0) {
+            return Err(format!("{c}.light_in_base must not be zero"));
+        }
+        for cam in &self.cameras {
+            let m = self.camera_pose(cam);
+            let above = m[(2, 3)] - self.patient_origin_in_base[2];
+            let down = m[(2, 2)];
+            if !(0.2..=3.0).contains(&above) || down > -0.5 {
+                return Err(format!(
+                    "{c}: camera {} would be {above:.2} m above the stretcher looking {} (it must look down from 0.2 to 3 m above)",
+                    cam.name,
+                    if down > -0.5 { "sideways or up" } else { "down" }
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// A camera's colour pose after the pull-back.
     #[must_use]
     pub fn camera_pose(&self, c: &SynthCamera) -> Matrix4<f64> {
@@ -180,6 +232,7 @@ impl SynthConfig {
                 ));
             }
         }
+        self.cell.validate()?;
         for m in &self.pose_models {
             m.validate()?;
         }

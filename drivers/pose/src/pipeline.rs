@@ -160,7 +160,7 @@ pub fn estimate(
         }
     };
     let _ = t;
-    let keypoints = to_coco(spec.keypoints, &model_points);
+    let keypoints = outside_unseen(to_coco(spec.keypoints, &model_points), &image);
     clock
         .ms
         .insert("total".into(), start.elapsed().as_secs_f64() * 1e3);
@@ -174,9 +174,47 @@ pub fn estimate(
     })
 }
 
+/// A keypoint the model places outside the image was not seen, whatever
+/// confidence it gives it (BlazePose extrapolates off-image joints with
+/// high visibility; on a blank image with a box it "found" shoulders above
+/// the top edge at 0.7): its confidence becomes 0, its position is kept
+/// for diagnostics.
+fn outside_unseen(mut kp: Vec<[f64; 3]>, image: &RgbImage<'_>) -> Vec<[f64; 3]> {
+    let (w, h) = (f64::from(image.width), f64::from(image.height));
+    for p in &mut kp {
+        if !(p[0] >= 0.0 && p[0] < w && p[1] >= 0.0 && p[1] < h) {
+            p[2] = 0.0;
+        }
+    }
+    kp
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn keypoints_outside_the_image_are_not_seen() {
+        let rgb = vec![0u8; 4 * 3 * 3];
+        let img = RgbImage {
+            width: 4,
+            height: 3,
+            rgb: &rgb,
+        };
+        let kp = outside_unseen(
+            vec![
+                [1.0, 1.0, 0.9],
+                [-0.5, 1.0, 0.9],
+                [1.0, 3.0, 0.8],
+                [f64::NAN, 1.0, 0.7],
+                [3.9, 2.9, 0.6],
+            ],
+            &img,
+        );
+        let conf: Vec<f64> = kp.iter().map(|p| p[2]).collect();
+        assert_eq!(conf, [0.9, 0.0, 0.0, 0.0, 0.6]);
+        assert!((kp[1][0] + 0.5).abs() < 1e-12, "position kept");
+    }
 
     /// An engine that answers with fixed outputs and counts its runs.
     struct Fixed(Vec<Output>, usize);
@@ -295,6 +333,9 @@ mod tests {
         data[33 * 5 + 1] = 128.0;
         data[34 * 5] = 128.0;
         data[34 * 5 + 1] = 64.0;
+        // The left shoulder at the crop's centre (inside the image).
+        data[11 * 5] = 128.0;
+        data[11 * 5 + 1] = 128.0;
         data[11 * 5 + 3] = 10.0;
         let outs = vec![
             Output {

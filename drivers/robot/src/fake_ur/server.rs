@@ -39,6 +39,9 @@ pub struct FakeUrConfig {
     pub version: [u32; 4],
     pub serial: String,
     pub tick_s: f64,
+    /// Listen on an address other than loopback (a fake controller on a
+    /// network is a hazard: off unless asked for).
+    pub allow_non_loopback: bool,
 }
 
 impl Default for FakeUrConfig {
@@ -55,6 +58,7 @@ impl Default for FakeUrConfig {
             version: [5, 11, 1, 108_318],
             serial: "20235500001".into(),
             tick_s: 0.002,
+            allow_non_loopback: false,
         }
     }
 }
@@ -111,6 +115,21 @@ fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> std::io::Result<JoinH
 impl FakeUr {
     /// Bind the three ports and start.
     pub fn start(cfg: &FakeUrConfig) -> std::io::Result<Self> {
+        if !cfg.host.is_loopback() && !cfg.allow_non_loopback {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!(
+                    "{} is not a loopback address (the fake controller listens on loopback only unless allowed)",
+                    cfg.host
+                ),
+            ));
+        }
+        if !(cfg.tick_s.is_finite() && cfg.tick_s > 0.0 && cfg.tick_s <= 0.1) {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("tick_s = {} not in (0, 0.1]", cfg.tick_s),
+            ));
+        }
         let shared = Arc::new(Shared {
             ctrl: Mutex::new(Controller::new(
                 cfg.start_pose,
