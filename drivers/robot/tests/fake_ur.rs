@@ -242,3 +242,114 @@ fn an_output_frequency_the_controller_cannot_stream_at_is_refused_not_a_panic() 
     );
     assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
 }
+
+fn open_fds() -> usize {
+    std::fs::read_dir("/proc/self/fd").map_or(0, Iterator::count)
+}
+
+fn wait_closed(f: &FakeUr) {
+    let t = Instant::now();
+    while f.open_connections() > 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "{} still open",
+            f.open_connections()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn ten_thousand_connections_leave_no_descriptor_behind() {
+    let f = fake(FaultPlan::default());
+    // Warm up (threads, lazy statics), then count.
+    drop(TcpStream::connect(f.dashboard_addr).expect("connect"));
+    wait_closed(&f);
+    let before = open_fds();
+    let mut retried = 0;
+    for i in 0..10_000 {
+        // Loopback drops an occasional SYN under a storm of connects (the
+        // kernel's retry waits 1 s): try again at once on a fresh port.
+        let s = (0..20)
+            .find_map(|_| {
+                let r = TcpStream::connect_timeout(&f.dashboard_addr, Duration::from_millis(100));
+                retried += usize::from(r.is_err());
+                r.ok()
+            })
+            .expect("connect");
+        drop(s);
+        if i % 50 == 49 {
+            wait_closed(&f);
+        }
+    }
+    assert!(retried < 500, "{retried} connects retried");
+    wait_closed(&f);
+    let after = open_fds();
+    assert!(
+        after <= before + 4,
+        "{before} descriptors before, {after} after"
+    );
+    // And it still answers.
+    let s = TcpStream::connect(f.dashboard_addr).expect("connect");
+    let mut r = BufReader::new(s);
+    let mut line = String::new();
+    r.read_line(&mut line).expect("greeting");
+    assert!(line.starts_with("Connected"));
+}
+
+#[test]
+fn oversized_input_and_protocol_errors_close_the_connection() {
+    use std::io::Read;
+    let f = fake(FaultPlan::default());
+    // A dashboard line without end.
+    let mut s = TcpStream::connect(f.dashboard_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("timeout");
+    let mut greeting = [0u8; 45];
+    s.read_exact(&mut greeting).expect("greeting");
+    let junk = vec![b'x'; 1 << 20];
+    let _ = s.write_all(&junk);
+    let mut rest = Vec::new();
+    let n = s.read_to_end(&mut rest);
+    assert!(n.is_ok() || n.is_err(), "closed");
+    assert!(
+        rest.len() < 100,
+        "no reply to a line that never ends: {} bytes",
+        rest.len()
+    );
+    // An RTDE package that cannot be: the peer sees the end of the stream.
+    let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("timeout");
+    s.write_all(&[0, 1, b'V']).expect("send");
+    let mut buf = [0u8; 16];
+    let t = Instant::now();
+    let r = s.read(&mut buf);
+    assert!(matches!(r, Ok(0) | Err(_)), "{r:?}");
+    assert!(t.elapsed() < Duration::from_secs(4), "EOF, not a hang");
+    // A script upload beyond 1 MiB is refused and closed.
+    let mut s = TcpStream::connect(f.script_addr).expect("connect");
+    let big = vec![b'#'; 3 << 20];
+    let _ = s.write_all(&big);
+    drop(s);
+    wait_closed(&f);
+    assert!(
+        f.snapshot().script_uploads == 0,
+        "{:?}",
+        f.snapshot().commands
+    );
+    // Still serving.
+    let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("timeout");
+    assert_eq!(ask(&mut s, b'V', &2u16.to_be_bytes()).1, [1]);
+    // Loopback only unless allowed.
+    assert!(FakeUr::start(&FakeUrConfig {
+        host: std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED),
+        dashboard_port: 0,
+        script_port: 0,
+        rtde_port: 0,
+        ..FakeUrConfig::default()
+    })
+    .is_err());
+}

@@ -22,6 +22,10 @@ pub const SAFETY_PROTECTIVE_STOP: i32 = 3;
 pub const SAFETY_ROBOT_EMERGENCY_STOP: i32 = 7;
 /// `robot_mode` RUNNING.
 pub const ROBOT_MODE_RUNNING: i32 = 7;
+/// Commands kept in the log.
+const MAX_LOG: usize = 100_000;
+/// Text messages waiting for a streaming client.
+const MAX_MESSAGES: usize = 64;
 
 /// What tests and the CLI can read at once.
 #[derive(Debug, Clone, PartialEq)]
@@ -139,8 +143,21 @@ impl Controller {
 
     pub(crate) fn log(&mut self, s: String) {
         tracing::info!(target: "fake_ur", "{s}");
-        self.commands.push(s);
-        self.command_instants.push(std::time::Instant::now());
+        // Bounded: a client that floods the dashboard cannot grow it
+        // without end (the first entries are what tests read).
+        if self.commands.len() < MAX_LOG {
+            self.commands.push(s);
+            self.command_instants.push(std::time::Instant::now());
+        }
+    }
+
+    /// Queue a text message for the RTDE clients (the oldest dropped when
+    /// nobody reads them).
+    pub(crate) fn message(&mut self, m: String) {
+        if self.messages.len() >= MAX_MESSAGES {
+            self.messages.remove(0);
+        }
+        self.messages.push(m);
     }
 
     /// The program stops (the control script ends): the arm decelerates.
@@ -172,8 +189,7 @@ impl Controller {
         self.script_uploads += 1;
         if self.faults.refuse_program {
             self.log(format!("script of {bytes} bytes refused (fault plan)"));
-            self.messages
-                .push("Program refused by the fault plan".into());
+            self.message("Program refused by the fault plan".into());
             return;
         }
         if self.safety_mode != SAFETY_NORMAL {
@@ -192,7 +208,8 @@ impl Controller {
     /// A dashboard command; returns the reply line.
     pub(crate) fn dashboard(&mut self, line: &str, serial: &str, version: &str) -> String {
         let l = line.trim();
-        self.log(format!("dashboard {l:?}"));
+        let shown: String = l.chars().take(80).collect();
+        self.log(format!("dashboard {shown:?}"));
         match l {
             "PolyscopeVersion" => format!("URSoftware {version} (Mar 17 2022)"),
             "get serial number" => serial.to_string(),

@@ -251,8 +251,7 @@ impl Controller {
         };
         if let Err(why) = ik {
             // As the real controller: the program stops on an unreachable target.
-            self.messages
-                .push(format!("Inverse kinematics failed: {why}"));
+            self.message(format!("Inverse kinematics failed: {why}"));
             self.stop_program(&format!("moveL target unreachable ({why})"));
             return;
         }

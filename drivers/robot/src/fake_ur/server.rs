@@ -2,9 +2,10 @@
 //! thread per connection (plus one streaming thread per RTDE connection),
 //! and the physics thread ticking the controller every 2 ms. All named.
 
+use std::collections::HashMap;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{IpAddr, Ipv4Addr, Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -63,11 +64,44 @@ impl Default for FakeUrConfig {
     }
 }
 
+/// Connections open at once, all ports together; more are closed on accept.
+pub const MAX_CONNECTIONS: usize = 32;
+/// Longest dashboard line (bytes); a longer one closes the connection.
+pub const MAX_DASHBOARD_LINE: u64 = 4096;
+/// Largest script upload (bytes; ur_rtde's is 42 KiB).
+pub const MAX_SCRIPT_BYTES: usize = 1 << 20;
+/// Recipes one RTDE connection may set up (ur_rtde sets up about 20).
+pub const MAX_RECIPES: usize = 64;
+
 struct Shared {
     ctrl: Mutex<Controller>,
     changed: Condvar,
     quit: AtomicBool,
-    streams: Mutex<Vec<TcpStream>>,
+    /// The open connections, so a fault or a shutdown can cut them.
+    streams: Mutex<HashMap<u64, TcpStream>>,
+    next_id: AtomicU64,
+}
+
+/// A tracked connection: closing it (the handler's end, an error
+/// included) removes it and shuts the socket, so the peer sees EOF and
+/// the descriptor is released.
+struct Tracked<'a> {
+    sh: &'a Shared,
+    id: u64,
+}
+
+impl Drop for Tracked<'_> {
+    fn drop(&mut self) {
+        let s = self
+            .sh
+            .streams
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .remove(&self.id);
+        if let Some(s) = s {
+            let _ = s.shutdown(Shutdown::Both);
+        }
+    }
 }
 
 impl Shared {
@@ -77,13 +111,26 @@ impl Shared {
             .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
-    fn track(&self, s: &TcpStream) {
-        if let Ok(c) = s.try_clone() {
-            self.streams
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner)
-                .push(c);
+    /// Track a connection; `None` when too many are open.
+    fn track(&self, s: &TcpStream) -> Option<u64> {
+        let mut m = self
+            .streams
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if m.len() >= MAX_CONNECTIONS {
+            return None;
         }
+        let c = s.try_clone().ok()?;
+        let id = self.next_id.fetch_add(1, Ordering::SeqCst);
+        m.insert(id, c);
+        Some(id)
+    }
+
+    fn open_connections(&self) -> usize {
+        self.streams
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .len()
     }
 
     fn cut_all(&self) {
@@ -91,7 +138,7 @@ impl Shared {
             .streams
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .drain(..)
+            .values()
         {
             let _ = s.shutdown(Shutdown::Both);
         }
@@ -139,7 +186,8 @@ impl FakeUr {
             )),
             changed: Condvar::new(),
             quit: AtomicBool::new(false),
-            streams: Mutex::new(Vec::new()),
+            streams: Mutex::new(HashMap::new()),
+            next_id: AtomicU64::new(0),
         });
         let bind = |port| TcpListener::bind(SocketAddr::new(cfg.host, port));
         let (dash, script, rtde) = (
@@ -160,7 +208,9 @@ impl FakeUr {
             cfg.version[0], cfg.version[1], cfg.version[2], cfg.version[3]
         );
         for (listener, kind) in [(dash, "dashboard"), (script, "script"), (rtde, "rtde")] {
-            listener.set_nonblocking(true)?;
+            // Blocking accepts (a polling loop with sleeps let the backlog
+            // overflow under a burst of connects: 1 s SYN retries); `Drop`
+            // wakes each acceptor with a connection of its own.
             let sh = shared.clone();
             let (version, serial, ver) = (version.clone(), cfg.serial.clone(), cfg.version);
             threads.push(spawn(&format!("fake-ur-{kind}"), move || {
@@ -211,11 +261,20 @@ impl FakeUr {
     pub fn set_faults(&self, f: FaultPlan) {
         self.shared.lock().faults = f;
     }
+
+    /// Connections open now (all ports).
+    #[must_use]
+    pub fn open_connections(&self) -> usize {
+        self.shared.open_connections()
+    }
 }
 
 impl Drop for FakeUr {
     fn drop(&mut self) {
         self.shared.quit.store(true, Ordering::SeqCst);
+        for a in [self.dashboard_addr, self.script_addr, self.rtde_addr] {
+            let _ = TcpStream::connect_timeout(&a, Duration::from_millis(200));
+        }
         self.shared.cut_all();
         for t in self.threads.drain(..) {
             let _ = t.join();
@@ -255,26 +314,38 @@ fn accept_loop(
     while !sh.quit.load(Ordering::SeqCst) {
         match l.accept() {
             Ok((s, _)) => {
+                if sh.quit.load(Ordering::SeqCst) {
+                    break;
+                }
                 if sh.lock().offline {
                     let _ = s.shutdown(Shutdown::Both);
                     continue;
                 }
                 let _ = s.set_nonblocking(false);
                 let _ = s.set_nodelay(true);
-                sh.track(&s);
-                let sh = sh.clone();
+                let Some(id) = sh.track(&s) else {
+                    tracing::warn!(target: "fake_ur", "{kind}: {MAX_CONNECTIONS} connections open; refused");
+                    let _ = s.shutdown(Shutdown::Both);
+                    continue;
+                };
+                let conn = sh.clone();
                 let (version, serial) = (version.to_string(), serial.to_string());
-                let _ = spawn(&format!("fake-ur-{kind}-conn"), move || {
-                    let _ = match kind {
-                        "dashboard" => dashboard(s, &sh, &version, &serial),
-                        "script" => script(s, &sh),
-                        _ => rtde(s, &sh, ver),
+                let spawned = spawn(&format!("fake-ur-{kind}-conn"), move || {
+                    let _tracked = Tracked { sh: &conn, id };
+                    let r = match kind {
+                        "dashboard" => dashboard(s, &conn, &version, &serial),
+                        "script" => script(s, &conn),
+                        _ => rtde(s, &conn, ver),
                     };
+                    if let Err(e) = r {
+                        tracing::debug!(target: "fake_ur", "{kind} connection closed: {e}");
+                    }
                 });
+                if spawned.is_err() {
+                    drop(Tracked { sh, id });
+                }
             }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(2));
-            }
+            // Out of descriptors or a transient error: back off a little.
             Err(_) => std::thread::sleep(Duration::from_millis(10)),
         }
     }
@@ -283,13 +354,32 @@ fn accept_loop(
 fn dashboard(s: TcpStream, sh: &Shared, version: &str, serial: &str) -> std::io::Result<()> {
     let mut w = s.try_clone()?;
     w.write_all(b"Connected: Universal Robots Dashboard Server\n")?;
-    for line in BufReader::new(s).lines() {
-        let line = line?;
-        let reply = sh.lock().dashboard(&line, serial, version);
+    let mut r = BufReader::new(s);
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        let n = r
+            .by_ref()
+            .take(MAX_DASHBOARD_LINE)
+            .read_until(b'\n', &mut line)?;
+        if n == 0 {
+            return Ok(());
+        }
+        if line.last() != Some(&b'\n') {
+            if n as u64 >= MAX_DASHBOARD_LINE {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("dashboard line longer than {MAX_DASHBOARD_LINE} bytes"),
+                ));
+            }
+            // The peer closed mid-line.
+            return Ok(());
+        }
+        let text = String::from_utf8_lossy(&line);
+        let reply = sh.lock().dashboard(&text, serial, version);
         w.write_all(reply.as_bytes())?;
         w.write_all(b"\n")?;
     }
-    Ok(())
 }
 
 fn script(mut s: TcpStream, sh: &Shared) -> std::io::Result<()> {
@@ -300,7 +390,15 @@ fn script(mut s: TcpStream, sh: &Shared) -> std::io::Result<()> {
     loop {
         match s.read(&mut chunk) {
             Ok(0) => break,
-            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Ok(n) => {
+                if buf.len() + n > MAX_SCRIPT_BYTES {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidData,
+                        format!("script larger than {MAX_SCRIPT_BYTES} bytes"),
+                    ));
+                }
+                buf.extend_from_slice(&chunk[..n]);
+            }
             Err(e)
                 if matches!(
                     e.kind(),
@@ -376,7 +474,11 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
                 }
             }
             wire::SETUP_INPUTS => {
-                let (reply, recipe) = negotiate(&p, input_type, &mut next_input_id);
+                let (mut reply, mut recipe) = negotiate(&p, input_type, &mut next_input_id);
+                if inputs.len() >= MAX_RECIPES {
+                    reply[0] = 0;
+                    recipe = None;
+                }
                 send(kind, &reply)?;
                 if let Some(recipe) = recipe {
                     tracing::debug!(target: "fake_ur", id = reply[0], ?recipe, "input recipe");
