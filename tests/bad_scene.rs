@@ -152,3 +152,61 @@ fn invalid_options_are_rejected() {
         Err(LocalizeError::Options(_))
     ));
 }
+
+#[test]
+fn a_view_without_usable_depth_is_reported_and_targets_say_one_view_saw_them() {
+    // Regression: an all-zero or absurdly scaled depth view was fused from
+    // the other view alone with no word.
+    for (what, spoil) in [
+        (
+            "zero",
+            Box::new(|v: &mut pleura::scene::SceneView| v.depth_raw.fill(0))
+                as Box<dyn Fn(&mut pleura::scene::SceneView)>,
+        ),
+        (
+            "scale",
+            Box::new(|v: &mut pleura::scene::SceneView| v.depth_scale_m = 1.0),
+        ),
+    ] {
+        let mut s = scene();
+        spoil(&mut s.views[1]);
+        let loc = run(&s).expect("localizes from the other view");
+        let cam1 = loc
+            .surface
+            .views
+            .iter()
+            .find(|v| v.view == "cam1")
+            .expect("counted");
+        assert_eq!(cam1.used, 0, "{what}: {cam1:?}");
+        if what == "scale" {
+            assert_eq!(cam1.out_of_range, cam1.valid, "{cam1:?}");
+            assert!(cam1.valid > 0);
+        }
+        assert!(
+            loc.warnings
+                .iter()
+                .any(|w| w.starts_with("cam1: only 0.0 % of its depth pixels were fused")),
+            "{what}: {:?}",
+            loc.warnings
+        );
+        let cam0 = &loc.surface.views[0];
+        assert!(cam0.used_fraction > 0.5, "{cam0:?}");
+        for (name, t) in &loc.targets {
+            if t.position_in_base.is_some() {
+                assert_eq!(t.seen_by, ["cam0"], "{what} {name}");
+                assert!(
+                    t.warnings.iter().any(|w| w.contains("seen by cam0 only")),
+                    "{what} {name}: {:?}",
+                    t.warnings
+                );
+            }
+        }
+    }
+    // Both views healthy: seen by both, no warning.
+    let loc = run(&scene()).expect("localizes");
+    assert!(loc.targets.values().all(|t| t.seen_by.len() == 2));
+    assert!(loc
+        .warnings
+        .iter()
+        .all(|w| !w.contains("depth pixels were fused")));
+}

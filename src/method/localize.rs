@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use nalgebra::{Matrix3, Point2, Point3, Vector3};
 use serde::Serialize;
 
+use super::coverage::{depth_warnings, view_depth, views_seeing};
 use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
 use super::options::{LocalizeOptions, Mode};
 use super::refusal::TargetRefusal;
@@ -82,6 +83,8 @@ pub struct TargetResult {
     pub nn_xy_distance_m: Option<f64>,
     /// Where the target lands in each colour image (x right, y down).
     pub pixels: BTreeMap<String, [f64; 2]>,
+    /// The views whose depth sees the surface at the target.
+    pub seen_by: Vec<String>,
     pub intermediate: Option<Intermediate>,
     pub warnings: Vec<String>,
 }
@@ -99,6 +102,10 @@ pub struct Localization {
     pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,
 }
+
+/// A view sees a target's surface when its depth there is within this of
+/// the target's depth (m): a few D415 noise widths at arm's length.
+const SEEN_TOL_M: f64 = 0.02;
 
 fn arr(p: &Point3<f64>) -> [f64; 3] {
     [p.x, p.y, p.z]
@@ -165,6 +172,8 @@ pub struct Prepared {
     pub surface: Surface,
     /// Depth-sensor origins in the base frame (anterior = towards them).
     pub viewpoints: Vec<Point3<f64>>,
+    /// The depth sensors' poses (base from depth).
+    pub base_from_depth: Vec<nalgebra::Matrix4<f64>>,
     pub warnings: Vec<String>,
     /// Stage durations, when the caller injected a clock.
     pub timing_ms: BTreeMap<String, f64>,
@@ -243,7 +252,7 @@ pub fn prepare_timed(
         }
         roi
     };
-    let surface = build_surface(
+    let mut surface = build_surface(
         scene,
         &poses,
         opts.mode,
@@ -252,6 +261,16 @@ pub fn prepare_timed(
         opts.threads,
         watch,
     )?;
+    surface.stats.views = view_depth(
+        scene,
+        opts.gates.depth_range_m,
+        opts.surface.tsdf.depth_trunc_m,
+    );
+    let depth_problems = depth_warnings(&surface.stats.views, opts.gates.min_view_depth_fraction);
+    for w in &depth_problems {
+        tracing::warn!("{w}");
+    }
+    warnings.extend(depth_problems);
     for (k, v) in &surface.stats.timing_ms {
         timing.insert(k.clone(), *v);
     }
@@ -270,6 +289,7 @@ pub fn prepare_timed(
         keypoints,
         surface,
         viewpoints,
+        base_from_depth: poses,
         warnings,
         timing_ms: timing,
     })
@@ -295,15 +315,11 @@ pub fn finish_timed(
     let mut timing = prepared.timing_ms.clone();
     let mut targets = BTreeMap::new();
     for name in target_names(prepared.mode, prepared.posture) {
-        let t = compute_target(
+        let t = compute_target(name, prepared, scene, opts).sealed(
             name,
-            &prepared.keypoints,
-            &prepared.surface,
-            &prepared.viewpoints,
-            scene,
-            opts,
-        )
-        .sealed(name, prepared.mode, scene.captured_at_s);
+            prepared.mode,
+            scene.captured_at_s,
+        );
         targets.insert(name.to_owned(), t);
     }
     if let Some(t_targets) = watch.since_ms(t4) {
@@ -459,6 +475,7 @@ impl TargetResult {
             probe_pose: None,
             nn_xy_distance_m: None,
             pixels: BTreeMap::new(),
+            seen_by: Vec::new(),
             intermediate: None,
             warnings: Vec::new(),
         }
@@ -488,12 +505,12 @@ impl TargetResult {
 
 fn compute_target(
     name: &str,
-    keypoints: &BTreeMap<&'static str, KeypointResult>,
-    surface: &Surface,
-    viewpoints: &[Point3<f64>],
+    prepared: &Prepared,
     scene: &Scene,
     opts: &LocalizeOptions,
 ) -> TargetResult {
+    let keypoints = &prepared.keypoints;
+    let viewpoints = &prepared.viewpoints;
     let paper = opts.mode == Mode::Paper;
     let (ja, jb) = target_inputs(name);
     let inputs = [ja.name(), jb.name()];
@@ -575,7 +592,7 @@ fn compute_target(
             },
         );
     };
-    place_on_surface(&m, ratios, inputs, surface, scene, opts, cranial, warnings)
+    place_on_surface(&m, ratios, inputs, prepared, scene, opts, cranial, warnings)
 }
 
 /// Default mode's t2 direction (caudal for T1/T2, medial for T4) and the
@@ -623,12 +640,13 @@ fn place_on_surface(
     m: &ModelTrace,
     ratios: [f64; 2],
     inputs: [&'static str; 2],
-    surface: &Surface,
+    prepared: &Prepared,
     scene: &Scene,
     opts: &LocalizeOptions,
     cranial: Option<Vector3<f64>>,
     mut warnings: Vec<String>,
 ) -> TargetResult {
+    let surface = &prepared.surface;
     let paper = opts.mode == Mode::Paper;
     let mut t = TargetResult::unplaced(ratios, inputs);
     t.position_before_nn = Some(arr(&m.target));
@@ -645,6 +663,20 @@ fn place_on_surface(
     };
     let pos = Point3::new(m.target.x, m.target.y, hit.z);
     t.position_in_base = Some(arr(&pos));
+    if let Some(seen) = views_seeing(&pos, scene, &prepared.base_from_depth, SEEN_TOL_M) {
+        if !paper {
+            match seen.len() {
+                0 => warnings
+                    .push("no view's depth sees the surface here (it was interpolated)".into()),
+                1 => warnings.push(format!(
+                    "the surface here was seen by {} only: a single view's depth",
+                    seen[0]
+                )),
+                _ => {}
+            }
+        }
+        t.seen_by = seen;
+    }
     t.nn_point_in_base = Some(arr(&hit.point));
     t.normal_in_base = Some(varr(&hit.query_normal));
     t.nn_xy_distance_m = Some(hit.xy_distance_m);

@@ -4,6 +4,7 @@
 //! Pure: takes a [`crate::scene::Scene`] and options, returns a
 //! [`localize::Localization`]. No I/O, no async, no hardware.
 
+pub mod coverage;
 pub mod keypoints;
 pub mod localize;
 pub mod options;

@@ -67,6 +67,13 @@ pub struct Gates {
     /// population every scan target lies above that; a target beyond the
     /// body's edge lands on the stretcher ≈ 0.2 m lower).
     pub max_target_drop_m: f64,
+    /// A view that fused less than this fraction of its depth pixels is
+    /// reported (default 0.2: the torso alone covers more of a D415 view).
+    pub min_view_depth_fraction: f64,
+    /// The depth sensor's range, metres (default `[0.16, 10]`: the D415's
+    /// minimum Z at its lowest resolution, its ideal maximum); samples
+    /// outside are counted and not fused.
+    pub depth_range_m: [f64; 2],
 }
 
 impl Default for Gates {
@@ -77,6 +84,8 @@ impl Default for Gates {
             max_nn_xy_m: 0.01,
             max_depth_correction_m: 0.25,
             max_target_drop_m: 0.10,
+            min_view_depth_fraction: 0.2,
+            depth_range_m: [0.16, 10.0],
         }
     }
 }
@@ -153,7 +162,17 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 12] = [
+        let checks: [(bool, &str); 14] = [
+            (
+                (0.0..=1.0).contains(&g.min_view_depth_fraction),
+                "gates.min_view_depth_fraction must be in [0, 1]",
+            ),
+            (
+                g.depth_range_m[0] >= 0.0
+                    && g.depth_range_m[0] < g.depth_range_m[1]
+                    && g.depth_range_m[1] <= 20.0,
+                "gates.depth_range_m must be [min, max] with 0 ≤ min < max ≤ 20",
+            ),
             (
                 s.roi_below_m >= 0.03 && s.roi_below_m <= 2.0,
                 "surface.roi_below_m must be in [0.03, 2]",

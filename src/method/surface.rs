@@ -39,6 +39,8 @@ pub struct SurfaceStats {
     pub roi: Option<[f64; 6]>,
     /// Stage durations, when the caller injected a clock.
     pub timing_ms: Vec<(String, f64)>,
+    /// What each view's depth gave.
+    pub views: Vec<super::coverage::ViewDepth>,
 }
 
 /// Result of a planar nearest-neighbour lookup.
@@ -176,6 +178,7 @@ pub fn build_surface(
         points: points.len(),
         roi: roi.map(|b| [b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]]),
         timing_ms: timing,
+        views: Vec::new(),
     };
     Ok(Surface {
         points,
