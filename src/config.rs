@@ -60,8 +60,6 @@ pub struct PoseConfig {
     pub threads: usize,
     /// Both shoulders must be seen with this confidence.
     pub min_shoulder_confidence: f64,
-    /// Feet → head in the robot base frame; empty = the image's up.
-    pub head_direction_in_base: Vec<f64>,
     pub models: Vec<pleura_pose::spec::ModelSpec>,
 }
 
@@ -76,7 +74,6 @@ impl Default for PoseConfig {
             cuda_device: 0,
             threads: 2,
             min_shoulder_confidence: 0.3,
-            head_direction_in_base: Vec::new(),
             models: vec![
                 pleura_pose::spec::ModelSpec::blazepose("blazepose-heavy", "blazepose_heavy.onnx"),
                 pleura_pose::spec::ModelSpec::blazepose("blazepose-full", "blazepose_full.onnx"),
@@ -118,12 +115,28 @@ impl PoseConfig {
         if !(0.0..=1.0).contains(&self.min_shoulder_confidence) {
             return Err("pose.min_shoulder_confidence must be in [0, 1]".into());
         }
+        Ok(())
+    }
+}
+
+/// `[cell]`: how the cell is set up around the patient.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CellConfig {
+    /// Where the patient's head lies on the bed, robot base frame (feet →
+    /// head); empty = unknown. The strongest evidence of laterality, and
+    /// the pose model's crop orientation.
+    pub head_direction_in_base: Vec<f64>,
+}
+
+impl CellConfig {
+    pub fn validate(&self) -> Result<(), String> {
         if !(self.head_direction_in_base.is_empty()
             || (self.head_direction_in_base.len() == 3
                 && self.head_direction_in_base.iter().any(|v| *v != 0.0)
                 && self.head_direction_in_base.iter().all(|v| v.is_finite())))
         {
-            return Err("pose.head_direction_in_base must be empty or a non-zero [x, y, z]".into());
+            return Err("cell.head_direction_in_base must be empty or a non-zero [x, y, z]".into());
         }
         Ok(())
     }
@@ -138,6 +151,29 @@ impl PoseConfig {
                 self.head_direction_in_base[2],
             )
         })
+    }
+
+    /// Give a scene the cell's head direction when its capture has none; a
+    /// warning when both are known and disagree (by more than 30°): the
+    /// capture's own record is kept.
+    pub fn apply(&self, scene: &mut crate::scene::Scene) -> Option<String> {
+        let cfg = self.head_direction()?;
+        match scene.head_direction_in_base {
+            None => {
+                scene.head_direction_in_base = Some(cfg);
+                None
+            }
+            Some(h) => {
+                let c = h.normalize().dot(&cfg.normalize());
+                (c < 30f64.to_radians().cos()).then(|| {
+                    format!(
+                        "the capture records the head towards {:?}, [cell] says {:?}: the capture's is used",
+                        [h.x, h.y, h.z],
+                        self.head_direction_in_base
+                    )
+                })
+            }
+        }
     }
 }
 
@@ -206,6 +242,8 @@ pub struct PleuraConfig {
     pub synth: crate::synth::SynthConfig,
     /// Pose inference.
     pub pose: PoseConfig,
+    /// The cell around the patient.
+    pub cell: CellConfig,
     /// Motion safety.
     pub motion: MotionConfig,
     /// The arm.
@@ -219,6 +257,7 @@ impl PleuraConfig {
         cfg.options(RatioSet::REFERENCE_DEFAULT)?;
         cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
         cfg.pose.validate().map_err(|e| format!("[pose]: {e}"))?;
+        cfg.cell.validate().map_err(|e| format!("[cell]: {e}"))?;
         cfg.motion
             .envelope
             .validate()
@@ -337,7 +376,8 @@ mod tests {
             "[motion.approach]\nmax_localization_age_s = 1e12\n",
             "[synth.cell]\ncamera_pullback_m = -100.0\n",
             "[synth.cell]\ncamera_pullback_m = nan\n",
-            "[pose]\nhead_direction_in_base = [0.0, 0.0]\n",
+            "[cell]\nhead_direction_in_base = [0.0, 0.0]\n",
+            "[cell]\nhead_direction_in_base = [0.0, 0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
             "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
         ] {

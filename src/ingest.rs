@@ -71,5 +71,9 @@ pub fn scene_from_capture(capture: &Capture) -> Scene {
         views,
         keypoint_model: capture.keypoints.as_ref().map(|k| k.model.clone()),
         captured_at_s: None,
+        head_direction_in_base: capture
+            .meta
+            .head_direction_in_base
+            .map(nalgebra::Vector3::from),
     }
 }

@@ -60,4 +60,8 @@ pub struct Scene {
     /// whoever captured them; `None` for a capture of unknown time (a
     /// replay folder), whose targets are then never moved on.
     pub captured_at_s: Option<f64>,
+    /// Where the patient's head lies (base frame, feet → head), when the
+    /// cell knows it (`[cell] head_direction_in_base`, or the capture's
+    /// own record): the strongest laterality evidence.
+    pub head_direction_in_base: Option<nalgebra::Vector3<f64>>,
 }

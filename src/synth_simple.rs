@@ -450,6 +450,8 @@ pub fn render(spec: &TorsoSpec) -> Capture {
             posture: Posture::Unknown,
             source: "pleura make-fixture: analytic torso height field, cameras at the reference cell's poses, exact depth quantised to 1 mm, no noise".to_owned(),
             cameras: views.iter().map(|v| v.meta.clone()).collect(),
+            // The body lies along base y, head at +y.
+            head_direction_in_base: Some([0.0, 1.0, 0.0]),
         },
         views,
         keypoints: Some(KeypointsFile {

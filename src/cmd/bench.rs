@@ -45,7 +45,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let opts = super::options(cfg, args.mode, None)?;
     let dir = args.capture.clone().unwrap_or_else(default_capture);
     let capture = pleura_camera::read_capture(&dir).map_err(Failure::data)?;
-    let scene = pleura::ingest::scene_from_capture(&capture);
+    let scene = super::scene_of(&capture, cfg);
     let runs = args.runs as usize;
     let mut totals = Vec::with_capacity(runs);
     let mut last = None;

@@ -6,7 +6,6 @@ use std::time::Instant;
 
 use pleura::config::PleuraConfig;
 use pleura::eval::{evaluate, prepare_case, Case, SideSolver};
-use pleura::ingest::scene_from_capture;
 use pleura::method::Mode;
 use pleura::synth::anatomy::SynthPosture;
 use pleura::synth::render_subject;
@@ -47,7 +46,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         let t0 = Instant::now();
         let sc = render_subject(&synth, args.seed, i, posture);
         let t1 = Instant::now();
-        let scene = scene_from_capture(&sc.capture);
+        let scene = super::scene_of(&sc.capture, cfg);
         let id = super::synth::case_name(i, posture);
         let case = sc
             .capture

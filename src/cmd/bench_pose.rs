@@ -40,7 +40,7 @@ fn pct(sorted: &[f64], p: f64) -> f64 {
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
-    let scene = pleura::ingest::scene_from_capture(&capture);
+    let scene = super::scene_of(&capture, cfg);
     let names: Vec<String> = if args.models.is_empty() {
         cfg.pose.models.iter().map(|m| m.name.clone()).collect()
     } else {

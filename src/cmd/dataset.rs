@@ -78,6 +78,7 @@ fn load_one(
     keypoints: Option<&str>,
     opts: &LocalizeOptions,
     click_noise_px: f64,
+    cell: &pleura::config::CellConfig,
 ) -> Result<Case, String> {
     let mut cap = pleura_camera::read_capture(path).map_err(|e| e.to_string())?;
     let Some(truth) = cap.truth.take() else {
@@ -89,7 +90,10 @@ fn load_one(
             pleura_camera::read_keypoints_named(path, key, &names).map_err(|e| e.to_string())?,
         );
     }
-    let scene = scene_from_capture(&cap);
+    let mut scene = scene_from_capture(&cap);
+    if let Some(w) = cell.apply(&mut scene) {
+        tracing::warn!("{}: {w}", path.display());
+    }
     let id = path.file_name().map_or_else(
         || path.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
@@ -105,12 +109,13 @@ pub fn load(
     keypoints: Option<&str>,
     opts: &LocalizeOptions,
     click_noise_px: f64,
+    cell: &pleura::config::CellConfig,
 ) -> Result<Loaded, Failure> {
     let dirs = capture_dirs(dir)?;
     let mut single = *opts;
     single.threads = 1;
     let results = super::pool::run_indexed("prepare", dirs.len(), opts.threads, |i| {
-        load_one(&dirs[i], keypoints, &single, click_noise_px)
+        load_one(&dirs[i], keypoints, &single, click_noise_px, cell)
     });
     let mut loaded = Loaded {
         cases: Vec::new(),

@@ -216,6 +216,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         args.set.keypoints.as_deref(),
         &opts,
         args.click_noise_px,
+        &cfg.cell,
     )?;
     print_skipped(&loaded.skipped);
     if loaded.cases.is_empty() {

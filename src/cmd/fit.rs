@@ -68,7 +68,13 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             out.display()
         )));
     }
-    let loaded = super::dataset::load(&args.set.dir, args.set.keypoints.as_deref(), &opts, 0.0)?;
+    let loaded = super::dataset::load(
+        &args.set.dir,
+        args.set.keypoints.as_deref(),
+        &opts,
+        0.0,
+        &cfg.cell,
+    )?;
     super::eval::print_skipped(&loaded.skipped);
     if loaded.cases.is_empty() {
         // Writing the starting ratios as if fitted would be a silent

@@ -89,7 +89,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let t_load = std::time::Instant::now();
     let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
-    let mut scene = pleura::ingest::scene_from_capture(&capture);
+    let mut scene = super::scene_of(&capture, cfg);
     let mut pose_warnings = Vec::new();
     let mut pose_ms = None;
     if args.keypoints == KeypointSource::Model {

@@ -68,6 +68,16 @@ impl Failure {
     }
 }
 
+/// The core's scene of a capture, with the cell's configured head
+/// direction where the capture records none (a disagreement is logged).
+pub fn scene_of(capture: &pleura_camera::Capture, cfg: &PleuraConfig) -> pleura::scene::Scene {
+    let mut scene = pleura::ingest::scene_from_capture(capture);
+    if let Some(w) = cfg.cell.apply(&mut scene) {
+        tracing::warn!("{}: {w}", capture.dir.display());
+    }
+    scene
+}
+
 /// A text file the user names (configuration, ratios, fault plan): a
 /// regular file under the size cap, read once.
 pub fn read_text_file(path: &Path, what: &str) -> anyhow::Result<String> {

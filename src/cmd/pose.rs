@@ -93,7 +93,7 @@ pub fn start_worker(cfg: &PleuraConfig, only: &[String]) -> Result<PoseWorker, F
 /// one, the scale from the view's median depth.
 #[must_use]
 pub fn view_hint(cfg: &PleuraConfig, view: &SceneView) -> (PersonHint, Option<String>) {
-    match person_hint(view, cfg.pose.head_direction(), &DepthBoxOptions::default()) {
+    match person_hint(view, cfg.cell.head_direction(), &DepthBoxOptions::default()) {
         Ok((h, _)) => (h, None),
         Err(e) => {
             let mut z: Vec<f64> = view
@@ -299,7 +299,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let mut done: Vec<Done> = Vec::new();
     if args.input.is_dir() {
         let capture = pleura_camera::read_capture(&args.input).map_err(Failure::data)?;
-        let scene = pleura::ingest::scene_from_capture(&capture);
+        let scene = super::scene_of(&capture, cfg);
         for (v, sv) in capture.views.iter().zip(&scene.views) {
             let (r, w) = estimate_view(&worker, cfg, None, sv, &v.color);
             done.push((v.meta.name.clone(), v.color.clone(), r, w));

@@ -100,7 +100,10 @@ pub fn views_seeing(
     let mut out = Vec::new();
     let mut any_depth = false;
     for (v, pose) in scene.views.iter().zip(base_from_depth) {
-        let (w, h) = (i64::from(v.depth_camera.width), i64::from(v.depth_camera.height));
+        let (w, h) = (
+            i64::from(v.depth_camera.width),
+            i64::from(v.depth_camera.height),
+        );
         if v.depth_raw.len() as i64 != w * h {
             continue;
         }

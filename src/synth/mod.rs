@@ -162,6 +162,14 @@ impl Cell {
         Ok(())
     }
 
+    /// Feet → head in the base frame: against the caudal axis, which lies
+    /// `patient_yaw_deg` from base x.
+    #[must_use]
+    pub fn head_direction_in_base(&self) -> [f64; 3] {
+        let (s, c) = self.patient_yaw_deg.to_radians().sin_cos();
+        [-c, -s, 0.0]
+    }
+
     /// A camera's colour pose after the pull-back.
     #[must_use]
     pub fn camera_pose(&self, c: &SynthCamera) -> Matrix4<f64> {
@@ -533,6 +541,7 @@ pub fn render_subject(
                 }
             ),
             cameras: views.iter().map(|v| v.meta.clone()).collect(),
+            head_direction_in_base: Some(cfg.cell.head_direction_in_base()),
         },
         views,
         keypoints: default_kp,

@@ -81,6 +81,10 @@ pub struct CaptureMeta {
     #[serde(default)]
     pub source: String,
     pub cameras: Vec<CameraMeta>,
+    /// Where the patient's head lies, base frame (feet → head), when the
+    /// cell that recorded the capture knew it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head_direction_in_base: Option<[f64; 3]>,
 }
 
 /// `keypoints.json`: 2D keypoints per camera, `[x, y, confidence]` rows.
@@ -146,6 +150,18 @@ pub fn parse_capture_meta(text: &str, file: &Path) -> Result<CaptureMeta, Captur
 }
 
 fn validate_capture_meta(meta: &CaptureMeta, file: &Path) -> Result<(), CaptureError> {
+    if let Some(h) = meta.head_direction_in_base {
+        for (i, v) in h.iter().enumerate() {
+            check_finite(*v, file, &format!("head_direction_in_base[{i}]"))?;
+        }
+        if h.iter().all(|v| *v == 0.0) {
+            return Err(CaptureError::new(
+                file,
+                "head_direction_in_base",
+                Problem::Invalid("a direction cannot be zero".into()),
+            ));
+        }
+    }
     if meta.cameras.is_empty() {
         return Err(CaptureError::new(
             file,

@@ -68,6 +68,7 @@ fn capture() -> Capture {
             posture: Posture::Front,
             source: "test".into(),
             cameras: views.iter().map(|v| v.meta.clone()).collect(),
+            head_direction_in_base: None,
         },
         views,
         keypoints: Some(KeypointsFile {
