@@ -104,9 +104,10 @@ fn a_missing_keypoint_refuses_only_the_targets_that_need_it() {
 }
 
 #[test]
-fn swapped_left_right_labels_are_caught_by_the_hips() {
+fn swapped_left_right_labels_are_refused_as_swapped() {
     // Swap the shoulders' labels in both views: the caudal direction flips,
-    // the (correct) hips then lie cranial, and the front targets are refused.
+    // the recorded head direction, the (correct) hips and the image cues
+    // all disagree, and the front targets are refused as swapped.
     let mut s = scene();
     for v in &mut s.views {
         let k = v.keypoints.as_mut().expect("kp");
@@ -116,7 +117,14 @@ fn swapped_left_right_labels_are_caught_by_the_hips() {
     for name in ["T1", "T2"] {
         let t = &loc.targets[name];
         assert!(!t.usable, "{name} accepted with swapped shoulders");
-        assert_eq!(t.refusals, [TargetRefusal::HipsNotCaudal], "{name}");
+        assert!(
+            matches!(
+                t.refusals[..],
+                [TargetRefusal::InconsistentLaterality { swapped: true, .. }]
+            ),
+            "{name}: {:?}",
+            t.refusals
+        );
     }
 }
 

@@ -164,6 +164,19 @@ fn text_report(loc: &Localization) -> String {
             }
         );
     }
+    let lat = &loc.laterality;
+    let _ = writeln!(
+        s,
+        "laterality: shoulders {:?}, left hip {:?}, right hip {:?} ({})",
+        lat.shoulders,
+        lat.left_hip,
+        lat.right_hip,
+        if lat.votes.is_empty() {
+            "no cue".to_string()
+        } else {
+            lat.summary()
+        }
+    );
     let _ = writeln!(s, "targets:");
     for (name, t) in &loc.targets {
         if t.usable {

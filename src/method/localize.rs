@@ -8,6 +8,7 @@ use serde::Serialize;
 
 use super::coverage::{depth_warnings, view_depth, views_seeing};
 use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
+use super::laterality::{assess, LabelVerdict, Laterality, SideVerdict};
 use super::options::{LocalizeOptions, Mode};
 use super::refusal::TargetRefusal;
 use super::surface::{build_surface, depth_poses, Surface, SurfaceStats};
@@ -98,6 +99,8 @@ pub struct Localization {
     pub keypoints_in_base: BTreeMap<&'static str, [f64; 3]>,
     pub keypoints: BTreeMap<&'static str, KeypointResult>,
     pub targets: BTreeMap<String, TargetResult>,
+    /// The laterality assessment: each cue's vote and the verdicts.
+    pub laterality: Laterality,
     pub surface: SurfaceStats,
     pub warnings: Vec<String>,
     pub timing_ms: BTreeMap<String, f64>,
@@ -174,6 +177,8 @@ pub struct Prepared {
     pub viewpoints: Vec<Point3<f64>>,
     /// The depth sensors' poses (base from depth).
     pub base_from_depth: Vec<nalgebra::Matrix4<f64>>,
+    /// Whether the left/right labels are the right way round.
+    pub laterality: Laterality,
     pub warnings: Vec<String>,
     /// Stage durations, when the caller injected a clock.
     pub timing_ms: BTreeMap<String, f64>,
@@ -283,7 +288,9 @@ pub fn prepare_timed(
         update_keypoint(kp, &surface, opts);
     }
     watch.record(&mut timing, "prepare", t_start);
+    let laterality = assess(&keypoints, scene, &viewpoints, opts.gates.min_confidence);
     Ok(Prepared {
+        laterality,
         mode: opts.mode,
         posture: scene.posture,
         keypoints,
@@ -340,6 +347,7 @@ pub fn finish_timed(
         keypoints_in_base,
         keypoints: prepared.keypoints.clone(),
         targets,
+        laterality: prepared.laterality.clone(),
         surface: prepared.surface.stats.clone(),
         warnings: prepared.warnings.clone(),
         timing_ms: timing,
@@ -381,7 +389,7 @@ fn region_of_interest(
         };
         // The same anatomical direction the target will use (hips are not
         // yet depth-corrected, so their consistency check waits for later).
-        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, &BTreeMap::new(), viewpoints) else {
+        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, viewpoints) else {
             continue;
         };
         let m = if is_side_model(name) {
@@ -444,7 +452,7 @@ fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOp
 /// The direction from the subject towards the cameras: anterior for a
 /// supine subject seen from above (the cell's design), independent of how
 /// the base frame is oriented.
-fn anterior(at: &Point3<f64>, viewpoints: &[Point3<f64>]) -> Option<Vector3<f64>> {
+pub(super) fn anterior(at: &Point3<f64>, viewpoints: &[Point3<f64>]) -> Option<Vector3<f64>> {
     if viewpoints.is_empty() {
         return None;
     }
@@ -568,11 +576,19 @@ fn compute_target(
     }
     let (p1, p2) = (pts[0], pts[1]);
 
+    // Laterality: the labels these inputs carry must be the right way round.
+    if let Some(why) = laterality_problem(name, &prepared.laterality) {
+        if !paper {
+            return TargetResult::refused(ratios, inputs, why);
+        }
+        warnings.push(why.to_string());
+    }
+
     // Sign of t2 and the cranial direction used for the probe's roll.
     let (rule, cranial) = if paper {
         (SignRule::PaperBaseFrame, None)
     } else {
-        match anatomical_rule(name, &p1, &p2, keypoints, viewpoints) {
+        match anatomical_rule(name, &p1, &p2, viewpoints) {
             Ok(v) => v,
             Err(why) => return TargetResult::refused(ratios, inputs, why),
         }
@@ -595,23 +611,65 @@ fn compute_target(
     place_on_surface(&m, ratios, inputs, prepared, scene, opts, cranial, warnings)
 }
 
+/// What the laterality assessment says against target `name`'s inputs.
+fn laterality_problem(name: &str, lat: &Laterality) -> Option<TargetRefusal> {
+    let cues = lat.summary();
+    match lat.shoulders {
+        LabelVerdict::Consistent => {}
+        LabelVerdict::Swapped => {
+            return Some(TargetRefusal::InconsistentLaterality {
+                what: format!(
+                    "the shoulders' left/right labels appear swapped: every cue says so ({cues})"
+                ),
+                swapped: true,
+            })
+        }
+        LabelVerdict::Conflicting => {
+            return Some(TargetRefusal::InconsistentLaterality {
+                what: format!("the cues disagree about the shoulders' left/right labels ({cues})"),
+                swapped: false,
+            })
+        }
+        LabelVerdict::Unverified => return Some(TargetRefusal::LateralityUnverified),
+    }
+    if !is_side_model(name) {
+        return None;
+    }
+    let (hip, verdict, other) = if is_left(name) {
+        ("left_hip", lat.left_hip, lat.right_hip)
+    } else {
+        ("right_hip", lat.right_hip, lat.left_hip)
+    };
+    match verdict {
+        SideVerdict::OnItsSide => None,
+        SideVerdict::OtherSide => Some(TargetRefusal::InconsistentLaterality {
+            what: format!(
+                "{hip} lies on the patient's other side{}",
+                if other == SideVerdict::OtherSide {
+                    ": the hips' left/right labels appear swapped"
+                } else {
+                    ""
+                }
+            ),
+            swapped: other == SideVerdict::OtherSide,
+        }),
+        SideVerdict::Unknown => Some(TargetRefusal::InconsistentLaterality {
+            what: format!("{hip} lies on the midline: its side cannot be told"),
+            swapped: false,
+        }),
+    }
+}
+
 /// Default mode's t2 direction (caudal for T1/T2, medial for T4) and the
 /// cranial direction, from the keypoints and the camera side only.
 fn anatomical_rule(
     name: &str,
     p1: &Point3<f64>,
     p2: &Point3<f64>,
-    keypoints: &BTreeMap<&'static str, KeypointResult>,
     viewpoints: &[Point3<f64>],
 ) -> Result<(SignRule, Option<Vector3<f64>>), TargetRefusal> {
     let mid = Point3::from((p1.coords + p2.coords) / 2.0);
     let a = anterior(&mid, viewpoints).ok_or(TargetRefusal::NoAnterior)?;
-    let good = |j: Joint| {
-        keypoints
-            .get(j.name())
-            .filter(|k| k.ok)
-            .and_then(|k| point(k.after_nn_in_base))
-    };
     if is_side_model(name) {
         // p1 shoulder → p2 hip is caudal; patient's left = anterior × caudal.
         let caudal = (p2 - p1).normalize();
@@ -626,12 +684,8 @@ fn anatomical_rule(
             return Err(TargetRefusal::AmbiguousCaudal);
         }
         let caudal = caudal.normalize();
-        if let (Some(lh), Some(rh)) = (good(Joint::LeftHip), good(Joint::RightHip)) {
-            let hips = Point3::from((lh.coords + rh.coords) / 2.0);
-            if (hips - mid).dot(&caudal) <= 0.0 {
-                return Err(TargetRefusal::HipsNotCaudal);
-            }
-        }
+        // (Whether these labels are the right way round is the laterality
+        // check's, before this.)
         Ok((SignRule::Towards(caudal), Some(-caudal)))
     }
 }

@@ -6,6 +6,7 @@
 
 pub mod coverage;
 pub mod keypoints;
+pub mod laterality;
 pub mod localize;
 pub mod options;
 pub mod refusal;

@@ -15,8 +15,10 @@ pub enum TargetRefusal {
     NoAnterior,
     #[error("shoulder line points at the cameras: cannot tell caudal")]
     AmbiguousCaudal,
-    #[error("inconsistent keypoints: the hips are not caudal of the shoulders given the left/right labels")]
-    HipsNotCaudal,
+    #[error("inconsistent laterality: {what}")]
+    InconsistentLaterality { what: String, swapped: bool },
+    #[error("laterality unverified: no evidence independent of the left/right labels says which way the head lies (set [cell] head_direction_in_base)")]
+    LateralityUnverified,
     #[error("{a} and {b} coincide or are vertically aligned")]
     DegenerateInputs { a: &'static str, b: &'static str },
     #[error("no surface")]
@@ -45,7 +47,8 @@ impl TargetRefusal {
             Self::UnusableKeypoint { .. } => "unusable_keypoint",
             Self::NoAnterior => "no_anterior",
             Self::AmbiguousCaudal => "ambiguous_caudal",
-            Self::HipsNotCaudal => "hips_not_caudal",
+            Self::InconsistentLaterality { .. } => "inconsistent_laterality",
+            Self::LateralityUnverified => "laterality_unverified",
             Self::DegenerateInputs { .. } => "degenerate_inputs",
             Self::NoSurface => "no_surface",
             Self::OutsideSurface { .. } => "outside_surface",
