@@ -1,9 +1,10 @@
 //! Zero wrong-side placements: every swap of left/right labels — the
 //! shoulders, the hips, every pair, in both views or in one — on the
-//! project's synthetic torso, on both real captures (the published
-//! `ViTPose` keypoints of atp-vitpose-01; the embedded model's on
-//! atp-openpose-02) and on synthetic subjects in both postures, is refused
-//! or placed where the unswapped labels place it, never on the other side.
+//! project's synthetic torso, on the real capture with keypoints (the
+//! published `ViTPose` keypoints of atp-vitpose-01; on atp-openpose-02 the
+//! embedded models find no usable shoulders in cam1, see `pose_model.rs`)
+//! and on synthetic subjects in both postures, is refused or placed where
+//! the unswapped labels place it, never on the other side.
 
 mod common;
 

@@ -167,6 +167,28 @@ fn shoulders_below_the_threshold_are_refused_by_name() {
 }
 
 #[test]
+fn a_view_the_model_fails_on_is_named_when_localization_fails() {
+    // Regression: on atp-openpose-02 the model places cam1's shoulders
+    // above the image; localize failed with "no keypoints" alone, the
+    // model's reason (logged after a successful run only) lost.
+    let Some(dir) = common::shared_fixture("atp-openpose-02") else {
+        return;
+    };
+    let out = pleura(&[
+        "localize",
+        dir.to_str().expect("utf-8"),
+        "--keypoints",
+        "model",
+    ]);
+    assert_eq!(out.status.code(), Some(65), "{}", text(&out));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("cam1: pose model") && err.contains("shoulder"),
+        "{err}"
+    );
+}
+
+#[test]
 fn an_image_without_a_person_is_reported_not_guessed() {
     let d = tmp("blank");
     let png = d.join("blank.png");

@@ -97,8 +97,16 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         pose_warnings = keypoints_from_model(args, cfg, &capture, &mut scene)?;
         pose_ms = Some(t.elapsed().as_secs_f64() * 1e3);
     }
-    let mut loc =
-        localize_timed(&scene, &opts, Some(&super::WallClock::new())).map_err(Failure::data)?;
+    let mut loc = match localize_timed(&scene, &opts, Some(&super::WallClock::new())) {
+        Ok(loc) => loc,
+        Err(e) => {
+            // What the pose model said explains the failure: not lost.
+            for w in &pose_warnings {
+                tracing::warn!("{w}");
+            }
+            return Err(Failure::data(e));
+        }
+    };
     loc.timing_ms.insert("load".to_owned(), load_ms);
     if let Some(ms) = pose_ms {
         loc.timing_ms.insert("pose".to_owned(), ms);
