@@ -14,11 +14,21 @@ pub const EXIT_DATA: u8 = 65;
 /// Exit code when localization ran but refused at least one target.
 pub const EXIT_REFUSED: u8 = 3;
 
+/// The exit codes, as `--help` prints them (README.md lists the same).
+const EXIT_CODES_HELP: &str = "\
+Exit codes:
+  0   done: every requested target placed (fit, eval: at least one capture used)
+  1   an output could not be written
+  3   ran, and refused at least one target (pose: no person found)
+  64  bad configuration, ratios file or command line
+  65  malformed or unusable input data (fit, eval: no capture could be used)";
+
 #[derive(Parser)]
 #[command(
     name = "pleura",
     version,
-    about = "Robotic lung-ultrasound cell: scan-target localization"
+    about = "Robotic lung-ultrasound cell: scan-target localization",
+    after_help = EXIT_CODES_HELP
 )]
 struct Cli {
     /// Configuration file (TOML); defaults apply where it is silent.

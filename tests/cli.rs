@@ -453,3 +453,85 @@ fn bench_eval_reports_stages_and_the_goal() {
         assert!(s.contains(want), "{want} missing in:\n{s}");
     }
 }
+
+/// The codes a list documents: `  - `N` …` bullets after "**Exit codes**"
+/// in the README, `  N   …` lines after "Exit codes:" in the help.
+fn documented_codes(text: &str, start: &str, readme: bool) -> Vec<i32> {
+    let mut out = Vec::new();
+    let mut on = false;
+    for line in text.lines() {
+        if line.contains(start) {
+            on = true;
+            continue;
+        }
+        if !on {
+            continue;
+        }
+        let t = line.trim_start();
+        let code = if readme {
+            t.strip_prefix("- `")
+                .and_then(|r| r.split('`').next())
+                .and_then(|c| c.parse().ok())
+        } else {
+            t.split_whitespace().next().and_then(|c| c.parse().ok())
+        };
+        match code {
+            Some(c) => out.push(c),
+            // Continuation lines of an entry; a line that is neither ends it.
+            None if line.starts_with("    ") && !t.is_empty() => {}
+            None => break,
+        }
+    }
+    out
+}
+
+#[test]
+fn every_documented_exit_code_is_returned_and_help_and_readme_agree() {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).expect("README");
+    let help = pleura(["--help"]);
+    assert_exit(&help, 0);
+    let help = String::from_utf8_lossy(&help.stdout).into_owned();
+    let from_readme = documented_codes(&readme, "**Exit codes**", true);
+    let from_help = documented_codes(&help, "Exit codes:", false);
+    assert_eq!(from_readme, [0, 1, 3, 64, 65], "README:\n{readme}");
+    assert_eq!(from_help, from_readme, "help:\n{help}");
+    // Each one, produced.
+    let d = tmp("codes");
+    let s = sim();
+    assert_exit(&pleura([OsStr::new("localize"), s.as_os_str()]), 0);
+    let file = d.join("a-file");
+    std::fs::write(&file, "x").expect("write");
+    assert_exit(
+        &pleura([
+            OsStr::new("localize"),
+            s.as_os_str(),
+            OsStr::new("--overlay"),
+            file.as_os_str(),
+        ]),
+        1,
+    );
+    let strict = d.join("strict.toml");
+    std::fs::write(&strict, "[localize.gates]\nmin_confidence = 1.0\n").expect("write");
+    assert_exit(
+        &pleura([
+            OsStr::new("--config"),
+            strict.as_os_str(),
+            OsStr::new("localize"),
+            s.as_os_str(),
+        ]),
+        3,
+    );
+    assert_exit(
+        &pleura([
+            OsStr::new("localize"),
+            s.as_os_str(),
+            OsStr::new("--mode"),
+            OsStr::new("nonsense"),
+        ]),
+        64,
+    );
+    let empty = d.join("empty");
+    std::fs::create_dir_all(&empty).expect("mkdir");
+    assert_exit(&pleura([OsStr::new("localize"), empty.as_os_str()]), 65);
+}

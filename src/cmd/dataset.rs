@@ -98,8 +98,7 @@ fn load_one(
         || path.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
     );
-    prepare_case(&id, &scene, truth, opts, click_noise_px)
-        .map_err(|e| format!("localization failed: {e}"))
+    prepare_case(&id, &scene, truth, opts, click_noise_px).map_err(|e| e.to_string())
 }
 
 /// Load and prepare every capture under `dir`, in parallel (one capture

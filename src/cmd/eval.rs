@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use pleura::config::PleuraConfig;
-use pleura::eval::{evaluate, plot, thresholds_mm, EvalReport, SideSolver};
+use pleura::eval::{evaluate_with, plot, thresholds_mm, EvalReport, Ratioing, SideSolver};
 
 use super::Failure;
 
@@ -19,6 +19,14 @@ pub struct Args {
     /// Output folder (default `<DIR>/eval-<mode>-<keypoints>`).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Score every capture with the given ratios (the configured ones, or
+    /// `--ratios`) instead of leave-one-out fits.
+    #[arg(long)]
+    pub no_fit: bool,
+    /// Ratios file (JSON or TOML): the fits' start, or with `--no-fit` the
+    /// ratios scored.
+    #[arg(long)]
+    pub ratios: Option<PathBuf>,
 }
 
 pub fn print_skipped(skipped: &[(String, String)]) {
@@ -39,10 +47,12 @@ fn fmt_stats(label: &str, s: &pleura::eval::Stats) -> String {
             .map_or(f64::NAN, |(_, v)| v * 100.0)
     };
     format!(
-        "{label:<8} {:>4} {:>6} {:>7}  {:>6.2} ± {:<6.2} {:>6.2} ± {:<6.2} {:>5.0} % {:>5.0} %",
+        "{label:<8} {:>4} {:>6} {:>7} {:>8} {:>10}  {:>6.2} ± {:<6.2} {:>6.2} ± {:<6.2} {:>5.0} % {:>5.0} %",
         s.cases,
         s.placed,
         s.refused,
+        s.off_body,
+        s.wrong_side,
         s.position_mm.mean,
         s.position_mm.sd,
         s.orientation_deg.mean,
@@ -54,19 +64,47 @@ fn fmt_stats(label: &str, s: &pleura::eval::Stats) -> String {
 
 pub fn print_report(r: &EvalReport, skipped: usize) {
     println!(
-        "leave-one-out over {} subjects ({} captures, {} skipped), mode {}, side solver {:?}",
+        "{} over {} subjects ({} captures, {} skipped), mode {}, side solver {:?}",
+        match r.ratioing {
+            Ratioing::LeaveOneOut => "leave-one-out",
+            Ratioing::Given => "the given ratios (no fit)",
+        },
         r.subjects,
         r.captures,
         skipped,
         r.mode.name(),
         r.side_solver
     );
-    println!("target   cases placed refused  position (mm)   orientation (°)  ≤10 mm ≤25 mm");
+    println!(
+        "target   cases placed refused off-body wrong-side  position (mm)   orientation (°)  ≤10 mm ≤25 mm"
+    );
     for (n, s) in &r.per_target {
         println!("{}", fmt_stats(n, s));
     }
     println!("{}", fmt_stats("T1,T2,T4", &r.paper_targets));
     println!("{}", fmt_stats("all", &r.overall));
+    let bad: Vec<&pleura::eval::TargetScore> = r
+        .scores
+        .iter()
+        .filter(|s| s.off_body || s.wrong_side)
+        .collect();
+    for s in bad.iter().take(20) {
+        println!(
+            "  {} {}: {}{}",
+            s.case,
+            s.target,
+            s.skin_distance_mm
+                .map_or_else(String::new, |d| format!("{d:.0} mm from the true skin")),
+            if s.wrong_side {
+                ", on the other side"
+            } else {
+                ""
+            }
+        );
+    }
+    if bad.len() > 20 {
+        println!("  … and {} more (eval.json)", bad.len() - 20);
+    }
     println!("ground truth from clicks (single view vs two views), pixel error / 3D error:");
     for (setup, g) in &r.ground_truth_setups {
         let px: Vec<String> = g
@@ -187,7 +225,12 @@ pub fn write_outputs(
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
-    let opts = super::options(cfg, args.set.mode, None)?;
+    let opts = super::options(cfg, args.set.mode, args.ratios.as_deref())?;
+    let ratioing = if args.no_fit {
+        Ratioing::Given
+    } else {
+        Ratioing::LeaveOneOut
+    };
     let label = args
         .set
         .keypoints
@@ -227,15 +270,15 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     }
     let subjects: std::collections::BTreeSet<&str> =
         loaded.cases.iter().map(|c| c.subject.as_str()).collect();
-    if subjects.len() < 2 {
+    if subjects.len() < 2 && ratioing == Ratioing::LeaveOneOut {
         // Leave-one-out of one subject trains on nothing.
         return Err(Failure::data(anyhow::anyhow!(
-            "leave-one-out needs captures of at least two subjects; {} has {}",
+            "leave-one-out needs captures of at least two subjects; {} has {} (--no-fit scores the given ratios)",
             args.set.dir.display(),
             subjects.len()
         )));
     }
-    let report = evaluate(&loaded.cases, &opts, solver);
+    let report = evaluate_with(&loaded.cases, &opts, solver, ratioing);
     print_report(&report, loaded.skipped.len());
     write_outputs(&out, &report, &loaded.skipped, &label)?;
     println!("wrote {}", out.display());

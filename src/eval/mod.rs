@@ -20,6 +20,7 @@ use crate::method::{
 };
 use crate::scene::{Posture, Scene};
 use crate::synth::rng::{hash_words, normal_from_hash};
+use crate::synth::truth_body::TruthBody;
 use fit::{Kind, Sample, SgdOptions};
 
 /// Solver for the side model.
@@ -91,6 +92,20 @@ pub struct Case {
     pub scene: Scene,
     pub truth: TruthFile,
     pub gt: Vec<(String, Vec<GtEstimate>)>,
+    /// The synthetic body the truth describes (for the skin distance).
+    pub body: Option<TruthBody>,
+}
+
+/// A placement farther than this from the true skin is off the body.
+pub const OFF_BODY_MM: f64 = 10.0;
+
+/// Why a capture cannot be scored.
+#[derive(Debug, thiserror::Error)]
+pub enum CaseError {
+    #[error("localization failed: {0}")]
+    Localize(#[from] LocalizeError),
+    #[error("{0}")]
+    Truth(String),
 }
 
 /// The subject a capture belongs to: `truth.subject.subject_id`, else
@@ -116,7 +131,8 @@ pub fn prepare_case(
     truth: TruthFile,
     opts: &LocalizeOptions,
     click_noise_px: f64,
-) -> Result<Case, LocalizeError> {
+) -> Result<Case, CaseError> {
+    let body = TruthBody::from_truth(&truth.subject).map_err(CaseError::Truth)?;
     let prepared = prepare(scene, opts)?;
     let gt = ground_truth_setups(id, scene, &truth, &prepared, click_noise_px);
     let mut light = scene.clone();
@@ -131,6 +147,7 @@ pub fn prepare_case(
         scene: light,
         truth,
         gt,
+        body,
     })
 }
 
@@ -414,6 +431,12 @@ pub struct TargetScore {
     pub position_error_mm: Option<f64>,
     pub planar_error_mm: Option<f64>,
     pub orientation_error_deg: Option<f64>,
+    /// Distance from the placement to the true skin (synthetic bodies).
+    pub skin_distance_mm: Option<f64>,
+    /// Placed (ok) farther than [`OFF_BODY_MM`] from the true skin.
+    pub off_body: bool,
+    /// Placed (ok) nearer its mirror's truth (T1 ↔ T1L …) than its own.
+    pub wrong_side: bool,
     pub ratios: [f64; 2],
 }
 
@@ -423,6 +446,10 @@ pub struct Stats {
     pub cases: usize,
     pub placed: usize,
     pub refused: usize,
+    /// Placed targets off the body (> [`OFF_BODY_MM`] from the true skin).
+    pub off_body: usize,
+    /// Placed targets on the patient's other side (goal: 0).
+    pub wrong_side: usize,
     pub position_mm: Summary,
     pub orientation_deg: Summary,
     /// Share of *all* cases placed within each threshold (refusals fail).
@@ -510,6 +537,8 @@ pub fn stats(scores: &[&TargetScore]) -> Stats {
         cases: scores.len(),
         placed: placed.len(),
         refused: scores.len() - placed.len(),
+        off_body: placed.iter().filter(|s| s.off_body).count(),
+        wrong_side: placed.iter().filter(|s| s.wrong_side).count(),
         position_mm: Summary::of(&pos),
         orientation_deg: Summary::of(&ori),
         success,
@@ -538,11 +567,23 @@ pub fn score_case(case: &Case, opts: &LocalizeOptions) -> Vec<TargetScore> {
                 let n = nalgebra::Vector3::from(n).normalize();
                 n.dot(&tn).clamp(-1.0, 1.0).acos().to_degrees()
             });
+            let ok = t.usable && pos.is_some();
+            let skin_distance_mm = pos
+                .zip(case.body.as_ref())
+                .map(|(p, b)| b.skin_distance_m(&p) * 1e3);
+            let mirror = mirror_of(&name).and_then(|m| case.truth.targets.get(&m));
+            let wrong_side = ok
+                && pos.zip(mirror).is_some_and(|(p, m)| {
+                    (p - Point3::from(m.position_in_base)).norm() < (p - tp).norm()
+                });
             TargetScore {
                 case: case.id.clone(),
                 subject: case.subject.clone(),
                 target: name.clone(),
-                ok: t.usable && pos.is_some(),
+                ok,
+                skin_distance_mm,
+                off_body: ok && skin_distance_mm.is_some_and(|d| d > OFF_BODY_MM),
+                wrong_side,
                 error: (!t.refusals.is_empty())
                     .then(|| crate::method::refusal::joined(&t.refusals)),
                 position_error_mm,
@@ -552,6 +593,18 @@ pub fn score_case(case: &Case, opts: &LocalizeOptions) -> Vec<TargetScore> {
             }
         })
         .collect()
+}
+
+/// The target on the patient's other side: T1 ↔ T1L, T4 ↔ T4L, ….
+#[must_use]
+pub fn mirror_of(target: &str) -> Option<String> {
+    if !target.starts_with('T') {
+        return None;
+    }
+    Some(match target.strip_suffix('L') {
+        Some(right) => right.to_owned(),
+        None => format!("{target}L"),
+    })
 }
 
 /// One leave-one-out fold.
@@ -604,6 +657,7 @@ pub fn loo_fits(
 pub struct EvalReport {
     pub mode: Mode,
     pub side_solver: SideSolver,
+    pub ratioing: Ratioing,
     pub subjects: usize,
     pub captures: usize,
     pub per_target: BTreeMap<String, Stats>,
@@ -635,15 +689,45 @@ type Pooled = (BTreeMap<String, Vec<f64>>, Vec<f64>);
 /// captures are scored with ratios fitted on all other subjects.
 #[must_use]
 pub fn evaluate(cases: &[Case], opts: &LocalizeOptions, solver: SideSolver) -> EvalReport {
-    let samples: Vec<(String, String, Sample)> = cases
-        .iter()
-        .flat_map(|c| {
-            case_samples(c, opts)
-                .into_iter()
-                .map(|(n, s)| (c.subject.clone(), n, s))
-        })
-        .collect();
+    evaluate_with(cases, opts, solver, Ratioing::LeaveOneOut)
+}
+
+/// Where the scored ratios come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ratioing {
+    /// Fitted on every other subject (the paper's protocol).
+    LeaveOneOut,
+    /// The options' ratios as given (the configured or a ratios file):
+    /// what a deployment without fitting places.
+    Given,
+}
+
+/// [`evaluate`], with the ratios from `ratioing`.
+#[must_use]
+pub fn evaluate_with(
+    cases: &[Case],
+    opts: &LocalizeOptions,
+    solver: SideSolver,
+    ratioing: Ratioing,
+) -> EvalReport {
+    let samples: Vec<(String, String, Sample)> = match ratioing {
+        Ratioing::LeaveOneOut => cases
+            .iter()
+            .flat_map(|c| {
+                case_samples(c, opts)
+                    .into_iter()
+                    .map(|(n, s)| (c.subject.clone(), n, s))
+            })
+            .collect(),
+        Ratioing::Given => Vec::new(),
+    };
     let fits = loo_fits(&samples, &opts.ratios, solver);
+    let subjects = cases
+        .iter()
+        .map(|c| c.subject.as_str())
+        .collect::<BTreeSet<_>>()
+        .len();
     let by_subject: BTreeMap<&str, &RatioSet> = fits
         .iter()
         .map(|(f, _)| (f.held_out.as_str(), &f.ratios))
@@ -698,7 +782,8 @@ pub fn evaluate(cases: &[Case], opts: &LocalizeOptions, solver: SideSolver) -> E
     EvalReport {
         mode: opts.mode,
         side_solver: solver,
-        subjects: fits.len(),
+        ratioing,
+        subjects,
         captures: cases.len(),
         per_target,
         overall: stats(&all),
@@ -765,6 +850,9 @@ mod tests {
             position_error_mm: e,
             planar_error_mm: e,
             orientation_error_deg: e.map(|_| 1.0),
+            skin_distance_mm: e,
+            off_body: ok && e.is_some_and(|e| e > OFF_BODY_MM),
+            wrong_side: false,
             ratios: [0.3, 0.1],
         };
         let v = [
@@ -776,6 +864,8 @@ mod tests {
         let r: Vec<&TargetScore> = v.iter().collect();
         let st = stats(&r);
         assert_eq!((st.cases, st.placed, st.refused), (4, 2, 2));
+        // Off the body only when placed: the refusal 1 mm off is not.
+        assert_eq!((st.off_body, st.wrong_side), (1, 0));
         assert_eq!(st.success[0], (5.0, 0.25));
         assert_eq!(st.success[4], (25.0, 0.5));
         assert!((st.position_mm.mean - 12.0).abs() < 1e-12);

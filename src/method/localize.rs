@@ -9,6 +9,7 @@ use serde::Serialize;
 use super::coverage::{depth_warnings, view_depth, views_seeing};
 use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
 use super::laterality::{assess, LabelVerdict, Laterality, SideVerdict};
+use super::on_patient::{PatientViews, ViewEvidence};
 use super::options::{LocalizeOptions, Mode};
 use super::refusal::TargetRefusal;
 use super::surface::{build_surface, depth_poses, Surface, SurfaceStats};
@@ -86,6 +87,9 @@ pub struct TargetResult {
     pub pixels: BTreeMap<String, [f64; 2]>,
     /// The views whose depth sees the surface at the target.
     pub seen_by: Vec<String>,
+    /// What each segmented view says about the target being on the
+    /// patient (on the surface, inside the silhouette, above the support).
+    pub on_patient: Vec<ViewEvidence>,
     pub intermediate: Option<Intermediate>,
     pub warnings: Vec<String>,
 }
@@ -179,6 +183,8 @@ pub struct Prepared {
     pub base_from_depth: Vec<nalgebra::Matrix4<f64>>,
     /// Whether the left/right labels are the right way round.
     pub laterality: Laterality,
+    /// Each view's segmentation of the patient (targets must land on it).
+    pub patient: PatientViews,
     pub warnings: Vec<String>,
     /// Stage durations, when the caller injected a clock.
     pub timing_ms: BTreeMap<String, f64>,
@@ -282,6 +288,10 @@ pub fn prepare_timed(
     if surface.points.is_empty() {
         return Err(LocalizeError::EmptySurface);
     }
+    let t_seg = watch.mark();
+    let patient = PatientViews::segment(scene, &poses);
+    watch.record(&mut timing, "segment", t_seg);
+    warnings.extend(patient.failures());
 
     // 3. Depth-correct the keypoints (planar NN).
     for kp in keypoints.values_mut() {
@@ -291,6 +301,7 @@ pub fn prepare_timed(
     let laterality = assess(&keypoints, scene, &viewpoints, opts.gates.min_confidence);
     Ok(Prepared {
         laterality,
+        patient,
         mode: opts.mode,
         posture: scene.posture,
         keypoints,
@@ -484,6 +495,7 @@ impl TargetResult {
             nn_xy_distance_m: None,
             pixels: BTreeMap::new(),
             seen_by: Vec::new(),
+            on_patient: Vec::new(),
             intermediate: None,
             warnings: Vec::new(),
         }
@@ -773,6 +785,12 @@ fn place_on_surface(
     if visible == 0 {
         problems.push(TargetRefusal::NotVisible);
     }
+    t.on_patient = prepared.patient.evidence(&pos, scene);
+    problems.extend(
+        prepared
+            .patient
+            .judge(&t.on_patient, opts.gates.min_silhouette_margin_m),
+    );
     // Probe pose: tool Z = −normal.
     let tool_z = -hit.query_normal;
     let rot = if paper {

@@ -8,6 +8,7 @@ pub mod coverage;
 pub mod keypoints;
 pub mod laterality;
 pub mod localize;
+pub mod on_patient;
 pub mod options;
 pub mod refusal;
 pub mod surface;

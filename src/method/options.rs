@@ -74,6 +74,11 @@ pub struct Gates {
     /// minimum Z at its lowest resolution, its ideal maximum); samples
     /// outside are counted and not fused.
     pub depth_range_m: [f64; 2],
+    /// A target's surface point must lie this far inside the patient's
+    /// silhouette in the best view that sees it, metres (default 0.005:
+    /// the outermost row of segmentation samples, ≈ 3.6 mm inside at the
+    /// cell's 1.1 m, is refused, the next, ≈ 11 mm, kept; [0.002, 0.1]).
+    pub min_silhouette_margin_m: f64,
 }
 
 impl Default for Gates {
@@ -86,6 +91,7 @@ impl Default for Gates {
             max_target_drop_m: 0.10,
             min_view_depth_fraction: 0.2,
             depth_range_m: [0.16, 10.0],
+            min_silhouette_margin_m: 0.005,
         }
     }
 }
@@ -162,7 +168,7 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 14] = [
+        let checks: [(bool, &str); 15] = [
             (
                 (0.0..=1.0).contains(&g.min_view_depth_fraction),
                 "gates.min_view_depth_fraction must be in [0, 1]",
@@ -200,6 +206,10 @@ impl LocalizeOptions {
             (
                 g.max_target_drop_m > 0.0 && g.max_target_drop_m <= 1.0,
                 "gates.max_target_drop_m must be in (0, 1]",
+            ),
+            (
+                (0.002..=0.1).contains(&g.min_silhouette_margin_m),
+                "gates.min_silhouette_margin_m must be in [0.002, 0.1] (the check cannot be switched off)",
             ),
             (
                 s.downsample_m >= 0.002 && s.downsample_m <= 0.05,

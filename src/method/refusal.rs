@@ -32,6 +32,18 @@ pub enum TargetRefusal {
         a: &'static str,
         b: &'static str,
     },
+    #[error("{view}'s depth puts the surface there {:.0} mm above the support plane (the patient stands {:.0} mm above it): on the stretcher, not the patient", height_m * 1e3, limit_m * 1e3)]
+    OnSupport {
+        view: String,
+        height_m: f64,
+        limit_m: f64,
+    },
+    #[error("no view's depth sees the surface there ({} looked): the fusion interpolated it, nobody observed it", views.join(", "))]
+    Unobserved { views: Vec<String> },
+    #[error("the surface there is not the patient's in any view that sees it ({})", views.join(", "))]
+    OffPatient { views: Vec<String> },
+    #[error("the surface there lies {:.0} mm inside the patient's silhouette at best (limit {:.0} mm): at the body's edge", margin_m * 1e3, limit_m * 1e3)]
+    AtSilhouetteEdge { margin_m: f64, limit_m: f64 },
     #[error("outside every camera image: nobody can check it")]
     NotVisible,
     #[error("no probe orientation can be built on this normal")]
@@ -53,6 +65,10 @@ impl TargetRefusal {
             Self::NoSurface => "no_surface",
             Self::OutsideSurface { .. } => "outside_surface",
             Self::OffBody { .. } => "off_body",
+            Self::OnSupport { .. } => "on_support",
+            Self::OffPatient { .. } => "off_patient",
+            Self::Unobserved { .. } => "unobserved",
+            Self::AtSilhouetteEdge { .. } => "at_silhouette_edge",
             Self::NotVisible => "not_visible",
             Self::NoOrientation => "no_orientation",
         }

@@ -25,6 +25,10 @@ pub struct DepthBoxOptions {
     pub min_plane_share: f64,
     /// The subject must cover this share of the samples.
     pub min_subject_share: f64,
+    /// Planes looked for, and the band (m) around each found plane that is
+    /// taken out before the next search.
+    pub planes: usize,
+    pub plane_removal_m: f64,
 }
 
 impl Default for DepthBoxOptions {
@@ -36,6 +40,25 @@ impl Default for DepthBoxOptions {
             iterations: 300,
             min_plane_share: 0.05,
             min_subject_share: 0.02,
+            planes: 3,
+            plane_removal_m: 0.01,
+        }
+    }
+}
+
+impl DepthBoxOptions {
+    /// For telling the patient from the stretcher (targets must land on
+    /// the patient): a wider band taken out around each plane, so that the
+    /// floor's noisy band is not found twice, and one plane more, so that a
+    /// stretcher mostly covered by the patient is still found. (The pose
+    /// model's box keeps the defaults it was validated with: its box may
+    /// include the stretcher, a target may not.)
+    #[must_use]
+    pub fn for_patient() -> Self {
+        Self {
+            planes: 4,
+            plane_removal_m: 0.03,
+            ..Self::default()
         }
     }
 }
@@ -58,6 +81,16 @@ fn ransac(
         return None;
     }
     let mut rng = Rng::new(&[seed, 0x9A7E]);
+    // Hypotheses are scored on an even subsample (≤ 2000 points), the
+    // winner counted on all: the same planes at a fraction of the cost.
+    let step = idx.len().div_ceil(2000).max(1);
+    let sub: Vec<usize> = idx.iter().step_by(step).copied().collect();
+    let inliers = |n: &Vector3<f64>, d: f64, among: &[usize]| {
+        among
+            .iter()
+            .filter(|&&i| (n.dot(&points[i].coords) + d).abs() < opts.inlier_m)
+            .count()
+    };
     let mut best: Option<(Plane, usize)> = None;
     for _ in 0..opts.iterations {
         let pick = |r: &mut Rng| idx[(r.next_u64() % idx.len() as u64) as usize];
@@ -76,15 +109,12 @@ fn ransac(
             n = -n;
         }
         let d = -n.dot(&a.coords);
-        let count = idx
-            .iter()
-            .filter(|&&i| (n.dot(&points[i].coords) + d).abs() < opts.inlier_m)
-            .count();
+        let count = inliers(&n, d, &sub);
         if best.is_none_or(|(_, k)| count > k) {
             best = Some((Plane { n, d }, count));
         }
     }
-    best
+    best.map(|(p, _)| (p, inliers(&p.n, p.d, &idx)))
 }
 
 /// The subject's box `[x, y, w, h]` in pixels of the image `depth` is
@@ -116,6 +146,165 @@ pub fn person_region_from_depth(
     camera: &PinholeCamera,
     opts: &DepthBoxOptions,
 ) -> Result<PersonRegion, PoseError> {
+    segment_person(depth, camera, opts).map(|s| s.region)
+}
+
+/// The subject segmented in one depth image: the sampling grid's cells
+/// that are the subject, the support plane under it and each cell's
+/// distance to the subject's silhouette.
+#[derive(Debug, Clone)]
+pub struct PersonSegmentation {
+    pub region: PersonRegion,
+    /// Pixels per grid cell (both directions) and the grid's size.
+    pub stride: usize,
+    pub grid: (usize, usize),
+    /// Per cell: sampled, and the subject's (largest connected) surface.
+    subject: Vec<bool>,
+    /// Per cell: had depth.
+    sampled: Vec<bool>,
+    /// Per cell: the sample's depth along the optical axis (m; 0 = none).
+    depth_m: Vec<f32>,
+    /// Per cell: distance (cells, chamfer 3-4 / 3) to the nearest sampled
+    /// cell that is not the subject: the silhouette. Cells without depth
+    /// neither start nor stop it; the image border is not a silhouette.
+    edge_cells: Vec<f32>,
+    /// The support plane `n·p + d = 0` in the camera's frame, `n` towards
+    /// the camera.
+    pub support_normal: Vector3<f64>,
+    pub support_offset: f64,
+}
+
+/// What the segmentation says about one point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointVerdict {
+    /// The depth there sees the point.
+    pub sees: bool,
+    /// A sample that sees it is the subject's.
+    pub on_subject: bool,
+    /// Distance inside the silhouette (pixels, at the nearest sample that
+    /// sees the point: its distance to the nearest sample that is not the
+    /// subject's, less half a cell; infinite when the subject has no
+    /// silhouette in view).
+    pub edge_px: f64,
+}
+
+impl PersonSegmentation {
+    /// What this view's depth says about a point at depth `z` (m, along
+    /// the optical axis) seen at pixel `(u, v)`: the samples within one
+    /// cell of it that lie within `tol_m` of `z` see it (a hole, or an
+    /// occluder in front, does not); the nearest of them says whether it is
+    /// the subject's and how far inside the silhouette. `None` outside the
+    /// image.
+    #[must_use]
+    pub fn judge(&self, u: f64, v: f64, z: f64, tol_m: f64) -> Option<PointVerdict> {
+        if !(u >= 0.0 && v >= 0.0) {
+            return None;
+        }
+        let s = self.stride as f64;
+        let (gw, gh) = self.grid;
+        let (cx, cy) = ((u / s).round() as usize, (v / s).round() as usize);
+        if cx >= gw || cy >= gh {
+            return None;
+        }
+        // The nearest sample that sees the point speaks for it.
+        let mut best: Option<(f64, usize)> = None;
+        for y in cy.saturating_sub(1)..=(cy + 1).min(gh - 1) {
+            for x in cx.saturating_sub(1)..=(cx + 1).min(gw - 1) {
+                let i = y * gw + x;
+                let d = f64::from(self.depth_m[i]);
+                if !(self.sampled[i] && (d - z).abs() <= tol_m) {
+                    continue;
+                }
+                let r2 = (x as f64 * s - u).powi(2) + (y as f64 * s - v).powi(2);
+                if best.is_none_or(|(b, _)| r2 < b) {
+                    best = Some((r2, i));
+                }
+            }
+        }
+        let out = best.map_or(
+            PointVerdict {
+                sees: false,
+                on_subject: false,
+                edge_px: 0.0,
+            },
+            |(_, i)| PointVerdict {
+                sees: true,
+                on_subject: self.subject[i],
+                // The silhouette lies midway between a subject sample and
+                // the nearest sample that is not the subject's.
+                edge_px: if self.subject[i] {
+                    (f64::from(self.edge_cells[i]) - 0.5).max(0.0) * s
+                } else {
+                    0.0
+                },
+            },
+        );
+        Some(out)
+    }
+
+    /// Height (m) of a point (this camera's frame) above the support.
+    #[must_use]
+    pub fn height_above_support_m(&self, p: &Point3<f64>) -> f64 {
+        self.support_normal.dot(&p.coords) + self.support_offset
+    }
+}
+
+/// Chamfer (3-4) distance in cells from every cell to the nearest seed.
+fn chamfer(seed: &[bool], gw: usize, gh: usize) -> Vec<f32> {
+    let mut d: Vec<f32> = seed
+        .iter()
+        .map(|&s| if s { 0.0 } else { f32::INFINITY })
+        .collect();
+    let relax = |d: &mut [f32], i: usize, j: usize, w: f32| {
+        if d[j] + w < d[i] {
+            d[i] = d[j] + w;
+        }
+    };
+    for y in 0..gh {
+        for x in 0..gw {
+            let i = y * gw + x;
+            if x > 0 {
+                relax(&mut d, i, i - 1, 3.0);
+            }
+            if y > 0 {
+                relax(&mut d, i, i - gw, 3.0);
+                if x > 0 {
+                    relax(&mut d, i, i - gw - 1, 4.0);
+                }
+                if x + 1 < gw {
+                    relax(&mut d, i, i - gw + 1, 4.0);
+                }
+            }
+        }
+    }
+    for y in (0..gh).rev() {
+        for x in (0..gw).rev() {
+            let i = y * gw + x;
+            if x + 1 < gw {
+                relax(&mut d, i, i + 1, 3.0);
+            }
+            if y + 1 < gh {
+                relax(&mut d, i, i + gw, 3.0);
+                if x + 1 < gw {
+                    relax(&mut d, i, i + gw + 1, 4.0);
+                }
+                if x > 0 {
+                    relax(&mut d, i, i + gw - 1, 4.0);
+                }
+            }
+        }
+    }
+    d.iter().map(|v| v / 3.0).collect()
+}
+
+/// Segment the subject (see the module): the support plane, the largest
+/// connected surface above it, its silhouette distances.
+#[allow(clippy::too_many_lines)]
+pub fn segment_person(
+    depth: &[f32],
+    camera: &PinholeCamera,
+    opts: &DepthBoxOptions,
+) -> Result<PersonSegmentation, PoseError> {
     let (w, h) = (camera.width as usize, camera.height as usize);
     if depth.len() != w * h {
         return Err(PoseError::NoPerson(format!(
@@ -127,6 +316,8 @@ pub fn person_region_from_depth(
     let (gw, gh) = (w.div_ceil(s), h.div_ceil(s));
     let mut points = Vec::new();
     let mut cell = Vec::new();
+    let mut sampled = vec![false; gw * gh];
+    let mut depth_m = vec![0f32; gw * gh];
     for gy in 0..gh {
         for gx in 0..gw {
             let (u, v) = (gx * s, gy * s);
@@ -134,6 +325,8 @@ pub fn person_region_from_depth(
             if z > 0.0 && z.is_finite() {
                 points.push(camera.deproject(&Point2::new(u as f64, v as f64), z));
                 cell.push(gy * gw + gx);
+                sampled[gy * gw + gx] = true;
+                depth_m[gy * gw + gx] = depth[v * w + u];
             }
         }
     }
@@ -143,7 +336,7 @@ pub fn person_region_from_depth(
     // The large planes in view, then the nearest of them: the support.
     let mut active = vec![true; points.len()];
     let mut candidates: Vec<(Plane, usize)> = Vec::new();
-    for k in 0..3 {
+    for k in 0..opts.planes as u64 {
         let Some((plane, count)) = ransac(&points, &active, opts, k) else {
             break;
         };
@@ -151,7 +344,7 @@ pub fn person_region_from_depth(
             break;
         }
         for (i, p) in points.iter().enumerate() {
-            if (plane.n.dot(&p.coords) + plane.d).abs() < opts.inlier_m {
+            if (plane.n.dot(&p.coords) + plane.d).abs() < opts.plane_removal_m.max(opts.inlier_m) {
                 active[i] = false;
             }
         }
@@ -242,11 +435,23 @@ pub fn person_region_from_depth(
     let (bx, by) = ((x0 * s) as f64, (y0 * s) as f64);
     let bw = (((x1 + 1) * s).min(w) - x0 * s) as f64;
     let bh = (((y1 + 1) * s).min(h) - y0 * s) as f64;
-    Ok(PersonRegion {
-        bbox: [bx, by, bw, bh],
-        centroid: [sx / n, sy / n],
-        median_depth_m: zs.get(zs.len() / 2).copied().unwrap_or(0.0),
-        share: best_size as f64 / points.len() as f64,
+    let subject: Vec<bool> = label.iter().map(|&l| l == best).collect();
+    let seeds: Vec<bool> = (0..gw * gh).map(|i| sampled[i] && !subject[i]).collect();
+    Ok(PersonSegmentation {
+        region: PersonRegion {
+            bbox: [bx, by, bw, bh],
+            centroid: [sx / n, sy / n],
+            median_depth_m: zs.get(zs.len() / 2).copied().unwrap_or(0.0),
+            share: best_size as f64 / points.len() as f64,
+        },
+        stride: s,
+        grid: (gw, gh),
+        edge_cells: chamfer(&seeds, gw, gh),
+        subject,
+        sampled,
+        depth_m,
+        support_normal: plane.n,
+        support_offset: plane.d,
     })
 }
 
@@ -287,6 +492,47 @@ mod tests {
             (b[2] - 60.0).abs() <= 8.0 && (b[3] - 60.0).abs() <= 8.0,
             "{b:?}"
         );
+    }
+
+    #[test]
+    fn the_segmentation_knows_the_subject_its_edge_and_the_support() {
+        let (d, cam) = scene(true);
+        let seg = segment_person(&d, &cam, &DepthBoxOptions::default()).expect("found");
+        // The block's centre: on the subject, 30 px (± a cell) inside.
+        let c = seg.judge(80.0, 60.0, 0.8, 0.02).expect("in view");
+        assert!(c.sees && c.on_subject, "{c:?}");
+        assert!((c.edge_px - 30.0).abs() <= 4.0, "{c:?}");
+        // A point 0.1 m in front of the block is not seen there.
+        let f = seg.judge(80.0, 60.0, 0.7, 0.02).expect("in view");
+        assert!(!f.sees && !f.on_subject, "{f:?}");
+        // Just inside the block's left edge, and on the table beside it.
+        let e = seg.judge(54.0, 60.0, 0.8, 0.02).expect("in view");
+        assert!(e.on_subject && e.edge_px <= 6.0, "{e:?}");
+        let t = seg.judge(20.0, 60.0, 1.0, 0.02).expect("in view");
+        assert!(t.sees && !t.on_subject, "{t:?}");
+        assert!(seg.judge(-1.0, 0.0, 1.0, 0.02).is_none());
+        assert!(seg.judge(161.0, 0.0, 1.0, 0.02).is_none());
+        // The table is 1 m away along the optical axis: the block's top is
+        // 0.2 m above it, the table itself at 0.
+        let top = cam.deproject(&Point2::new(80.0, 60.0), 0.8);
+        let table = cam.deproject(&Point2::new(20.0, 60.0), 1.0);
+        assert!((seg.height_above_support_m(&top) - 0.2).abs() < 0.01);
+        assert!(seg.height_above_support_m(&table).abs() < 0.01);
+    }
+
+    #[test]
+    fn chamfer_distances_are_near_euclidean_and_ignore_the_border() {
+        let (gw, gh) = (41, 41);
+        let mut seed = vec![false; gw * gh];
+        seed[20 * gw + 20] = true;
+        let d = chamfer(&seed, gw, gh);
+        for (x, y) in [(40usize, 20usize), (20, 0), (40, 40), (30, 25)] {
+            let e = ((x as f64 - 20.0).powi(2) + (y as f64 - 20.0).powi(2)).sqrt();
+            let got = f64::from(d[y * gw + x]);
+            assert!((got - e).abs() <= 0.09 * e, "({x}, {y}): {got} vs {e}");
+        }
+        // No seed at all: everything is infinitely far.
+        assert!(chamfer(&[false; 9], 3, 3).iter().all(|v| v.is_infinite()));
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod pose;
 pub mod render;
 pub mod rng;
 pub mod sdf;
+pub mod truth_body;
 
 use std::collections::BTreeMap;
 
