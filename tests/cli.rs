@@ -307,6 +307,36 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
             .expect("json");
     assert_eq!(rep["skipped"].as_array().map(Vec::len), Some(2));
     assert_eq!(rep["report"]["folds"].as_array().map(Vec::len), Some(2));
+    // Every placed target's distance to the true skin is measured, and
+    // default mode places none off the body or on the other side.
+    let overall = &rep["report"]["overall"];
+    assert_eq!(
+        (overall["off_body"].as_u64(), overall["wrong_side"].as_u64()),
+        (Some(0), Some(0)),
+        "{overall}"
+    );
+    let scores = rep["report"]["scores"].as_array().expect("scores");
+    assert!(
+        scores
+            .iter()
+            .filter(|s| s["ok"] == true)
+            .all(|s| s["skin_distance_mm"].as_f64().is_some_and(|d| d <= 10.0)),
+        "{scores:?}"
+    );
+    // Given ratios, no fit: one subject is enough.
+    let one = pleura([
+        OsStr::new("eval"),
+        set.join("s000-side").as_os_str(),
+        OsStr::new("--no-fit"),
+        OsStr::new("--out"),
+        d.join("one").as_os_str(),
+    ]);
+    assert_exit(&one, 0);
+    assert!(
+        String::from_utf8_lossy(&one.stdout).contains("the given ratios (no fit) over 1 subjects"),
+        "{}",
+        String::from_utf8_lossy(&one.stdout)
+    );
     for png in [
         "success_heatmap.png",
         "position_error.png",

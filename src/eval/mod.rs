@@ -574,7 +574,7 @@ pub fn score_case(case: &Case, opts: &LocalizeOptions) -> Vec<TargetScore> {
             let mirror = mirror_of(&name).and_then(|m| case.truth.targets.get(&m));
             let wrong_side = ok
                 && pos.zip(mirror).is_some_and(|(p, m)| {
-                    (p - Point3::from(m.position_in_base)).norm() < (p - tp).norm()
+                    on_the_other_side(&p, &tp, &Point3::from(m.position_in_base))
                 });
             TargetScore {
                 case: case.id.clone(),
@@ -605,6 +605,12 @@ pub fn mirror_of(target: &str) -> Option<String> {
         Some(right) => right.to_owned(),
         None => format!("{target}L"),
     })
+}
+
+/// A placement `p` nearer its mirror's truth than its own.
+#[must_use]
+pub fn on_the_other_side(p: &Point3<f64>, own: &Point3<f64>, mirror: &Point3<f64>) -> bool {
+    (p - mirror).norm() < (p - own).norm()
 }
 
 /// One leave-one-out fold.
@@ -885,6 +891,25 @@ mod tests {
         assert_eq!(subject_of("s007-side", &t), "s007");
         assert_eq!(subject_of("case-a-b", &t), "case-a");
         assert_eq!(subject_of("plain", &t), "plain");
+    }
+
+    #[test]
+    fn mirrors_and_the_other_side() {
+        assert_eq!(mirror_of("T1").as_deref(), Some("T1L"));
+        assert_eq!(mirror_of("T4L").as_deref(), Some("T4"));
+        assert_eq!(mirror_of("nose"), None);
+        let (own, mirror) = (Point3::new(0.1, 0.0, 0.0), Point3::new(-0.1, 0.0, 0.0));
+        // 60 mm off towards the midline is still this side; past it is not.
+        assert!(!on_the_other_side(
+            &Point3::new(0.04, 0.0, 0.0),
+            &own,
+            &mirror
+        ));
+        assert!(on_the_other_side(
+            &Point3::new(-0.01, 0.03, 0.0),
+            &own,
+            &mirror
+        ));
     }
 
     #[test]
