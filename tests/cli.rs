@@ -464,6 +464,18 @@ fn numbers_out_of_range_are_usage_errors_exit_64() {
     let out = pleura(["sim-ur", "--host", "0.0.0.0", "--seconds", "1"]);
     assert_exit(&out, 64);
     assert!(String::from_utf8_lossy(&out.stderr).contains("loopback"));
+    // A fault plan whose time would never fire is refused, naming the key.
+    let plan = std::env::temp_dir().join(format!("pleura-cli-{}-plan.toml", std::process::id()));
+    std::fs::write(&plan, "protective_stop_at_s = nan\n").expect("write");
+    let out = pleura([
+        OsStr::new("sim-ur"),
+        OsStr::new("--fault-plan"),
+        plan.as_os_str(),
+        OsStr::new("--seconds"),
+        OsStr::new("1"),
+    ]);
+    assert_exit(&out, 64);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("protective_stop_at_s"));
     // Help is not an error.
     assert_exit(&pleura(["--help"]), 0);
 }

@@ -34,9 +34,13 @@ pub struct Args {
 /// Parse a fault plan file.
 pub fn read_fault_plan(path: &std::path::Path) -> anyhow::Result<FaultPlan> {
     let text = super::read_text_file(path, "fault plan")?;
-    pleura::config::parse_toml(&text)
+    let plan: FaultPlan = pleura::config::parse_toml(&text)
         .map_err(anyhow::Error::msg)
-        .with_context(|| format!("fault plan {}", path.display()))
+        .with_context(|| format!("fault plan {}", path.display()))?;
+    plan.validate()
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("fault plan {}", path.display()))?;
+    Ok(plan)
 }
 
 pub fn run(args: &Args) -> Result<u8, Failure> {

@@ -56,6 +56,70 @@ pub struct FaultPlan {
     pub contact: Option<ContactModel>,
 }
 
+impl FaultPlan {
+    /// Check every number (a NaN time would never fire, a zero normal makes
+    /// every contact force NaN); the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let times = [
+            ("disconnect_at_s", self.disconnect_at_s),
+            ("online_again_at_s", self.online_again_at_s),
+            ("stream_stops_at_s", self.stream_stops_at_s),
+            ("protective_stop_at_s", self.protective_stop_at_s),
+            ("emergency_stop_at_s", self.emergency_stop_at_s),
+        ];
+        for (key, t) in times {
+            if let Some(t) = t {
+                if !(t.is_finite() && (0.0..=1e6).contains(&t)) {
+                    return Err(format!("{key} = {t} must be in [0, 1e6] s"));
+                }
+            }
+        }
+        match (self.disconnect_at_s, self.online_again_at_s) {
+            (None, Some(_)) => {
+                return Err("online_again_at_s needs disconnect_at_s".into());
+            }
+            (Some(d), Some(o)) if o <= d => {
+                return Err(format!(
+                    "online_again_at_s = {o} must be after disconnect_at_s = {d}"
+                ));
+            }
+            _ => {}
+        }
+        if !(self.progress_delay_s.is_finite() && (0.0..=10.0).contains(&self.progress_delay_s)) {
+            return Err(format!(
+                "progress_delay_s = {} must be in [0, 10] s",
+                self.progress_delay_s
+            ));
+        }
+        if let Some(c) = &self.contact {
+            if !c
+                .surface_point
+                .iter()
+                .all(|v| v.is_finite() && v.abs() <= 10.0)
+            {
+                return Err("contact.surface_point must be 3 finite numbers within 10 m".into());
+            }
+            let n2: f64 = c.normal.iter().map(|v| v * v).sum();
+            if !(n2.is_finite() && (n2.sqrt() - 1.0).abs() <= 1e-3) {
+                return Err(format!(
+                    "contact.normal = {:?} must be a unit vector",
+                    c.normal
+                ));
+            }
+            if !(c.stiffness_n_per_m.is_finite()
+                && c.stiffness_n_per_m > 0.0
+                && c.stiffness_n_per_m <= 1e7)
+            {
+                return Err(format!(
+                    "contact.stiffness_n_per_m = {} must be in (0, 1e7] N/m",
+                    c.stiffness_n_per_m
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// `[robot.sim]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -96,7 +160,7 @@ impl SimConfig {
                 self.stream_timeout_s
             ));
         }
-        Ok(())
+        self.faults.validate().map_err(|e| format!("faults.{e}"))
     }
 }
 

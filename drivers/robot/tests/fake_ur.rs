@@ -353,3 +353,43 @@ fn oversized_input_and_protocol_errors_close_the_connection() {
     })
     .is_err());
 }
+
+#[test]
+fn a_client_that_pauses_its_stream_and_leaves_is_closed_and_its_thread_ends() {
+    // Regression (fuzz harness): the stream thread of a paused connection
+    // looped for ever, and the handler waiting for it kept the connection
+    // (and its descriptors) open.
+    let f = fake(FaultPlan::default());
+    let before = open_fds();
+    for ending in ["close", "protocol error"] {
+        let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
+        s.set_read_timeout(Some(Duration::from_secs(5)))
+            .expect("timeout");
+        assert_eq!(ask(&mut s, b'V', &2u16.to_be_bytes()).1, [1]);
+        let mut o = 500f64.to_be_bytes().to_vec();
+        o.extend_from_slice(b"timestamp");
+        assert_eq!(ask(&mut s, b'O', &o).1[0], 1);
+        assert_eq!(ask(&mut s, b'S', &[]).1, [1]);
+        assert_eq!(ask(&mut s, b'P', &[]).1, [1]);
+        if ending == "protocol error" {
+            s.write_all(&[0, 1, b'V']).expect("send");
+        }
+        drop(s);
+        let t = Instant::now();
+        while f.open_connections() > 0 {
+            assert!(
+                t.elapsed() < Duration::from_secs(3),
+                "{ending}: the paused connection stayed open"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    let t = Instant::now();
+    while open_fds() > before {
+        assert!(
+            t.elapsed() < Duration::from_secs(3),
+            "descriptors left open"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}

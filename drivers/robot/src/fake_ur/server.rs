@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{IpAddr, Ipv4Addr, Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -175,6 +175,12 @@ impl FakeUr {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
                 format!("tick_s = {} not in (0, 0.1]", cfg.tick_s),
+            ));
+        }
+        if let Err(e) = cfg.faults.validate() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("fault plan: {e}"),
             ));
         }
         let shared = Arc::new(Shared {
@@ -437,8 +443,13 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
     let (mut next_output_id, mut next_input_id): (u8, u8) = (1, 1);
     let mut inputs: Vec<(u8, Recipe)> = Vec::new();
     let mut output: Option<(u8, Recipe, f64)> = None;
-    let streaming = Arc::new(AtomicBool::new(false));
-    let mut streamer: Option<JoinHandle<()>> = None;
+    // However the session ends (the peer's EOF, a read or protocol error,
+    // a failed reply), the guard closes the stream and joins its thread.
+    let mut streamer = Streamer {
+        state: Arc::new(AtomicU8::new(PAUSED)),
+        writer: writer.clone(),
+        thread: None,
+    };
     while let Some((kind, p)) = read_package(&mut reader)? {
         match kind {
             wire::REQUEST_PROTOCOL_VERSION => {
@@ -489,17 +500,17 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
                 let ok = output.is_some();
                 send(kind, &[u8::from(ok)])?;
                 if let (true, Some((id, recipe, freq))) = (ok, output.clone()) {
-                    streaming.store(true, Ordering::SeqCst);
-                    if streamer.is_none() {
-                        let (sh, w, on) = (sh.clone(), writer.clone(), streaming.clone());
-                        streamer = Some(spawn("fake-ur-rtde-stream", move || {
+                    streamer.state.store(STREAMING, Ordering::SeqCst);
+                    if streamer.thread.is_none() {
+                        let (sh, w, on) = (sh.clone(), writer.clone(), streamer.state.clone());
+                        streamer.thread = Some(spawn("fake-ur-rtde-stream", move || {
                             stream(&sh, &w, &on, id, &recipe, freq);
                         })?);
                     }
                 }
             }
             wire::PAUSE => {
-                streaming.store(false, Ordering::SeqCst);
+                streamer.state.store(PAUSED, Ordering::SeqCst);
                 send(kind, &[1])?;
             }
             wire::DATA_PACKAGE => {
@@ -527,15 +538,36 @@ fn rtde(s: TcpStream, sh: &Arc<Shared>, ver: [u32; 4]) -> std::io::Result<()> {
             _ => {}
         }
     }
-    streaming.store(false, Ordering::SeqCst);
-    let _ = writer
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-        .shutdown(Shutdown::Both);
-    if let Some(h) = streamer {
-        let _ = h.join();
-    }
     Ok(())
+}
+
+/// The streaming thread's state.
+const PAUSED: u8 = 0;
+const STREAMING: u8 = 1;
+const CLOSED: u8 = 2;
+
+/// An RTDE connection's streaming thread, stopped and joined on drop.
+/// (Regression, found by the fuzz harness: a client that paused, or whose
+/// stream was paused as it left, left the thread looping for ever and the
+/// connection open.)
+struct Streamer {
+    state: Arc<AtomicU8>,
+    writer: Arc<Mutex<TcpStream>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Drop for Streamer {
+    fn drop(&mut self) {
+        self.state.store(CLOSED, Ordering::SeqCst);
+        let _ = self
+            .writer
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .shutdown(Shutdown::Both);
+        if let Some(h) = self.thread.take() {
+            let _ = h.join();
+        }
+    }
 }
 
 /// A recipe request: the reply (recipe id, 0 when any name is unknown, and
@@ -576,7 +608,7 @@ fn text_message(msg: &str) -> Vec<u8> {
     b
 }
 
-fn stream(sh: &Shared, w: &Mutex<TcpStream>, on: &AtomicBool, id: u8, recipe: &Recipe, freq: f64) {
+fn stream(sh: &Shared, w: &Mutex<TcpStream>, on: &AtomicU8, id: u8, recipe: &Recipe, freq: f64) {
     let period = Duration::from_secs_f64(1.0 / freq);
     let start = Instant::now();
     let mut n: u32 = 0;
@@ -585,8 +617,10 @@ fn stream(sh: &Shared, w: &Mutex<TcpStream>, on: &AtomicBool, id: u8, recipe: &R
         if let Some(wait) = (start + period * n).checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
         }
-        if !on.load(Ordering::SeqCst) {
-            continue;
+        match on.load(Ordering::SeqCst) {
+            CLOSED => return,
+            PAUSED => continue,
+            _ => {}
         }
         let (payload, messages, stopped) = {
             let mut c = sh.lock();

@@ -123,6 +123,96 @@ fn bad_configuration_is_refused_at_construction() {
 }
 
 #[test]
+fn a_fault_plan_with_a_time_that_never_fires_or_a_contact_that_is_not_one_is_refused() {
+    // Regression (found writing the fuzz harness): a NaN time never fired
+    // and a zero normal made every contact force NaN, silently.
+    let contact = ContactModel {
+        surface_point: [0.3, 0.1, 0.05],
+        normal: [0.0, 0.0, 1.0],
+        stiffness_n_per_m: 25_000.0,
+    };
+    let good = FaultPlan {
+        disconnect_at_s: Some(1.0),
+        online_again_at_s: Some(2.0),
+        contact: Some(contact),
+        ..FaultPlan::default()
+    };
+    assert_eq!(good.validate(), Ok(()));
+    let bad = [
+        (
+            "disconnect_at_s",
+            FaultPlan {
+                disconnect_at_s: Some(f64::NAN),
+                ..FaultPlan::default()
+            },
+        ),
+        (
+            "protective_stop_at_s",
+            FaultPlan {
+                protective_stop_at_s: Some(-1.0),
+                ..FaultPlan::default()
+            },
+        ),
+        (
+            "online_again_at_s",
+            FaultPlan {
+                online_again_at_s: Some(1.0),
+                ..FaultPlan::default()
+            },
+        ),
+        (
+            "online_again_at_s",
+            FaultPlan {
+                online_again_at_s: Some(0.5),
+                ..good.clone()
+            },
+        ),
+        (
+            "progress_delay_s",
+            FaultPlan {
+                progress_delay_s: f64::INFINITY,
+                ..FaultPlan::default()
+            },
+        ),
+        (
+            "contact.normal",
+            FaultPlan {
+                contact: Some(ContactModel {
+                    normal: [0.0; 3],
+                    ..contact
+                }),
+                ..FaultPlan::default()
+            },
+        ),
+        (
+            "contact.stiffness_n_per_m",
+            FaultPlan {
+                contact: Some(ContactModel {
+                    stiffness_n_per_m: -5.0,
+                    ..contact
+                }),
+                ..FaultPlan::default()
+            },
+        ),
+    ];
+    for (key, plan) in bad {
+        let e = plan.validate().expect_err(key);
+        assert!(e.contains(key), "{key}: {e}");
+        let cfg = SimConfig {
+            faults: plan,
+            ..SimConfig::default()
+        };
+        assert!(
+            matches!(
+                SimRobot::new(cfg, MotionChecks::default()),
+                Err(RobotError::Config(_))
+            ),
+            "{key}"
+        );
+    }
+}
+
+#[test]
 fn faults_are_typed_and_the_emergency_stop_is_not_a_protective_stop() {
     let mk = |faults: FaultPlan| {
         let mut r = robot(faults);
