@@ -379,6 +379,12 @@ mod tests {
             "[cell]\nhead_direction_in_base = [0.0, 0.0]\n",
             "[cell]\nhead_direction_in_base = [0.0, 0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
+            // Regression (fuzz): found by the fuzz harness, each aborted or
+            // exhausted memory before it was refused here.
+            "[localize.surface.tsdf]\nsdf_trunc_m = 40000000.0\n",
+            "[synth]\nthreads = 100000\n",
+            "[[pose.models]]\nname = \"m\"\npath = \"m.onnx\"\ndecoder = \"blazepose\"\ninput = [256, 256]\nmean = [0.0, nan, 0.0]\nstd = [1.0, 1.0, 1.0]\nchannel_order = \"rgb\"\nlayout = \"nhwc\"\nkeypoints = \"blazepose33\"\n",
+            concat!("[[synth.cell.cameras]]\nname = \"a\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n", "[[synth.cell.cameras]]\nname = \"b\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640000000\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n"),
             "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
         ] {
             assert!(PleuraConfig::from_toml(bad).is_err(), "accepted: {bad}");

@@ -13,14 +13,17 @@ pub const EXIT_CONFIG: u8 = 64;
 pub const EXIT_DATA: u8 = 65;
 /// Exit code when localization ran but refused at least one target.
 pub const EXIT_REFUSED: u8 = 3;
+/// Exit code when an output could not be written, or on an internal
+/// failure (a worker thread gone).
+pub const EXIT_INTERNAL: u8 = 1;
 
 /// The exit codes, as `--help` prints them (README.md lists the same).
 const EXIT_CODES_HELP: &str = "\
 Exit codes:
   0   done: every requested target placed (fit, eval: at least one capture used)
-  1   an output could not be written
+  1   an output could not be written, or an internal failure (the pose worker stopped)
   3   ran, and refused at least one target (pose: no person found)
-  64  bad configuration, ratios file or command line
+  64  bad configuration (a pose model that does not run as configured included), ratios file or command line
   65  malformed or unusable input data (fit, eval: no capture could be used)";
 
 #[derive(Parser)]

@@ -8,8 +8,19 @@ pub const OK: [u8; 3] = [40, 220, 60];
 pub const BAD: [u8; 3] = [235, 40, 40];
 pub const KEYPOINT: [u8; 3] = [40, 160, 255];
 
+/// A mark at `(x, y)` of size `r` can be drawn with integer pixel
+/// arithmetic (a keypoint or a projection far off the image is skipped,
+/// not wrapped or overflowed).
+fn drawable(x: f64, y: f64, r: f64) -> bool {
+    const FAR: f64 = 1e7;
+    x.abs() < FAR && y.abs() < FAR && (0.0..1e4).contains(&r)
+}
+
 /// A filled disc.
 pub fn disc(img: &mut ColorImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
+    if !drawable(x, y, r) {
+        return;
+    }
     let (x0, y0) = (x.round() as i64, y.round() as i64);
     let ri = r.ceil() as i64;
     for dy in -ri..=ri {
@@ -32,6 +43,9 @@ pub fn ring(img: &mut ColorImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
 
 /// A cross of half-size `r`.
 pub fn cross(img: &mut ColorImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
+    if !drawable(x, y, r) {
+        return;
+    }
     let ri = r as i64;
     for d in -ri..=ri {
         for w in -1..=1 {

@@ -217,3 +217,52 @@ fn plane_fit_is_biased_on_curved_surfaces_where_the_quadric_is_not() {
         "quadric {quadric} vs plane {plane}"
     );
 }
+
+#[test]
+fn fusion_is_bounded_by_its_voxel_budget_and_its_parameters_by_range() {
+    // Regression (fuzz): `sdf_trunc_m = 4e7` was accepted and fusion
+    // allocated blocks until memory ran out.
+    let huge = TsdfParams {
+        sdf_trunc_m: 4e7,
+        ..TsdfParams::default()
+    };
+    assert!(Tsdf::new(huge).is_err());
+    for bad in [
+        TsdfParams {
+            voxel_m: 1e-5,
+            ..TsdfParams::default()
+        },
+        TsdfParams {
+            depth_trunc_m: f64::INFINITY,
+            ..TsdfParams::default()
+        },
+        TsdfParams {
+            sdf_trunc_m: f64::NAN,
+            ..TsdfParams::default()
+        },
+    ] {
+        assert!(Tsdf::new(bad).is_err(), "{bad:?}");
+    }
+    // Within range, a volume that would outgrow its budget stops with an
+    // error instead of allocating: 8 MiB holds 256 blocks of 16³.
+    let plane = Plane {
+        n: Vector3::z(),
+        c: -0.1,
+    };
+    let pose = poses()[0];
+    let raw = render(&plane, &pose);
+    let frame = DepthFrame {
+        camera: camera(),
+        camera_from_base: pose.try_inverse().expect("rigid"),
+        raw: &raw,
+        scale_m: SCALE_M,
+    };
+    let mut full = Tsdf::new(TsdfParams::default()).expect("params");
+    full.integrate(&frame, None, 2)
+        .expect("fits the default budget");
+    assert!(full.block_count() > 256, "{} blocks", full.block_count());
+    let mut small = Tsdf::with_voxel_budget(TsdfParams::default(), 8 << 20).expect("params");
+    let e = small.integrate(&frame, None, 2).expect_err("over budget");
+    assert!(e.to_string().contains("256 blocks"), "{e}");
+    assert_eq!(small.block_count(), 0, "nothing allocated past the check");
+}

@@ -206,10 +206,35 @@ fn an_image_without_a_person_is_reported_not_guessed() {
     let out = pleura(&["pose", p, "--box", "10,20,200,150"]);
     assert_eq!(out.status.code(), Some(3), "{}", text(&out));
     // … and a box that is not one is a usage error.
-    for bad in ["NaN,1,2,3", "1,2,3", "1,2,-3,4"] {
+    // Regression (fuzz): a box reaching past the 320 × 240 image was
+    // clamped silently; it is a usage error naming the image's size.
+    for bad in [
+        "NaN,1,2,3",
+        "1,2,3",
+        "1,2,-3,4",
+        "-1,0,10,10",
+        "0,0,321,10",
+        "300,230,20,20",
+    ] {
         let out = pleura(&["pose", p, "--box", bad]);
         assert_eq!(out.status.code(), Some(64), "{bad}: {}", text(&out));
     }
+    let out = pleura(&["pose", p, "--box", "0,0,320,240"]);
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "the whole image: {}",
+        text(&out)
+    );
+    // A capture's region comes from depth: --box with one is refused, not ignored.
+    let cap = concat!(env!("CARGO_MANIFEST_DIR"), "/sim-fixtures/torso-01");
+    let out = pleura(&["pose", cap, "--box", "10,20,200,150"]);
+    assert_eq!(out.status.code(), Some(64), "{}", text(&out));
+    assert!(
+        text(&out).contains("--box applies to an image"),
+        "{}",
+        text(&out)
+    );
 }
 
 #[test]
@@ -277,6 +302,37 @@ fn missing_model_and_wrong_input_shape_exit_64_naming_the_cause() {
     // A configured model that does not exist by name.
     let out = pleura(&["pose", png.to_str().expect("utf-8"), "--model", "nosuch"]);
     assert_eq!(out.status.code(), Some(64), "{}", text(&out));
+    // Regression (fuzz): a NaN mean or an infinite box_scale passed the
+    // checks, every output came out NaN and the exit was an undocumented 1;
+    // each is refused at start, naming the key.
+    let good = model("blazepose_full.onnx", "[256, 256]");
+    for (bad, key) in [
+        (
+            good.replace("mean = [0.0, 0.0, 0.0]", "mean = [0.0, nan, 0.0]"),
+            "mean",
+        ),
+        (format!("{good}box_scale = inf\n"), "box_scale"),
+        (format!("{good}padding = 1e9\n"), "padding"),
+        (
+            good.replace("std = [1.0, 1.0, 1.0]", "std = [1.0, 1e-9, 1.0]"),
+            "std",
+        ),
+    ] {
+        let cfg = d.join("range.toml");
+        write(&cfg, &bad);
+        let out = pleura(&[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "pose",
+            png.to_str().expect("utf-8"),
+        ]);
+        assert_eq!(out.status.code(), Some(64), "{key}: {}", text(&out));
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(key),
+            "{key}: {}",
+            text(&out)
+        );
+    }
 }
 
 #[test]

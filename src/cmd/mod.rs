@@ -63,7 +63,7 @@ impl Failure {
     pub fn other(e: impl Into<anyhow::Error>) -> Self {
         Self {
             error: e.into(),
-            code: 1,
+            code: crate::EXIT_INTERNAL,
         }
     }
 }

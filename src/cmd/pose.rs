@@ -279,15 +279,18 @@ fn exit_for(e: &PoseError) -> u8 {
     match e {
         PoseError::LowConfidence { .. } | PoseError::NoPerson(_) => crate::EXIT_REFUSED,
         PoseError::BadImage { .. } => crate::EXIT_DATA,
+        // A model that loads but does not run as configured (wrong
+        // outputs, NaN, a runtime error) is the configuration's fault, not
+        // the image's.
         PoseError::ModelFile { .. }
         | PoseError::Runtime { .. }
         | PoseError::InputShape { .. }
         | PoseError::Config(_)
-        | PoseError::UnknownModel(_) => crate::EXIT_CONFIG,
-        PoseError::BadOutput { .. }
+        | PoseError::UnknownModel(_)
+        | PoseError::BadOutput { .. }
         | PoseError::NonFinite { .. }
-        | PoseError::Inference { .. }
-        | PoseError::WorkerGone(_) => 1,
+        | PoseError::Inference { .. } => crate::EXIT_CONFIG,
+        PoseError::WorkerGone(_) => crate::EXIT_INTERNAL,
     }
 }
 
@@ -298,6 +301,11 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     // (name, image, result, warning)
     let mut done: Vec<Done> = Vec::new();
     if args.input.is_dir() {
+        if args.r#box.is_some() {
+            return Err(Failure::config(anyhow::anyhow!(
+                "--box applies to an image; a capture's person region comes from its depth"
+            )));
+        }
         let capture = pleura_camera::read_capture(&args.input).map_err(Failure::data)?;
         let scene = super::scene_of(&capture, cfg);
         for (v, sv) in capture.views.iter().zip(&scene.views) {
@@ -314,6 +322,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             height: img.height(),
             rgb: img.into_raw(),
         };
+        if let Some([x, y, w, h]) = args.r#box {
+            let (iw, ih) = (f64::from(color.width), f64::from(color.height));
+            if x < 0.0 || y < 0.0 || x + w > iw || y + h > ih {
+                return Err(Failure::config(anyhow::anyhow!(
+                    "--box {x},{y},{w},{h} does not lie within the {iw}×{ih} image"
+                )));
+            }
+        }
         let hint = PersonHint {
             bbox: args.r#box,
             ..PersonHint::default()

@@ -12,6 +12,9 @@
 
 use nalgebra::{Matrix3, Point2, Point3};
 
+/// The largest pixel coordinate [`PinholeCamera::project`] returns (px).
+pub const MAX_PIXEL: f64 = 1e7;
+
 /// Lens distortion.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Distortion {
@@ -89,7 +92,10 @@ impl PinholeCamera {
         Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
     }
 
-    /// Project a point in this camera's frame to pixels; `None` behind the camera.
+    /// Project a point in this camera's frame to pixels; `None` behind the
+    /// camera, or where the pixel is not finite or further than
+    /// [`MAX_PIXEL`] from the origin (no image is that large, and every
+    /// integer conversion of a projected pixel downstream stays in range).
     #[must_use]
     pub fn project(&self, p: &Point3<f64>) -> Option<Point2<f64>> {
         if p.z <= 0.0 || !p.z.is_finite() {
@@ -101,7 +107,8 @@ impl PinholeCamera {
             Distortion::BrownConrady(c) => brown_conrady(x, y, c),
             Distortion::InverseBrownConrady(c) => brown_conrady_inverse(x, y, c),
         };
-        Some(Point2::new(xd * self.fx + self.cx, yd * self.fy + self.cy))
+        let px = Point2::new(xd * self.fx + self.cx, yd * self.fy + self.cy);
+        (px.x.abs() <= MAX_PIXEL && px.y.abs() <= MAX_PIXEL).then_some(px)
     }
 
     /// Normalised ideal (undistorted) coordinates of a pixel.
@@ -174,6 +181,25 @@ mod tests {
                     cam.distortion
                 );
             }
+        }
+    }
+
+    #[test]
+    fn a_point_grazing_the_image_plane_has_no_pixel() {
+        // Regression (fuzz): such a pixel was ±inf or 1e300, and rounding it
+        // to an integer and stepping to a neighbour overflowed (a panic).
+        for cam in cams() {
+            for p in [
+                Point3::new(0.1, 0.0, 1e-300),
+                Point3::new(1e300, 0.0, 1.0),
+                Point3::new(0.0, 0.1, 1e-9),
+            ] {
+                assert_eq!(cam.project(&p), None, "{:?}: {p}", cam.distortion);
+            }
+            let near = cam
+                .project(&Point3::new(1e-3, 0.0, 1e-3))
+                .expect("45° off axis, 1 mm away");
+            assert!(near.x.abs() <= MAX_PIXEL);
         }
     }
 

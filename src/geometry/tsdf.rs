@@ -124,6 +124,8 @@ struct Block {
 #[derive(Debug, Clone)]
 pub struct Tsdf {
     params: TsdfParams,
+    /// The most blocks this volume may hold.
+    max_blocks: usize,
     unit_m: f64,
     map: BlockMap<usize>,
     keys: Vec<[i32; 3]>,
@@ -139,30 +141,54 @@ pub enum TsdfError {
     SingularExtrinsic,
     #[error("invalid parameters: {0}")]
     Params(String),
+    #[error("fusion would hold more than {blocks} blocks of voxels (the memory budget)")]
+    TooLarge { blocks: usize },
 }
 
+/// The voxel data a volume may hold (bytes): fusion that would allocate
+/// more fails with [`TsdfError::TooLarge`] instead of exhausting memory.
+/// Two D415 views of a torso at the reference's 1/512 m voxels hold about
+/// 60 MiB.
+pub const MAX_VOXEL_BYTES: usize = 1 << 30;
+
 impl TsdfParams {
+    /// Ranges: a voxel of 0.5 mm to 5 cm, a truncation above one voxel and
+    /// at most four blocks (a sample then touches at most 10³ blocks), depth
+    /// cut off within 20 m.
     pub fn validate(&self) -> Result<(), TsdfError> {
-        let ok = self.voxel_m.is_finite()
-            && self.voxel_m > 1e-4
-            && self.sdf_trunc_m.is_finite()
-            && self.sdf_trunc_m > self.voxel_m
-            && self.depth_trunc_m > 0.0
+        let block_m = self.voxel_m * self.block_resolution as f64;
+        let ok = (0.0005..=0.05).contains(&self.voxel_m)
             && (2..=MAX_RES).contains(&self.block_resolution)
+            && self.sdf_trunc_m > self.voxel_m
+            && self.sdf_trunc_m <= 4.0 * block_m
+            && self.depth_trunc_m > 0.0
+            && self.depth_trunc_m <= 20.0
             && (1..=64).contains(&self.depth_sampling_stride);
         if ok {
             Ok(())
         } else {
-            Err(TsdfError::Params(format!("{self:?}")))
+            Err(TsdfError::Params(format!(
+                "{self:?}: voxel_m must be in [0.0005, 0.05] m, block_resolution in [2, {MAX_RES}], \
+                 sdf_trunc_m above voxel_m and at most 4 blocks ({:.3} m), depth_trunc_m in (0, 20] m, \
+                 depth_sampling_stride in [1, 64]",
+                4.0 * block_m
+            )))
         }
     }
 }
 
 impl Tsdf {
     pub fn new(params: TsdfParams) -> Result<Self, TsdfError> {
+        Self::with_voxel_budget(params, MAX_VOXEL_BYTES)
+    }
+
+    /// A volume holding at most `bytes` of voxel data (at most
+    /// [`MAX_VOXEL_BYTES`]).
+    pub fn with_voxel_budget(params: TsdfParams, bytes: usize) -> Result<Self, TsdfError> {
         params.validate()?;
         Ok(Self {
             params,
+            max_blocks: bytes.min(MAX_VOXEL_BYTES) / (params.block_resolution.pow(3) * 8),
             unit_m: params.voxel_m * params.block_resolution as f64,
             map: BlockMap::default(),
             keys: Vec::new(),
@@ -287,13 +313,22 @@ impl Tsdf {
             }
         }
         let mut touched = BlockSet::default();
+        let budget = self.max_blocks;
+        let mut new_blocks = 0usize;
         for r in ranges {
             for bx in r[0]..=r[3] {
                 for by in r[1]..=r[4] {
                     for bz in r[2]..=r[5] {
-                        touched.insert([bx, by, bz]);
+                        let key = [bx, by, bz];
+                        if touched.insert(key) && !self.map.contains_key(&key) {
+                            new_blocks += 1;
+                        }
                     }
                 }
+            }
+            // Checked as the set grows: it must not itself exhaust memory.
+            if self.blocks.len() + new_blocks > budget {
+                return Err(TsdfError::TooLarge { blocks: budget });
             }
         }
         let mut flags = vec![false; self.blocks.len() + touched.len()];

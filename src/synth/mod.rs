@@ -228,18 +228,52 @@ impl SynthConfig {
                 &format!("{}.base_from_color", c.name),
             )
             .map_err(|e| e.to_string())?;
-            if c.width == 0
-                || c.height == 0
-                || c.color
-                    .iter()
-                    .chain(&c.depth)
-                    .any(|v| v.is_nan() || *v <= 0.0)
+            // The capture reader's checks, so that what synth writes reads back.
+            for (which, k) in [("color", c.color), ("depth", c.depth)] {
+                let meta = pleura_camera::IntrinsicsMeta {
+                    width: c.width,
+                    height: c.height,
+                    fx: k[0],
+                    fy: k[1],
+                    cx: k[2],
+                    cy: k[3],
+                    model: pleura_camera::DistortionModel::None,
+                    coeffs: [0.0; 5],
+                };
+                pleura_camera::format::validate_intrinsics(
+                    &meta,
+                    std::path::Path::new("[synth.cell.cameras]"),
+                    &format!("{}.{which}", c.name),
+                )
+                .map_err(|e| e.to_string())?;
+            }
+            // A synthetic image is rendered in memory: keep it to the D415's
+            // largest mode and below.
+            if c.width > 1920 || c.height > 1080 {
+                return Err(format!(
+                    "camera {}: {}x{} is larger than the D415's 1920x1080",
+                    c.name, c.width, c.height
+                ));
+            }
+            if !c
+                .depth_origin_in_color_m
+                .iter()
+                .all(|v| v.is_finite() && v.abs() <= 0.1)
             {
                 return Err(format!(
-                    "camera {}: sizes and intrinsics must be positive",
+                    "camera {}: depth_origin_in_color_m must be 3 finite numbers within 0.1 m",
                     c.name
                 ));
             }
+        }
+        if self.threads > 256 {
+            return Err(format!(
+                "synth.threads = {} not in [0, 256] (0: one per core)",
+                self.threads
+            ));
+        }
+        if self.cell.cameras.len() > 8 {
+            return Err("synth.cell: at most 8 cameras".into());
         }
         self.cell.validate()?;
         for m in &self.pose_models {

@@ -248,7 +248,14 @@ fn check_positive(v: f64, file: &Path, field: &str) -> Result<(), CaptureError> 
     }
 }
 
-fn validate_intrinsics(k: &IntrinsicsMeta, file: &Path, field: &str) -> Result<(), CaptureError> {
+/// Check intrinsics are plausible: a size within [`crate::read::MAX_IMAGE_SIDE`]
+/// (8192 px), positive focal lengths under 100 × the image size, a
+/// principal point on the image, finite coefficients (zero for `none`).
+pub fn validate_intrinsics(
+    k: &IntrinsicsMeta,
+    file: &Path,
+    field: &str,
+) -> Result<(), CaptureError> {
     if k.width == 0 || k.height == 0 || k.width > 8192 || k.height > 8192 {
         return Err(CaptureError::new(
             file,
@@ -263,6 +270,31 @@ fn validate_intrinsics(k: &IntrinsicsMeta, file: &Path, field: &str) -> Result<(
     check_positive(k.fy, file, &format!("{field}.fy"))?;
     check_finite(k.cx, file, &format!("{field}.cx"))?;
     check_finite(k.cy, file, &format!("{field}.cy"))?;
+    // Plausible optics: the principal point lies on the image and the
+    // field of view is not a pinhole's pinhole (a D415 has fx ≈ 0.95·width).
+    let side = f64::from(k.width.max(k.height));
+    for (name, f) in [("fx", k.fx), ("fy", k.fy)] {
+        if f > 100.0 * side {
+            return Err(CaptureError::new(
+                file,
+                format!("{field}.{name}"),
+                Problem::Invalid(format!(
+                    "focal length {f} px is more than 100 × the image size"
+                )),
+            ));
+        }
+    }
+    for (name, c, extent) in [("cx", k.cx, k.width), ("cy", k.cy, k.height)] {
+        if !(0.0..=f64::from(extent)).contains(&c) {
+            return Err(CaptureError::new(
+                file,
+                format!("{field}.{name}"),
+                Problem::Invalid(format!(
+                    "principal point {c} px is outside the image (0 to {extent})"
+                )),
+            ));
+        }
+    }
     for (j, c) in k.coeffs.iter().enumerate() {
         check_finite(*c, file, &format!("{field}.coeffs[{j}]"))?;
     }

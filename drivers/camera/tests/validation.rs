@@ -222,6 +222,28 @@ fn bad_intrinsics_and_scale() {
             "cameras[0].color_intrinsics.fx",
         ),
         ("model", serde_json::json!("fisheye"), ""),
+        // Regression (fuzz): a principal point of 1e308 passed and a
+        // projection's pixel overflowed integer arithmetic (a panic).
+        (
+            "cy",
+            serde_json::json!(1e308),
+            "cameras[0].color_intrinsics.cy",
+        ),
+        (
+            "cx",
+            serde_json::json!(-0.5),
+            "cameras[0].color_intrinsics.cx",
+        ),
+        (
+            "cx",
+            serde_json::json!(8.5),
+            "cameras[0].color_intrinsics.cx",
+        ),
+        (
+            "fy",
+            serde_json::json!(1e6),
+            "cameras[0].color_intrinsics.fy",
+        ),
     ] {
         let d = written(&format!("intr-{field}"));
         edit_json(&d.join("capture.json"), |v| {

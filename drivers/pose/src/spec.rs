@@ -196,20 +196,42 @@ impl ModelSpec {
         if self.name.is_empty() {
             return bad("empty name".into());
         }
-        if self.input[0] == 0 || self.input[1] == 0 {
-            return bad(format!("input size {:?}", self.input));
+        if !self.input.iter().all(|s| (1..=4096).contains(s)) {
+            return bad(format!(
+                "input size {:?} must be 1 to 4096 px a side",
+                self.input
+            ));
         }
-        if self.std.iter().any(|s| !(s.is_finite() && *s != 0.0)) {
-            return bad(format!("std {:?} has a zero or non-finite entry", self.std));
+        // On values scaled to [0, 1]: a mean outside [-1, 2] or a std
+        // outside [0.001, 10] is a typo, and NaN poisons every output.
+        if !self.mean.iter().all(|m| (-1.0..=2.0).contains(m)) {
+            return bad(format!("mean {:?} must be 3 numbers in [-1, 2]", self.mean));
         }
-        if !(self.padding >= 1.0 && self.padding.is_finite()) {
-            return bad(format!("padding {} < 1", self.padding));
+        if !self.std.iter().all(|s| (0.001..=10.0).contains(s)) {
+            return bad(format!(
+                "std {:?} must be 3 numbers in [0.001, 10]",
+                self.std
+            ));
         }
-        if self.simcc_split_ratio.is_nan() || self.simcc_split_ratio <= 0.0 {
-            return bad(format!("simcc_split_ratio {}", self.simcc_split_ratio));
+        let ranges = [
+            ("padding", self.padding, 1.0, 10.0),
+            ("simcc_split_ratio", self.simcc_split_ratio, 0.1, 16.0),
+            ("score_threshold", self.score_threshold, 0.0, 1.0),
+            ("nms_iou", self.nms_iou, 0.0, 1.0),
+            ("body_radius_m", self.body_radius_m, 0.05, 3.0),
+            ("hip_offset_m", self.hip_offset_m, -1.0, 1.0),
+            ("box_scale", self.box_scale, 0.1, 10.0),
+        ];
+        for (key, v, lo, hi) in ranges {
+            if !(lo..=hi).contains(&v) {
+                return bad(format!("{key} = {v} must be in [{lo}, {hi}]"));
+            }
         }
-        if !(self.body_radius_m > 0.0 && self.box_scale > 0.0) {
-            return bad("body_radius_m and box_scale must be > 0".into());
+        if self.roi_iterations > 10 {
+            return bad(format!(
+                "roi_iterations = {} must be at most 10",
+                self.roi_iterations
+            ));
         }
         if self.decoder == Decoder::Blazepose && self.keypoints != KeypointOrder::Blazepose33 {
             return bad("the blazepose decoder reads keypoints = \"blazepose33\"".into());
