@@ -5,7 +5,9 @@ use std::path::PathBuf;
 
 /// The real captures in `../shared/fixtures` (or `$PLEURA_SHARED_FIXTURES`).
 /// `None`, with a line saying so, where they are absent: they are not ours to
-/// redistribute, so a user's checkout does not have them.
+/// redistribute, so a user's checkout does not have them. Under CI (`CI`
+/// set, as CI services and `.ci/run` do) an absent fixture fails the test
+/// instead: there a skip would hide that the real-data checks never ran.
 pub fn shared_fixture(name: &str) -> Option<PathBuf> {
     let base = std::env::var_os("PLEURA_SHARED_FIXTURES").map_or_else(
         || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"),
@@ -15,6 +17,12 @@ pub fn shared_fixture(name: &str) -> Option<PathBuf> {
     if dir.join("capture.json").is_file() {
         Some(dir)
     } else {
+        let ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "0" && v != "false");
+        assert!(
+            !ci,
+            "shared fixture {} not found and CI is set: the real-capture checks must run in CI",
+            dir.display()
+        );
         eprintln!(
             "SKIPPED: shared fixture {} not found (set PLEURA_SHARED_FIXTURES to the folder holding it)",
             dir.display()
