@@ -60,6 +60,9 @@ pub struct PoseConfig {
     pub threads: usize,
     /// Both shoulders must be seen with this confidence.
     pub min_shoulder_confidence: f64,
+    /// The most one estimate may take, a full queue included (s); then it
+    /// fails with a timeout instead of waiting for ever.
+    pub timeout_s: f64,
     pub models: Vec<pleura_pose::spec::ModelSpec>,
 }
 
@@ -74,6 +77,7 @@ impl Default for PoseConfig {
             cuda_device: 0,
             threads: 2,
             min_shoulder_confidence: 0.3,
+            timeout_s: 10.0,
             models: vec![
                 pleura_pose::spec::ModelSpec::blazepose("blazepose-heavy", "blazepose_heavy.onnx"),
                 pleura_pose::spec::ModelSpec::blazepose("blazepose-full", "blazepose_full.onnx"),
@@ -83,6 +87,12 @@ impl Default for PoseConfig {
 }
 
 impl PoseConfig {
+    /// [`PoseConfig::timeout_s`] as a duration.
+    #[must_use]
+    pub fn timeout(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.timeout_s)
+    }
+
     /// Check names, models and numbers.
     pub fn validate(&self) -> Result<(), String> {
         let mut names = std::collections::BTreeSet::new();
@@ -114,6 +124,12 @@ impl PoseConfig {
         }
         if !(0.0..=1.0).contains(&self.min_shoulder_confidence) {
             return Err("pose.min_shoulder_confidence must be in [0, 1]".into());
+        }
+        if !(0.1..=600.0).contains(&self.timeout_s) {
+            return Err(format!(
+                "pose.timeout_s = {} not in [0.1, 600] s",
+                self.timeout_s
+            ));
         }
         Ok(())
     }

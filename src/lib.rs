@@ -2,7 +2,8 @@
 //!
 //! The core (`geometry`, `method`, `scene`) is pure: no async runtime, no
 //! hardware, no file I/O. `ingest` converts the replay driver's captures
-//! into scenes. See `ARCHITECTURE.md`.
+//! into scenes; `pipeline` composes capture → pose → targets for every
+//! caller. See `ARCHITECTURE.md`.
 
 pub mod clock;
 pub mod config;
@@ -12,6 +13,7 @@ pub mod ingest;
 pub mod method;
 pub mod motion;
 pub mod overlay;
+pub mod pipeline;
 pub mod pose;
 pub mod scene;
 pub mod synth;

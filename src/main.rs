@@ -21,7 +21,7 @@ pub const EXIT_INTERNAL: u8 = 1;
 const EXIT_CODES_HELP: &str = "\
 Exit codes:
   0   done: every requested target placed (fit, eval: at least one capture used)
-  1   an output could not be written, or an internal failure (the pose worker stopped)
+  1   an output could not be written, or an internal failure (the pose worker stopped or timed out)
   3   ran, and refused at least one target (pose: no person found)
   64  bad configuration (a pose model that does not run as configured included), ratios file or command line
   65  malformed or unusable input data (fit, eval: no capture could be used)";

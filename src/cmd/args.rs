@@ -23,6 +23,7 @@ pub fn pixels(s: &str) -> Result<f64, String> {
 }
 
 /// A person's box `x,y,w,h` in pixels: four finite numbers, w and h > 0.
+#[cfg_attr(not(feature = "onnx"), allow(dead_code))]
 pub fn pixel_box(s: &str) -> Result<[f64; 4], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     let [x, y, w, h] = parts[..] else {

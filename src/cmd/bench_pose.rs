@@ -9,7 +9,9 @@ use std::time::Instant;
 use pleura::config::PleuraConfig;
 use serde_json::json;
 
-use super::pose::{owned, start_worker, view_hint};
+use pleura::pipeline::{owned, view_hint};
+
+use super::pose::start_worker;
 use super::Failure;
 
 /// Both views of one capture, on 2 CPU cores.
@@ -60,7 +62,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             let t = Instant::now();
             for (v, h) in capture.views.iter().zip(&hints) {
                 let t1 = Instant::now();
-                match worker.estimate(Some(name), owned(&v.color), *h) {
+                match worker.estimate(Some(name), owned(&v.color), *h, cfg.pose.timeout()) {
                     Ok(r) => {
                         provider.clone_from(&r.provider);
                         if run > 0 {

@@ -7,8 +7,9 @@ use anyhow::Context;
 use pleura::config::PleuraConfig;
 use pleura::geometry::registration::register_depth_to_color;
 use pleura::method::refusal::joined;
-use pleura::method::{localize_timed, Localization, Mode};
+use pleura::method::{Localization, Mode};
 use pleura::overlay;
+use pleura::pipeline::{localize_capture, Keypoints, Localized};
 
 use super::Failure;
 
@@ -45,43 +46,44 @@ pub enum KeypointSource {
     Model,
 }
 
-/// Replace the scene's keypoints by the model's; a view the model fails
-/// on gets none (the localizer then refuses what needs it) and a warning.
+/// The pose worker `--keypoints model` runs (none for `file`).
 #[cfg(feature = "onnx")]
-fn keypoints_from_model(
+fn model_worker(
     args: &Args,
     cfg: &PleuraConfig,
-    capture: &pleura_camera::Capture,
-    scene: &mut pleura::scene::Scene,
-) -> Result<Vec<String>, Failure> {
-    let name = args.model.clone().unwrap_or_else(|| cfg.pose.model.clone());
-    let worker = super::pose::start_worker(cfg, std::slice::from_ref(&name))?;
-    let mut warnings = Vec::new();
-    for (view, sv) in capture.views.iter().zip(scene.views.iter_mut()) {
-        let (r, w) = super::pose::estimate_view(&worker, cfg, None, sv, &view.color);
-        warnings.extend(w);
-        match r {
-            Ok(r) => sv.keypoints = Some(pleura::pose::to_keypoints(&r.keypoints)),
-            Err(e) => {
-                warnings.push(format!("{}: pose model {name}: {e}", sv.name));
-                sv.keypoints = None;
-            }
-        }
+) -> Result<Option<pleura_pose::worker::PoseWorker>, Failure> {
+    if args.keypoints == KeypointSource::File {
+        return Ok(None);
     }
-    scene.keypoint_model = Some(name);
-    Ok(warnings)
+    let name = args.model.clone().unwrap_or_else(|| cfg.pose.model.clone());
+    super::pose::start_worker(cfg, std::slice::from_ref(&name)).map(Some)
 }
 
 #[cfg(not(feature = "onnx"))]
-fn keypoints_from_model(
-    _: &Args,
-    _: &PleuraConfig,
-    _: &pleura_camera::Capture,
-    _: &mut pleura::scene::Scene,
-) -> Result<Vec<String>, Failure> {
+fn model_worker(args: &Args, _: &PleuraConfig) -> Result<Option<NoModel>, Failure> {
+    if args.keypoints == KeypointSource::File {
+        return Ok(None);
+    }
     Err(Failure::config(anyhow::anyhow!(
         "--keypoints model needs pleura built with the `onnx` feature"
     )))
+}
+
+/// Stands in for the worker type without the `onnx` feature (never built).
+#[cfg(not(feature = "onnx"))]
+enum NoModel {}
+
+#[cfg(not(feature = "onnx"))]
+impl pleura_pose::PoseService for NoModel {
+    fn estimate(
+        &self,
+        _: Option<&str>,
+        _: pleura_pose::OwnedImage,
+        _: pleura_pose::PersonHint,
+        _: std::time::Duration,
+    ) -> Result<pleura_pose::PoseResult, pleura_pose::PoseError> {
+        match *self {}
+    }
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
@@ -89,29 +91,29 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let t_load = std::time::Instant::now();
     let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
-    let mut scene = super::scene_of(&capture, cfg);
-    let mut pose_warnings = Vec::new();
-    let mut pose_ms = None;
-    if args.keypoints == KeypointSource::Model {
-        let t = std::time::Instant::now();
-        pose_warnings = keypoints_from_model(args, cfg, &capture, &mut scene)?;
-        pose_ms = Some(t.elapsed().as_secs_f64() * 1e3);
-    }
-    let mut loc = match localize_timed(&scene, &opts, Some(&super::WallClock::new())) {
-        Ok(loc) => loc,
+    let worker = model_worker(args, cfg)?;
+    let keypoints = match &worker {
+        Some(w) => Keypoints::Model {
+            service: w,
+            model: args.model.as_deref(),
+        },
+        None => Keypoints::File,
+    };
+    let clock = super::WallClock::new();
+    let Localized {
+        scene,
+        localization: mut loc,
+    } = match localize_capture(&capture, cfg, &opts, keypoints, Some(&clock)) {
+        Ok(l) => l,
         Err(e) => {
             // What the pose model said explains the failure: not lost.
-            for w in &pose_warnings {
+            for w in &e.warnings {
                 tracing::warn!("{w}");
             }
-            return Err(Failure::data(e));
+            return Err(Failure::data(e.error));
         }
     };
     loc.timing_ms.insert("load".to_owned(), load_ms);
-    if let Some(ms) = pose_ms {
-        loc.timing_ms.insert("pose".to_owned(), ms);
-    }
-    loc.warnings.extend(pose_warnings);
     for w in &loc.warnings {
         tracing::warn!("{w}");
     }

@@ -71,8 +71,8 @@ impl Failure {
 /// The core's scene of a capture, with the cell's configured head
 /// direction where the capture records none (a disagreement is logged).
 pub fn scene_of(capture: &pleura_camera::Capture, cfg: &PleuraConfig) -> pleura::scene::Scene {
-    let mut scene = pleura::ingest::scene_from_capture(capture);
-    if let Some(w) = cfg.cell.apply(&mut scene) {
+    let (scene, warning) = pleura::pipeline::scene_of(capture, cfg);
+    if let Some(w) = warning {
         tracing::warn!("{}: {w}", capture.dir.display());
     }
     scene

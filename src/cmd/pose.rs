@@ -9,12 +9,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use pleura::config::PleuraConfig;
 use pleura::overlay;
-use pleura::pose::hint::person_hint;
-use pleura::pose::person::DepthBoxOptions;
-use pleura::scene::SceneView;
+use pleura::pipeline::{detect, estimate_view, owned};
 use pleura_camera::ColorImage;
 use pleura_pose::onnx::RuntimeOptions;
-use pleura_pose::worker::{OwnedImage, PoseWorker};
+use pleura_pose::worker::PoseWorker;
 use pleura_pose::{require_shoulders, PersonHint, PoseError, PoseResult};
 use serde_json::json;
 
@@ -89,46 +87,6 @@ pub fn start_worker(cfg: &PleuraConfig, only: &[String]) -> Result<PoseWorker, F
     PoseWorker::start(models, &default, dir, opts).map_err(Failure::config)
 }
 
-/// The hint of a capture view: the person's region from depth; without
-/// one, the scale from the view's median depth.
-#[must_use]
-pub fn view_hint(cfg: &PleuraConfig, view: &SceneView) -> (PersonHint, Option<String>) {
-    match person_hint(view, cfg.cell.head_direction(), &DepthBoxOptions::default()) {
-        Ok((h, _)) => (h, None),
-        Err(e) => {
-            let mut z: Vec<f64> = view
-                .depth_raw
-                .iter()
-                .filter(|&&d| d > 0)
-                .map(|&d| f64::from(d) * view.depth_scale_m)
-                .collect();
-            z.sort_by(f64::total_cmp);
-            let ppm = z
-                .get(z.len() / 2)
-                .map(|m| 0.5 * (view.color_camera.fx + view.color_camera.fy) / m);
-            (
-                PersonHint {
-                    bbox: None,
-                    pixels_per_metre: ppm,
-                    head_direction: None,
-                },
-                Some(format!(
-                    "{}: person region from depth: {e}; using the whole image",
-                    view.name
-                )),
-            )
-        }
-    }
-}
-
-pub fn owned(img: &ColorImage) -> OwnedImage {
-    OwnedImage {
-        width: img.width,
-        height: img.height,
-        rgb: img.rgb.clone(),
-    }
-}
-
 /// One estimate to report: view name, image, result, warning.
 type Done = (
     String,
@@ -136,59 +94,6 @@ type Done = (
     Result<PoseResult, PoseError>,
     Option<String>,
 );
-
-/// With `pose.detector`: its person box (the one overlapping the depth box
-/// most) replaces the depth box; on failure the depth box stays.
-pub fn detect(
-    worker: &PoseWorker,
-    cfg: &PleuraConfig,
-    color: &ColorImage,
-    mut hint: PersonHint,
-) -> (PersonHint, Option<String>) {
-    if cfg.pose.detector.is_empty() {
-        return (hint, None);
-    }
-    match worker.estimate(Some(&cfg.pose.detector), owned(color), hint) {
-        Ok(PoseResult {
-            person_box: Some(b),
-            ..
-        }) => {
-            hint.bbox = Some(b);
-            (hint, None)
-        }
-        Ok(_) => (
-            hint,
-            Some(format!("detector {} returned no box", cfg.pose.detector)),
-        ),
-        Err(e) => (
-            hint,
-            Some(format!(
-                "detector {}: {e}; using the box from depth",
-                cfg.pose.detector
-            )),
-        ),
-    }
-}
-
-/// Run the model on one view and apply the shoulder gate.
-pub fn estimate_view(
-    worker: &PoseWorker,
-    cfg: &PleuraConfig,
-    model: Option<&str>,
-    view: &SceneView,
-    color: &ColorImage,
-) -> (Result<PoseResult, PoseError>, Option<String>) {
-    let (hint, w1) = view_hint(cfg, view);
-    let (hint, w2) = detect(worker, cfg, color, hint);
-    let warning = match (w1, w2) {
-        (Some(a), Some(b)) => Some(format!("{a}; {b}")),
-        (a, b) => a.or(b),
-    };
-    let r = worker
-        .estimate(model, owned(color), hint)
-        .and_then(|r| require_shoulders(&r, cfg.pose.min_shoulder_confidence).map(|()| r));
-    (r, warning)
-}
 
 const SKELETON: [(usize, usize); 12] = [
     (5, 6),
@@ -290,7 +195,7 @@ fn exit_for(e: &PoseError) -> u8 {
         | PoseError::BadOutput { .. }
         | PoseError::NonFinite { .. }
         | PoseError::Inference { .. } => crate::EXIT_CONFIG,
-        PoseError::WorkerGone(_) => crate::EXIT_INTERNAL,
+        PoseError::WorkerGone(_) | PoseError::Timeout { .. } => crate::EXIT_INTERNAL,
     }
 }
 
@@ -336,7 +241,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         };
         let (hint, warning) = detect(&worker, cfg, &color, hint);
         let r = worker
-            .estimate(None, owned(&color), hint)
+            .estimate(None, owned(&color), hint, cfg.pose.timeout())
             .and_then(|r| require_shoulders(&r, min_conf).map(|()| r));
         let name = args
             .input

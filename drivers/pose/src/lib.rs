@@ -72,6 +72,38 @@ impl RgbImage<'_> {
     }
 }
 
+/// An image the pose service owns (sent to its thread).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OwnedImage {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+impl OwnedImage {
+    #[must_use]
+    pub fn view(&self) -> RgbImage<'_> {
+        RgbImage {
+            width: self.width,
+            height: self.height,
+            rgb: &self.rgb,
+        }
+    }
+}
+
+/// Pose estimation as a service shared between threads (the worker, or a
+/// stand-in in tests): one estimate per call, answered within `timeout` or
+/// [`PoseError::Timeout`]. `model` `None` is the service's default.
+pub trait PoseService: Send + Sync {
+    fn estimate(
+        &self,
+        model: Option<&str>,
+        image: OwnedImage,
+        hint: PersonHint,
+        timeout: std::time::Duration,
+    ) -> Result<PoseResult, PoseError>;
+}
+
 /// What is known of the person before the model runs (all optional).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct PersonHint {
@@ -154,6 +186,8 @@ pub enum PoseError {
     UnknownModel(String),
     #[error("the pose worker has stopped: {0}")]
     WorkerGone(String),
+    #[error("the pose worker did not answer within {after_s} s")]
+    Timeout { after_s: f64 },
 }
 
 impl PoseError {
@@ -166,7 +200,8 @@ impl PoseError {
             Self::BadImage { .. }
             | Self::NoPerson(_)
             | Self::LowConfidence { .. }
-            | Self::Inference { .. } => true,
+            | Self::Inference { .. }
+            | Self::Timeout { .. } => true,
             Self::ModelFile { .. }
             | Self::Runtime { .. }
             | Self::InputShape { .. }

@@ -9,31 +9,15 @@
 use std::collections::BTreeMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::onnx::{OnnxEstimator, RuntimeOptions};
 use crate::spec::ModelSpec;
-use crate::{PersonHint, PoseError, PoseEstimator, PoseResult, RgbImage};
+use crate::{PersonHint, PoseError, PoseEstimator, PoseResult, PoseService};
 
-/// An image the worker owns.
-#[derive(Debug, Clone, PartialEq)]
-pub struct OwnedImage {
-    pub width: u32,
-    pub height: u32,
-    pub rgb: Vec<u8>,
-}
-
-impl OwnedImage {
-    #[must_use]
-    pub fn view(&self) -> RgbImage<'_> {
-        RgbImage {
-            width: self.width,
-            height: self.height,
-            rgb: &self.rgb,
-        }
-    }
-}
+pub use crate::OwnedImage;
 
 /// Requests the worker holds before callers block (back-pressure: one
 /// estimate per camera view in flight, no unbounded queue).
@@ -150,26 +134,49 @@ impl PoseWorker {
     }
 
     /// Estimate with `model` (the default when `None`); blocks the caller
-    /// (from async code: `spawn_blocking`) until the worker answers.
+    /// (from async code: `spawn_blocking`) until the worker answers, at most
+    /// `timeout` in all (a full queue included): then
+    /// [`PoseError::Timeout`], and the late answer is dropped.
     pub fn estimate(
         &self,
         model: Option<&str>,
         image: OwnedImage,
         hint: PersonHint,
+        timeout: Duration,
     ) -> Result<PoseResult, PoseError> {
+        let deadline = Instant::now() + timeout;
+        let timed_out = || PoseError::Timeout {
+            after_s: timeout.as_secs_f64(),
+        };
         let (reply, answer) = sync_channel(1);
         let gone = || PoseError::WorkerGone("the pose thread has exited".into());
-        self.tx
-            .as_ref()
-            .ok_or_else(gone)?
-            .send(Job::Estimate {
-                model: model.unwrap_or(&self.default_model).to_string(),
-                image,
-                hint,
-                reply,
-            })
-            .map_err(|_| gone())?;
-        answer.recv().map_err(|_| gone())?
+        let tx = self.tx.as_ref().ok_or_else(gone)?;
+        let mut job = Job::Estimate {
+            model: model.unwrap_or(&self.default_model).to_string(),
+            image,
+            hint,
+            reply,
+        };
+        // A full queue is back-pressure, bounded by the deadline.
+        loop {
+            match tx.try_send(job) {
+                Ok(()) => break,
+                Err(TrySendError::Disconnected(_)) => return Err(gone()),
+                Err(TrySendError::Full(j)) => {
+                    if Instant::now() >= deadline {
+                        return Err(timed_out());
+                    }
+                    job = j;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        match answer.recv_timeout(left) {
+            Ok(r) => r,
+            Err(RecvTimeoutError::Timeout) => Err(timed_out()),
+            Err(RecvTimeoutError::Disconnected) => Err(gone()),
+        }
     }
 
     /// Each model: `Ok("ready")` or why it cannot be used.
@@ -182,6 +189,18 @@ impl PoseWorker {
             .send(Job::Status(reply))
             .map_err(|_| gone())?;
         answer.recv().map_err(|_| gone())
+    }
+}
+
+impl PoseService for PoseWorker {
+    fn estimate(
+        &self,
+        model: Option<&str>,
+        image: OwnedImage,
+        hint: PersonHint,
+        timeout: Duration,
+    ) -> Result<PoseResult, PoseError> {
+        PoseWorker::estimate(self, model, image, hint, timeout)
     }
 }
 

@@ -5,6 +5,7 @@
 //! every failure is a typed error that leaves the worker serving.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use pleura_pose::crop::Layout;
 use pleura_pose::onnx::{
@@ -13,6 +14,9 @@ use pleura_pose::onnx::{
 use pleura_pose::spec::ModelSpec;
 use pleura_pose::worker::{OwnedImage, PoseWorker};
 use pleura_pose::{PersonHint, PoseError, PoseEstimator};
+
+/// Long enough for any estimate here.
+const T: Duration = Duration::from_secs(30);
 
 fn setup() -> (PathBuf, RuntimeOptions) {
     let dir = default_model_dir();
@@ -230,23 +234,39 @@ fn the_worker_reports_failures_and_keeps_serving() {
         rgb: vec![0; 5],
     };
     assert!(matches!(
-        worker.estimate(None, bad, hint),
+        worker.estimate(None, bad, hint, T),
         Err(PoseError::BadImage { .. })
     ));
     assert!(matches!(
-        worker.estimate(Some("nan"), img.clone(), hint),
+        worker.estimate(Some("nan"), img.clone(), hint, T),
         Err(PoseError::NonFinite { .. })
     ));
     assert!(matches!(
-        worker.estimate(Some("missing"), img.clone(), hint),
+        worker.estimate(Some("missing"), img.clone(), hint, T),
         Err(PoseError::ModelFile { .. })
     ));
     assert!(matches!(
-        worker.estimate(Some("nosuch"), img.clone(), hint),
+        worker.estimate(Some("nosuch"), img.clone(), hint, T),
         Err(PoseError::UnknownModel(_))
     ));
     // Still serving, on its own named thread's results.
-    let r = worker.estimate(None, img, hint).expect("still serving");
+    let r = worker
+        .estimate(None, img.clone(), hint, T)
+        .expect("still serving");
     let e = (r.keypoints[5][0] - pts[5][0]).hypot(r.keypoints[5][1] - pts[5][1]);
     assert!(e < 0.5, "{e}");
+    // An answer later than the caller's bound is a typed, retryable
+    // timeout (it used to wait for ever); the late answer is dropped and
+    // the worker serves the next request.
+    let e = worker
+        .estimate(None, img.clone(), hint, Duration::from_nanos(1))
+        .expect_err("no model answers in a nanosecond");
+    assert!(
+        matches!(e, PoseError::Timeout { .. }) && e.is_retryable(),
+        "{e}"
+    );
+    assert!(
+        worker.estimate(None, img, hint, T).is_ok(),
+        "serving after a timeout"
+    );
 }
