@@ -16,5 +16,6 @@ pub mod overlay;
 pub mod pipeline;
 pub mod pose;
 pub mod scene;
+pub mod session;
 pub mod synth;
 pub mod synth_simple;

@@ -1,0 +1,835 @@
+//! The scan session: what the operator may ask for, when, and what the cell
+//! does about it — an explicit state machine, pure (no clock of its own, no
+//! I/O, no threads: the daemon feeds it inputs with the time and carries
+//! out the actions it returns).
+//!
+//! ```text
+//!  Idle ─capture─> Capturing ─> Idle
+//!  Idle/Localized ─localize─> Capturing ─> Estimating ─> Localized
+//!  Localized ─move/scan─> Approaching(t) [patient check, transit, contact search]
+//!     ─> InContact(t) ─> Holding(t) ─> Retracting(t) ─> Localized (next target of a scan)
+//!  any ─stop─> Stopped          any ─fault─> Faulted(reason) ─clear_fault─> Localized/Idle
+//! ```
+//!
+//! Motion is begun only on an operator's `move` or `scan` naming the current
+//! localization, while it is younger than `max_localization_age_s`, for
+//! targets the localizer placed, and only after a fresh depth check finds
+//! the patient within `max_displacement_m` of where they were localized.
+//! Nothing here re-arms the arm after a fault: only `clear_fault` does.
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use crate::motion::events::{Event as MotionEvent, OperatorInput, Outcome, Phase};
+use crate::motion::plan::{FixRefusal, TargetFix};
+
+/// The order a scan visits targets in: the front targets, T4, then the
+/// mirrors.
+pub const PROTOCOL_ORDER: [&str; 6] = ["T1", "T2", "T4", "T1L", "T2L", "T4L"];
+
+/// The patient's posture for a capture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Posture {
+    Front,
+    Side,
+}
+
+/// The session's state, as the operator sees it (`status`, `state` events).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "state")]
+pub enum State {
+    Idle,
+    Capturing,
+    Estimating,
+    /// Targets and overlays ready, awaiting the operator.
+    Localized,
+    /// Checking the patient, in transit or searching for contact.
+    Approaching {
+        target: String,
+    },
+    InContact {
+        target: String,
+    },
+    Holding {
+        target: String,
+    },
+    Retracting {
+        target: String,
+    },
+    /// Latched until `clear_fault`.
+    Faulted {
+        reason: String,
+    },
+    /// STOP: the arm is brought to rest (and backed out near the skin).
+    Stopped,
+}
+
+impl State {
+    /// The state's name as the protocol writes it.
+    #[must_use]
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Idle => "Idle",
+            Self::Capturing => "Capturing",
+            Self::Estimating => "Estimating",
+            Self::Localized => "Localized",
+            Self::Approaching { .. } => "Approaching",
+            Self::InContact { .. } => "InContact",
+            Self::Holding { .. } => "Holding",
+            Self::Retracting { .. } => "Retracting",
+            Self::Faulted { .. } => "Faulted",
+            Self::Stopped => "Stopped",
+        }
+    }
+
+    /// An approach is under way (the arm may be moving towards or on the
+    /// patient).
+    #[must_use]
+    pub fn in_motion(&self) -> bool {
+        matches!(
+            self,
+            Self::Approaching { .. }
+                | Self::InContact { .. }
+                | Self::Holding { .. }
+                | Self::Retracting { .. }
+        )
+    }
+}
+
+/// One localization the operator may move on: its id, when its views were
+/// captured, and each target as a fix or the reason it is not one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocalizationRecord {
+    pub id: String,
+    pub posture: Posture,
+    /// Wall time of the capture (s since the Unix epoch).
+    pub captured_at_s: f64,
+    pub targets: BTreeMap<String, Result<TargetFix, FixRefusal>>,
+}
+
+/// `[session]`-level limits (validated by the daemon's configuration).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SessionLimits {
+    /// A localization older than this is not moved on (s).
+    pub max_localization_age_s: f64,
+    /// The patient may have moved this much since the localization (m).
+    pub max_displacement_m: f64,
+}
+
+impl Default for SessionLimits {
+    fn default() -> Self {
+        Self {
+            max_localization_age_s: 30.0,
+            max_displacement_m: 0.010,
+        }
+    }
+}
+
+/// An operator's request (the protocol's commands that change the session).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    Capture {
+        posture: Posture,
+    },
+    Localize {
+        posture: Posture,
+    },
+    Move {
+        target: String,
+        localization_id: String,
+    },
+    Scan {
+        localization_id: String,
+        targets: Option<Vec<String>>,
+    },
+    Pause,
+    Resume,
+    Skip,
+    Stop,
+    Retract,
+    ClearFault,
+    Shutdown,
+}
+
+/// What happened, fed to the session.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input {
+    Request(Request),
+    /// A `capture` request's frames were taken (or not).
+    Captured(Result<(), String>),
+    /// A `localize` request's capture was taken; estimation begins.
+    CapturedForLocalization(Result<(), String>),
+    /// Pose + targets finished.
+    Localized(Result<LocalizationRecord, String>),
+    /// The fresh depth check before an approach: the largest displacement
+    /// of the surface around the target since the localization (m).
+    PatientChecked {
+        target: String,
+        result: Result<f64, String>,
+    },
+    /// The motion executor's events.
+    Motion(MotionEvent),
+    /// A component failed in a way that leaves motion unsafe (a camera
+    /// vanished mid-approach, the robot link is gone).
+    Fault(String),
+}
+
+/// What the daemon must do.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// Take both views (a `capture` request).
+    Capture { posture: Posture },
+    /// Take both views, then estimate and localize.
+    Localize { posture: Posture },
+    /// Take a fresh depth capture and compare it with the localization's
+    /// surface around `fix`.
+    CheckPatient { fix: TargetFix },
+    /// Begin the approach (the executor plans and validates it).
+    Approach { fix: TargetFix },
+    /// Pass an operator input to the running approach.
+    Motion(OperatorInput),
+    /// Tell the operator (an event line, a journal record).
+    Notify(Notice),
+    /// Stop accepting requests and exit (after the arm is at rest).
+    Exit,
+}
+
+/// Something the operator is told that is not a state change.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "notice", rename_all = "snake_case")]
+pub enum Notice {
+    TargetDone {
+        target: String,
+        outcome: String,
+    },
+    TargetSkipped {
+        target: String,
+        why: String,
+    },
+    ScanDone {
+        visited: Vec<String>,
+        skipped: Vec<String>,
+    },
+    ScanPaused {
+        remaining: Vec<String>,
+    },
+    Refused {
+        kind: String,
+        message: String,
+    },
+}
+
+/// Why a request was refused: a stable kind and a message.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, thiserror::Error)]
+#[error("{kind}: {message}")]
+pub struct Refusal {
+    pub kind: &'static str,
+    pub message: String,
+}
+
+fn refuse(kind: &'static str, message: impl Into<String>) -> Refusal {
+    Refusal {
+        kind,
+        message: message.into(),
+    }
+}
+
+/// A scan in progress: the targets left, in order.
+#[derive(Debug, Clone, PartialEq)]
+struct Scan {
+    remaining: Vec<String>,
+    visited: Vec<String>,
+    skipped: Vec<String>,
+    paused: bool,
+    /// The current approach was aborted by `pause` or `skip`.
+    aborting: Option<AbortReason>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AbortReason {
+    Pause,
+    Skip,
+}
+
+/// The session.
+#[derive(Debug, Clone)]
+pub struct Session {
+    state: State,
+    limits: SessionLimits,
+    localization: Option<LocalizationRecord>,
+    scan: Option<Scan>,
+    /// The target whose patient check or approach is under way.
+    current: Option<TargetFix>,
+    shutting_down: bool,
+}
+
+impl Session {
+    #[must_use]
+    pub fn new(limits: SessionLimits) -> Self {
+        Self {
+            state: State::Idle,
+            limits,
+            localization: None,
+            scan: None,
+            current: None,
+            shutting_down: false,
+        }
+    }
+
+    #[must_use]
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// The localization the operator may move on.
+    #[must_use]
+    pub fn localization(&self) -> Option<&LocalizationRecord> {
+        self.localization.as_ref()
+    }
+
+    /// The scan's remaining targets, when one is under way.
+    #[must_use]
+    pub fn scan_remaining(&self) -> Option<&[String]> {
+        self.scan.as_ref().map(|s| s.remaining.as_slice())
+    }
+
+    #[must_use]
+    pub fn shutting_down(&self) -> bool {
+        self.shutting_down
+    }
+
+    /// Handle one input at wall time `now_s` (s since the Unix epoch).
+    /// `Err`: the request is refused and nothing changed.
+    pub fn handle(&mut self, input: Input, now_s: f64) -> Result<Vec<Action>, Refusal> {
+        match input {
+            Input::Request(r) => self.request(r, now_s),
+            Input::Captured(r) => Ok(self.captured(r)),
+            Input::CapturedForLocalization(r) => Ok(self.captured_for_localization(r)),
+            Input::Localized(r) => Ok(self.localized(r)),
+            Input::PatientChecked { target, result } => self.patient_checked(&target, result),
+            Input::Motion(e) => Ok(self.motion(&e)),
+            Input::Fault(why) => Ok(self.fault(why)),
+        }
+    }
+
+    fn request(&mut self, r: Request, now_s: f64) -> Result<Vec<Action>, Refusal> {
+        // STOP is always accepted, whatever the state (shutting down too).
+        if r == Request::Stop {
+            return Ok(self.stop());
+        }
+        if self.shutting_down {
+            return Err(refuse("shutting_down", "the daemon is shutting down"));
+        }
+        match r {
+            Request::Stop => unreachable!("handled above"),
+            Request::Shutdown => {
+                self.shutting_down = true;
+                let mut a = Vec::new();
+                if self.state.in_motion() {
+                    a.push(Action::Motion(OperatorInput::Stop));
+                    self.state = State::Stopped;
+                }
+                self.scan = None;
+                a.push(Action::Exit);
+                Ok(a)
+            }
+            Request::ClearFault => match &self.state {
+                State::Faulted { .. } => {
+                    self.state = if self.localization.is_some() {
+                        State::Localized
+                    } else {
+                        State::Idle
+                    };
+                    Ok(Vec::new())
+                }
+                s => Err(refuse(
+                    "invalid_state",
+                    format!("nothing to clear in {}", s.name()),
+                )),
+            },
+            Request::Capture { posture } => {
+                self.idle_for("capture")?;
+                self.scan = None;
+                self.state = State::Capturing;
+                Ok(vec![Action::Capture { posture }])
+            }
+            Request::Localize { posture } => {
+                self.idle_for("localize")?;
+                self.scan = None;
+                self.state = State::Capturing;
+                self.localization = None;
+                Ok(vec![Action::Localize { posture }])
+            }
+            Request::Move {
+                target,
+                localization_id,
+            } => {
+                self.idle_for("move")?;
+                let fix = self.fix(&target, &localization_id, now_s)?;
+                self.scan = None;
+                Ok(self.check_patient(fix))
+            }
+            Request::Scan {
+                localization_id,
+                targets,
+            } => {
+                self.idle_for("scan")?;
+                let rec = self.current_localization(&localization_id, now_s)?;
+                let names: Vec<String> = match targets {
+                    Some(t) => {
+                        if t.is_empty() {
+                            return Err(refuse("bad_request", "a scan needs at least one target"));
+                        }
+                        let mut seen = std::collections::BTreeSet::new();
+                        for n in &t {
+                            if !seen.insert(n.as_str()) {
+                                return Err(refuse(
+                                    "bad_request",
+                                    format!("target {n} is listed twice"),
+                                ));
+                            }
+                        }
+                        // Protocol order, whatever order they were asked in.
+                        let mut t = t;
+                        t.sort_by_key(|n| {
+                            PROTOCOL_ORDER
+                                .iter()
+                                .position(|p| p == n)
+                                .unwrap_or(usize::MAX)
+                        });
+                        t
+                    }
+                    None => PROTOCOL_ORDER
+                        .iter()
+                        .filter(|n| matches!(rec.targets.get(**n), Some(Ok(_))))
+                        .map(|n| (*n).to_owned())
+                        .collect(),
+                };
+                if names.is_empty() {
+                    return Err(refuse(
+                        "target_refused",
+                        "the localization placed no target to scan",
+                    ));
+                }
+                // Every target must be movable now, or the scan is refused.
+                let fixes = names
+                    .iter()
+                    .map(|n| self.fix(n, &localization_id, now_s))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let first = fixes.into_iter().next().expect("non-empty");
+                self.scan = Some(Scan {
+                    remaining: names[1..].to_vec(),
+                    visited: Vec::new(),
+                    skipped: Vec::new(),
+                    paused: false,
+                    aborting: None,
+                });
+                Ok(self.check_patient(first))
+            }
+            Request::Pause => {
+                let Some(scan) = self.scan.as_mut() else {
+                    return Err(refuse("invalid_state", "no scan to pause"));
+                };
+                if scan.paused {
+                    return Err(refuse("invalid_state", "the scan is already paused"));
+                }
+                if self.state.in_motion() {
+                    scan.aborting = Some(AbortReason::Pause);
+                    Ok(vec![Action::Motion(OperatorInput::Abort)])
+                } else {
+                    scan.paused = true;
+                    let remaining = scan.remaining.clone();
+                    Ok(vec![Action::Notify(Notice::ScanPaused { remaining })])
+                }
+            }
+            Request::Resume => {
+                let paused = self.scan.as_ref().is_some_and(|s| s.paused);
+                if !paused || self.state != State::Localized {
+                    return Err(refuse("invalid_state", "no paused scan to resume"));
+                }
+                Ok(self.next_target(now_s))
+            }
+            Request::Skip => {
+                let Some(scan) = self.scan.as_mut() else {
+                    return Err(refuse("invalid_state", "no scan to skip in"));
+                };
+                if self.state.in_motion() {
+                    scan.aborting = Some(AbortReason::Skip);
+                    Ok(vec![Action::Motion(OperatorInput::Abort)])
+                } else if scan.paused && !scan.remaining.is_empty() {
+                    let t = scan.remaining.remove(0);
+                    scan.skipped.push(t.clone());
+                    Ok(vec![Action::Notify(Notice::TargetSkipped {
+                        target: t,
+                        why: "skipped by the operator".into(),
+                    })])
+                } else {
+                    Err(refuse("invalid_state", "nothing to skip"))
+                }
+            }
+            Request::Retract => {
+                if matches!(
+                    self.state,
+                    State::InContact { .. } | State::Holding { .. } | State::Approaching { .. }
+                ) && self.current.is_some()
+                {
+                    if let Some(scan) = self.scan.as_mut() {
+                        // A retract ends the scan where it is (paused).
+                        scan.aborting = Some(AbortReason::Pause);
+                    }
+                    Ok(vec![Action::Motion(OperatorInput::Abort)])
+                } else {
+                    Err(refuse(
+                        "invalid_state",
+                        format!("nothing to retract from in {}", self.state.name()),
+                    ))
+                }
+            }
+        }
+    }
+
+    /// Requests that start work need a resting session. Once accepted they
+    /// end a paused scan (a new scan replaces it).
+    fn idle_for(&self, what: &str) -> Result<(), Refusal> {
+        match &self.state {
+            State::Idle | State::Localized | State::Stopped => Ok(()),
+            State::Faulted { reason } => Err(refuse(
+                "faulted",
+                format!("{what}: motion is faulted ({reason}); clear_fault first"),
+            )),
+            s => Err(refuse(
+                "busy",
+                format!("{what}: the session is {}", s.name()),
+            )),
+        }
+    }
+
+    fn current_localization(&self, id: &str, now_s: f64) -> Result<&LocalizationRecord, Refusal> {
+        let Some(rec) = &self.localization else {
+            return Err(refuse(
+                "unknown_localization",
+                format!("no localization {id:?}: localize first"),
+            ));
+        };
+        if rec.id != id {
+            return Err(refuse(
+                "unknown_localization",
+                format!("localization {id:?} is not the current one ({:?})", rec.id),
+            ));
+        }
+        let age = now_s - rec.captured_at_s;
+        // NaN (an unknown clock) is never fresh.
+        let fresh = age <= self.limits.max_localization_age_s;
+        if !fresh {
+            return Err(refuse(
+                "stale_localization",
+                format!(
+                    "localization {id:?} is {age:.1} s old (at most {:.1} s): localize again",
+                    self.limits.max_localization_age_s
+                ),
+            ));
+        }
+        Ok(rec)
+    }
+
+    fn fix(&self, target: &str, id: &str, now_s: f64) -> Result<TargetFix, Refusal> {
+        let rec = self.current_localization(id, now_s)?;
+        match rec.targets.get(target) {
+            None => Err(refuse(
+                "unknown_target",
+                format!("localization {id:?} has no target {target:?}"),
+            )),
+            Some(Err(e)) => Err(refuse("target_refused", e.to_string())),
+            Some(Ok(f)) => Ok(f.clone()),
+        }
+    }
+
+    fn check_patient(&mut self, fix: TargetFix) -> Vec<Action> {
+        self.state = State::Approaching {
+            target: fix.name.clone(),
+        };
+        self.current = Some(fix.clone());
+        vec![Action::CheckPatient { fix }]
+    }
+
+    fn stop(&mut self) -> Vec<Action> {
+        let mut a = vec![Action::Motion(OperatorInput::Stop)];
+        if let Some(scan) = self.scan.take() {
+            a.push(Action::Notify(Notice::ScanDone {
+                visited: scan.visited,
+                skipped: scan.skipped.into_iter().chain(scan.remaining).collect(),
+            }));
+        }
+        // A fault stays latched: STOP does not clear it.
+        if !matches!(self.state, State::Faulted { .. }) {
+            self.state = State::Stopped;
+        }
+        a
+    }
+
+    fn fault(&mut self, why: String) -> Vec<Action> {
+        let mut a = Vec::new();
+        if self.state.in_motion() {
+            a.push(Action::Motion(OperatorInput::Stop));
+        }
+        self.scan = None;
+        self.current = None;
+        self.state = State::Faulted { reason: why };
+        a
+    }
+
+    fn captured(&mut self, r: Result<(), String>) -> Vec<Action> {
+        if self.state != State::Capturing {
+            return Vec::new(); // a STOP or fault came first
+        }
+        match r {
+            Ok(()) => {
+                self.state = if self.localization.is_some() {
+                    State::Localized
+                } else {
+                    State::Idle
+                };
+                Vec::new()
+            }
+            Err(e) => self.soft_failure("capture_failed", e),
+        }
+    }
+
+    fn captured_for_localization(&mut self, r: Result<(), String>) -> Vec<Action> {
+        if self.state != State::Capturing {
+            return Vec::new();
+        }
+        match r {
+            Ok(()) => {
+                self.state = State::Estimating;
+                Vec::new()
+            }
+            Err(e) => self.soft_failure("capture_failed", e),
+        }
+    }
+
+    fn localized(&mut self, r: Result<LocalizationRecord, String>) -> Vec<Action> {
+        if !matches!(self.state, State::Estimating | State::Capturing) {
+            return Vec::new();
+        }
+        match r {
+            Ok(rec) => {
+                self.localization = Some(rec);
+                self.scan = None;
+                self.state = State::Localized;
+                Vec::new()
+            }
+            Err(e) => self.soft_failure("localization_failed", e),
+        }
+    }
+
+    /// A capture or localization that failed leaves the arm untouched: the
+    /// session rests again and the operator is told.
+    fn soft_failure(&mut self, kind: &str, e: String) -> Vec<Action> {
+        self.state = if self.localization.is_some() {
+            State::Localized
+        } else {
+            State::Idle
+        };
+        vec![Action::Notify(Notice::Refused {
+            kind: kind.into(),
+            message: e,
+        })]
+    }
+
+    fn patient_checked(
+        &mut self,
+        target: &str,
+        r: Result<f64, String>,
+    ) -> Result<Vec<Action>, Refusal> {
+        let waiting = matches!(&self.state, State::Approaching { target: t } if t == target)
+            && self.current.as_ref().is_some_and(|f| f.name == target);
+        if !waiting {
+            return Ok(Vec::new()); // a STOP or fault came first
+        }
+        let fix = self.current.clone().expect("checked");
+        let moved = match r {
+            Ok(d) if d.is_finite() && d <= self.limits.max_displacement_m => None,
+            Ok(d) => Some(refuse(
+                "patient_moved",
+                format!(
+                    "the surface around {target} moved {:.1} mm since the localization (at most {:.1} mm): localize again",
+                    d * 1e3,
+                    self.limits.max_displacement_m * 1e3
+                ),
+            )),
+            Err(e) => Some(refuse(
+                "patient_unverified",
+                format!("the patient check before {target} failed: {e}"),
+            )),
+        };
+        if let Some(r) = moved {
+            // The localization no longer describes the patient.
+            self.localization = None;
+            self.scan = None;
+            self.current = None;
+            self.state = State::Idle;
+            return Err(r);
+        }
+        Ok(vec![Action::Approach { fix }])
+    }
+
+    fn motion(&mut self, e: &MotionEvent) -> Vec<Action> {
+        let Some(target) = self.current.as_ref().map(|f| f.name.clone()) else {
+            return Vec::new();
+        };
+        match e {
+            MotionEvent::Phase { phase, .. } => {
+                if matches!(self.state, State::Faulted { .. } | State::Stopped) {
+                    return Vec::new();
+                }
+                match phase {
+                    Phase::Transit | Phase::ContactSearch => {
+                        self.state = State::Approaching { target };
+                    }
+                    Phase::Hold => self.state = State::Holding { target },
+                    Phase::Retract => self.state = State::Retracting { target },
+                    Phase::Idle
+                    | Phase::Stopping
+                    | Phase::Halting
+                    | Phase::Done
+                    | Phase::Faulted => {}
+                }
+                Vec::new()
+            }
+            MotionEvent::Contact { .. } => {
+                if self.state.in_motion() {
+                    self.state = State::InContact { target };
+                }
+                Vec::new()
+            }
+            MotionEvent::Fault(f) => {
+                self.scan = None;
+                self.state = State::Faulted {
+                    reason: f.to_string(),
+                };
+                Vec::new()
+            }
+            MotionEvent::Warning(_) => Vec::new(),
+            MotionEvent::Finished(o) => self.finished(&target, o),
+        }
+    }
+
+    fn finished(&mut self, target: &str, o: &Outcome) -> Vec<Action> {
+        self.current = None;
+        let outcome = match o {
+            Outcome::Completed(_) => "completed",
+            Outcome::Stopped { .. } => "stopped",
+            Outcome::Aborted { .. } => "aborted",
+            Outcome::NoContact { .. } => "no_contact",
+            Outcome::Faulted(_) => "faulted",
+        };
+        let mut a = vec![Action::Notify(Notice::TargetDone {
+            target: target.to_owned(),
+            outcome: outcome.into(),
+        })];
+        match o {
+            Outcome::Faulted(f) => {
+                self.scan = None;
+                self.state = State::Faulted {
+                    reason: f.to_string(),
+                };
+                return a;
+            }
+            Outcome::Stopped { .. } => {
+                self.scan = None;
+                if !matches!(self.state, State::Faulted { .. }) {
+                    self.state = State::Stopped;
+                }
+                return a;
+            }
+            _ => {}
+        }
+        if matches!(self.state, State::Faulted { .. } | State::Stopped) {
+            self.scan = None;
+            return a;
+        }
+        self.state = State::Localized;
+        let Some(scan) = self.scan.as_mut() else {
+            return a;
+        };
+        match (o, scan.aborting.take()) {
+            (Outcome::Aborted { .. }, Some(AbortReason::Pause)) => {
+                // The target is visited again on resume.
+                scan.remaining.insert(0, target.to_owned());
+                scan.paused = true;
+                a.push(Action::Notify(Notice::ScanPaused {
+                    remaining: scan.remaining.clone(),
+                }));
+                return a;
+            }
+            (Outcome::Aborted { .. }, _) => scan.skipped.push(target.to_owned()),
+            (Outcome::NoContact { .. }, _) => {
+                scan.skipped.push(target.to_owned());
+                a.push(Action::Notify(Notice::TargetSkipped {
+                    target: target.to_owned(),
+                    why: "no contact where the surface was localized".into(),
+                }));
+            }
+            _ => scan.visited.push(target.to_owned()),
+        }
+        a
+    }
+
+    /// After a target of a scan: the next one (its patient check), or the
+    /// scan's end. Called by the daemon once the arm rests
+    /// ([`Session::continue_scan`]) and by `resume`.
+    fn next_target(&mut self, now_s: f64) -> Vec<Action> {
+        let Some(scan) = self.scan.as_mut() else {
+            return Vec::new();
+        };
+        scan.paused = false;
+        if scan.remaining.is_empty() {
+            let scan = self.scan.take().expect("present");
+            return vec![Action::Notify(Notice::ScanDone {
+                visited: scan.visited,
+                skipped: scan.skipped,
+            })];
+        }
+        let next = scan.remaining.remove(0);
+        let id = self
+            .localization
+            .as_ref()
+            .map(|r| r.id.clone())
+            .unwrap_or_default();
+        match self.fix(&next, &id, now_s) {
+            Ok(fix) => self.check_patient(fix),
+            Err(r) => {
+                // The localization went stale during the scan: it ends.
+                let scan = self.scan.take().expect("present");
+                let mut skipped = scan.skipped;
+                skipped.push(next);
+                skipped.extend(scan.remaining);
+                vec![
+                    Action::Notify(Notice::Refused {
+                        kind: r.kind.into(),
+                        message: r.message,
+                    }),
+                    Action::Notify(Notice::ScanDone {
+                        visited: scan.visited,
+                        skipped,
+                    }),
+                ]
+            }
+        }
+    }
+
+    /// Once an approach of a scan has finished and the arm rests: go on
+    /// with the next target unless the scan is paused.
+    pub fn continue_scan(&mut self, now_s: f64) -> Vec<Action> {
+        if self.state != State::Localized || self.scan.as_ref().is_none_or(|s| s.paused) {
+            return Vec::new();
+        }
+        self.next_target(now_s)
+    }
+}
