@@ -249,6 +249,136 @@ impl RobotConfig {
     }
 }
 
+/// `[server]`: the operator protocol's TCP listener (docs/protocol.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Where the daemon listens; a non-loopback address needs `token`.
+    pub listen: String,
+    /// Every request must carry `"token": "<this>"` when not empty
+    /// (required when `listen` is not a loopback address).
+    pub token: String,
+    /// Clients connected at once; more are told so and closed.
+    pub max_clients: usize,
+    /// Longest request line (bytes); a longer one is an error, the
+    /// connection stays.
+    pub max_line_bytes: usize,
+    /// Requests per second per client (STOP is never limited).
+    pub max_requests_per_s: f64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:7878".into(),
+            token: String::new(),
+            max_clients: 8,
+            max_line_bytes: 65_536,
+            max_requests_per_s: 20.0,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// The listen address, checked.
+    pub fn listen_addr(&self) -> Result<std::net::SocketAddr, String> {
+        self.listen
+            .parse()
+            .map_err(|e| format!("listen = {:?}: {e} (an IP address and a port)", self.listen))
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let addr = self.listen_addr()?;
+        if !addr.ip().is_loopback() && self.token.len() < 16 {
+            return Err(format!(
+                "listen = {:?} is not a loopback address: token must be set (16 characters or more)",
+                self.listen
+            ));
+        }
+        if !self.token.is_empty() && self.token.len() < 16 {
+            return Err("token must be 16 characters or more".into());
+        }
+        if !(1..=64).contains(&self.max_clients) {
+            return Err(format!("max_clients = {} not in [1, 64]", self.max_clients));
+        }
+        if !(256..=1 << 20).contains(&self.max_line_bytes) {
+            return Err(format!(
+                "max_line_bytes = {} not in [256, 1048576]",
+                self.max_line_bytes
+            ));
+        }
+        if !(1.0..=1000.0).contains(&self.max_requests_per_s) {
+            return Err(format!(
+                "max_requests_per_s = {} not in [1, 1000]",
+                self.max_requests_per_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Where the daemon's 2D keypoints come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KeypointSourceConfig {
+    /// The capture's `keypoints.json` (replay).
+    File,
+    /// `pose.model` on each view.
+    Model,
+}
+
+/// `[daemon]`: the bedside service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonConfig {
+    /// Replay: the capture folder that stands in for the cameras, per
+    /// posture (relative to the working directory); empty = that posture
+    /// cannot be captured.
+    pub replay_front: String,
+    pub replay_side: String,
+    pub keypoints: KeypointSourceConfig,
+    /// The patient may have moved this much around a target since the
+    /// localization before an approach is refused (m).
+    pub max_displacement_m: f64,
+    /// A capture that takes longer is a camera fault (s).
+    pub capture_timeout_s: f64,
+    /// A localization (pose + targets) that takes longer fails (s).
+    pub localize_timeout_s: f64,
+    /// On shutdown, the arm has this long to come to rest (s).
+    pub shutdown_grace_s: f64,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        Self {
+            replay_front: "sim-fixtures/torso-01".into(),
+            replay_side: String::new(),
+            keypoints: KeypointSourceConfig::File,
+            max_displacement_m: 0.010,
+            capture_timeout_s: 5.0,
+            localize_timeout_s: 30.0,
+            shutdown_grace_s: 10.0,
+        }
+    }
+}
+
+impl DaemonConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let ranges = [
+            ("max_displacement_m", self.max_displacement_m, 0.001, 0.05),
+            ("capture_timeout_s", self.capture_timeout_s, 0.1, 60.0),
+            ("localize_timeout_s", self.localize_timeout_s, 1.0, 600.0),
+            ("shutdown_grace_s", self.shutdown_grace_s, 1.0, 120.0),
+        ];
+        for (key, v, lo, hi) in ranges {
+            if !(lo..=hi).contains(&v) {
+                return Err(format!("{key} = {v} not in [{lo}, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -264,6 +394,10 @@ pub struct PleuraConfig {
     pub motion: MotionConfig,
     /// The arm.
     pub robot: RobotConfig,
+    /// The operator protocol's listener.
+    pub server: ServerConfig,
+    /// The bedside service.
+    pub daemon: DaemonConfig,
 }
 
 impl PleuraConfig {
@@ -289,6 +423,8 @@ impl PleuraConfig {
             ));
         }
         cfg.robot.validate()?;
+        cfg.server.validate().map_err(|e| format!("[server] {e}"))?;
+        cfg.daemon.validate().map_err(|e| format!("[daemon] {e}"))?;
         Ok(cfg)
     }
 
@@ -393,6 +529,14 @@ mod tests {
             "[synth.cell]\ncamera_pullback_m = -100.0\n",
             "[synth.cell]\ncamera_pullback_m = nan\n",
             "[cell]\nhead_direction_in_base = [0.0, 0.0]\n",
+            "[server]\nlisten = \"0.0.0.0:7878\"\n",
+            "[server]\nlisten = \"localhost:7878\"\n",
+            "[server]\ntoken = \"short\"\n",
+            "[server]\nmax_clients = 0\n",
+            "[server]\nmax_line_bytes = 100\n",
+            "[server]\nmax_requests_per_s = nan\n",
+            "[daemon]\nmax_displacement_m = 0.0\n",
+            "[daemon]\nkeypoints = \"guess\"\n",
             "[cell]\nhead_direction_in_base = [0.0, 0.0, 0.0]\n",
             "[synth.depth_noise]\nbaseline_m = 0.0\n",
             // Regression (fuzz): found by the fuzz harness, each aborted or

@@ -15,6 +15,7 @@ pub mod motion;
 pub mod overlay;
 pub mod pipeline;
 pub mod pose;
+pub mod protocol;
 pub mod scene;
 pub mod session;
 pub mod synth;

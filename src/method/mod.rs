@@ -5,6 +5,7 @@
 //! [`localize::Localization`]. No I/O, no async, no hardware.
 
 pub mod coverage;
+pub mod displacement;
 pub mod keypoints;
 pub mod laterality;
 pub mod localize;

@@ -215,6 +215,21 @@ impl SimRobot {
         self.now_s
     }
 
+    /// Where the simulated patient's skin is (the daemon's replay cell puts
+    /// it at the localized target before an approach: the sim has no other
+    /// way to know where the replayed patient lies). Checked like a fault
+    /// plan's contact.
+    pub fn set_patient(&mut self, contact: Option<ContactModel>) -> Result<(), RobotError> {
+        let plan = FaultPlan {
+            contact,
+            ..self.cfg.faults.clone()
+        };
+        plan.validate()
+            .map_err(|e| RobotError::Config(format!("robot.sim patient: {e}")))?;
+        self.cfg.faults = plan;
+        Ok(())
+    }
+
     fn live(&self) -> Result<(), RobotError> {
         if !self.connected {
             return Err(RobotError::ConnectionLost("simulated disconnect".into()));

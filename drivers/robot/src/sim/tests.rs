@@ -295,3 +295,22 @@ fn faults_are_typed_and_the_emergency_stop_is_not_a_protective_stop() {
         assert_eq!(seen, Some(want));
     }
 }
+
+#[test]
+fn the_simulated_patient_can_be_placed_and_a_bad_one_is_refused() {
+    let mut r = SimRobot::new(SimConfig::default(), MotionChecks::default()).expect("sim");
+    let skin = ContactModel {
+        surface_point: [0.3, 0.1, 0.05],
+        normal: [0.0, 0.0, 1.0],
+        stiffness_n_per_m: 25_000.0,
+    };
+    r.set_patient(Some(skin)).expect("a chest");
+    assert!(matches!(
+        r.set_patient(Some(ContactModel {
+            normal: [0.0; 3],
+            ..skin
+        })),
+        Err(RobotError::Config(_))
+    ));
+    r.set_patient(None).expect("no patient");
+}
