@@ -24,7 +24,8 @@ Exit codes:
   1   an output could not be written, or an internal failure (the pose worker stopped or timed out)
   3   ran, and refused at least one target (pose: no person found)
   64  bad configuration (a pose model that does not run as configured included), ratios file or command line
-  65  malformed or unusable input data (fit, eval: no capture could be used)";
+  65  malformed or unusable input data (fit, eval: no capture could be used)
+  69  ctl: the daemon cannot be reached or did not answer in time";
 
 #[derive(Parser)]
 #[command(
@@ -62,6 +63,11 @@ enum Command {
     BenchStop(cmd::bench_stop::Args),
     /// Run the fake UR controller (dashboard, script and RTDE servers).
     SimUr(cmd::sim_ur::Args),
+    /// Run the bedside service: the operator protocol over TCP, the scan
+    /// session, the cameras (replay), the arm.
+    Daemon(cmd::daemon::Args),
+    /// Send one request to the daemon and follow what it starts.
+    Ctl(cmd::ctl::Args),
     /// Run a pose model on an image or a capture's views.
     #[cfg(feature = "onnx")]
     Pose(cmd::pose::Args),
@@ -104,6 +110,8 @@ fn main() -> ExitCode {
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),
+        Command::Daemon(a) => cmd::daemon::run(&a, &cfg),
+        Command::Ctl(a) => cmd::ctl::run(&a),
         #[cfg(feature = "ur-rtde")]
         Command::BenchStop(a) => cmd::bench_stop::run(&a, &cfg),
         #[cfg(feature = "onnx")]

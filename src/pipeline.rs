@@ -182,10 +182,14 @@ pub struct PipelineError {
     pub warnings: Vec<String>,
 }
 
-/// Capture → keypoints (the file's or a model's) → targets. With a clock,
-/// `timing_ms` holds `pose` beside the localizer's stages.
+/// Capture → keypoints (the file's or a model's) → targets. `captured_at_s`
+/// is when the views were taken (s since the Unix epoch) where the caller
+/// knows it (a replay folder does not say; its targets are then never moved
+/// on). With a clock, `timing_ms` holds `pose` beside the localizer's
+/// stages.
 pub fn localize_capture(
     capture: &Capture,
+    captured_at_s: Option<f64>,
     cfg: &PleuraConfig,
     opts: &LocalizeOptions,
     keypoints: Keypoints<'_>,
@@ -193,6 +197,7 @@ pub fn localize_capture(
 ) -> Result<Localized, PipelineError> {
     let watch = Stopwatch::new(clock);
     let (mut scene, cell_warning) = scene_of(capture, cfg);
+    scene.captured_at_s = captured_at_s;
     let mut warnings: Vec<String> = cell_warning.into_iter().collect();
     let mut pose_ms = None;
     if let Keypoints::Model { service, model } = keypoints {

@@ -536,7 +536,7 @@ fn every_documented_exit_code_is_returned_and_help_and_readme_agree() {
     let help = String::from_utf8_lossy(&help.stdout).into_owned();
     let from_readme = documented_codes(&readme, "**Exit codes**", true);
     let from_help = documented_codes(&help, "Exit codes:", false);
-    assert_eq!(from_readme, [0, 1, 3, 64, 65], "README:\n{readme}");
+    assert_eq!(from_readme, [0, 1, 3, 64, 65, 69], "README:\n{readme}");
     assert_eq!(from_help, from_readme, "help:\n{help}");
     // Each one, produced.
     let d = tmp("codes");
@@ -576,4 +576,6 @@ fn every_documented_exit_code_is_returned_and_help_and_readme_agree() {
     let empty = d.join("empty");
     std::fs::create_dir_all(&empty).expect("mkdir");
     assert_exit(&pleura([OsStr::new("localize"), empty.as_os_str()]), 65);
+    // Nothing listens on port 1: the daemon cannot be reached.
+    assert_exit(&pleura(["ctl", "--connect", "127.0.0.1:1", "status"]), 69);
 }

@@ -79,9 +79,11 @@ fn a_model_giving_the_files_keypoints_gives_the_files_targets() {
         ),
         hints: Mutex::new(Vec::new()),
     };
-    let from_file = localize_capture(&cap, &cfg, &opts(), Keypoints::File, None).expect("file");
+    let from_file =
+        localize_capture(&cap, None, &cfg, &opts(), Keypoints::File, None).expect("file");
     let from_model = localize_capture(
         &cap,
+        None,
         &cfg,
         &opts(),
         Keypoints::Model {
@@ -124,6 +126,7 @@ fn a_view_the_model_fails_or_times_out_on_is_named_and_kept_when_localization_fa
     };
     let e = localize_capture(
         &cap,
+        None,
         &cfg,
         &opts(),
         Keypoints::Model {

@@ -103,7 +103,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let Localized {
         scene,
         localization: mut loc,
-    } = match localize_capture(&capture, cfg, &opts, keypoints, Some(&clock)) {
+    } = match localize_capture(&capture, None, cfg, &opts, keypoints, Some(&clock)) {
         Ok(l) => l,
         Err(e) => {
             // What the pose model said explains the failure: not lost.

@@ -7,6 +7,8 @@ pub mod bench_eval;
 pub mod bench_pose;
 #[cfg(feature = "ur-rtde")]
 pub mod bench_stop;
+pub mod ctl;
+pub mod daemon;
 pub mod dataset;
 pub mod eval;
 pub mod fit;

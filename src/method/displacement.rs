@@ -78,7 +78,10 @@ fn view_shift(
     let cam_from_base = depth_pose(b).try_inverse()?;
     let q = transform_point(&cam_from_base, point);
     let px = b.depth_camera.project(&q)?;
-    let (w, h) = (i64::from(b.depth_camera.width), i64::from(b.depth_camera.height));
+    let (w, h) = (
+        i64::from(b.depth_camera.width),
+        i64::from(b.depth_camera.height),
+    );
     let r_px = (radius_m * b.depth_camera.fx / q.z).clamp(1.0, 200.0);
     let r = r_px.ceil() as i64;
     let (cx, cy) = (px.x.round() as i64, px.y.round() as i64);

@@ -174,6 +174,13 @@ pub enum Input {
     },
     /// The motion executor's events.
     Motion(MotionEvent),
+    /// The executor would not begin the approach (its plan or the envelope
+    /// refused it, the arm was not ready); nothing moved.
+    ApproachRefused {
+        target: String,
+        kind: String,
+        message: String,
+    },
     /// A component failed in a way that leaves motion unsafe (a camera
     /// vanished mid-approach, the robot link is gone).
     Fault(String),
@@ -313,6 +320,11 @@ impl Session {
             Input::Localized(r) => Ok(self.localized(r)),
             Input::PatientChecked { target, result } => self.patient_checked(&target, result),
             Input::Motion(e) => Ok(self.motion(&e)),
+            Input::ApproachRefused {
+                target,
+                kind,
+                message,
+            } => Ok(self.approach_refused(&target, kind, message)),
             Input::Fault(why) => Ok(self.fault(why)),
         }
     }
@@ -677,6 +689,17 @@ impl Session {
             return Err(r);
         }
         Ok(vec![Action::Approach { fix }])
+    }
+
+    fn approach_refused(&mut self, target: &str, kind: String, message: String) -> Vec<Action> {
+        let ours = matches!(&self.state, State::Approaching { target: t } if t == target);
+        if !ours {
+            return Vec::new();
+        }
+        self.current = None;
+        self.scan = None;
+        self.state = State::Localized;
+        vec![Action::Notify(Notice::Refused { kind, message })]
     }
 
     fn motion(&mut self, e: &MotionEvent) -> Vec<Action> {

@@ -622,3 +622,40 @@ fn state_names_are_the_protocols() {
         assert_eq!(serde_json::to_value(&s).expect("json")["state"], s.name());
     }
 }
+
+#[test]
+fn an_approach_the_executor_refuses_returns_to_localized_and_ends_the_scan() {
+    let mut s = localized();
+    scan_of(&mut s, Some(vec!["T1", "T2"])).expect("scan");
+    feed(
+        &mut s,
+        Input::PatientChecked {
+            target: "T1".into(),
+            result: Ok(0.0),
+        },
+    );
+    let a = feed(
+        &mut s,
+        Input::ApproachRefused {
+            target: "T1".into(),
+            kind: "envelope".into(),
+            message: "outside the reach".into(),
+        },
+    );
+    assert_eq!(s.state(), &State::Localized);
+    assert!(s.scan_remaining().is_none());
+    assert!(matches!(&a[0], Action::Notify(Notice::Refused { kind, .. }) if kind == "envelope"));
+    // Another target's refusal, or one after a STOP, changes nothing.
+    req(&mut s, mv("T2")).expect("move");
+    req(&mut s, Request::Stop).expect("stop");
+    assert!(feed(
+        &mut s,
+        Input::ApproachRefused {
+            target: "T2".into(),
+            kind: "x".into(),
+            message: "y".into()
+        }
+    )
+    .is_empty());
+    assert_eq!(s.state(), &State::Stopped);
+}

@@ -1,0 +1,135 @@
+//! The cell's blocking work, run on tokio's blocking pool one job at a
+//! time: taking a capture (replay: the configured folder, read afresh each
+//! time, stamped with the time it was taken), pose + targets through the
+//! shared pipeline, and the patient check before an approach.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use pleura::config::{KeypointSourceConfig, PleuraConfig};
+use pleura::method::displacement::surface_shift;
+use pleura::method::LocalizeOptions;
+use pleura::motion::plan::TargetFix;
+use pleura::pipeline::{localize_capture, scene_of, Keypoints, Localized};
+use pleura::scene::Scene;
+use pleura::session::{LocalizationRecord, Posture};
+use pleura_camera::Capture;
+use pleura_pose::PoseService;
+
+/// One capture as the daemon took it.
+pub struct Taken {
+    pub capture: Capture,
+    /// Wall time it was taken (s since the Unix epoch).
+    pub at_s: f64,
+}
+
+/// A finished localization: the record the session moves on, the scene
+/// the patient check compares with, and the localizer's full answer.
+pub struct Done {
+    pub record: LocalizationRecord,
+    pub scene: Scene,
+    pub localized: Localized,
+}
+
+/// The neighbourhood of a target the patient check compares (m).
+pub const CHECK_RADIUS_M: f64 = 0.03;
+
+/// What the blocking jobs share.
+pub struct Cell {
+    pub cfg: PleuraConfig,
+    pub opts: LocalizeOptions,
+    pub pose: Option<Arc<dyn PoseService>>,
+}
+
+#[must_use]
+pub fn now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(f64::NAN, |d| d.as_secs_f64())
+}
+
+impl Cell {
+    fn source(&self, posture: Posture) -> Result<PathBuf, String> {
+        let s = match posture {
+            Posture::Front => &self.cfg.daemon.replay_front,
+            Posture::Side => &self.cfg.daemon.replay_side,
+        };
+        if s.is_empty() {
+            return Err(format!(
+                "no camera source for the {posture:?} posture ([daemon] replay_{} is empty)",
+                match posture {
+                    Posture::Front => "front",
+                    Posture::Side => "side",
+                }
+            ));
+        }
+        Ok(PathBuf::from(s))
+    }
+
+    /// Take both views (replay: read the folder now).
+    pub fn capture(&self, posture: Posture) -> Result<Taken, String> {
+        let dir = self.source(posture)?;
+        let at_s = now_s();
+        let capture = pleura_camera::read_capture(&dir).map_err(|e| format!("camera: {e}"))?;
+        Ok(Taken { capture, at_s })
+    }
+
+    /// Pose and targets for a capture.
+    pub fn localize(&self, id: String, posture: Posture, taken: &Taken) -> Result<Done, String> {
+        let keypoints = match (self.cfg.daemon.keypoints, &self.pose) {
+            (KeypointSourceConfig::File, _) => Keypoints::File,
+            (KeypointSourceConfig::Model, Some(p)) => Keypoints::Model {
+                service: p.as_ref(),
+                model: None,
+            },
+            (KeypointSourceConfig::Model, None) => {
+                return Err("[daemon] keypoints = \"model\" but no pose worker runs".into())
+            }
+        };
+        let clock = crate::cmd::WallClock::new();
+        let localized = localize_capture(
+            &taken.capture,
+            Some(taken.at_s),
+            &self.cfg,
+            &self.opts,
+            keypoints,
+            Some(&clock),
+        )
+        .map_err(|e| {
+            if e.warnings.is_empty() {
+                e.error.to_string()
+            } else {
+                format!("{} ({})", e.error, e.warnings.join("; "))
+            }
+        })?;
+        let targets = localized
+            .localization
+            .targets
+            .iter()
+            .map(|(n, t)| (n.clone(), TargetFix::try_from(t)))
+            .collect();
+        Ok(Done {
+            record: LocalizationRecord {
+                id,
+                posture,
+                captured_at_s: taken.at_s,
+                targets,
+            },
+            scene: localized.scene.clone(),
+            localized,
+        })
+    }
+
+    /// A fresh capture compared with the localization's around `fix`: the
+    /// displacement (m).
+    pub fn check_patient(
+        &self,
+        posture: Posture,
+        before: &Scene,
+        fix: &TargetFix,
+    ) -> Result<f64, String> {
+        let taken = self.capture(posture)?;
+        let (after, _) = scene_of(&taken.capture, &self.cfg);
+        surface_shift(before, &after, &fix.position_in_base, CHECK_RADIUS_M).map(|(d, _)| d)
+    }
+}

@@ -1,0 +1,478 @@
+//! The session task: the one owner of the scan session. Requests from the
+//! command server, results of the cell's blocking jobs and the motion
+//! thread's messages arrive on bounded channels; it feeds them to the
+//! session, carries out the actions the session returns, answers the
+//! requests and broadcasts an event for every state change.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use pleura::motion::events::{Event, OperatorInput, Outcome};
+use pleura::protocol::Command;
+use pleura::session::{Action, Input, Posture, Refusal, Request, Session, State};
+use serde_json::{json, Value};
+use tokio::sync::{broadcast, mpsc, oneshot};
+
+use super::cell::{now_s, Cell, Done, Taken};
+use super::motion::{MotionCmd, MotionHandle, MotionMsg};
+
+/// A request's reply slot.
+pub type Reply = oneshot::Sender<Value>;
+
+/// What the session task receives.
+pub enum Msg {
+    Request {
+        command: Command,
+        reply: Reply,
+    },
+    Captured {
+        result: Result<Box<Taken>, String>,
+        purpose: Purpose,
+    },
+    LocalizeDone(Result<Box<Done>, String>),
+    PatientChecked {
+        target: String,
+        result: Result<f64, String>,
+    },
+}
+
+/// Why a capture was taken.
+pub enum Purpose {
+    Capture,
+    Localize { posture: Posture },
+}
+
+/// Requests answered when their work ends.
+#[derive(Default)]
+struct Pending {
+    capture: Option<Reply>,
+    localize: Option<Reply>,
+    /// A move or scan, answered when the approach begins or is refused.
+    motion: Option<Reply>,
+}
+
+/// The session task's state.
+pub struct Hub {
+    session: Session,
+    cell: Arc<Cell>,
+    motion: MotionHandle,
+    events: broadcast::Sender<String>,
+    tx: mpsc::Sender<Msg>,
+    done: Option<Box<Done>>,
+    posture: Posture,
+    pending: Pending,
+    next_id: u64,
+    pub exiting: bool,
+    /// The motion thread's last heartbeat.
+    motion_cycles: u64,
+    motion_phase: pleura::motion::events::Phase,
+}
+
+/// A refusal as the protocol writes it.
+pub fn error(kind: &str, message: &str) -> Value {
+    json!({"ok": false, "error": {"kind": kind, "message": message}})
+}
+
+fn refusal(r: &Refusal) -> Value {
+    error(r.kind, &r.message)
+}
+
+impl Hub {
+    pub fn new(
+        session: Session,
+        cell: Arc<Cell>,
+        motion: MotionHandle,
+        events: broadcast::Sender<String>,
+        tx: mpsc::Sender<Msg>,
+    ) -> Self {
+        Self {
+            session,
+            cell,
+            motion,
+            events,
+            tx,
+            done: None,
+            posture: Posture::Front,
+            pending: Pending::default(),
+            next_id: 0,
+            exiting: false,
+            motion_cycles: 0,
+            motion_phase: pleura::motion::events::Phase::Idle,
+        }
+    }
+
+    pub fn motion(&self) -> &MotionHandle {
+        &self.motion
+    }
+
+    pub fn into_motion(self) -> MotionHandle {
+        self.motion
+    }
+
+    fn emit(&self, v: &Value) {
+        // No subscriber is fine; a lagging one is told by its own reader.
+        let _ = self.events.send(v.to_string());
+    }
+
+    fn state_event(&self) {
+        let mut v = serde_json::to_value(self.session.state()).unwrap_or_else(|_| json!({}));
+        v["event"] = json!("state");
+        v["at_s"] = json!(now_s());
+        self.emit(&v);
+    }
+
+    /// Feed the session and carry out what it says; a state change is an
+    /// event.
+    fn feed(&mut self, input: Input) -> Result<(), Refusal> {
+        let before = self.session.state().clone();
+        let r = self.session.handle(input, now_s());
+        let actions = match r {
+            Ok(a) => a,
+            Err(e) => {
+                if *self.session.state() != before {
+                    self.state_event();
+                }
+                return Err(e);
+            }
+        };
+        if *self.session.state() != before {
+            self.state_event();
+        }
+        for a in actions {
+            self.act(a);
+        }
+        Ok(())
+    }
+
+    fn spawn_job<F>(
+        &self,
+        timeout_s: f64,
+        what: &'static str,
+        job: F,
+        wrap: impl FnOnce(Result<F::Output, String>) -> Msg + Send + 'static,
+    ) where
+        F: JobFn,
+    {
+        let tx = self.tx.clone();
+        tokio::spawn(async move {
+            let h = tokio::task::spawn_blocking(move || job.call());
+            let r = match tokio::time::timeout(Duration::from_secs_f64(timeout_s), h).await {
+                Ok(Ok(v)) => Ok(v),
+                Ok(Err(e)) => Err(format!("{what} failed: {e}")),
+                Err(_) => Err(format!("{what} took longer than {timeout_s} s")),
+            };
+            let _ = tx.send(wrap(r)).await;
+        });
+    }
+
+    fn act(&mut self, a: Action) {
+        match a {
+            Action::Capture { posture } | Action::Localize { posture } => {
+                let purpose = if matches!(a, Action::Capture { .. }) {
+                    Purpose::Capture
+                } else {
+                    Purpose::Localize { posture }
+                };
+                let cell = self.cell.clone();
+                self.spawn_job(
+                    self.cell.cfg.daemon.capture_timeout_s,
+                    "the capture",
+                    move || cell.capture(posture).map(Box::new),
+                    move |r| Msg::Captured {
+                        result: r.and_then(|x| x),
+                        purpose,
+                    },
+                );
+            }
+            Action::CheckPatient { fix } => {
+                let Some(done) = &self.done else {
+                    let _ = self.feed(Input::PatientChecked {
+                        target: fix.name.clone(),
+                        result: Err("no localization scene to compare with".into()),
+                    });
+                    return;
+                };
+                let (cell, scene, posture) = (self.cell.clone(), done.scene.clone(), self.posture);
+                let target = fix.name.clone();
+                self.spawn_job(
+                    self.cell.cfg.daemon.capture_timeout_s,
+                    "the patient check",
+                    move || cell.check_patient(posture, &scene, &fix),
+                    move |r| Msg::PatientChecked {
+                        target,
+                        result: r.and_then(|x| x),
+                    },
+                );
+            }
+            Action::Approach { fix } => {
+                let target = fix.name.clone();
+                if let Err(e) = self.motion.send(MotionCmd::Approach {
+                    fix,
+                    now_s: now_s(),
+                }) {
+                    self.motion_refused(&target, "busy", &e);
+                }
+            }
+            Action::Motion(OperatorInput::Stop) => self.motion.stop(),
+            Action::Motion(i) => {
+                if let Err(e) = self.motion.send(MotionCmd::Input(i)) {
+                    // The arm must not be left moving: stop it.
+                    tracing::warn!("motion input {i:?} not queued ({e}): stopping");
+                    self.motion.stop();
+                }
+            }
+            Action::Notify(n) => {
+                let mut v = serde_json::to_value(&n).unwrap_or_else(|_| json!({}));
+                v["event"] = json!("notice");
+                self.emit(&v);
+            }
+            Action::Exit => self.exiting = true,
+        }
+    }
+
+    fn motion_refused(&mut self, target: &str, kind: &str, message: &str) {
+        let _ = self.feed(Input::ApproachRefused {
+            target: target.into(),
+            kind: kind.into(),
+            message: message.into(),
+        });
+        if let Some(r) = self.pending.motion.take() {
+            let _ = r.send(error(kind, message));
+        }
+    }
+
+    fn status(&self) -> Value {
+        let mut v = serde_json::to_value(self.session.state()).unwrap_or_else(|_| json!({}));
+        v["ok"] = json!(true);
+        v["localization_id"] = json!(self.session.localization().map(|l| l.id.clone()));
+        v["scan_remaining"] = json!(self.session.scan_remaining());
+        v["motion_cycles"] = json!(self.motion_cycles.max(self.motion.cycles()));
+        v["motion_phase"] = json!(self.motion_phase);
+        v["shutting_down"] = json!(self.session.shutting_down());
+        v
+    }
+
+    /// One request from a client.
+    pub fn request(&mut self, command: &Command, reply: Reply) {
+        if *command == (Command::Status {}) {
+            let _ = reply.send(self.status());
+            return;
+        }
+        let Some(req) = command.request() else {
+            let _ = reply.send(self.status());
+            return;
+        };
+        if let Request::Localize { posture } = &req {
+            self.posture = *posture;
+        }
+        let stop = req == Request::Stop;
+        match self.feed(Input::Request(req.clone())) {
+            Err(e) => {
+                let _ = reply.send(refusal(&e));
+            }
+            Ok(()) => match req {
+                Request::Capture { .. } => self.pending.capture = Some(reply),
+                Request::Localize { .. } => self.pending.localize = Some(reply),
+                Request::Move { .. } | Request::Scan { .. } => self.pending.motion = Some(reply),
+                Request::ClearFault => {
+                    self.clear_motion_fault();
+                    let _ = reply.send(self.status());
+                }
+                _ => {
+                    let _ = reply.send(self.status());
+                }
+            },
+        }
+        if stop {
+            // Work cut short by the STOP is answered now.
+            for r in [
+                self.pending.capture.take(),
+                self.pending.localize.take(),
+                self.pending.motion.take(),
+            ]
+            .into_iter()
+            .flatten()
+            {
+                let _ = r.send(error("stopped", "STOP ended this request"));
+            }
+        }
+    }
+
+    /// A blocking job's result.
+    pub fn result(&mut self, m: Msg) {
+        match m {
+            Msg::Request { command, reply } => self.request(&command, reply),
+            Msg::Captured { result, purpose } => match purpose {
+                Purpose::Capture => {
+                    let ok = result.as_ref().map(|_| ()).map_err(Clone::clone);
+                    let _ = self.feed(Input::Captured(ok.clone()));
+                    if let Some(r) = self.pending.capture.take() {
+                        let _ = r.send(match (ok, result) {
+                            (Ok(()), Ok(t)) => json!({"ok": true, "captured_at_s": t.at_s,
+                                "views": t.capture.views.iter().map(|v| v.meta.name.clone()).collect::<Vec<_>>()}),
+                            (Err(e), _) | (_, Err(e)) => error("capture_failed", &e),
+                        });
+                    }
+                }
+                Purpose::Localize { posture } => match result {
+                    Err(e) => {
+                        let _ = self.feed(Input::CapturedForLocalization(Err(e.clone())));
+                        if let Some(r) = self.pending.localize.take() {
+                            let _ = r.send(error("capture_failed", &e));
+                        }
+                    }
+                    Ok(taken) => {
+                        if self.feed(Input::CapturedForLocalization(Ok(()))).is_err()
+                            || *self.session.state() != State::Estimating
+                        {
+                            return; // stopped meanwhile
+                        }
+                        self.next_id += 1;
+                        let id = format!("L{}-{}", self.next_id, (taken.at_s * 1e3) as u64);
+                        let cell = self.cell.clone();
+                        self.spawn_job(
+                            self.cell.cfg.daemon.localize_timeout_s,
+                            "the localization",
+                            move || cell.localize(id, posture, &taken).map(Box::new),
+                            |r| Msg::LocalizeDone(r.and_then(|x| x)),
+                        );
+                    }
+                },
+            },
+            Msg::LocalizeDone(r) => {
+                let record = r.as_ref().map(|d| d.record.clone()).map_err(Clone::clone);
+                if self.feed(Input::Localized(record)).is_err() {
+                    return;
+                }
+                let reply = self.pending.localize.take();
+                match r {
+                    Ok(done) if *self.session.state() == State::Localized => {
+                        let v = json!({
+                            "ok": true,
+                            "localization_id": done.record.id,
+                            "captured_at_s": done.record.captured_at_s,
+                            "targets": done.localized.localization.targets,
+                            "warnings": done.localized.localization.warnings,
+                        });
+                        self.done = Some(done);
+                        if let Some(reply) = reply {
+                            let _ = reply.send(v);
+                        }
+                    }
+                    Ok(_) => {
+                        if let Some(reply) = reply {
+                            let _ = reply.send(error("stopped", "the localization was cut short"));
+                        }
+                    }
+                    Err(e) => {
+                        if let Some(reply) = reply {
+                            let _ = reply.send(error("localization_failed", &e));
+                        }
+                    }
+                }
+            }
+            Msg::PatientChecked { target, result } => {
+                if let Err(e) = self.feed(Input::PatientChecked { target, result }) {
+                    self.done = None;
+                    if let Some(r) = self.pending.motion.take() {
+                        let _ = r.send(refusal(&e));
+                    }
+                }
+            }
+        }
+    }
+
+    /// A message of the motion thread.
+    pub fn motion_msg(&mut self, m: MotionMsg) {
+        match m {
+            MotionMsg::Begun { target } => {
+                if let Some(r) = self.pending.motion.take() {
+                    let mut v = self.status();
+                    v["target"] = json!(target);
+                    let _ = r.send(v);
+                }
+            }
+            MotionMsg::Refused {
+                target,
+                kind,
+                message,
+            } => self.motion_refused(&target, kind, &message),
+            MotionMsg::Force { force_n, at_s } => {
+                self.emit(&json!({"event": "force", "force_n": force_n, "controller_s": at_s}));
+            }
+            MotionMsg::Fault(why) => {
+                self.emit(&json!({"event": "fault", "reason": why}));
+                let _ = self.feed(Input::Fault(why));
+            }
+            MotionMsg::Alive { cycles, phase } => {
+                self.motion_cycles = cycles;
+                self.motion_phase = phase;
+            }
+            MotionMsg::Event(e) => {
+                let v = match &e {
+                    Event::Phase { phase, at_s } => {
+                        json!({"event": "phase", "phase": phase, "controller_s": at_s})
+                    }
+                    Event::Contact {
+                        travel_m,
+                        force_n,
+                        detected_by,
+                    } => {
+                        json!({"event": "contact", "travel_m": travel_m, "force_n": force_n, "detected_by": detected_by})
+                    }
+                    Event::Fault(f) => json!({"event": "fault", "reason": f.to_string()}),
+                    Event::Warning(w) => json!({"event": "warning", "message": w}),
+                    Event::Finished(o) => json!({"event": "finished", "outcome": outcome_name(o)}),
+                };
+                self.emit(&v);
+                let finished = matches!(e, Event::Finished(_));
+                let _ = self.feed(Input::Motion(e));
+                if finished {
+                    for a in self.session.continue_scan(now_s()) {
+                        self.act(a);
+                    }
+                    self.state_after_scan();
+                }
+            }
+        }
+    }
+
+    fn state_after_scan(&self) {
+        if self.session.state().in_motion() {
+            self.state_event();
+        }
+    }
+
+    /// A STOP from the server's fast path, before the request itself.
+    pub fn stop_now(&self) {
+        self.motion.stop();
+    }
+
+    /// The operator cleared a fault: the executor's latch too.
+    pub fn clear_motion_fault(&self) {
+        let _ = self.motion.send(MotionCmd::ClearFault);
+    }
+}
+
+fn outcome_name(o: &Outcome) -> &'static str {
+    match o {
+        Outcome::Completed(_) => "completed",
+        Outcome::Stopped { .. } => "stopped",
+        Outcome::Aborted { .. } => "aborted",
+        Outcome::NoContact { .. } => "no_contact",
+        Outcome::Faulted(_) => "faulted",
+    }
+}
+
+/// A blocking job (a closure run on the blocking pool).
+pub trait JobFn: Send + 'static {
+    type Output: Send + 'static;
+    fn call(self) -> Self::Output;
+}
+
+impl<T: Send + 'static, F: FnOnce() -> T + Send + 'static> JobFn for F {
+    type Output = T;
+    fn call(self) -> T {
+        self()
+    }
+}

@@ -1,0 +1,347 @@
+//! The motion thread (`pleura-motion`): a dedicated OS thread that owns the
+//! robot driver and the steppable executor, paced by the driver's control
+//! cycle. STOP is a flag it reads before anything else every cycle, set by
+//! whoever receives a STOP (no queue to wait behind); other commands come
+//! over a bounded channel. Its events go to the session over a bounded
+//! channel without ever blocking the loop: if the session cannot take them
+//! the arm is stopped (it would be moving with nobody watching).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use pleura::config::PleuraConfig;
+use pleura::motion::envelope::Envelope;
+use pleura::motion::events::{Event, MotionError, Observation, OperatorInput, Phase, Step};
+use pleura::motion::executor::Executor;
+use pleura::motion::plan::TargetFix;
+use pleura::motion::runner::apply;
+use pleura_robot::motion::ContactModel;
+use pleura_robot::sim::SimRobot;
+use pleura_robot::Robot;
+use tokio::sync::mpsc;
+
+/// What the motion thread is asked.
+#[derive(Debug)]
+pub enum MotionCmd {
+    Approach {
+        fix: TargetFix,
+        now_s: f64,
+    },
+    Input(OperatorInput),
+    /// The operator cleared the fault: the executor may begin again.
+    ClearFault,
+    /// Bring the arm to rest and end the thread.
+    Shutdown,
+}
+
+/// What it reports.
+#[derive(Debug, Clone)]
+pub enum MotionMsg {
+    Event(Event),
+    Begun {
+        target: String,
+    },
+    Refused {
+        target: String,
+        kind: &'static str,
+        message: String,
+    },
+    /// The tool force during contact (10 Hz).
+    Force {
+        force_n: f64,
+        at_s: f64,
+    },
+    /// The arm cannot be seen (reads failing) or is not ready.
+    Fault(String),
+    /// The loop's heartbeat: cycles run so far.
+    Alive {
+        cycles: u64,
+        phase: Phase,
+    },
+}
+
+/// Handle to the motion thread.
+pub struct MotionHandle {
+    tx: SyncSender<MotionCmd>,
+    stop: Arc<AtomicBool>,
+    cycles: Arc<AtomicU64>,
+    join: Option<JoinHandle<()>>,
+}
+
+/// Commands waiting for the loop (STOP never waits here).
+const QUEUE: usize = 4;
+/// Reads failing this many cycles in a row while idle is a robot fault.
+const IDLE_READ_FAILURES: u32 = 50;
+
+impl MotionHandle {
+    /// STOP: seen by the loop at its next cycle, whatever else is queued.
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+
+    /// Queue a command; a full queue is refused at once (the caller tells
+    /// the operator: the arm is busy).
+    pub fn send(&self, c: MotionCmd) -> Result<(), String> {
+        self.tx.try_send(c).map_err(|e| match e {
+            std::sync::mpsc::TrySendError::Full(_) => "the motion thread is busy".to_owned(),
+            std::sync::mpsc::TrySendError::Disconnected(_) => {
+                "the motion thread has ended".to_owned()
+            }
+        })
+    }
+
+    /// The STOP flag itself, for a fast path that must not wait on anyone.
+    pub fn stopper(&self) -> Arc<AtomicBool> {
+        self.stop.clone()
+    }
+
+    /// Cycles the loop has run (its heartbeat).
+    pub fn cycles(&self) -> u64 {
+        self.cycles.load(Ordering::SeqCst)
+    }
+
+    /// Ask the thread to bring the arm to rest and end.
+    pub fn begin_shutdown(&self) {
+        self.stop();
+        let _ = self.tx.try_send(MotionCmd::Shutdown);
+    }
+
+    /// The thread has ended.
+    pub fn is_finished(&self) -> bool {
+        self.join.as_ref().is_none_or(JoinHandle::is_finished)
+    }
+
+    /// Wait for an ended thread.
+    pub fn join(mut self) {
+        if let Some(j) = self.join.take() {
+            let _ = j.join();
+        }
+    }
+}
+
+/// The robot the daemon drives (a driver behind the trait, plus what only
+/// the simulator needs: where the replayed patient lies).
+pub enum Driver {
+    Sim(SimRobot),
+}
+
+impl Driver {
+    fn robot(&mut self) -> &mut dyn Robot {
+        match self {
+            Self::Sim(r) => r,
+        }
+    }
+
+    /// Put the simulated chest at the target (a plane through it, normal
+    /// to the localized normal) before an approach.
+    fn place_patient(&mut self, fix: &TargetFix) -> Result<(), String> {
+        match self {
+            Self::Sim(r) => r
+                .set_patient(Some(ContactModel {
+                    surface_point: fix.position_in_base.coords.into(),
+                    normal: fix.normal_in_base.normalize().into(),
+                    stiffness_n_per_m: 25_000.0,
+                }))
+                .map_err(|e| e.to_string()),
+        }
+    }
+}
+
+/// Build the configured driver, connected and active.
+pub fn driver(cfg: &PleuraConfig) -> Result<Driver, String> {
+    match cfg.robot.driver {
+        pleura::config::RobotDriver::Sim => {
+            let mut r = SimRobot::new(cfg.robot.sim.clone(), cfg.robot.checks)
+                .map_err(|e| e.to_string())?;
+            r.connect().map_err(|e| e.to_string())?;
+            r.activate().map_err(|e| e.to_string())?;
+            Ok(Driver::Sim(r))
+        }
+        pleura::config::RobotDriver::UrRtde => {
+            Err("[robot] driver = \"ur-rtde\" is not yet run by the daemon: use \"sim\"".into())
+        }
+    }
+}
+
+/// Start the motion thread on `driver`.
+pub fn spawn(
+    cfg: &PleuraConfig,
+    driver: Driver,
+    events: mpsc::Sender<MotionMsg>,
+) -> Result<MotionHandle, String> {
+    let envelope = Envelope::new(cfg.motion.envelope).map_err(|e| e.to_string())?;
+    let exec = Executor::new(
+        envelope,
+        cfg.motion.approach,
+        cfg.robot.checks.stop_decel_mps2,
+    )?;
+    let (tx, rx) = sync_channel(QUEUE);
+    let stop = Arc::new(AtomicBool::new(false));
+    let cycles = Arc::new(AtomicU64::new(0));
+    let (s2, c2) = (stop.clone(), cycles.clone());
+    let join = std::thread::Builder::new()
+        .name("pleura-motion".into())
+        .spawn(move || run(driver, exec, &rx, &s2, &c2, &events))
+        .map_err(|e| format!("cannot start the motion thread: {e}"))?;
+    Ok(MotionHandle {
+        tx,
+        stop,
+        cycles,
+        join: Some(join),
+    })
+}
+
+struct Loop<'a> {
+    driver: Driver,
+    exec: Executor,
+    events: &'a mpsc::Sender<MotionMsg>,
+    /// The session could not take an event: stop the arm.
+    overflowed: bool,
+}
+
+impl Loop<'_> {
+    fn emit(&mut self, m: MotionMsg) {
+        if self.events.try_send(m).is_err() {
+            self.overflowed = true;
+        }
+    }
+
+    /// Apply a step's commands and report its events; a failed command is
+    /// stepped at once.
+    fn carry_out(&mut self, mut step: Step) {
+        for _ in 0..8 {
+            for e in &step.events {
+                self.emit(MotionMsg::Event(e.clone()));
+            }
+            match apply(self.driver.robot(), &step.commands) {
+                Ok(()) => return,
+                Err(failed) => step = self.exec.step(&failed, OperatorInput::None),
+            }
+        }
+    }
+}
+
+fn run(
+    driver: Driver,
+    exec: Executor,
+    rx: &Receiver<MotionCmd>,
+    stop: &AtomicBool,
+    cycles: &AtomicU64,
+    events: &mpsc::Sender<MotionMsg>,
+) {
+    let mut l = Loop {
+        driver,
+        exec,
+        events,
+        overflowed: false,
+    };
+    let period = Duration::from_secs_f64(l.driver.robot().cycle_s());
+    let mut next = Instant::now() + period;
+    let mut failures = 0u32;
+    let mut last_force = Instant::now();
+    let mut last_alive = Instant::now();
+    let mut shutting_down = false;
+    loop {
+        // STOP first, before any queued command.
+        if stop.swap(false, Ordering::SeqCst) || l.overflowed {
+            l.overflowed = false;
+            let step = l.exec.step(&Observation::NoRead, OperatorInput::Stop);
+            l.carry_out(step);
+        }
+        match rx.try_recv() {
+            Ok(MotionCmd::Approach { fix, now_s }) => begin(&mut l, &fix, now_s),
+            Ok(MotionCmd::Input(i)) => {
+                let step = l.exec.step(&Observation::NoRead, i);
+                l.carry_out(step);
+            }
+            Ok(MotionCmd::ClearFault) => {
+                l.exec.clear_fault();
+            }
+            Ok(MotionCmd::Shutdown) | Err(TryRecvError::Disconnected) => shutting_down = true,
+            Err(TryRecvError::Empty) => {}
+        }
+        // At rest (a latched fault is at rest too): the thread may end.
+        if shutting_down && matches!(l.exec.phase(), Phase::Idle | Phase::Faulted) {
+            l.driver.robot().shutdown();
+            return;
+        }
+        // Pace to the control cycle.
+        let now = Instant::now();
+        if let Some(w) = next.checked_duration_since(now) {
+            std::thread::sleep(w);
+            next += period;
+        } else {
+            next = now + period;
+        }
+        let n = cycles.fetch_add(1, Ordering::SeqCst) + 1;
+        let obs = match l.driver.robot().read_state() {
+            Ok(s) => {
+                failures = 0;
+                let phase = l.exec.phase();
+                if matches!(phase, Phase::ContactSearch | Phase::Hold)
+                    && last_force.elapsed() >= Duration::from_millis(100)
+                {
+                    last_force = Instant::now();
+                    l.emit(MotionMsg::Force {
+                        force_n: s.force_n(),
+                        at_s: s.timestamp_s,
+                    });
+                }
+                Observation::State(s)
+            }
+            Err(e) => {
+                failures += 1;
+                if matches!(l.exec.phase(), Phase::Idle | Phase::Faulted)
+                    && failures == IDLE_READ_FAILURES
+                {
+                    l.emit(MotionMsg::Fault(format!("the arm cannot be read: {e}")));
+                }
+                Observation::ReadFailed(e)
+            }
+        };
+        let step = l.exec.step(&obs, OperatorInput::None);
+        l.carry_out(step);
+        if last_alive.elapsed() >= Duration::from_millis(500) {
+            last_alive = Instant::now();
+            let phase = l.exec.phase();
+            l.emit(MotionMsg::Alive { cycles: n, phase });
+        }
+    }
+}
+
+fn begin(l: &mut Loop<'_>, fix: &TargetFix, now_s: f64) {
+    let refuse = |l: &mut Loop<'_>, kind, message: String| {
+        l.emit(MotionMsg::Refused {
+            target: fix.name.clone(),
+            kind,
+            message,
+        });
+    };
+    let s = match l.driver.robot().read_state() {
+        Ok(s) => s,
+        Err(e) => return refuse(l, "robot", format!("the arm cannot be read: {e}")),
+    };
+    if let Err(e) = l.driver.place_patient(fix) {
+        return refuse(l, "robot", e);
+    }
+    match l.exec.begin(fix, &s, now_s) {
+        Ok(step) => {
+            l.emit(MotionMsg::Begun {
+                target: fix.name.clone(),
+            });
+            l.carry_out(step);
+        }
+        Err(e) => {
+            let kind = match &e {
+                MotionError::Plan(_) => "plan_refused",
+                MotionError::Faulted(_) => "faulted",
+                MotionError::Busy => "busy",
+                MotionError::NotReady(_) => "robot_not_ready",
+            };
+            refuse(l, kind, e.to_string());
+        }
+    }
+}

@@ -1,0 +1,416 @@
+//! The daemon end to end, over TCP, on the replay cell (the project's
+//! capture for the cameras, the simulated arm): the real binary, the real
+//! protocol, a client written from docs/protocol.md.
+
+#[path = "common/mod.rs"]
+mod common;
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+
+struct Daemon {
+    child: Child,
+    addr: String,
+    dir: PathBuf,
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for e in std::fs::read_dir(from).expect("read dir") {
+        let e = e.expect("entry");
+        std::fs::copy(e.path(), to.join(e.file_name())).expect("copy");
+    }
+}
+
+impl Daemon {
+    /// A daemon on a free port, its replay camera a private copy of the
+    /// project's capture; `extra` is appended to its configuration.
+    fn start(name: &str, extra: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("pleura-daemon-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let replay = dir.join("camera");
+        copy_dir(&common::sim_fixture("torso-01"), &replay);
+        let cfg = dir.join("cell.toml");
+        std::fs::write(
+            &cfg,
+            format!(
+                "[server]\nlisten = \"127.0.0.1:0\"\n[daemon]\nreplay_front = {:?}\n[motion.approach]\nhold_s = 0.3\n{extra}",
+                replay.to_string_lossy()
+            ),
+        )
+        .expect("config");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .arg("--config")
+            .arg(&cfg)
+            .arg("daemon")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("daemon starts");
+        let mut out = BufReader::new(child.stdout.take().expect("stdout"));
+        let mut line = String::new();
+        out.read_line(&mut line).expect("the address line");
+        let addr = line
+            .trim()
+            .strip_prefix("pleura daemon: listening on ")
+            .unwrap_or_else(|| panic!("{line:?}"))
+            .to_owned();
+        Self { child, addr, dir }
+    }
+
+    fn client(&self) -> Client {
+        Client::connect(&self.addr)
+    }
+
+    /// Shift the replayed patient's depth (mm, towards the cameras when
+    /// negative) in both views: the body moved.
+    fn shift_patient(&self, mm: i32) {
+        for cam in ["cam0", "cam1"] {
+            let p = self.dir.join("camera").join(format!("{cam}_depth.png"));
+            let mut img = image::open(&p).expect("depth").into_luma16();
+            for px in img.pixels_mut() {
+                if px.0[0] != 0 {
+                    px.0[0] = (i32::from(px.0[0]) + mm).clamp(1, 65_535) as u16;
+                }
+            }
+            img.save(&p).expect("save");
+        }
+    }
+}
+
+struct Client {
+    w: TcpStream,
+    r: BufReader<TcpStream>,
+    next_id: u64,
+    /// Every event seen, in order.
+    log: Vec<Value>,
+    /// Events before this index were consumed by `until`.
+    cursor: usize,
+}
+
+impl Client {
+    fn connect(addr: &str) -> Self {
+        let s = TcpStream::connect(addr).expect("connect");
+        s.set_nodelay(true).expect("nodelay");
+        s.set_read_timeout(Some(Duration::from_secs(60)))
+            .expect("timeout");
+        Self {
+            w: s.try_clone().expect("clone"),
+            r: BufReader::new(s),
+            next_id: 100,
+            log: Vec::new(),
+            cursor: 0,
+        }
+    }
+
+    fn line(&mut self) -> Value {
+        let mut l = String::new();
+        let n = self.r.read_line(&mut l).expect("read");
+        assert!(n > 0, "the daemon closed the connection");
+        serde_json::from_str(l.trim()).unwrap_or_else(|e| panic!("{l:?}: {e}"))
+    }
+
+    fn send_raw(&mut self, text: &str) {
+        self.w.write_all(text.as_bytes()).expect("send");
+        self.w.write_all(b"\n").expect("send");
+    }
+
+    /// Send a request and return its reply (events before it are logged).
+    fn ask(&mut self, mut v: Value) -> Value {
+        self.next_id += 1;
+        let id = self.next_id;
+        v["id"] = json!(id);
+        self.send_raw(&v.to_string());
+        loop {
+            let l = self.line();
+            if l.get("event").is_some() {
+                self.log.push(l);
+            } else if l["id"] == json!(id) {
+                return l;
+            }
+        }
+    }
+
+    /// The first event after the cursor that satisfies `f` (read within
+    /// `secs`); the cursor moves past it.
+    fn until(&mut self, secs: f64, f: impl Fn(&Value) -> bool) -> Value {
+        if let Some(i) = self.log[self.cursor..].iter().position(&f) {
+            self.cursor += i + 1;
+            return self.log[self.cursor - 1].clone();
+        }
+        self.cursor = self.log.len();
+        let t = Instant::now();
+        loop {
+            assert!(
+                t.elapsed().as_secs_f64() < secs,
+                "no such event within {secs} s"
+            );
+            let l = self.line();
+            if l.get("event").is_some() {
+                self.log.push(l.clone());
+                self.cursor = self.log.len();
+                if f(&l) {
+                    return l;
+                }
+            }
+        }
+    }
+
+    /// The state events logged since index `from`.
+    fn states_since(&self, from: usize) -> Vec<String> {
+        self.log[from..]
+            .iter()
+            .filter(|e| e["event"] == "state")
+            .map(|e| e["state"].as_str().unwrap_or("").to_owned())
+            .collect()
+    }
+
+    fn localize(&mut self) -> String {
+        let r = self.ask(json!({"cmd": "localize", "posture": "front"}));
+        assert_eq!(r["ok"], true, "{r}");
+        r["localization_id"].as_str().expect("id").to_owned()
+    }
+}
+
+fn state_is(s: &'static str) -> impl Fn(&Value) -> bool {
+    move |e: &Value| e["event"] == "state" && e["state"] == s
+}
+
+#[test]
+fn localize_move_contact_hold_retract_over_tcp() {
+    let d = Daemon::start("cycle", "");
+    let mut c = d.client();
+    let s = c.ask(json!({"cmd": "status"}));
+    assert_eq!(
+        (s["ok"].clone(), s["state"].clone()),
+        (json!(true), json!("Idle")),
+        "{s}"
+    );
+    let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+    assert_eq!(r["ok"], true, "{r}");
+    let id = r["localization_id"].as_str().expect("id").to_owned();
+    for t in ["T1", "T2", "T4"] {
+        assert_eq!(r["targets"][t]["usable"], true, "{t}: {}", r["targets"][t]);
+        assert!(r["targets"][t]["position_in_base"].is_array());
+    }
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["ok"], true, "{r}");
+    // The states of one approach, in order.
+    let from = c.log.len();
+    c.until(60.0, |e| e["event"] == "finished");
+    c.until(5.0, state_is("Localized"));
+    let seen = c.states_since(from);
+    let order = ["InContact", "Holding", "Retracting", "Localized"];
+    let at: Vec<usize> = order
+        .iter()
+        .map(|s| {
+            seen.iter()
+                .position(|x| x == s)
+                .unwrap_or_else(|| panic!("{s} in {seen:?}"))
+        })
+        .collect();
+    assert!(at.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+    let f = c
+        .log
+        .iter()
+        .find(|e| e["event"] == "finished")
+        .expect("finished");
+    assert_eq!(f["outcome"], "completed");
+    // Force was streamed while in contact, about 10 Hz over the 0.3 s hold.
+    let forces: Vec<f64> = c
+        .log
+        .iter()
+        .filter(|e| e["event"] == "force")
+        .map(|e| e["force_n"].as_f64().expect("N"))
+        .collect();
+    assert!(forces.len() >= 3, "{forces:?}");
+    assert!(forces.iter().any(|f| *f > 10.0), "{forces:?}");
+    let s = c.ask(json!({"cmd": "status"}));
+    assert_eq!(s["state"], "Localized");
+    assert_eq!(s["localization_id"], json!(id));
+}
+
+#[test]
+fn stop_in_every_phase_stops_the_arm() {
+    let d = Daemon::start("stop", "");
+    let mut c = d.client();
+    for phase in ["transit", "contact_search", "hold"] {
+        let id = c.localize();
+        let r = c.ask(json!({"cmd": "move", "target": "T2", "localization_id": id}));
+        assert_eq!(r["ok"], true, "{phase}: {r}");
+        c.until(30.0, |e| e["event"] == "phase" && e["phase"] == phase);
+        // A bare STOP line, as a panic button sends it.
+        let from = c.log.len();
+        c.send_raw("STOP");
+        let e = c.until(5.0, |e| e["event"] == "finished");
+        assert_eq!(e["outcome"], "stopped", "{phase}: {e}");
+        assert!(
+            c.states_since(from).contains(&"Stopped".to_owned()),
+            "{phase}"
+        );
+        let s = c.ask(json!({"cmd": "status"}));
+        assert_eq!(s["state"], "Stopped", "{phase}");
+    }
+}
+
+#[test]
+fn stale_unknown_and_moved_patient_moves_are_refused_and_nothing_moves() {
+    let d = Daemon::start("refuse", "max_localization_age_s = 3.0\n");
+    let mut c = d.client();
+    let id = c.localize();
+    for (req, kind) in [
+        (
+            json!({"cmd": "move", "target": "T1", "localization_id": "L0"}),
+            "unknown_localization",
+        ),
+        (
+            json!({"cmd": "move", "target": "T9", "localization_id": id}),
+            "unknown_target",
+        ),
+        (
+            json!({"cmd": "move", "target": "T1L", "localization_id": id}),
+            "plan_refused",
+        ),
+    ] {
+        let r = c.ask(req.clone());
+        assert_eq!(r["ok"], false, "{req}: {r}");
+        assert_eq!(r["error"]["kind"], kind, "{req}: {r}");
+    }
+    // The patient moved 15 mm towards the cameras: refused, and the
+    // localization is dropped.
+    d.shift_patient(-15);
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["error"]["kind"], "patient_moved", "{r}");
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .expect("msg")
+            .contains("15.0 mm"),
+        "{r}"
+    );
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["error"]["kind"], "unknown_localization", "{r}");
+    // Stale: older than the configured 3 s.
+    d.shift_patient(15);
+    let id = c.localize();
+    std::thread::sleep(Duration::from_millis(3200));
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["error"]["kind"], "stale_localization", "{r}");
+    assert!(
+        !c.log.iter().any(|e| e["event"] == "phase"),
+        "nothing moved: {:?}",
+        c.log
+    );
+}
+
+#[test]
+fn a_scan_visits_three_targets_in_protocol_order() {
+    let d = Daemon::start("scan", "");
+    let mut c = d.client();
+    let id = c.localize();
+    let r = c.ask(json!({"cmd": "scan", "localization_id": id, "targets": ["T4", "T1", "T2"]}));
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(r["target"], "T1");
+    let done = c.until(120.0, |e| {
+        e["event"] == "notice" && e["notice"] == "scan_done"
+    });
+    assert_eq!(done["visited"], json!(["T1", "T2", "T4"]), "{done}");
+    assert_eq!(done["skipped"], json!([]));
+    let order: Vec<String> = c
+        .log
+        .iter()
+        .filter(|e| e["event"] == "notice" && e["notice"] == "target_done")
+        .map(|e| format!("{}:{}", e["target"], e["outcome"]))
+        .collect();
+    assert_eq!(
+        order,
+        [
+            "\"T1\":\"completed\"",
+            "\"T2\":\"completed\"",
+            "\"T4\":\"completed\""
+        ]
+    );
+}
+
+#[test]
+fn abuse_of_the_protocol_gets_errors_and_never_the_session() {
+    let d = Daemon::start("abuse", "");
+    let mut c = d.client();
+    // A line over the bound: refused, the connection stays.
+    c.send_raw(&"x".repeat(70_000));
+    let l = c.line();
+    assert_eq!(l["error"]["kind"], "line_too_long", "{l}");
+    for (bad, kind) in [
+        ("{not json", "bad_request"),
+        (r#"{"cmd":"fly"}"#, "bad_request"),
+        ("", "bad_request"),
+    ] {
+        c.send_raw(bad);
+        let l = c.line();
+        assert_eq!(l["error"]["kind"], kind, "{bad}: {l}");
+    }
+    assert_eq!(c.ask(json!({"cmd": "status"}))["state"], "Idle");
+    // Too fast: some refused, the session unaffected.
+    let mut limited = 0;
+    for _ in 0..60 {
+        let r = c.ask(json!({"cmd": "status"}));
+        if r["error"]["kind"] == "rate_limited" {
+            limited += 1;
+        }
+    }
+    assert!(limited > 0, "60 requests at once were all accepted");
+    // STOP is never limited.
+    std::thread::sleep(Duration::from_millis(10));
+    let r = c.ask(json!({"cmd": "stop"}));
+    assert_eq!(r["ok"], true, "{r}");
+    // One client too many is told so; the others keep working.
+    let extra: Vec<Client> = (0..7).map(|_| d.client()).collect();
+    let mut ninth = d.client();
+    let l = ninth.line();
+    assert_eq!(l["error"]["kind"], "too_many_clients", "{l}");
+    drop(extra);
+    std::thread::sleep(Duration::from_millis(1100));
+    assert_eq!(c.ask(json!({"cmd": "status"}))["ok"], true);
+}
+
+#[test]
+fn sigterm_during_a_move_stops_the_arm_and_exits_cleanly() {
+    let mut d = Daemon::start("sigterm", "");
+    let mut c = d.client();
+    let id = c.localize();
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["ok"], true, "{r}");
+    c.until(30.0, |e| e["event"] == "phase" && e["phase"] == "transit");
+    let pid = d.child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill")
+        .success());
+    let e = c.until(10.0, |e| e["event"] == "finished");
+    assert_eq!(e["outcome"], "stopped", "{e}");
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = d.child.try_wait().expect("wait") {
+            break s;
+        }
+        assert!(t.elapsed() < Duration::from_secs(12), "still running");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(
+        status.success(),
+        "exit {status:?}: the arm came to rest in the grace period"
+    );
+}
