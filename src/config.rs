@@ -379,6 +379,37 @@ impl DaemonConfig {
     }
 }
 
+/// `[journal]`: the daemon's record of every session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JournalConfig {
+    /// The `SQLite` database (relative to the working directory; the unit
+    /// runs in /var/lib/pleura). Localizations' frames go beside it, in
+    /// `<path>.captures/<localization id>/` (`pleura-capture/1`).
+    pub path: String,
+    /// Write each localization's frames (a recorded session then replays
+    /// through `pleura localize` unchanged).
+    pub write_captures: bool,
+}
+
+impl Default for JournalConfig {
+    fn default() -> Self {
+        Self {
+            path: "pleura-journal.sqlite3".into(),
+            write_captures: true,
+        }
+    }
+}
+
+impl JournalConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.path.trim().is_empty() {
+            return Err("path must not be empty".into());
+        }
+        Ok(())
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -398,6 +429,8 @@ pub struct PleuraConfig {
     pub server: ServerConfig,
     /// The bedside service.
     pub daemon: DaemonConfig,
+    /// The daemon's journal.
+    pub journal: JournalConfig,
 }
 
 impl PleuraConfig {
@@ -425,6 +458,9 @@ impl PleuraConfig {
         cfg.robot.validate()?;
         cfg.server.validate().map_err(|e| format!("[server] {e}"))?;
         cfg.daemon.validate().map_err(|e| format!("[daemon] {e}"))?;
+        cfg.journal
+            .validate()
+            .map_err(|e| format!("[journal] {e}"))?;
         Ok(cfg)
     }
 

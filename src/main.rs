@@ -68,6 +68,8 @@ enum Command {
     Daemon(cmd::daemon::Args),
     /// Send one request to the daemon and follow what it starts.
     Ctl(cmd::ctl::Args),
+    /// Read the daemon's journal: list, show, export.
+    Journal(cmd::daemon::journal::Args),
     /// Run a pose model on an image or a capture's views.
     #[cfg(feature = "onnx")]
     Pose(cmd::pose::Args),
@@ -112,6 +114,7 @@ fn main() -> ExitCode {
         Command::SimUr(a) => cmd::sim_ur::run(&a),
         Command::Daemon(a) => cmd::daemon::run(&a, &cfg),
         Command::Ctl(a) => cmd::ctl::run(&a),
+        Command::Journal(a) => cmd::daemon::journal::run(&a, &cfg),
         #[cfg(feature = "ur-rtde")]
         Command::BenchStop(a) => cmd::bench_stop::run(&a, &cfg),
         #[cfg(feature = "onnx")]

@@ -4,12 +4,12 @@
 //! (unknown commands and fields are errors) and pure; the daemon and
 //! `pleura ctl` share it.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::session::{Posture, Request};
 
 /// A command of the protocol.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 // (Commands without arguments are empty struct variants: serde ignores
 // unknown fields beside the tag of a unit variant, even with
 // `deny_unknown_fields`.)

@@ -46,11 +46,18 @@ impl Daemon {
         std::fs::write(
             &cfg,
             format!(
-                "[server]\nlisten = \"127.0.0.1:0\"\n[daemon]\nreplay_front = {:?}\n[motion.approach]\nhold_s = 0.3\n{extra}",
-                replay.to_string_lossy()
+                "[server]\nlisten = \"127.0.0.1:0\"\n[daemon]\nreplay_front = {:?}\n[journal]\npath = {:?}\n[motion.approach]\nhold_s = 0.3\n{extra}",
+                replay.to_string_lossy(),
+                dir.join("journal.sqlite3").to_string_lossy()
             ),
         )
         .expect("config");
+        Self::spawn(dir)
+    }
+
+    /// Start the daemon on the configuration in `dir` (again).
+    fn spawn(dir: PathBuf) -> Self {
+        let cfg = dir.join("cell.toml");
         let mut child = Command::new(env!("CARGO_BIN_EXE_pleura"))
             .arg("--config")
             .arg(&cfg)
@@ -376,7 +383,14 @@ fn abuse_of_the_protocol_gets_errors_and_never_the_session() {
     let r = c.ask(json!({"cmd": "stop"}));
     assert_eq!(r["ok"], true, "{r}");
     // One client too many is told so; the others keep working.
-    let extra: Vec<Client> = (0..7).map(|_| d.client()).collect();
+    let extra: Vec<Client> = (0..7)
+        .map(|_| {
+            let mut e = d.client();
+            // Served: it holds one of the eight places.
+            assert_eq!(e.ask(json!({"cmd": "status"}))["ok"], true);
+            e
+        })
+        .collect();
     let mut ninth = d.client();
     let l = ninth.line();
     assert_eq!(l["error"]["kind"], "too_many_clients", "{l}");
@@ -413,4 +427,78 @@ fn sigterm_during_a_move_stops_the_arm_and_exits_cleanly() {
         status.success(),
         "exit {status:?}: the arm came to rest in the grace period"
     );
+}
+
+fn pleura(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_pleura"))
+        .args(args)
+        .output()
+        .expect("pleura runs")
+}
+
+#[test]
+fn sigkill_after_an_acknowledged_localization_loses_nothing_and_restart_does_not_move() {
+    let mut d = Daemon::start("journal", "");
+    let mut c = d.client();
+    let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+    assert_eq!(r["ok"], true, "{r}");
+    let id = r["localization_id"].as_str().expect("id").to_owned();
+    let capture = r["capture"]
+        .as_str()
+        .expect("the frames' folder")
+        .to_owned();
+    // Acknowledged: now the process dies without any chance to flush.
+    d.child.kill().expect("SIGKILL");
+    d.child.wait().expect("reaped");
+    let db = d.dir.join("journal.sqlite3");
+    let db = db.to_str().expect("utf-8");
+    let out = pleura(&[
+        "journal",
+        "--journal",
+        db,
+        "show",
+        "1",
+        "--kind",
+        "localization",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let rec: serde_json::Value =
+        serde_json::from_str(text.lines().next().expect("a record")).expect("json");
+    assert_eq!(rec["body"]["localization_id"], json!(id));
+    assert_eq!(rec["body"]["targets"]["T1"]["usable"], true);
+    // The request and its reply are there too.
+    let out = pleura(&["journal", "--journal", db, "show", "1", "--kind", "request"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&id));
+    // The recorded frames replay through `pleura localize` to the same T1.
+    let out = pleura(&["localize", &capture, "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(
+        v["targets"]["T1"]["position_in_base"],
+        r["targets"]["T1"]["position_in_base"]
+    );
+    // Restart: the crashed session is marked interrupted, nothing moves.
+    let dir = d.dir.clone();
+    drop(d);
+    let d = Daemon::spawn(dir);
+    let mut c = d.client();
+    let s = c.ask(json!({"cmd": "status"}));
+    assert_eq!(s["state"], "Idle", "{s}");
+    assert_eq!(s["localization_id"], serde_json::Value::Null);
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["error"]["kind"], "unknown_localization", "{r}");
+    let out = pleura(&["journal", "--journal", db, "list"]);
+    let sessions: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json"))
+        .collect();
+    assert_eq!(sessions.len(), 2, "{sessions:?}");
+    assert_eq!(sessions[0]["status"], "interrupted");
+    assert_eq!(sessions[1]["status"], "open");
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(!c.log.iter().any(|e| e["event"] == "phase"));
 }

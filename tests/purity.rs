@@ -24,7 +24,11 @@ fn the_core_library_names_no_runtime_or_binary_crate() {
         .iter()
         .filter(|p| !p.starts_with(src.join("cmd")) && *p != &src.join("main.rs"))
         .collect();
-    assert!(core.len() > 40, "the core's modules were found: {}", core.len());
+    assert!(
+        core.len() > 40,
+        "the core's modules were found: {}",
+        core.len()
+    );
     let mut offenders = Vec::new();
     for p in core {
         let text = std::fs::read_to_string(p).expect("read");

@@ -29,6 +29,8 @@ pub struct Done {
     pub record: LocalizationRecord,
     pub scene: Scene,
     pub localized: Localized,
+    /// Where its frames were written (`pleura-capture/1`), if they were.
+    pub capture_dir: Option<String>,
 }
 
 /// The neighbourhood of a target the patient check compares (m).
@@ -39,6 +41,8 @@ pub struct Cell {
     pub cfg: PleuraConfig,
     pub opts: LocalizeOptions,
     pub pose: Option<Arc<dyn PoseService>>,
+    /// Where localizations' frames are written (`None`: not written).
+    pub captures: Option<PathBuf>,
 }
 
 #[must_use]
@@ -102,6 +106,17 @@ impl Cell {
                 format!("{} ({})", e.error, e.warnings.join("; "))
             }
         })?;
+        let capture_dir = match &self.captures {
+            None => None,
+            Some(root) => {
+                let dir = root.join(&id);
+                let mut c = taken.capture.clone();
+                c.keypoints = Some(keypoints_file(&localized.scene));
+                pleura_camera::write_capture(&dir, &c)
+                    .map_err(|e| format!("journal: writing the frames: {e}"))?;
+                Some(dir.to_string_lossy().into_owned())
+            }
+        };
         let targets = localized
             .localization
             .targets
@@ -117,6 +132,7 @@ impl Cell {
             },
             scene: localized.scene.clone(),
             localized,
+            capture_dir,
         })
     }
 
@@ -131,5 +147,28 @@ impl Cell {
         let taken = self.capture(posture)?;
         let (after, _) = scene_of(&taken.capture, &self.cfg);
         surface_shift(before, &after, &fix.position_in_base, CHECK_RADIUS_M).map(|(d, _)| d)
+    }
+}
+
+/// The keypoints the localization used, as `keypoints.json` writes them.
+fn keypoints_file(scene: &Scene) -> pleura_camera::KeypointsFile {
+    pleura_camera::KeypointsFile {
+        model: scene
+            .keypoint_model
+            .clone()
+            .unwrap_or_else(|| "keypoints.json of the replayed capture".into()),
+        layout: "coco17".into(),
+        views: scene
+            .views
+            .iter()
+            .filter_map(|v| {
+                v.keypoints.as_ref().map(|k| {
+                    (
+                        v.name.clone(),
+                        k.iter().map(|p| [p.x, p.y, p.confidence]).collect(),
+                    )
+                })
+            })
+            .collect(),
     }
 }

@@ -14,6 +14,7 @@ use serde_json::{json, Value};
 use tokio::sync::{broadcast, mpsc, oneshot};
 
 use super::cell::{now_s, Cell, Done, Taken};
+use super::journal::Journal;
 use super::motion::{MotionCmd, MotionHandle, MotionMsg};
 
 /// A request's reply slot.
@@ -42,13 +43,17 @@ pub enum Purpose {
     Localize { posture: Posture },
 }
 
+/// A request awaiting its reply: the reply slot and the request as
+/// journaled.
+type Slot = (Reply, Value);
+
 /// Requests answered when their work ends.
 #[derive(Default)]
 struct Pending {
-    capture: Option<Reply>,
-    localize: Option<Reply>,
+    capture: Option<Slot>,
+    localize: Option<Slot>,
     /// A move or scan, answered when the approach begins or is refused.
-    motion: Option<Reply>,
+    motion: Option<Slot>,
 }
 
 /// The session task's state.
@@ -63,6 +68,7 @@ pub struct Hub {
     pending: Pending,
     next_id: u64,
     pub exiting: bool,
+    journal: Journal,
     /// The motion thread's last heartbeat.
     motion_cycles: u64,
     motion_phase: pleura::motion::events::Phase,
@@ -84,6 +90,7 @@ impl Hub {
         motion: MotionHandle,
         events: broadcast::Sender<String>,
         tx: mpsc::Sender<Msg>,
+        journal: Journal,
     ) -> Self {
         Self {
             session,
@@ -96,6 +103,7 @@ impl Hub {
             pending: Pending::default(),
             next_id: 0,
             exiting: false,
+            journal,
             motion_cycles: 0,
             motion_phase: pleura::motion::events::Phase::Idle,
         }
@@ -105,13 +113,22 @@ impl Hub {
         &self.motion
     }
 
-    pub fn into_motion(self) -> MotionHandle {
-        self.motion
+    pub fn into_parts(self) -> (MotionHandle, Journal) {
+        (self.motion, self.journal)
     }
 
+    /// Journal it and send it to every client.
     fn emit(&self, v: &Value) {
+        let kind = v["event"].as_str().unwrap_or("event");
+        self.journal.record(now_s(), kind, v);
         // No subscriber is fine; a lagging one is told by its own reader.
         let _ = self.events.send(v.to_string());
+    }
+
+    /// Answer a request once its record (request and reply) is on disk.
+    fn answer(&self, (reply, request): Slot, v: Value) {
+        let body = json!({"request": request, "reply": v});
+        self.journal.record_then_reply(now_s(), &body, reply, v);
     }
 
     fn state_event(&self) {
@@ -206,6 +223,17 @@ impl Hub {
             }
             Action::Approach { fix } => {
                 let target = fix.name.clone();
+                self.journal.record(
+                    now_s(),
+                    "approach",
+                    &json!({
+                        "target": target,
+                        "position_in_base": [fix.position_in_base.x, fix.position_in_base.y, fix.position_in_base.z],
+                        "normal_in_base": [fix.normal_in_base.x, fix.normal_in_base.y, fix.normal_in_base.z],
+                        "base_from_tool": fix.base_from_tool.as_slice(),
+                        "captured_at_s": fix.captured_at_s,
+                    }),
+                );
                 if let Err(e) = self.motion.send(MotionCmd::Approach {
                     fix,
                     now_s: now_s(),
@@ -236,8 +264,8 @@ impl Hub {
             kind: kind.into(),
             message: message.into(),
         });
-        if let Some(r) = self.pending.motion.take() {
-            let _ = r.send(error(kind, message));
+        if let Some(slot) = self.pending.motion.take() {
+            self.answer(slot, error(kind, message));
         }
     }
 
@@ -254,38 +282,48 @@ impl Hub {
 
     /// One request from a client.
     pub fn request(&mut self, command: &Command, reply: Reply) {
+        let slot: Slot = (reply, serde_json::to_value(command).unwrap_or(Value::Null));
         if *command == (Command::Status {}) {
-            let _ = reply.send(self.status());
+            let v = self.status();
+            let _ = slot.0.send(v);
             return;
         }
         let Some(req) = command.request() else {
-            let _ = reply.send(self.status());
+            let v = self.status();
+            let _ = slot.0.send(v);
             return;
         };
+        let stop = req == Request::Stop;
+        if !stop && !self.journal.has_room() {
+            let _ = slot.0.send(error(
+                "journal_unavailable",
+                "the journal is not keeping up: nothing is done that could not be recorded",
+            ));
+            return;
+        }
         if let Request::Localize { posture } = &req {
             self.posture = *posture;
         }
-        let stop = req == Request::Stop;
         match self.feed(Input::Request(req.clone())) {
-            Err(e) => {
-                let _ = reply.send(refusal(&e));
-            }
+            Err(e) => self.answer(slot, refusal(&e)),
             Ok(()) => match req {
-                Request::Capture { .. } => self.pending.capture = Some(reply),
-                Request::Localize { .. } => self.pending.localize = Some(reply),
-                Request::Move { .. } | Request::Scan { .. } => self.pending.motion = Some(reply),
+                Request::Capture { .. } => self.pending.capture = Some(slot),
+                Request::Localize { .. } => self.pending.localize = Some(slot),
+                Request::Move { .. } | Request::Scan { .. } => self.pending.motion = Some(slot),
                 Request::ClearFault => {
                     self.clear_motion_fault();
-                    let _ = reply.send(self.status());
+                    let v = self.status();
+                    self.answer(slot, v);
                 }
                 _ => {
-                    let _ = reply.send(self.status());
+                    let v = self.status();
+                    self.answer(slot, v);
                 }
             },
         }
         if stop {
             // Work cut short by the STOP is answered now.
-            for r in [
+            for s in [
                 self.pending.capture.take(),
                 self.pending.localize.take(),
                 self.pending.motion.take(),
@@ -293,7 +331,7 @@ impl Hub {
             .into_iter()
             .flatten()
             {
-                let _ = r.send(error("stopped", "STOP ended this request"));
+                self.answer(s, error("stopped", "STOP ended this request"));
             }
         }
     }
@@ -306,19 +344,20 @@ impl Hub {
                 Purpose::Capture => {
                     let ok = result.as_ref().map(|_| ()).map_err(Clone::clone);
                     let _ = self.feed(Input::Captured(ok.clone()));
-                    if let Some(r) = self.pending.capture.take() {
-                        let _ = r.send(match (ok, result) {
+                    if let Some(slot) = self.pending.capture.take() {
+                        let v = match (ok, result) {
                             (Ok(()), Ok(t)) => json!({"ok": true, "captured_at_s": t.at_s,
                                 "views": t.capture.views.iter().map(|v| v.meta.name.clone()).collect::<Vec<_>>()}),
                             (Err(e), _) | (_, Err(e)) => error("capture_failed", &e),
-                        });
+                        };
+                        self.answer(slot, v);
                     }
                 }
                 Purpose::Localize { posture } => match result {
                     Err(e) => {
                         let _ = self.feed(Input::CapturedForLocalization(Err(e.clone())));
-                        if let Some(r) = self.pending.localize.take() {
-                            let _ = r.send(error("capture_failed", &e));
+                        if let Some(slot) = self.pending.localize.take() {
+                            self.answer(slot, error("capture_failed", &e));
                         }
                     }
                     Ok(taken) => {
@@ -344,38 +383,45 @@ impl Hub {
                 if self.feed(Input::Localized(record)).is_err() {
                     return;
                 }
-                let reply = self.pending.localize.take();
-                match r {
+                let slot = self.pending.localize.take();
+                let v = match r {
                     Ok(done) if *self.session.state() == State::Localized => {
+                        let loc = &done.localized.localization;
+                        self.journal.record(
+                            now_s(),
+                            "localization",
+                            &json!({
+                                "localization_id": done.record.id,
+                                "captured_at_s": done.record.captured_at_s,
+                                "capture": done.capture_dir,
+                                "keypoints": loc.keypoints,
+                                "targets": loc.targets,
+                                "warnings": loc.warnings,
+                            }),
+                        );
                         let v = json!({
                             "ok": true,
                             "localization_id": done.record.id,
                             "captured_at_s": done.record.captured_at_s,
-                            "targets": done.localized.localization.targets,
-                            "warnings": done.localized.localization.warnings,
+                            "capture": done.capture_dir,
+                            "targets": loc.targets,
+                            "warnings": loc.warnings,
                         });
                         self.done = Some(done);
-                        if let Some(reply) = reply {
-                            let _ = reply.send(v);
-                        }
+                        v
                     }
-                    Ok(_) => {
-                        if let Some(reply) = reply {
-                            let _ = reply.send(error("stopped", "the localization was cut short"));
-                        }
-                    }
-                    Err(e) => {
-                        if let Some(reply) = reply {
-                            let _ = reply.send(error("localization_failed", &e));
-                        }
-                    }
+                    Ok(_) => error("stopped", "the localization was cut short"),
+                    Err(e) => error("localization_failed", &e),
+                };
+                if let Some(slot) = slot {
+                    self.answer(slot, v);
                 }
             }
             Msg::PatientChecked { target, result } => {
                 if let Err(e) = self.feed(Input::PatientChecked { target, result }) {
                     self.done = None;
-                    if let Some(r) = self.pending.motion.take() {
-                        let _ = r.send(refusal(&e));
+                    if let Some(slot) = self.pending.motion.take() {
+                        self.answer(slot, refusal(&e));
                     }
                 }
             }
@@ -386,10 +432,10 @@ impl Hub {
     pub fn motion_msg(&mut self, m: MotionMsg) {
         match m {
             MotionMsg::Begun { target } => {
-                if let Some(r) = self.pending.motion.take() {
+                if let Some(slot) = self.pending.motion.take() {
                     let mut v = self.status();
                     v["target"] = json!(target);
-                    let _ = r.send(v);
+                    self.answer(slot, v);
                 }
             }
             MotionMsg::Refused {

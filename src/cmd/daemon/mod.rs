@@ -10,6 +10,7 @@
 
 mod cell;
 mod hub;
+pub mod journal;
 mod motion;
 mod server;
 
@@ -84,10 +85,31 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         max_displacement_m: cfg.daemon.max_displacement_m,
     };
     let grace = Duration::from_secs_f64(cfg.daemon.shutdown_grace_s);
+    let journal = journal::Journal::open(std::path::Path::new(&cfg.journal.path), cell::now_s())
+        .map_err(|e| Failure::config(anyhow::anyhow!("[journal] {e}")))?;
+    for s in &journal.interrupted {
+        tracing::warn!(
+            session = s,
+            "the journal's session {s} was left open by a crash: marked interrupted"
+        );
+    }
+    journal.record(
+        cell::now_s(),
+        "start",
+        &serde_json::json!({
+            "session": journal.session,
+            "interrupted": journal.interrupted,
+            "listen": local.to_string(),
+            "robot": format!("{:?}", cfg.robot.driver),
+            "replay_front": cfg.daemon.replay_front,
+            "replay_side": cfg.daemon.replay_side,
+        }),
+    );
     let cell = Arc::new(cell::Cell {
         cfg: cfg.clone(),
         opts,
         pose,
+        captures: cfg.journal.write_captures.then(|| journal.captures.clone()),
     });
     let mut hub = hub::Hub::new(
         Session::new(limits),
@@ -95,6 +117,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         motion,
         events.clone(),
         hub_tx.clone(),
+        journal,
     );
     // The server's STOP fast path: the flag the motion loop reads first
     // every cycle, set directly (no queue, no hop through the session).
@@ -141,8 +164,10 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     // Let the writers send the last events.
     tokio::time::sleep(Duration::from_millis(50)).await;
     server.abort();
+    let (motion, journal) = hub.into_parts();
+    journal.close(cell::now_s());
     if rested {
-        hub.into_motion().join();
+        motion.join();
         tracing::info!("pleura daemon: stopped");
         Ok(0)
     } else {

@@ -1,0 +1,382 @@
+#![allow(clippy::doc_markdown)] // SQLite, WAL: prose here
+//! The journal: an embedded SQLite database (rusqlite with its bundled
+//! SQLite: no server, no system package) in WAL mode with
+//! `synchronous=FULL`, written by one thread (`pleura-journal`). Records
+//! come over a bounded channel; each batch is one transaction, and a
+//! request's reply is sent by the writer only after the transaction that
+//! holds its record has committed — an acknowledged request is on disk. On
+//! open, a session a crash left `open` is marked `interrupted`.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use rusqlite::{params, Connection};
+use serde_json::Value;
+
+use super::hub::Reply;
+
+/// Records waiting for the writer.
+pub const QUEUE: usize = 4096;
+/// Above this many waiting, requests other than STOP are refused
+/// (`journal_unavailable`): nothing is done that could not be recorded.
+pub const HIGH_WATER: usize = QUEUE - 256;
+/// Records one transaction takes at most.
+const BATCH: usize = 256;
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS sessions (
+    id INTEGER PRIMARY KEY,
+    started_at REAL NOT NULL,
+    ended_at REAL,
+    status TEXT NOT NULL CHECK (status IN ('open', 'closed', 'interrupted')),
+    pid INTEGER NOT NULL,
+    version TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS records (
+    id INTEGER PRIMARY KEY,
+    session INTEGER NOT NULL REFERENCES sessions(id),
+    at_s REAL NOT NULL,
+    kind TEXT NOT NULL,
+    body TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS records_by_session ON records (session, id);
+";
+
+enum Job {
+    Record {
+        at_s: f64,
+        kind: String,
+        body: String,
+        then: Option<(Reply, Value)>,
+    },
+    Close(f64),
+}
+
+/// Handle to the writer.
+pub struct Journal {
+    tx: SyncSender<Job>,
+    waiting: Arc<AtomicUsize>,
+    join: Option<JoinHandle<()>>,
+    pub session: i64,
+    /// Sessions found open at start (a crash) and marked interrupted.
+    pub interrupted: Vec<i64>,
+    /// Where localizations' frames are written (`pleura-capture/1`).
+    pub captures: PathBuf,
+}
+
+/// Open (or create) the database and its schema, in WAL mode with full
+/// synchronisation.
+pub fn connect(path: &Path) -> Result<Connection, String> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    let c = Connection::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mode: String = c
+        .query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))
+        .map_err(|e| format!("{}: WAL: {e}", path.display()))?;
+    if !mode.eq_ignore_ascii_case("wal") {
+        return Err(format!(
+            "{}: journal_mode is {mode}, not WAL",
+            path.display()
+        ));
+    }
+    c.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")
+        .and_then(|()| c.execute_batch(SCHEMA))
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    c.busy_timeout(std::time::Duration::from_secs(2))
+        .map_err(|e| e.to_string())?;
+    Ok(c)
+}
+
+impl Journal {
+    /// Open the journal at `path`, mark sessions left open as interrupted,
+    /// and begin a new session.
+    pub fn open(path: &Path, now_s: f64) -> Result<Self, String> {
+        let mut c = connect(path)?;
+        let tx_ = c.transaction().map_err(|e| e.to_string())?;
+        let interrupted: Vec<i64> = {
+            let mut q = tx_
+                .prepare("SELECT id FROM sessions WHERE status = 'open'")
+                .map_err(|e| e.to_string())?;
+            q.query_map([], |r| r.get(0))
+                .and_then(Iterator::collect)
+                .map_err(|e| e.to_string())?
+        };
+        tx_.execute(
+            "UPDATE sessions SET status = 'interrupted' WHERE status = 'open'",
+            [],
+        )
+        .map_err(|e| e.to_string())?;
+        tx_.execute(
+            "INSERT INTO sessions (started_at, status, pid, version) VALUES (?1, 'open', ?2, ?3)",
+            params![now_s, std::process::id(), env!("CARGO_PKG_VERSION")],
+        )
+        .map_err(|e| e.to_string())?;
+        let session = tx_.last_insert_rowid();
+        tx_.commit().map_err(|e| e.to_string())?;
+        let (tx, rx) = sync_channel(QUEUE);
+        let waiting = Arc::new(AtomicUsize::new(0));
+        let w2 = waiting.clone();
+        let join = std::thread::Builder::new()
+            .name("pleura-journal".into())
+            .spawn(move || write(c, session, &rx, &w2))
+            .map_err(|e| format!("cannot start the journal thread: {e}"))?;
+        let mut captures = path.as_os_str().to_owned();
+        captures.push(".captures");
+        Ok(Self {
+            tx,
+            waiting,
+            join: Some(join),
+            session,
+            interrupted,
+            captures: PathBuf::from(captures),
+        })
+    }
+
+    /// There is room for a request's record.
+    pub fn has_room(&self) -> bool {
+        self.waiting.load(Ordering::SeqCst) < HIGH_WATER
+    }
+
+    fn push(&self, job: Job) -> Result<(), Job> {
+        self.waiting.fetch_add(1, Ordering::SeqCst);
+        self.tx.try_send(job).map_err(|e| {
+            self.waiting.fetch_sub(1, Ordering::SeqCst);
+            match e {
+                std::sync::mpsc::TrySendError::Full(j)
+                | std::sync::mpsc::TrySendError::Disconnected(j) => j,
+            }
+        })
+    }
+
+    /// Record something (never blocks; a full queue drops it and says so
+    /// in the log).
+    pub fn record(&self, at_s: f64, kind: &str, body: &Value) {
+        let job = Job::Record {
+            at_s,
+            kind: kind.to_owned(),
+            body: body.to_string(),
+            then: None,
+        };
+        if self.push(job).is_err() {
+            tracing::error!(kind, "journal queue full: a record was dropped");
+        }
+    }
+
+    /// Record a request with its reply; the reply is sent once the record
+    /// has committed. A journal that cannot take it answers
+    /// `journal_unavailable` instead.
+    pub fn record_then_reply(&self, at_s: f64, body: &Value, reply: Reply, value: Value) {
+        let job = Job::Record {
+            at_s,
+            kind: "request".into(),
+            body: body.to_string(),
+            then: Some((reply, value)),
+        };
+        if let Err(Job::Record {
+            then: Some((reply, _)),
+            ..
+        }) = self.push(job)
+        {
+            let _ = reply.send(super::hub::error(
+                "journal_unavailable",
+                "the journal cannot take the record",
+            ));
+        }
+    }
+
+    /// Close the session and wait for every record to be written.
+    pub fn close(mut self, now_s: f64) {
+        let _ = self.tx.send(Job::Close(now_s));
+        if let Some(j) = self.join.take() {
+            let _ = j.join();
+        }
+    }
+}
+
+fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, waiting: &AtomicUsize) {
+    let mut closed = None;
+    while closed.is_none() {
+        let Ok(first) = rx.recv() else { break };
+        let mut batch = vec![first];
+        while batch.len() < BATCH {
+            match rx.try_recv() {
+                Ok(j) => batch.push(j),
+                Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
+            }
+        }
+        let n = batch.len();
+        let mut replies = Vec::new();
+        let r = (|| -> rusqlite::Result<()> {
+            let t = c.transaction()?;
+            {
+                let mut ins = t.prepare_cached(
+                    "INSERT INTO records (session, at_s, kind, body) VALUES (?1, ?2, ?3, ?4)",
+                )?;
+                for job in batch {
+                    match job {
+                        Job::Record {
+                            at_s,
+                            kind,
+                            body,
+                            then,
+                        } => {
+                            ins.execute(params![session, at_s, kind, body])?;
+                            replies.extend(then);
+                        }
+                        Job::Close(at) => closed = Some(at),
+                    }
+                }
+            }
+            if let Some(at) = closed {
+                t.execute(
+                    "UPDATE sessions SET status = 'closed', ended_at = ?1 WHERE id = ?2",
+                    params![at, session],
+                )?;
+            }
+            t.commit()
+        })();
+        waiting.fetch_sub(n, Ordering::SeqCst);
+        match r {
+            Ok(()) => {
+                for (reply, v) in replies {
+                    let _ = reply.send(v);
+                }
+            }
+            Err(e) => {
+                tracing::error!("journal write failed: {e}");
+                for (reply, _) in replies {
+                    let _ = reply.send(super::hub::error(
+                        "journal_unavailable",
+                        &format!("the record could not be written: {e}"),
+                    ));
+                }
+            }
+        }
+    }
+}
+
+/// `pleura journal`: read the daemon's journal.
+#[derive(clap::Args)]
+pub struct Args {
+    /// The database (default: `[journal] path`).
+    #[arg(long)]
+    pub journal: Option<PathBuf>,
+    #[command(subcommand)]
+    pub what: What,
+}
+
+#[derive(clap::Subcommand)]
+pub enum What {
+    /// One line per session: id, start, end, status, records.
+    List,
+    /// A session's records as JSON lines (`--kind` keeps one kind).
+    Show {
+        session: i64,
+        #[arg(long)]
+        kind: Option<String>,
+    },
+    /// A session as one JSON document.
+    Export {
+        session: i64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn open_read(path: &Path) -> Result<Connection, crate::cmd::Failure> {
+    if !path.is_file() {
+        return Err(crate::cmd::Failure::data(anyhow::anyhow!(
+            "no journal at {}",
+            path.display()
+        )));
+    }
+    Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .map_err(|e| crate::cmd::Failure::data(anyhow::anyhow!("{}: {e}", path.display())))
+}
+
+fn records(c: &Connection, session: i64, kind: Option<&str>) -> rusqlite::Result<Vec<Value>> {
+    let mut q = c.prepare(
+        "SELECT id, at_s, kind, body FROM records WHERE session = ?1 AND (?2 IS NULL OR kind = ?2) ORDER BY id",
+    )?;
+    let rows = q.query_map(params![session, kind], |r| {
+        let body: String = r.get(3)?;
+        Ok(serde_json::json!({
+            "record": r.get::<_, i64>(0)?,
+            "at_s": r.get::<_, f64>(1)?,
+            "kind": r.get::<_, String>(2)?,
+            "body": serde_json::from_str::<Value>(&body).unwrap_or(Value::String(body)),
+        }))
+    })?;
+    rows.collect()
+}
+
+fn session_row(c: &Connection, id: i64) -> rusqlite::Result<Option<Value>> {
+    let mut q = c.prepare(
+        "SELECT id, started_at, ended_at, status, pid, version, (SELECT COUNT(*) FROM records WHERE session = sessions.id) FROM sessions WHERE id = ?1",
+    )?;
+    let mut rows = q.query_map(params![id], |r| {
+        Ok(serde_json::json!({
+            "session": r.get::<_, i64>(0)?,
+            "started_at": r.get::<_, f64>(1)?,
+            "ended_at": r.get::<_, Option<f64>>(2)?,
+            "status": r.get::<_, String>(3)?,
+            "pid": r.get::<_, i64>(4)?,
+            "version": r.get::<_, String>(5)?,
+            "records": r.get::<_, i64>(6)?,
+        }))
+    })?;
+    rows.next().transpose()
+}
+
+pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, crate::cmd::Failure> {
+    use crate::cmd::Failure;
+    let path = args
+        .journal
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(&cfg.journal.path));
+    let c = open_read(&path)?;
+    let db = |e: rusqlite::Error| Failure::data(anyhow::anyhow!("{}: {e}", path.display()));
+    match &args.what {
+        What::List => {
+            let ids: Vec<i64> = c
+                .prepare("SELECT id FROM sessions ORDER BY id")
+                .and_then(|mut q| q.query_map([], |r| r.get(0))?.collect())
+                .map_err(db)?;
+            for id in ids {
+                if let Some(s) = session_row(&c, id).map_err(db)? {
+                    println!("{s}");
+                }
+            }
+            Ok(0)
+        }
+        What::Show { session, kind } => {
+            if session_row(&c, *session).map_err(db)?.is_none() {
+                return Err(Failure::data(anyhow::anyhow!("no session {session}")));
+            }
+            for r in records(&c, *session, kind.as_deref()).map_err(db)? {
+                println!("{r}");
+            }
+            Ok(0)
+        }
+        What::Export { session, out } => {
+            let Some(s) = session_row(&c, *session).map_err(db)? else {
+                return Err(Failure::data(anyhow::anyhow!("no session {session}")));
+            };
+            let doc = serde_json::json!({
+                "format": "pleura-journal-export/1",
+                "session": s,
+                "records": records(&c, *session, None).map_err(db)?,
+            });
+            std::fs::write(
+                out,
+                serde_json::to_string_pretty(&doc).map_err(Failure::other)?,
+            )
+            .map_err(|e| Failure::other(anyhow::anyhow!("{}: {e}", out.display())))?;
+            Ok(0)
+        }
+    }
+}
