@@ -14,6 +14,8 @@ command -v pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 command -v python3 >/dev/null 2>&1 || need_apt+=(python3)
 python3 -c 'import ensurepip, venv' >/dev/null 2>&1 || need_apt+=(python3-venv)
 command -v npm >/dev/null 2>&1 || need_apt+=(npm)
+# The tests check the systemd unit with systemd-analyze.
+command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
 # The ur_rtde driver embeds CPython (pyo3): it links the interpreter's
 # shared library (Debian: python3-dev).
 python3 - <<'PY' >/dev/null 2>&1 || need_apt+=(python3-dev)

@@ -57,8 +57,13 @@ impl Daemon {
 
     /// Start the daemon on the configuration in `dir` (again).
     fn spawn(dir: PathBuf) -> Self {
+        Self::spawn_env(dir, &[])
+    }
+
+    fn spawn_env(dir: PathBuf, env: &[(&str, &str)]) -> Self {
         let cfg = dir.join("cell.toml");
         let mut child = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .envs(env.iter().copied())
             .arg("--config")
             .arg(&cfg)
             .arg("daemon")
@@ -501,4 +506,50 @@ fn sigkill_after_an_acknowledged_localization_loses_nothing_and_restart_does_not
     assert_eq!(sessions[1]["status"], "open");
     std::thread::sleep(Duration::from_millis(200));
     assert!(!c.log.iter().any(|e| e["event"] == "phase"));
+}
+
+#[test]
+fn the_daemon_speaks_systemds_notify_protocol() {
+    use std::os::unix::net::UnixDatagram;
+    let d = Daemon::start("notify", "");
+    let dir = d.dir.clone();
+    drop(d);
+    let sock_path = dir.join("notify.sock");
+    let _ = std::fs::remove_file(&sock_path);
+    let sock = UnixDatagram::bind(&sock_path).expect("bind");
+    sock.set_read_timeout(Some(Duration::from_secs(10)))
+        .expect("timeout");
+    let path = sock_path.to_string_lossy().into_owned();
+    let d = Daemon::spawn_env(
+        dir,
+        &[("NOTIFY_SOCKET", &path), ("WATCHDOG_USEC", "400000")],
+    );
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    let t = Instant::now();
+    // Starting, ready, then pings at half the 0.4 s period.
+    while got.iter().filter(|m: &&String| *m == "WATCHDOG=1").count() < 3 {
+        assert!(t.elapsed() < Duration::from_secs(10), "{got:?}");
+        let n = sock.recv(&mut buf).expect("a datagram");
+        got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    assert!(got[0].starts_with("EXTEND_TIMEOUT_USEC="), "{got:?}");
+    let ready = got
+        .iter()
+        .position(|m| m.starts_with("READY=1"))
+        .expect("READY=1");
+    assert!(got[ready].contains("STATUS=ready on 127.0.0.1:"), "{got:?}");
+    assert!(got[ready].contains("degraded: no camera source for the side posture, simulated arm"));
+    assert!(ready < got.iter().position(|m| m == "WATCHDOG=1").expect("ping"));
+    // Shutdown: STOPPING=1 before the arm is brought to rest.
+    let mut c = d.client();
+    assert_eq!(c.ask(json!({"cmd": "shutdown"}))["ok"], true);
+    let t = Instant::now();
+    loop {
+        assert!(t.elapsed() < Duration::from_secs(10), "no STOPPING=1");
+        let n = sock.recv(&mut buf).expect("a datagram");
+        if String::from_utf8_lossy(&buf[..n]).starts_with("STOPPING=1") {
+            break;
+        }
+    }
 }

@@ -113,6 +113,10 @@ impl Hub {
         &self.motion
     }
 
+    pub fn journal(&self) -> &Journal {
+        &self.journal
+    }
+
     pub fn into_parts(self) -> (MotionHandle, Journal) {
         (self.motion, self.journal)
     }

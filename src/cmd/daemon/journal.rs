@@ -136,6 +136,11 @@ impl Journal {
         })
     }
 
+    /// The writer thread runs (its heartbeat for the service watchdog).
+    pub fn alive(&self) -> bool {
+        self.join.as_ref().is_some_and(|j| !j.is_finished())
+    }
+
     /// There is room for a request's record.
     pub fn has_room(&self) -> bool {
         self.waiting.load(Ordering::SeqCst) < HIGH_WATER

@@ -12,6 +12,7 @@ mod cell;
 mod hub;
 pub mod journal;
 mod motion;
+mod notify;
 mod server;
 
 use std::sync::Arc;
@@ -66,6 +67,9 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         .server
         .listen_addr()
         .map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
+    let notifier = notify::Notifier::from_env();
+    // Loading a pose model (and, next, the cameras) may take a while.
+    notifier.send("EXTEND_TIMEOUT_USEC=60000000\nSTATUS=starting: pose worker, arm, journal");
     let pose = start_pose(&cfg)?;
     let driver =
         motion::driver(&cfg).map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
@@ -132,6 +136,15 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     let server = tokio::spawn(server::serve(listener, shared));
     println!("pleura daemon: listening on {local}");
     tracing::info!(%local, "pleura daemon ready");
+    notifier.send(&format!("READY=1\nSTATUS={}", readiness(&cfg, &local)));
+    // WATCHDOG=1 at half the period, and only while every component's
+    // heartbeat is fresh: the motion loop has cycled since the last ping,
+    // the journal's writer runs (the session task is the one pinging).
+    let ping_every = notifier
+        .watchdog
+        .map_or(Duration::from_secs(3600), |w| w / 2);
+    let mut ping = tokio::time::interval(ping_every);
+    let mut last_cycles = hub.motion().cycles();
     let mut sigterm = signal(tokio::signal::unix::SignalKind::terminate())?;
     let mut sigint = signal(tokio::signal::unix::SignalKind::interrupt())?;
     loop {
@@ -140,6 +153,15 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             Some(m) = hub_rx.recv() => hub.result(m),
             _ = sigterm.recv() => shutdown_request(&mut hub, "SIGTERM"),
             _ = sigint.recv() => shutdown_request(&mut hub, "SIGINT"),
+            _ = ping.tick(), if notifier.watchdog.is_some() => {
+                let cycles = hub.motion().cycles();
+                if cycles > last_cycles && hub.journal().alive() {
+                    notifier.send("WATCHDOG=1");
+                } else {
+                    tracing::error!(cycles, "a component's heartbeat is stale: the service watchdog is not fed");
+                }
+                last_cycles = cycles;
+            }
         }
         if hub.exiting {
             break;
@@ -148,6 +170,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     // The arm comes to rest (the session already told it to stop) while
     // its events still reach the clients; then the motion thread ends and
     // the server closes.
+    notifier.send("STOPPING=1\nSTATUS=stopping: bringing the arm to rest");
     hub.motion().begin_shutdown();
     let deadline = tokio::time::Instant::now() + grace;
     let mut tick = tokio::time::interval(Duration::from_millis(20));
@@ -176,6 +199,29 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             grace.as_secs_f64()
         )))
     }
+}
+
+/// What `STATUS=` says once ready: where it listens, and what runs
+/// degraded.
+fn readiness(cfg: &PleuraConfig, local: &std::net::SocketAddr) -> String {
+    let mut degraded = Vec::new();
+    if cfg.daemon.replay_front.is_empty() {
+        degraded.push("no camera source for the front posture");
+    }
+    if cfg.daemon.replay_side.is_empty() {
+        degraded.push("no camera source for the side posture");
+    }
+    if cfg.robot.driver == pleura::config::RobotDriver::Sim {
+        degraded.push("simulated arm");
+    }
+    format!(
+        "ready on {local}; cameras: replay; degraded: {}",
+        if degraded.is_empty() {
+            "none".to_owned()
+        } else {
+            degraded.join(", ")
+        }
+    )
 }
 
 fn shutdown_request(hub: &mut hub::Hub, why: &str) {
