@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Set up pleura on a fresh Debian 12 machine and run the main job (localize
-# the project's own replay capture with the default configuration).
+# Set up pleura on a fresh Debian 12 machine and run the main job: localize
+# the project's own replay capture (writing the operator's pictures), then
+# the daemon on config/replay.toml through one full cycle driven by
+# `pleura ctl` (localize -> move T1 -> contact -> hold -> retract).
 # Installs nothing that is not on the package registries: the C toolchain,
 # Python's venv and npm from Debian, the Rust crates from crates.io, the
 # pose models' sources and ONNX Runtime from PyPI and npm
@@ -36,3 +38,5 @@ fi
 ./scripts/setup_ur.sh
 cargo build --release --locked
 ./target/release/pleura --config config/pleura.toml localize sim-fixtures/torso-01 --overlay target/overlay
+# The main job: the daemon on the replay cell through one full cycle.
+./scripts/replay_cycle.sh

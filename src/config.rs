@@ -492,6 +492,13 @@ mod tests {
     }
 
     #[test]
+    fn the_replay_cell_config_parses() {
+        let cfg = PleuraConfig::from_toml(include_str!("../config/replay.toml")).expect("valid");
+        assert_eq!(cfg.daemon.replay_front, "sim-fixtures/torso-01");
+        assert_eq!(cfg.robot.driver, RobotDriver::Sim);
+    }
+
+    #[test]
     fn partial_sections_keep_the_other_defaults() {
         // Regression: a [localize.surface.tsdf] section with one key used to
         // fail with "missing field voxel_m".

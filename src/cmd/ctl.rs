@@ -5,6 +5,7 @@
 //! approach ended otherwise than completed), 69 the daemon cannot be
 //! reached or did not answer in time, 64 a bad command line.
 
+use std::fmt::Write as _;
 use std::io::{BufRead, BufReader, Write};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
@@ -30,6 +31,9 @@ pub struct Args {
     /// Print only the reply, not the events that follow it.
     #[arg(long)]
     pub quiet: bool,
+    /// Print the protocol's JSON lines as they come instead of text.
+    #[arg(long)]
+    pub json: bool,
     /// The command (`status`, `localize`, `move`, `scan`, `stop`, …).
     pub cmd: String,
     /// Its arguments as `key=value` (`posture=front`, `target=T1`,
@@ -68,21 +72,34 @@ fn read_json(r: &mut BufReader<TcpStream>, deadline: Instant) -> Result<Value, F
     }
 }
 
+/// Send `v`; its reply, and the events that came before it.
+fn request_with_events(
+    w: &mut TcpStream,
+    r: &mut BufReader<TcpStream>,
+    v: &Value,
+    deadline: Instant,
+) -> Result<(Value, Vec<Value>), Failure> {
+    w.write_all(format!("{v}\n").as_bytes())
+        .map_err(unavailable)?;
+    // Events may come before the reply: the reply is the line with our id.
+    let mut before = Vec::new();
+    loop {
+        let line = read_json(r, deadline)?;
+        if line.get("event").is_some() {
+            before.push(line);
+        } else if line.get("id") == v.get("id") {
+            return Ok((line, before));
+        }
+    }
+}
+
 fn request(
     w: &mut TcpStream,
     r: &mut BufReader<TcpStream>,
     v: &Value,
     deadline: Instant,
 ) -> Result<Value, Failure> {
-    w.write_all(format!("{v}\n").as_bytes())
-        .map_err(unavailable)?;
-    // Events may come before the reply: the reply is the line with our id.
-    loop {
-        let line = read_json(r, deadline)?;
-        if line.get("id") == v.get("id") && line.get("event").is_none() {
-            return Ok(line);
-        }
-    }
+    request_with_events(w, r, v, deadline).map(|(reply, _)| reply)
 }
 
 pub fn run(args: &Args) -> Result<u8, Failure> {
@@ -130,8 +147,12 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
         req.remove("token");
     }
     let req = Value::Object(req);
-    let reply = request(&mut w, &mut r, &req, deadline)?;
-    println!("{reply}");
+    let (reply, mut early) = request_with_events(&mut w, &mut r, &req, deadline)?;
+    if args.json {
+        println!("{reply}");
+    } else {
+        println!("{}", describe_reply(&args.cmd, &reply));
+    }
     if reply["ok"] != json!(true) {
         return Ok(crate::EXIT_REFUSED);
     }
@@ -140,15 +161,24 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
     }
     // Follow the approach until the session rests again.
     let mut outcome_ok = true;
+    // The events that came before the reply, in order, then the rest.
+    early.reverse();
     loop {
-        let e = read_json(&mut r, deadline)?;
+        let e = match early.pop() {
+            Some(e) => e,
+            None => read_json(&mut r, deadline)?,
+        };
         if e.get("event").is_none() {
             continue;
         }
         if e["event"] == "force" {
             continue; // 10 Hz: not for the terminal
         }
-        println!("{e}");
+        if args.json {
+            println!("{e}");
+        } else if let Some(t) = describe_event(&e) {
+            println!("{t}");
+        }
         if e["event"] == "finished" && e["outcome"] != "completed" {
             outcome_ok = false;
         }
@@ -167,4 +197,89 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
         }
     }
     Ok(if outcome_ok { 0 } else { crate::EXIT_REFUSED })
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+/// A reply as a line of text.
+fn describe_reply(cmd: &str, v: &Value) -> String {
+    if v["ok"] != json!(true) {
+        return format!(
+            "refused ({}): {}",
+            v["error"]["kind"].as_str().unwrap_or("?"),
+            v["error"]["message"].as_str().unwrap_or("")
+        );
+    }
+    if cmd == "localize" {
+        let mut s = format!(
+            "localization {}",
+            v["localization_id"].as_str().unwrap_or("?")
+        );
+        if let Some(t) = v["targets"].as_object() {
+            for (name, t) in t {
+                let p = &t["position_in_base"];
+                if t["usable"] == json!(true) {
+                    let _ = write!(
+                        s,
+                        "\n  {name:<4} ok  at ({:+.3}, {:+.3}, {:+.3}) m",
+                        f(&p[0]),
+                        f(&p[1]),
+                        f(&p[2])
+                    );
+                } else {
+                    let why: Vec<String> = t["refusals"]
+                        .as_array()
+                        .map(|a| {
+                            a.iter()
+                                .map(|r| r["kind"].as_str().unwrap_or("?").to_owned())
+                                .collect()
+                        })
+                        .unwrap_or_default();
+                    let _ = write!(s, "\n  {name:<4} refused: {}", why.join(", "));
+                }
+            }
+        }
+        return s;
+    }
+    let mut s = format!("ok: {}", v["state"].as_str().unwrap_or("?"));
+    if let Some(t) = v["target"].as_str() {
+        let _ = write!(s, " ({t})");
+    }
+    if let Some(id) = v["localization_id"].as_str() {
+        let _ = write!(s, ", localization {id}");
+    }
+    s
+}
+
+/// An event as a line of text (force samples are left out).
+fn describe_event(e: &Value) -> Option<String> {
+    let s = |k: &str| e[k].as_str().unwrap_or("").to_owned();
+    Some(match e["event"].as_str()? {
+        "state" => {
+            let t = e["target"]
+                .as_str()
+                .map(|t| format!(" ({t})"))
+                .unwrap_or_default();
+            let r = e["reason"]
+                .as_str()
+                .map(|r| format!(": {r}"))
+                .unwrap_or_default();
+            format!("state  {}{t}{r}", s("state"))
+        }
+        "phase" => format!("phase  {}", s("phase")),
+        "contact" => format!(
+            "contact at {:.1} N after {:.1} mm ({})",
+            f(&e["force_n"]),
+            f(&e["travel_m"]) * 1e3,
+            s("detected_by")
+        ),
+        "finished" => format!("finished: {}", s("outcome")),
+        "fault" => format!("FAULT: {}", s("reason")),
+        "warning" => format!("warning: {}", s("message")),
+        "notice" => format!("notice {}: {}", s("notice"), e),
+        "force" => return None,
+        other => format!("{other}: {e}"),
+    })
 }
