@@ -37,21 +37,44 @@ fn copy_dir(from: &Path, to: &Path) {
 impl Daemon {
     /// A daemon on a free port, its replay camera a private copy of the
     /// project's capture; `extra` is appended to its configuration.
-    fn start(name: &str, extra: &str) -> Self {
+    fn start(name: &str, extra: &[(&str, &str)]) -> Self {
         let dir = std::env::temp_dir().join(format!("pleura-daemon-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let replay = dir.join("camera");
         copy_dir(&common::sim_fixture("torso-01"), &replay);
         let cfg = dir.join("cell.toml");
-        std::fs::write(
-            &cfg,
-            format!(
-                "[server]\nlisten = \"127.0.0.1:0\"\n[daemon]\nreplay_front = {:?}\n[journal]\npath = {:?}\n[motion.approach]\nhold_s = 0.3\n{extra}",
-                replay.to_string_lossy(),
-                dir.join("journal.sqlite3").to_string_lossy()
+        let mut sections: Vec<(String, String)> = vec![
+            ("server".into(), "listen = \"127.0.0.1:0\"\n".into()),
+            (
+                "daemon".into(),
+                format!("replay_front = {:?}\n", replay.to_string_lossy()),
             ),
-        )
-        .expect("config");
+            (
+                "journal".into(),
+                format!(
+                    "path = {:?}\n",
+                    dir.join("journal.sqlite3").to_string_lossy()
+                ),
+            ),
+            ("motion.approach".into(), "hold_s = 0.3\n".into()),
+        ];
+        for (table, lines) in extra {
+            match sections.iter_mut().find(|(t, _)| t == table) {
+                Some((_, body)) => {
+                    body.push_str(lines);
+                    body.push('\n');
+                }
+                None => sections.push(((*table).into(), format!("{lines}\n"))),
+            }
+        }
+        let mut text = String::new();
+        for (t, b) in &sections {
+            text.push('[');
+            text.push_str(t);
+            text.push_str("]\n");
+            text.push_str(b);
+        }
+        std::fs::write(&cfg, text).expect("config");
         Self::spawn(dir)
     }
 
@@ -202,7 +225,7 @@ fn state_is(s: &'static str) -> impl Fn(&Value) -> bool {
 
 #[test]
 fn localize_move_contact_hold_retract_over_tcp() {
-    let d = Daemon::start("cycle", "");
+    let d = Daemon::start("cycle", &[]);
     let mut c = d.client();
     let s = c.ask(json!({"cmd": "status"}));
     assert_eq!(
@@ -256,7 +279,7 @@ fn localize_move_contact_hold_retract_over_tcp() {
 
 #[test]
 fn stop_in_every_phase_stops_the_arm() {
-    let d = Daemon::start("stop", "");
+    let d = Daemon::start("stop", &[]);
     let mut c = d.client();
     for phase in ["transit", "contact_search", "hold"] {
         let id = c.localize();
@@ -279,7 +302,10 @@ fn stop_in_every_phase_stops_the_arm() {
 
 #[test]
 fn stale_unknown_and_moved_patient_moves_are_refused_and_nothing_moves() {
-    let d = Daemon::start("refuse", "max_localization_age_s = 3.0\n");
+    let d = Daemon::start(
+        "refuse",
+        &[("motion.approach", "max_localization_age_s = 3.0")],
+    );
     let mut c = d.client();
     let id = c.localize();
     for (req, kind) in [
@@ -329,7 +355,7 @@ fn stale_unknown_and_moved_patient_moves_are_refused_and_nothing_moves() {
 
 #[test]
 fn a_scan_visits_three_targets_in_protocol_order() {
-    let d = Daemon::start("scan", "");
+    let d = Daemon::start("scan", &[]);
     let mut c = d.client();
     let id = c.localize();
     let r = c.ask(json!({"cmd": "scan", "localization_id": id, "targets": ["T4", "T1", "T2"]}));
@@ -358,7 +384,7 @@ fn a_scan_visits_three_targets_in_protocol_order() {
 
 #[test]
 fn abuse_of_the_protocol_gets_errors_and_never_the_session() {
-    let d = Daemon::start("abuse", "");
+    let d = Daemon::start("abuse", &[]);
     let mut c = d.client();
     // A line over the bound: refused, the connection stays.
     c.send_raw(&"x".repeat(70_000));
@@ -406,7 +432,7 @@ fn abuse_of_the_protocol_gets_errors_and_never_the_session() {
 
 #[test]
 fn sigterm_during_a_move_stops_the_arm_and_exits_cleanly() {
-    let mut d = Daemon::start("sigterm", "");
+    let mut d = Daemon::start("sigterm", &[]);
     let mut c = d.client();
     let id = c.localize();
     let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
@@ -443,7 +469,7 @@ fn pleura(args: &[&str]) -> std::process::Output {
 
 #[test]
 fn sigkill_after_an_acknowledged_localization_loses_nothing_and_restart_does_not_move() {
-    let mut d = Daemon::start("journal", "");
+    let mut d = Daemon::start("journal", &[]);
     let mut c = d.client();
     let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
     assert_eq!(r["ok"], true, "{r}");
@@ -511,7 +537,7 @@ fn sigkill_after_an_acknowledged_localization_loses_nothing_and_restart_does_not
 #[test]
 fn the_daemon_speaks_systemds_notify_protocol() {
     use std::os::unix::net::UnixDatagram;
-    let d = Daemon::start("notify", "");
+    let d = Daemon::start("notify", &[]);
     let dir = d.dir.clone();
     drop(d);
     let sock_path = dir.join("notify.sock");
@@ -552,4 +578,145 @@ fn the_daemon_speaks_systemds_notify_protocol() {
             break;
         }
     }
+}
+
+#[test]
+fn a_robot_disconnect_mid_move_and_a_vanished_camera_end_safe_and_journaled() {
+    // The simulated controller drops the link 9 s after start (controller
+    // time): mid-move, in the contact search.
+    let d = Daemon::start("faults", &[("robot.sim.faults", "disconnect_at_s = 9.0")]);
+    let mut c = d.client();
+    let id = c.localize();
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["ok"], true, "{r}");
+    let f = c.until(30.0, state_is("Faulted"));
+    assert!(f["reason"].as_str().is_some_and(|r| !r.is_empty()), "{f}");
+    // Latched: no motion until an operator clears it.
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["error"]["kind"], "faulted", "{r}");
+    let db = d.dir.join("journal.sqlite3");
+    let out = pleura(&[
+        "journal",
+        "--journal",
+        db.to_str().expect("utf-8"),
+        "show",
+        "1",
+        "--kind",
+        "fault",
+    ]);
+    assert!(
+        String::from_utf8_lossy(&out.stdout).lines().count() >= 1,
+        "the fault is journaled: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A camera that vanishes before the patient check: refused, nothing moves.
+    let d = Daemon::start("camera", &[]);
+    let mut c = d.client();
+    let id = c.localize();
+    std::fs::remove_file(d.dir.join("camera/cam1_depth.png")).expect("the camera goes");
+    let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+    assert_eq!(r["error"]["kind"], "patient_unverified", "{r}");
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .expect("msg")
+            .contains("cam1_depth.png"),
+        "{r}"
+    );
+    assert!(!c.log.iter().any(|e| e["event"] == "phase"));
+    assert_eq!(c.ask(json!({"cmd": "status"}))["state"], "Idle");
+}
+
+/// Seeded xorshift, for the soak.
+fn rng(seed: u64) -> impl FnMut() -> u64 {
+    let mut x = seed | 1;
+    move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        x
+    }
+}
+
+#[test]
+fn a_seeded_soak_of_malformed_lines_from_several_clients_moves_nothing() {
+    let d = Daemon::start("soak", &[("server", "max_requests_per_s = 1000.0")]);
+    let mut watcher = d.client();
+    let seed: u64 = std::env::var("PLEURA_FUZZ_SEED").map_or(1, |s| s.parse().expect("integer"));
+    let templates = [
+        r#"{"cmd":"status"}"#,
+        r#"{"cmd":"localize","posture":"front"}"#,
+        r#"{"cmd":"move","target":"T1","localization_id":"L1-0"}"#,
+        r#"{"cmd":"scan","localization_id":"x","targets":["T1","T2"]}"#,
+        r#"{"cmd":"pause"}"#,
+        r#"{"cmd":"resume"}"#,
+        r#"{"cmd":"skip"}"#,
+        r#"{"cmd":"retract"}"#,
+        r#"{"cmd":"clear_fault"}"#,
+        r#"{"cmd":"capture","posture":"side"}"#,
+        "STOP",
+    ];
+    let addr = d.addr.clone();
+    let clients: Vec<_> = (0..4u64)
+        .map(|k| {
+            let addr = addr.clone();
+            std::thread::spawn(move || {
+                let mut next = rng(seed.wrapping_mul(31).wrapping_add(k + 1));
+                let s = TcpStream::connect(&addr).expect("connect");
+                s.set_nodelay(true).expect("nodelay");
+                let mut w = s.try_clone().expect("clone");
+                // Drain whatever comes back, so the daemon never waits on us.
+                let reader = std::thread::spawn(move || {
+                    let mut r = BufReader::new(s);
+                    let mut l = String::new();
+                    let mut n = 0u64;
+                    while r.read_line(&mut l).is_ok_and(|k| k > 0) {
+                        n += 1;
+                        l.clear();
+                    }
+                    n
+                });
+                for _ in 0..500 {
+                    let t = templates[(next() % templates.len() as u64) as usize];
+                    let mut b = t.as_bytes().to_vec();
+                    match next() % 6 {
+                        0 => {
+                            let i = (next() % b.len() as u64) as usize;
+                            b[i] = next() as u8;
+                        }
+                        1 => b.truncate((next() % b.len() as u64) as usize),
+                        2 => b.extend((0..next() % 64).map(|_| next() as u8)),
+                        3 => b = (0..next() % 300).map(|_| next() as u8).collect(),
+                        _ => {}
+                    }
+                    b.retain(|c| *c != b'\n');
+                    b.push(b'\n');
+                    if w.write_all(&b).is_err() {
+                        break;
+                    }
+                }
+                let _ = w.shutdown(std::net::Shutdown::Write);
+                reader.join().expect("reader")
+            })
+        })
+        .collect();
+    let replies: u64 = clients.into_iter().map(|c| c.join().expect("client")).sum();
+    assert!(replies >= 1000, "{replies} lines came back for 2000 sent");
+    // Still up and answering; memory bounded; nothing moved.
+    let s = watcher.ask(json!({"cmd": "status"}));
+    assert_eq!(s["ok"], true, "{s}");
+    let status = std::fs::read_to_string(format!("/proc/{}/status", d.child.id())).expect("proc");
+    let hwm_kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmHWM");
+    assert!(hwm_kib < 512 * 1024, "peak {} MiB", hwm_kib >> 10);
+    assert!(
+        !watcher
+            .log
+            .iter()
+            .any(|e| e["event"] == "phase" || e["event"] == "contact"),
+        "something moved"
+    );
 }
