@@ -433,7 +433,67 @@ pub struct PleuraConfig {
     pub journal: JournalConfig,
 }
 
+/// The prefix of an environment override: `PLEURA__SECTION__KEY=value`
+/// (double underscores; `PLEURA_LOG` and the like are not overrides).
+pub const ENV_PREFIX: &str = "PLEURA__";
+
+/// Apply environment overrides to a parsed site file. `PLEURA__A__B__KEY`
+/// sets `[a.b] key`; the value is read as a TOML value (`4`, `0.5`, `true`,
+/// `[1.0, 2.0]`, `"text"`), or as a string when it is not one — so `yes`
+/// reaches a boolean key as a string and is refused there, never coerced.
+pub fn apply_env_overrides(
+    table: &mut toml::Table,
+    env: &[(String, String)],
+) -> Result<(), String> {
+    for (name, raw) in env {
+        let Some(rest) = name.strip_prefix(ENV_PREFIX) else {
+            continue;
+        };
+        let path: Vec<String> = rest.split("__").map(str::to_lowercase).collect();
+        if path.iter().any(String::is_empty) {
+            return Err(format!("{name}: an empty key (PLEURA__SECTION__KEY)"));
+        }
+        let value = format!("v = {raw}")
+            .parse::<toml::Table>()
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.clone()));
+        let (key, tables) = path.split_last().expect("non-empty");
+        let mut t = &mut *table;
+        for (i, p) in tables.iter().enumerate() {
+            let entry = t
+                .entry(p.clone())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            t = entry
+                .as_table_mut()
+                .ok_or_else(|| format!("{name}: [{}] is not a table", tables[..=i].join(".")))?;
+        }
+        t.insert(key.clone(), value);
+    }
+    Ok(())
+}
+
 impl PleuraConfig {
+    /// The layers in order: the defaults, the site file (`text`, may be
+    /// empty), the environment's `PLEURA__…` overrides; then the whole is
+    /// validated. A bad override's error names the variable.
+    pub fn from_layers(text: &str, env: &[(String, String)]) -> Result<Self, String> {
+        let overridden: Vec<&str> = env
+            .iter()
+            .filter(|(k, _)| k.starts_with(ENV_PREFIX))
+            .map(|(k, _)| k.as_str())
+            .collect();
+        if overridden.is_empty() {
+            // The file alone: its own line numbers in the errors.
+            return Self::from_toml(text);
+        }
+        let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
+        apply_env_overrides(&mut table, env)?;
+        let merged = toml::to_string(&table).map_err(|e| e.to_string())?;
+        Self::from_toml(&merged)
+            .map_err(|e| format!("{e} (with the environment's {})", overridden.join(", ")))
+    }
+
     /// Parse TOML text and validate it.
     pub fn from_toml(text: &str) -> Result<Self, String> {
         let cfg: Self = parse_toml(text)?;
@@ -489,6 +549,45 @@ mod tests {
         assert_eq!(cfg.localize.mode, Mode::Default);
         // The shipped file documents the defaults: every value equal.
         assert_eq!(cfg, PleuraConfig::default());
+    }
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .map(|(k, v)| ((*k).to_owned(), (*v).to_owned()))
+            .collect()
+    }
+
+    #[test]
+    fn environment_overrides_layer_over_the_site_file_strictly() {
+        let site = "[pose]\nthreads = 3\n[server]\nmax_clients = 4\n";
+        let cfg = PleuraConfig::from_layers(
+            site,
+            &env(&[
+                ("PLEURA__POSE__THREADS", "4"),
+                ("PLEURA__LOCALIZE__SURFACE__USE_ROI", "false"),
+                ("PLEURA__SERVER__LISTEN", "127.0.0.1:9000"),
+                ("PLEURA__CELL__HEAD_DIRECTION_IN_BASE", "[-1.0, 0.0, 0.0]"),
+                ("PLEURA_LOG", "debug"),
+            ]),
+        )
+        .expect("valid");
+        assert_eq!(cfg.pose.threads, 4, "the environment wins over the file");
+        assert_eq!(cfg.server.max_clients, 4, "the file wins over the defaults");
+        assert!(!cfg.localize.surface.use_roi);
+        assert_eq!(cfg.server.listen, "127.0.0.1:9000");
+        assert_eq!(cfg.cell.head_direction_in_base, [-1.0, 0.0, 0.0]);
+        // No coercion, and the error names the variable.
+        for (k, v) in [
+            ("PLEURA__LOCALIZE__SURFACE__USE_ROI", "yes"),
+            ("PLEURA__POSE__THREADS", "100000"),
+            ("PLEURA__POSE__NO_SUCH_KEY", "1"),
+            ("PLEURA__POSE__THREADS__DEEPER", "1"),
+            ("PLEURA____THREADS", "1"),
+        ] {
+            let e = PleuraConfig::from_layers(site, &env(&[(k, v)])).expect_err(k);
+            assert!(e.contains(k) || e.contains("[pose.threads]"), "{k}: {e}");
+        }
     }
 
     #[test]

@@ -58,6 +58,8 @@ enum Command {
     Eval(cmd::eval::Args),
     /// Time synth + fit + leave-one-out evaluation of N subjects in memory.
     BenchEval(cmd::bench_eval::Args),
+    /// Time trigger -> targets through the daemon over TCP (p50, p99).
+    BenchDaemon(cmd::bench_daemon::Args),
     /// STOP latency: `ur_rtde` driver → fake UR controller, in control cycles.
     #[cfg(feature = "ur-rtde")]
     BenchStop(cmd::bench_stop::Args),
@@ -111,6 +113,7 @@ fn main() -> ExitCode {
         Command::Fit(a) => cmd::fit::run(&a, &cfg),
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
+        Command::BenchDaemon(a) => cmd::bench_daemon::run(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),
         Command::Daemon(a) => cmd::daemon::run(&a, &cfg),
         Command::Ctl(a) => cmd::ctl::run(&a),

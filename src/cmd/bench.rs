@@ -22,7 +22,7 @@ pub struct Args {
     pub mode: Option<Mode>,
 }
 
-fn default_capture() -> PathBuf {
+pub fn default_capture() -> PathBuf {
     let shared = std::env::var_os("PLEURA_SHARED_FIXTURES")
         .map_or_else(|| PathBuf::from("../shared/fixtures"), PathBuf::from)
         .join("atp-vitpose-01");

@@ -2,6 +2,7 @@
 
 pub mod args;
 pub mod bench;
+pub mod bench_daemon;
 pub mod bench_eval;
 #[cfg(feature = "onnx")]
 pub mod bench_pose;
@@ -87,15 +88,22 @@ pub fn read_text_file(path: &Path, what: &str) -> anyhow::Result<String> {
         .map_err(|e| anyhow::anyhow!("reading {what} {}: {}", path.display(), e.problem))
 }
 
-/// Load the configuration file, or the defaults without one.
+/// The configuration: the defaults, the file (if any), then the
+/// environment's `PLEURA__SECTION__KEY` overrides; validated as a whole.
 pub fn load_config(path: Option<&Path>) -> anyhow::Result<PleuraConfig> {
-    let Some(path) = path else {
-        return Ok(PleuraConfig::default());
+    let env: Vec<(String, String)> = std::env::vars()
+        .filter(|(k, _)| k.starts_with(pleura::config::ENV_PREFIX))
+        .collect();
+    let text = match path {
+        Some(p) => read_text_file(p, "configuration")?,
+        None => String::new(),
     };
-    let text = read_text_file(path, "configuration")?;
-    PleuraConfig::from_toml(&text)
+    PleuraConfig::from_layers(&text, &env)
         .map_err(anyhow::Error::msg)
-        .with_context(|| format!("in {}", path.display()))
+        .with_context(|| match path {
+            Some(p) => format!("in {}", p.display()),
+            None => "in the defaults".to_owned(),
+        })
 }
 
 /// Options from config, overridden by the command line.

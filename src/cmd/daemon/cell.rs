@@ -21,6 +21,8 @@ pub struct Taken {
     pub capture: Capture,
     /// Wall time it was taken (s since the Unix epoch).
     pub at_s: f64,
+    /// How long reading the frames took (ms).
+    pub read_ms: f64,
 }
 
 /// A finished localization: the record the session moves on, the scene
@@ -74,8 +76,13 @@ impl Cell {
     pub fn capture(&self, posture: Posture) -> Result<Taken, String> {
         let dir = self.source(posture)?;
         let at_s = now_s();
+        let t = std::time::Instant::now();
         let capture = pleura_camera::read_capture(&dir).map_err(|e| format!("camera: {e}"))?;
-        Ok(Taken { capture, at_s })
+        Ok(Taken {
+            capture,
+            at_s,
+            read_ms: t.elapsed().as_secs_f64() * 1e3,
+        })
     }
 
     /// Pose and targets for a capture.
@@ -106,6 +113,11 @@ impl Cell {
                 format!("{} ({})", e.error, e.warnings.join("; "))
             }
         })?;
+        let mut localized = localized;
+        localized
+            .localization
+            .timing_ms
+            .insert("capture".to_owned(), taken.read_ms);
         let capture_dir = match &self.captures {
             None => None,
             Some(root) => {

@@ -410,6 +410,7 @@ impl Hub {
                             "capture": done.capture_dir,
                             "targets": loc.targets,
                             "warnings": loc.warnings,
+                            "timing_ms": loc.timing_ms,
                         });
                         self.done = Some(done);
                         v

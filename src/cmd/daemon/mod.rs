@@ -59,7 +59,11 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         .enable_all()
         .build()
         .map_err(|e| Failure::other(anyhow::anyhow!("cannot start the runtime: {e}")))?;
-    rt.block_on(main(cfg, opts))
+    let r = rt.block_on(main(cfg, opts));
+    // A capture or localization still on the blocking pool (shutdown came
+    // mid-way) is not waited for beyond this.
+    rt.shutdown_timeout(Duration::from_secs(2));
+    r
 }
 
 async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Result<u8, Failure> {
