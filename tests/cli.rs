@@ -579,3 +579,42 @@ fn every_documented_exit_code_is_returned_and_help_and_readme_agree() {
     // Nothing listens on port 1: the daemon cannot be reached.
     assert_exit(&pleura(["ctl", "--connect", "127.0.0.1:1", "status"]), 69);
 }
+
+#[test]
+fn an_environment_override_is_applied_and_a_bad_one_exits_64_naming_it() {
+    let s = sim();
+    let run = |k: &str, v: &str| {
+        Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .env(k, v)
+            .arg("localize")
+            .arg(&s)
+            .output()
+            .expect("runs")
+    };
+    // min_confidence = 1.0 refuses every target: the override took effect.
+    assert_exit(&run("PLEURA__LOCALIZE__GATES__MIN_CONFIDENCE", "1.0"), 3);
+    let out = run("PLEURA__LOCALIZE__SURFACE__USE_ROI", "yes");
+    assert_exit(&out, 64);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("PLEURA__LOCALIZE__SURFACE__USE_ROI"));
+}
+
+#[test]
+fn bench_daemon_times_the_daemon_against_the_in_process_pipeline() {
+    let out = pleura([
+        OsStr::new("bench-daemon"),
+        sim().as_os_str(),
+        OsStr::new("--runs"),
+        OsStr::new("2"),
+    ]);
+    assert_exit(&out, 0);
+    let s = String::from_utf8_lossy(&out.stdout);
+    for want in [
+        "2 triggers",
+        "daemon   trigger -> targets",
+        "baseline",
+        "ratio daemon / baseline",
+        "tsdf_integrate",
+    ] {
+        assert!(s.contains(want), "{want}: {s}");
+    }
+}
