@@ -98,7 +98,7 @@ impl Cell {
             }
         };
         let clock = crate::cmd::WallClock::new();
-        let localized = localize_capture(
+        let mut localized = localize_capture(
             &taken.capture,
             Some(taken.at_s),
             &self.cfg,
@@ -113,7 +113,6 @@ impl Cell {
                 format!("{} ({})", e.error, e.warnings.join("; "))
             }
         })?;
-        let mut localized = localized;
         localized
             .localization
             .timing_ms

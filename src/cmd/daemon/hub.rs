@@ -165,18 +165,18 @@ impl Hub {
         Ok(())
     }
 
-    fn spawn_job<F>(
+    /// Run `job` on the blocking pool under a timeout; its result, wrapped,
+    /// comes back to the session task.
+    fn spawn_job<T: Send + 'static>(
         &self,
         timeout_s: f64,
         what: &'static str,
-        job: F,
-        wrap: impl FnOnce(Result<F::Output, String>) -> Msg + Send + 'static,
-    ) where
-        F: JobFn,
-    {
+        job: impl FnOnce() -> T + Send + 'static,
+        wrap: impl FnOnce(Result<T, String>) -> Msg + Send + 'static,
+    ) {
         let tx = self.tx.clone();
         tokio::spawn(async move {
-            let h = tokio::task::spawn_blocking(move || job.call());
+            let h = tokio::task::spawn_blocking(job);
             let r = match tokio::time::timeout(Duration::from_secs_f64(timeout_s), h).await {
                 Ok(Ok(v)) => Ok(v),
                 Ok(Err(e)) => Err(format!("{what} failed: {e}")),
@@ -512,18 +512,5 @@ fn outcome_name(o: &Outcome) -> &'static str {
         Outcome::Aborted { .. } => "aborted",
         Outcome::NoContact { .. } => "no_contact",
         Outcome::Faulted(_) => "faulted",
-    }
-}
-
-/// A blocking job (a closure run on the blocking pool).
-pub trait JobFn: Send + 'static {
-    type Output: Send + 'static;
-    fn call(self) -> Self::Output;
-}
-
-impl<T: Send + 'static, F: FnOnce() -> T + Send + 'static> JobFn for F {
-    type Output = T;
-    fn call(self) -> T {
-        self()
     }
 }
