@@ -36,7 +36,8 @@ if ! command -v cargo >/dev/null 2>&1; then
 fi
 ./scripts/setup_models.sh
 ./scripts/setup_ur.sh
-cargo build --release --locked
+# With the ur_rtde driver: the main job drives the fake controller through it.
+cargo build --release --locked --features ur-rtde
 ./target/release/pleura --config config/pleura.toml localize sim-fixtures/torso-01 --overlay target/overlay
 # The main job: the daemon on the replay cell through one full cycle.
 ./scripts/replay_cycle.sh

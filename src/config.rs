@@ -209,6 +209,12 @@ pub enum RobotDriver {
     Sim,
     /// The `UR3e` through `ur_rtde` (a build with the `ur-rtde` feature).
     UrRtde,
+    /// A replay cell's arm: the fake UR controller started in-process on
+    /// `[robot.ur_rtde] host` (loopback only), driven through the real
+    /// `ur_rtde` in a build with the `ur-rtde` feature; the in-process
+    /// simulator otherwise. `[robot.sim]` gives both the start pose and the
+    /// fault plan.
+    FakeUr,
 }
 
 /// `[robot]`: the arm driver and the checks every driver applies.

@@ -226,6 +226,63 @@ fn state_is(s: &'static str) -> impl Fn(&Value) -> bool {
 #[test]
 fn localize_move_contact_hold_retract_over_tcp() {
     let d = Daemon::start("cycle", &[]);
+    let c = one_cycle(&d);
+    // The simulator's contact is the host's, at the 15 N contact force:
+    // the hold presses (the force events show it).
+    let contact = c
+        .log
+        .iter()
+        .find(|e| e["event"] == "contact")
+        .expect("contact");
+    assert_eq!(contact["detected_by"], "host", "{contact}");
+    assert!(forces(&c).iter().any(|f| *f > 10.0), "{:?}", forces(&c));
+}
+
+/// The force events seen.
+fn forces(c: &Client) -> Vec<f64> {
+    c.log
+        .iter()
+        .filter(|e| e["event"] == "force")
+        .map(|e| e["force_n"].as_f64().expect("N"))
+        .collect()
+}
+
+/// The main job's arm: the fake UR controller in-process, driven through
+/// the real `ur_rtde` (its own loopback address: `ur_rtde`'s ports are fixed).
+#[cfg(feature = "ur-rtde")]
+#[test]
+fn the_cycle_through_real_ur_rtde_and_the_in_process_fake_controller() {
+    let d = Daemon::start(
+        "cycle-ur",
+        &[
+            ("robot", "driver = \"fake-ur\""),
+            ("robot.ur_rtde", "host = \"127.0.0.150\""),
+        ],
+    );
+    let c = one_cycle(&d);
+    // The controller's contact detection fires first (the fake's
+    // tool_contact at 10 N, below the host's 15 N) and backs the probe off
+    // to where the touch began, as ur_rtde's does on a real arm.
+    let contact = c
+        .log
+        .iter()
+        .find(|e| e["event"] == "contact")
+        .expect("contact");
+    assert_eq!(contact["detected_by"], "controller", "{contact}");
+    // The journal says which arm it was.
+    let db = d.dir.join("journal.sqlite3");
+    let db = db.to_str().expect("utf-8");
+    let out = pleura(&["journal", "--journal", db, "show", "1", "--kind", "start"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("fake UR controller (in-process, loopback) through ur_rtde"),
+        "{text}"
+    );
+}
+
+/// Localize, move to T1, contact, hold, retract: the states in order, the
+/// force streamed while in contact; the client is returned with its log.
+fn one_cycle(d: &Daemon) -> Client {
     let mut c = d.client();
     let s = c.ask(json!({"cmd": "status"}));
     assert_eq!(
@@ -264,17 +321,11 @@ fn localize_move_contact_hold_retract_over_tcp() {
         .expect("finished");
     assert_eq!(f["outcome"], "completed");
     // Force was streamed while in contact, about 10 Hz over the 0.3 s hold.
-    let forces: Vec<f64> = c
-        .log
-        .iter()
-        .filter(|e| e["event"] == "force")
-        .map(|e| e["force_n"].as_f64().expect("N"))
-        .collect();
-    assert!(forces.len() >= 3, "{forces:?}");
-    assert!(forces.iter().any(|f| *f > 10.0), "{forces:?}");
+    assert!(forces(&c).len() >= 3, "{:?}", forces(&c));
     let s = c.ask(json!({"cmd": "status"}));
     assert_eq!(s["state"], "Localized");
     assert_eq!(s["localization_id"], json!(id));
+    c
 }
 
 #[test]
@@ -380,6 +431,51 @@ fn a_scan_visits_three_targets_in_protocol_order() {
             "\"T4\":\"completed\""
         ]
     );
+    // Between targets, the clearance waypoint: from the retract's end the
+    // arm never goes lower until it is straight above the next stand-off,
+    // at least [motion.approach] clearance_m (0.05 m) above it, and comes
+    // straight down onto it. Every commanded pose is an event (and
+    // journaled).
+    let commands: Vec<&Value> = c.log.iter().filter(|e| e["event"] == "command").collect();
+    let pose = |e: &Value| -> Vec<f64> {
+        e["pose"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{e}"))
+            .iter()
+            .map(|v| v.as_f64().expect("number"))
+            .collect()
+    };
+    let mut checked = 0;
+    for (i, e) in commands.iter().enumerate() {
+        if e["move"] != "retract" {
+            continue;
+        }
+        let left = pose(e);
+        let legs: Vec<Vec<f64>> = commands[i + 1..]
+            .iter()
+            .take_while(|c| c["move"] == "transit")
+            .map(|c| pose(c))
+            .collect();
+        if legs.is_empty() {
+            continue; // the last target's retract
+        }
+        assert!(legs.len() >= 2, "{legs:?}");
+        let standoff = &legs[legs.len() - 1];
+        let above = &legs[legs.len() - 2];
+        assert!(
+            (above[0] - standoff[0]).hypot(above[1] - standoff[1]) < 1e-6,
+            "{above:?} {standoff:?}"
+        );
+        assert!(
+            above[2] - standoff[2] >= 0.05 - 1e-6,
+            "{above:?} {standoff:?}"
+        );
+        for l in &legs[..legs.len() - 1] {
+            assert!(l[2] >= left[2] - 1e-6, "{l:?} below {left:?}");
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, 2, "{commands:?}");
 }
 
 #[test]
@@ -565,7 +661,9 @@ fn the_daemon_speaks_systemds_notify_protocol() {
         .position(|m| m.starts_with("READY=1"))
         .expect("READY=1");
     assert!(got[ready].contains("STATUS=ready on 127.0.0.1:"), "{got:?}");
-    assert!(got[ready].contains("degraded: no camera source for the side posture, simulated arm"));
+    assert!(got[ready].contains(
+        "degraded: no camera source for the side posture, arm: simulated arm (in-process)"
+    ));
     assert!(ready < got.iter().position(|m| m == "WATCHDOG=1").expect("ping"));
     // Shutdown: STOPPING=1 before the arm is brought to rest.
     let mut c = d.client();
@@ -585,6 +683,28 @@ fn a_robot_disconnect_mid_move_and_a_vanished_camera_end_safe_and_journaled() {
     // The simulated controller drops the link 9 s after start (controller
     // time): mid-move, in the contact search.
     let d = Daemon::start("faults", &[("robot.sim.faults", "disconnect_at_s = 9.0")]);
+    robot_disconnect(&d);
+    camera_vanishes();
+}
+
+/// The same drop through `ur_rtde`: the fake controller closes its ports
+/// (controller time, from its start), `ur_rtde`'s calls fail, the executor
+/// faults, the arm (the fake's program) stops.
+#[cfg(feature = "ur-rtde")]
+#[test]
+fn a_robot_link_dropping_under_ur_rtde_ends_faulted_latched_and_journaled() {
+    let d = Daemon::start(
+        "faults-ur",
+        &[
+            ("robot", "driver = \"fake-ur\""),
+            ("robot.ur_rtde", "host = \"127.0.0.151\""),
+            ("robot.sim.faults", "disconnect_at_s = 9.0"),
+        ],
+    );
+    robot_disconnect(&d);
+}
+
+fn robot_disconnect(d: &Daemon) {
     let mut c = d.client();
     let id = c.localize();
     let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
@@ -609,6 +729,9 @@ fn a_robot_disconnect_mid_move_and_a_vanished_camera_end_safe_and_journaled() {
         "the fault is journaled: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+fn camera_vanishes() {
     // A camera that vanishes before the patient check: refused, nothing moves.
     let d = Daemon::start("camera", &[]);
     let mut c = d.client();

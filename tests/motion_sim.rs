@@ -109,7 +109,10 @@ fn a_whole_approach_stops_at_the_force_limit_and_retracts_to_the_standoff() {
         ]
     );
     assert!((z(&mut r) - (SURFACE_Z + 0.05)).abs() < 1e-9);
-    assert_eq!(commands(&r), ["moveL", "contact", "moveL"]);
+    // From the start pose (0.3, 0, 0.3), above the clearance height: across
+    // at that height, straight down onto the stand-off, the search, the
+    // retract.
+    assert_eq!(commands(&r), ["moveL", "moveL", "contact", "moveL"]);
     assert!(ex.fault().is_none());
     assert_eq!(ex.phase(), Phase::Idle);
 }

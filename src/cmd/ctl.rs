@@ -280,6 +280,21 @@ fn describe_event(e: &Value) -> Option<String> {
         "warning" => format!("warning: {}", s("message")),
         "notice" => format!("notice {}: {}", s("notice"), e),
         "force" => return None,
+        "command" => {
+            let at = e["pose"].as_array().map_or_else(String::new, |p| {
+                let c = |i: usize| p.get(i).and_then(Value::as_f64).unwrap_or(f64::NAN);
+                format!(" to ({:+.3}, {:+.3}, {:+.3}) m", c(0), c(1), c(2))
+            });
+            let kind = e["move"]
+                .as_str()
+                .map(|k| format!(" {k}"))
+                .unwrap_or_default();
+            let v = e["speed_mps"]
+                .as_f64()
+                .map(|v| format!(" at {:.0} mm/s", v * 1e3))
+                .unwrap_or_default();
+            format!("arm    {}{kind}{at}{v}", s("command"))
+        }
         other => format!("{other}: {e}"),
     })
 }

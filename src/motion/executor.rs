@@ -32,8 +32,10 @@ enum After {
 
 #[derive(Debug, Clone, PartialEq)]
 enum Stage {
+    /// On transit leg `leg` (see [`ApproachPlan::transit`]).
     Transit {
         deadline_s: f64,
+        leg: usize,
     },
     ContactSearch {
         deadline_s: f64,
@@ -185,16 +187,13 @@ impl Executor {
         }
         let plan = plan_approach(fix, &tool_pose(s), &self.envelope, &self.cfg, now_s)?;
         let t = s.timestamp_s;
-        let m = plan.transit;
-        let deadline_s = t + move_budget(
-            m.length_m(),
-            m.speed_mps(),
-            m.accel_mps2(),
-            self.cfg.phase_margin_s,
-        );
+        let Some(&m) = plan.transit.first() else {
+            return Err(MotionError::NotReady("a transit with no leg".into()));
+        };
+        let deadline_s = t + self.leg_budget(&m);
         self.run = Some(Run {
             plan,
-            stage: Stage::Transit { deadline_s },
+            stage: Stage::Transit { deadline_s, leg: 0 },
             phase: Phase::Transit,
             phase_since_s: t,
             phases: Vec::new(),
@@ -210,6 +209,16 @@ impl Executor {
                 at_s: t,
             }],
         })
+    }
+
+    /// How long one transit leg may take (s).
+    fn leg_budget(&self, m: &super::envelope::ValidatedMove) -> f64 {
+        move_budget(
+            m.length_m(),
+            m.speed_mps(),
+            m.accel_mps2(),
+            self.cfg.phase_margin_s,
+        )
     }
 
     /// One step.

@@ -43,6 +43,11 @@ pub struct ApproachConfig {
     /// A stop may take this much longer than its deceleration needs before
     /// it is escalated (s).
     pub stop_margin_s: f64,
+    /// The transit arrives at a stand-off from this far above it (m, base
+    /// z): it rises to that height first if the arm is lower (straight up,
+    /// away from the patient), crosses at it, and descends onto the
+    /// stand-off. Between two targets this is the clearance waypoint.
+    pub clearance_m: f64,
 }
 
 impl Default for ApproachConfig {
@@ -57,6 +62,7 @@ impl Default for ApproachConfig {
             hold_s: 1.0,
             phase_margin_s: 2.0,
             stop_margin_s: 0.3,
+            clearance_m: 0.05,
         }
     }
 }
@@ -172,8 +178,12 @@ pub struct ApproachPlan {
     pub standoff: ToolPose,
     /// Unit outward normal.
     pub normal_in_base: Vector3<f64>,
-    /// From where the arm was when planned to the stand-off.
-    pub transit: ValidatedMove,
+    /// From where the arm was when planned to the stand-off, in legs: a
+    /// rise (straight up to the clearance height, when the arm is below
+    /// it), a crossing at that height (when the stand-off is not straight
+    /// below), and the descent onto the stand-off (always). One to three
+    /// legs, each validated, each ending where the next begins.
+    pub transit: Vec<ValidatedMove>,
     /// From the stand-off towards the deepest pose allowed.
     pub contact: ValidatedContact,
     pub retract_speed_mps: f64,
@@ -243,6 +253,7 @@ impl ApproachConfig {
         positive("hold_s", self.hold_s, 60.0)?;
         positive("phase_margin_s", self.phase_margin_s, 30.0)?;
         positive("stop_margin_s", self.stop_margin_s, 5.0)?;
+        positive("clearance_m", self.clearance_m, 0.3)?;
         Ok(())
     }
 }
@@ -293,16 +304,13 @@ pub fn plan_approach(
     };
     let standoff = pose(p + n * cfg.standoff_m);
     let deepest = pose(p - n * cfg.max_depth_m);
-    let transit = env
-        .validate_move(MoveRequest {
-            kind: MoveKind::Transit,
-            from: *from,
-            target: standoff,
-            speed_mps: env.speed_limit(MoveKind::Transit),
-            accel_mps2: cfg.transit_accel_mps2,
-            normal_in_base: Some(n),
-        })
-        .map_err(envelope("transit to the stand-off"))?;
+    let transit = transit_legs(from, &standoff, &n, env, cfg).map_err(|(step, source)| {
+        PlanError::Envelope {
+            target: t.name.clone(),
+            step,
+            source,
+        }
+    })?;
     let contact = env
         .validate_contact(ContactRequest {
             from: standoff,
@@ -325,4 +333,60 @@ pub fn plan_approach(
     plan.retract_from(env, deepest)
         .map_err(envelope("retract from the deepest pose"))?;
     Ok(plan)
+}
+
+/// Legs shorter than this are left out (m).
+const MIN_LEG_M: f64 = 1e-3;
+
+/// The transit from `from` to `standoff` by way of the clearance height
+/// `max(from z, stand-off z + clearance_m)`: rise (the arm's own
+/// orientation: it only moves away from the patient), cross (turning to
+/// the probe's orientation), descend (along base −z onto the stand-off,
+/// the probe inside the approach cone).
+fn transit_legs(
+    from: &ToolPose,
+    standoff: &ToolPose,
+    n: &Vector3<f64>,
+    env: &Envelope,
+    cfg: &ApproachConfig,
+) -> Result<Vec<ValidatedMove>, (&'static str, EnvelopeError)> {
+    let f = from.position_in_base;
+    let s = standoff.position_in_base;
+    let z = f.z.max(s.z + cfg.clearance_m);
+    let risen = ToolPose {
+        position_in_base: Point3::new(f.x, f.y, z),
+        base_from_tool: from.base_from_tool,
+    };
+    let above = ToolPose {
+        position_in_base: Point3::new(s.x, s.y, z),
+        base_from_tool: standoff.base_from_tool,
+    };
+    let leg = |step: &'static str, a: &ToolPose, b: &ToolPose, normal: Option<Vector3<f64>>| {
+        env.validate_move(MoveRequest {
+            kind: MoveKind::Transit,
+            from: *a,
+            target: *b,
+            speed_mps: env.speed_limit(MoveKind::Transit),
+            accel_mps2: cfg.transit_accel_mps2,
+            normal_in_base: normal,
+        })
+        .map_err(|e| (step, e))
+    };
+    let mut legs = Vec::with_capacity(3);
+    let mut at = *from;
+    if z - f.z >= MIN_LEG_M {
+        legs.push(leg("rise to the clearance height", &at, &risen, None)?);
+        at = risen;
+    }
+    if (above.position_in_base - at.position_in_base).norm() >= MIN_LEG_M {
+        legs.push(leg(
+            "transit at the clearance height",
+            &at,
+            &above,
+            Some(*n),
+        )?);
+        at = above;
+    }
+    legs.push(leg("descent to the stand-off", &at, standoff, Some(*n))?);
+    Ok(legs)
 }

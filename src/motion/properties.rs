@@ -233,22 +233,49 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
         match plan_approach(&t, &from, &env, &acfg, now) {
             Ok(plan) => {
                 planned += 1;
-                assert!(
-                    command_ok(&cfg, &plan.transit),
-                    "case {case}: {:?}",
-                    plan.transit
-                );
+                for leg in &plan.transit {
+                    assert!(command_ok(&cfg, leg), "case {case}: {leg:?}");
+                }
                 assert!(
                     contact_ok(&cfg, &plan.contact),
                     "case {case}: {:?}",
                     plan.contact
                 );
-                let s = plan.transit.target().position_in_base;
-                assert!((plan.transit.from().position_in_base - from_p).norm() < 1e-15);
+                // The legs chain from the arm to the stand-off, each inside
+                // the envelope; the arm never goes lower than the clearance
+                // height before the last leg, which descends straight
+                // onto the stand-off from at least clearance_m above it.
+                let legs = &plan.transit;
+                assert!((1..=3).contains(&legs.len()), "case {case}: {legs:?}");
+                assert!((legs[0].from().position_in_base - from_p).norm() < 1e-15);
+                for w in legs.windows(2) {
+                    assert!(
+                        (w[0].target().position_in_base - w[1].from().position_in_base).norm()
+                            < 1e-15
+                    );
+                }
+                let last = legs[legs.len() - 1];
+                let s = last.target().position_in_base;
+                let top = last.from().position_in_base;
+                let clearance_z = from_p.z.max(s.z + acfg.clearance_m);
                 assert!(
-                    segment_inside(&cfg, &from_p, &s),
-                    "case {case}: transit leaves the envelope"
+                    ((top - s).xy()).norm() < 1e-12,
+                    "case {case}: descent not vertical"
                 );
+                assert!(
+                    (top.z - clearance_z).abs() < 1e-12,
+                    "case {case}: {top} vs {clearance_z}"
+                );
+                for leg in &legs[..legs.len() - 1] {
+                    assert!(leg.target().position_in_base.z >= clearance_z - 1e-12);
+                }
+                for leg in legs {
+                    let (a, b) = (leg.from().position_in_base, leg.target().position_in_base);
+                    assert!(
+                        segment_inside(&cfg, &a, &b),
+                        "case {case}: transit leaves the envelope"
+                    );
+                }
                 // On the normal, at the stand-off, towards −normal.
                 let n = n.normalize();
                 assert!(((s - p) - n * acfg.standoff_m).norm() < 1e-9);
@@ -277,7 +304,7 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
         }
     }
     assert!(
-        planned > 200 && refused > 1000,
+        planned > 150 && refused > 1000,
         "{planned} planned, {refused} refused"
     );
 }
@@ -341,7 +368,7 @@ fn stale_future_and_degenerate_fixes_are_not_planned() {
     assert!(matches!(
         plan_approach(&good, &behind, &env, &cfg, now),
         Err(PlanError::Envelope {
-            step: "transit to the stand-off",
+            step: "transit at the clearance height",
             ..
         })
     ));

@@ -9,6 +9,9 @@ use crate::Pose6;
 
 /// UR3e DH parameters (Universal Robots' published values).
 const D: [f64; 6] = [0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921];
+/// The shoulder joint's height above the base frame's origin (DH d1): the
+/// centre of the arm's reach sphere.
+pub const SHOULDER_HEIGHT_M: f64 = D[0];
 const A: [f64; 6] = [0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0];
 const ALPHA: [f64; 6] = [
     std::f64::consts::FRAC_PI_2,

@@ -455,6 +455,17 @@ impl Hub {
                 self.emit(&json!({"event": "fault", "reason": why}));
                 let _ = self.feed(Input::Fault(why));
             }
+            MotionMsg::Commanded {
+                command,
+                kind,
+                pose,
+                speed_mps,
+            } => {
+                self.emit(
+                    &json!({"event": "command", "command": command, "move": kind,
+                    "pose": pose, "speed_mps": speed_mps}),
+                );
+            }
             MotionMsg::Alive { cycles, phase } => {
                 self.motion_cycles = cycles;
                 self.motion_phase = phase;

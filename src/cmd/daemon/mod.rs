@@ -77,6 +77,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     let pose = start_pose(&cfg)?;
     let driver =
         motion::driver(&cfg).map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
+    let arm = driver.describe();
     let (motion_tx, mut motion_rx) = mpsc::channel(MOTION_QUEUE);
     let motion =
         motion::spawn(&cfg, driver, motion_tx).map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
@@ -108,7 +109,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             "session": journal.session,
             "interrupted": journal.interrupted,
             "listen": local.to_string(),
-            "robot": format!("{:?}", cfg.robot.driver),
+            "robot": arm,
             "replay_front": cfg.daemon.replay_front,
             "replay_side": cfg.daemon.replay_side,
         }),
@@ -140,7 +141,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     let server = tokio::spawn(server::serve(listener, shared));
     println!("pleura daemon: listening on {local}");
     tracing::info!(%local, "pleura daemon ready");
-    notifier.send(&format!("READY=1\nSTATUS={}", readiness(&cfg, &local)));
+    notifier.send(&format!("READY=1\nSTATUS={}", readiness(&cfg, &local, arm)));
     // WATCHDOG=1 at half the period, and only while every component's
     // heartbeat is fresh: the motion loop has cycled since the last ping,
     // the journal's writer runs (the session task is the one pinging).
@@ -207,7 +208,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
 
 /// What `STATUS=` says once ready: where it listens, and what runs
 /// degraded.
-fn readiness(cfg: &PleuraConfig, local: &std::net::SocketAddr) -> String {
+fn readiness(cfg: &PleuraConfig, local: &std::net::SocketAddr, arm: &str) -> String {
     let mut degraded = Vec::new();
     if cfg.daemon.replay_front.is_empty() {
         degraded.push("no camera source for the front posture");
@@ -215,8 +216,10 @@ fn readiness(cfg: &PleuraConfig, local: &std::net::SocketAddr) -> String {
     if cfg.daemon.replay_side.is_empty() {
         degraded.push("no camera source for the side posture");
     }
-    if cfg.robot.driver == pleura::config::RobotDriver::Sim {
-        degraded.push("simulated arm");
+    let simulated;
+    if cfg.robot.driver != pleura::config::RobotDriver::UrRtde {
+        simulated = format!("arm: {arm}");
+        degraded.push(&simulated);
     }
     format!(
         "ready on {local}; cameras: replay; degraded: {}",

@@ -14,13 +14,15 @@ use std::time::{Duration, Instant};
 
 use pleura::config::PleuraConfig;
 use pleura::motion::envelope::Envelope;
-use pleura::motion::events::{Event, MotionError, Observation, OperatorInput, Phase, Step};
+use pleura::motion::events::{
+    Command, Event, MotionError, Observation, OperatorInput, Phase, Step,
+};
 use pleura::motion::executor::Executor;
 use pleura::motion::plan::TargetFix;
 use pleura::motion::runner::apply;
 use pleura_robot::motion::ContactModel;
 use pleura_robot::sim::SimRobot;
-use pleura_robot::Robot;
+use pleura_robot::{Lifecycle, Robot};
 use tokio::sync::mpsc;
 
 /// What the motion thread is asked.
@@ -56,6 +58,16 @@ pub enum MotionMsg {
     },
     /// The arm cannot be seen (reads failing) or is not ready.
     Fault(String),
+    /// A command sent to the arm: every commanded pose is journaled.
+    Commanded {
+        command: &'static str,
+        /// Transit, approach or retract (a linear move).
+        kind: Option<String>,
+        /// Where it goes (a contact search: its deepest pose), base frame,
+        /// `[x, y, z, rx, ry, rz]`.
+        pose: Option<[f64; 6]>,
+        speed_mps: Option<f64>,
+    },
     /// The loop's heartbeat: cycles run so far.
     Alive {
         cycles: u64,
@@ -123,47 +135,132 @@ impl MotionHandle {
 }
 
 /// The robot the daemon drives (a driver behind the trait, plus what only
-/// the simulator needs: where the replayed patient lies).
+/// a simulated arm needs: where the replayed patient lies).
 pub enum Driver {
     Sim(SimRobot),
+    #[cfg(feature = "ur-rtde")]
+    Ur {
+        robot: pleura_robot::ur_rtde::UrRtdeRobot,
+        /// The in-process fake controller (`driver = "fake-ur"`) and its
+        /// fault plan; `None`: a real arm.
+        fake: Option<(pleura_robot::fake_ur::FakeUr, pleura_robot::sim::FaultPlan)>,
+    },
 }
 
 impl Driver {
     fn robot(&mut self) -> &mut dyn Robot {
         match self {
             Self::Sim(r) => r,
+            #[cfg(feature = "ur-rtde")]
+            Self::Ur { robot, .. } => robot,
         }
     }
 
-    /// Put the simulated chest at the target (a plane through it, normal
-    /// to the localized normal) before an approach.
-    fn place_patient(&mut self, fix: &TargetFix) -> Result<(), String> {
+    /// What `STATUS=` and the journal call it.
+    pub fn describe(&self) -> &'static str {
         match self {
-            Self::Sim(r) => r
-                .set_patient(Some(ContactModel {
-                    surface_point: fix.position_in_base.coords.into(),
-                    normal: fix.normal_in_base.normalize().into(),
-                    stiffness_n_per_m: 25_000.0,
-                }))
-                .map_err(|e| e.to_string()),
+            Self::Sim(_) => "simulated arm (in-process)",
+            #[cfg(feature = "ur-rtde")]
+            Self::Ur { fake: Some(_), .. } => {
+                "fake UR controller (in-process, loopback) through ur_rtde"
+            }
+            #[cfg(feature = "ur-rtde")]
+            Self::Ur { fake: None, .. } => "UR3e through ur_rtde",
+        }
+    }
+
+    /// A simulated arm: put its chest at the target (a plane through it,
+    /// normal to the localized normal) before an approach. A real arm has
+    /// a real patient.
+    fn place_patient(&mut self, fix: &TargetFix) -> Result<(), String> {
+        let chest = ContactModel {
+            surface_point: fix.position_in_base.coords.into(),
+            normal: fix.normal_in_base.normalize().into(),
+            stiffness_n_per_m: 25_000.0,
+        };
+        match self {
+            Self::Sim(r) => r.set_patient(Some(chest)).map_err(|e| e.to_string()),
+            #[cfg(feature = "ur-rtde")]
+            Self::Ur {
+                fake: Some((fake, faults)),
+                ..
+            } => {
+                fake.set_faults(pleura_robot::sim::FaultPlan {
+                    contact: Some(chest),
+                    ..faults.clone()
+                });
+                Ok(())
+            }
+            #[cfg(feature = "ur-rtde")]
+            Self::Ur { fake: None, .. } => Ok(()),
         }
     }
 }
 
+fn sim(cfg: &PleuraConfig) -> Result<Driver, String> {
+    let mut r =
+        SimRobot::new(cfg.robot.sim.clone(), cfg.robot.checks).map_err(|e| e.to_string())?;
+    r.connect().map_err(|e| e.to_string())?;
+    r.activate().map_err(|e| e.to_string())?;
+    Ok(Driver::Sim(r))
+}
+
 /// Build the configured driver, connected and active.
 pub fn driver(cfg: &PleuraConfig) -> Result<Driver, String> {
+    use pleura::config::RobotDriver;
     match cfg.robot.driver {
-        pleura::config::RobotDriver::Sim => {
-            let mut r = SimRobot::new(cfg.robot.sim.clone(), cfg.robot.checks)
-                .map_err(|e| e.to_string())?;
-            r.connect().map_err(|e| e.to_string())?;
-            r.activate().map_err(|e| e.to_string())?;
-            Ok(Driver::Sim(r))
+        RobotDriver::Sim => sim(cfg),
+        #[cfg(not(feature = "ur-rtde"))]
+        RobotDriver::FakeUr => {
+            tracing::warn!("driver = \"fake-ur\" in a build without the ur-rtde feature: the in-process simulator stands in");
+            sim(cfg)
         }
-        pleura::config::RobotDriver::UrRtde => {
-            Err("[robot] driver = \"ur-rtde\" is not yet run by the daemon: use \"sim\"".into())
+        #[cfg(not(feature = "ur-rtde"))]
+        RobotDriver::UrRtde => {
+            Err("[robot] driver = \"ur-rtde\" needs pleura built with --features ur-rtde".into())
+        }
+        #[cfg(feature = "ur-rtde")]
+        RobotDriver::UrRtde => ur(cfg, None),
+        #[cfg(feature = "ur-rtde")]
+        RobotDriver::FakeUr => {
+            use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
+            let host: std::net::IpAddr = cfg.robot.ur_rtde.host.parse().map_err(|e| {
+                format!(
+                    "[robot.ur_rtde] host = {:?}: the fake controller needs an IP address ({e})",
+                    cfg.robot.ur_rtde.host
+                )
+            })?;
+            if !host.is_loopback() {
+                return Err(format!(
+                    "[robot.ur_rtde] host = {host}: the fake controller listens on loopback only"
+                ));
+            }
+            let faults = cfg.robot.sim.faults.clone();
+            let fake = FakeUr::start(&FakeUrConfig {
+                host,
+                start_pose: cfg.robot.sim.start_pose,
+                faults: faults.clone(),
+                ..FakeUrConfig::default()
+            })
+            .map_err(|e| format!("the fake UR controller cannot listen on {host}: {e}"))?;
+            ur(cfg, Some((fake, faults)))
         }
     }
+}
+
+#[cfg(feature = "ur-rtde")]
+fn ur(
+    cfg: &PleuraConfig,
+    fake: Option<(pleura_robot::fake_ur::FakeUr, pleura_robot::sim::FaultPlan)>,
+) -> Result<Driver, String> {
+    let mut robot =
+        pleura_robot::ur_rtde::UrRtdeRobot::new(cfg.robot.ur_rtde.clone(), cfg.robot.checks)
+            .map_err(|e| e.to_string())?;
+    robot
+        .connect()
+        .map_err(|e| format!("connecting to {}: {e}", cfg.robot.ur_rtde.host))?;
+    robot.activate().map_err(|e| format!("activating: {e}"))?;
+    Ok(Driver::Ur { robot, fake })
 }
 
 /// Start the motion thread on `driver`.
@@ -217,10 +314,41 @@ impl Loop<'_> {
                 self.emit(MotionMsg::Event(e.clone()));
             }
             match apply(self.driver.robot(), &step.commands) {
-                Ok(()) => return,
+                Ok(()) => {
+                    for c in &step.commands {
+                        self.emit(commanded(c));
+                    }
+                    return;
+                }
                 Err(failed) => step = self.exec.step(&failed, OperatorInput::None),
             }
         }
+    }
+}
+
+/// What the journal keeps of a command sent.
+fn commanded(c: &Command) -> MotionMsg {
+    let (command, kind, pose, speed_mps) = match c {
+        Command::Linear(m) => (
+            "linear",
+            Some(format!("{:?}", m.kind()).to_lowercase()),
+            Some(m.target_pose6()),
+            Some(m.speed_mps()),
+        ),
+        Command::Contact(m) => (
+            "contact",
+            None,
+            Some(m.deepest_pose6()),
+            Some(m.speed_mps()),
+        ),
+        Command::Stop => ("stop", None, None, None),
+        Command::Halt => ("halt", None, None, None),
+    };
+    MotionMsg::Commanded {
+        command,
+        kind,
+        pose,
+        speed_mps,
     }
 }
 
@@ -258,7 +386,14 @@ fn run(
                 l.carry_out(step);
             }
             Ok(MotionCmd::ClearFault) => {
-                l.exec.clear_fault();
+                // The operator's command is what re-arms the arm (never
+                // done automatically): a driver that lost its activation
+                // (a reconnect, a halt) is activated again here.
+                if l.exec.clear_fault() && l.driver.robot().lifecycle() != Lifecycle::Active {
+                    if let Err(e) = l.driver.robot().activate() {
+                        l.emit(MotionMsg::Fault(format!("the arm cannot be re-armed: {e}")));
+                    }
+                }
             }
             Ok(MotionCmd::Shutdown) | Err(TryRecvError::Disconnected) => shutting_down = true,
             Err(TryRecvError::Empty) => {}

@@ -14,8 +14,17 @@ impl Executor {
         let phase = run.phase;
         let overrun = |limit_s: f64| MotionFault::Overrun { phase, limit_s };
         match run.stage.clone() {
-            Stage::Transit { deadline_s } => match s.motion {
+            Stage::Transit { deadline_s, leg } => match s.motion {
                 MotionStatus::Moving if t <= deadline_s => true,
+                MotionStatus::Reached if leg + 1 < run.plan.transit.len() => {
+                    let m = run.plan.transit[leg + 1];
+                    out.commands.push(Command::Linear(m));
+                    run.stage = Stage::Transit {
+                        deadline_s: t + self.leg_budget(&m),
+                        leg: leg + 1,
+                    };
+                    true
+                }
                 MotionStatus::Reached => {
                     let c = run.plan.contact;
                     let budget = move_budget(

@@ -177,3 +177,83 @@ fn a_blind_arm_is_stopped_then_halted_and_a_deadline_is_a_fault() {
         })
     ));
 }
+
+/// The position a state reports, anywhere.
+fn state_at(t: f64, p: Point3<f64>, motion: MotionStatus) -> RobotState {
+    let mut s = state(t, p.z, motion);
+    s.tcp_pose = ToolPose {
+        position_in_base: p,
+        base_from_tool: down(),
+    }
+    .to_pose6();
+    s
+}
+
+#[test]
+fn transit_rises_crosses_and_descends_one_leg_at_a_time() {
+    let mut ex = Executor::new(
+        Envelope::new(EnvelopeConfig::default()).expect("envelope"),
+        ApproachConfig::default(),
+        2.0,
+    )
+    .expect("executor");
+    // The arm rests at one target's stand-off; the next target is 10 cm
+    // away at the same height.
+    let start = Point3::new(0.3, 0.1, 0.1);
+    let fix = TargetFix {
+        name: "T2".into(),
+        position_in_base: Point3::new(0.3, 0.2, 0.05),
+        normal_in_base: Vector3::z(),
+        base_from_tool: down(),
+        captured_at_s: NOW - 1.0,
+    };
+    let linear = |step: &Step| match step.commands[..] {
+        [Command::Linear(m)] => m,
+        ref c => panic!("expected one linear move, got {c:?}"),
+    };
+    let step = ex
+        .begin(&fix, &state_at(1.0, start, MotionStatus::Idle), NOW)
+        .expect("begun");
+    let rise = linear(&step);
+    // Up by the clearance (stand-off 0.10 + 0.05), orientation kept.
+    assert!((rise.target().position_in_base - Point3::new(0.3, 0.1, 0.15)).norm() < 1e-12);
+    // Moving: nothing new.
+    let step = ex.step(
+        &Observation::State(state_at(1.2, start, MotionStatus::Moving)),
+        OperatorInput::None,
+    );
+    assert!(step.commands.is_empty());
+    let step = ex.step(
+        &Observation::State(state_at(
+            1.5,
+            rise.target().position_in_base,
+            MotionStatus::Reached,
+        )),
+        OperatorInput::None,
+    );
+    let cross = linear(&step);
+    assert!((cross.target().position_in_base - Point3::new(0.3, 0.2, 0.15)).norm() < 1e-12);
+    assert_eq!(ex.phase(), Phase::Transit);
+    let step = ex.step(
+        &Observation::State(state_at(
+            3.0,
+            cross.target().position_in_base,
+            MotionStatus::Reached,
+        )),
+        OperatorInput::None,
+    );
+    let descend = linear(&step);
+    assert!((descend.target().position_in_base - Point3::new(0.3, 0.2, 0.1)).norm() < 1e-12);
+    assert_eq!(ex.phase(), Phase::Transit);
+    // At the stand-off: the contact search begins.
+    let step = ex.step(
+        &Observation::State(state_at(
+            4.0,
+            descend.target().position_in_base,
+            MotionStatus::Reached,
+        )),
+        OperatorInput::None,
+    );
+    assert!(matches!(step.commands[..], [Command::Contact(_)]));
+    assert_eq!(ex.phase(), Phase::ContactSearch);
+}

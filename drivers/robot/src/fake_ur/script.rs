@@ -235,7 +235,10 @@ impl Controller {
     }
 
     fn move_l(&mut self, pose: Pose6, v: f64, a: f64, asynchronous: bool) {
-        let reach = (pose[0] * pose[0] + pose[1] * pose[1] + pose[2] * pose[2]).sqrt();
+        // The reach sphere is centred on the shoulder joint (as the UR3e's
+        // 500 mm is stated), not the base frame's origin.
+        let dz = pose[2] - crate::ur3e::SHOULDER_HEIGHT_M;
+        let reach = (pose[0] * pose[0] + pose[1] * pose[1] + dz * dz).sqrt();
         self.log(format!(
             "moveL to {pose:?} v={v} a={a} async={asynchronous}"
         ));
