@@ -352,6 +352,12 @@ pub struct DaemonConfig {
     pub localize_timeout_s: f64,
     /// On shutdown, the arm has this long to come to rest (s).
     pub shutdown_grace_s: f64,
+    /// The replay cameras stream their recorded frame at this rate (Hz).
+    pub camera_fps: f64,
+    /// A failed camera or pose task is restarted after this wait, doubled
+    /// after each failure up to `restart_backoff_max_s` (s).
+    pub restart_backoff_s: f64,
+    pub restart_backoff_max_s: f64,
 }
 
 impl Default for DaemonConfig {
@@ -364,6 +370,9 @@ impl Default for DaemonConfig {
             capture_timeout_s: 5.0,
             localize_timeout_s: 30.0,
             shutdown_grace_s: 10.0,
+            camera_fps: 30.0,
+            restart_backoff_s: 0.5,
+            restart_backoff_max_s: 10.0,
         }
     }
 }
@@ -375,11 +384,25 @@ impl DaemonConfig {
             ("capture_timeout_s", self.capture_timeout_s, 0.1, 60.0),
             ("localize_timeout_s", self.localize_timeout_s, 1.0, 600.0),
             ("shutdown_grace_s", self.shutdown_grace_s, 1.0, 120.0),
+            ("camera_fps", self.camera_fps, 1.0, 90.0),
+            ("restart_backoff_s", self.restart_backoff_s, 0.05, 60.0),
+            (
+                "restart_backoff_max_s",
+                self.restart_backoff_max_s,
+                0.05,
+                600.0,
+            ),
         ];
         for (key, v, lo, hi) in ranges {
             if !(lo..=hi).contains(&v) {
                 return Err(format!("{key} = {v} not in [{lo}, {hi}]"));
             }
+        }
+        if self.restart_backoff_max_s < self.restart_backoff_s {
+            return Err(format!(
+                "restart_backoff_max_s = {} is below restart_backoff_s = {}",
+                self.restart_backoff_max_s, self.restart_backoff_s
+            ));
         }
         Ok(())
     }
@@ -600,7 +623,13 @@ mod tests {
     fn the_replay_cell_config_parses() {
         let cfg = PleuraConfig::from_toml(include_str!("../config/replay.toml")).expect("valid");
         assert_eq!(cfg.daemon.replay_front, "sim-fixtures/torso-01");
-        assert_eq!(cfg.robot.driver, RobotDriver::Sim);
+        assert_eq!(cfg.robot.driver, RobotDriver::FakeUr);
+        assert!(cfg
+            .robot
+            .ur_rtde
+            .host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|h| h.is_loopback()));
     }
 
     #[test]

@@ -126,7 +126,17 @@ pub fn estimate_view(
     view: &SceneView,
     color: &ColorImage,
 ) -> (Result<PoseResult, PoseError>, Option<String>) {
-    let (hint, w1) = view_hint(cfg, view);
+    estimate_view_hinted(service, cfg, model, view_hint(cfg, view), color)
+}
+
+/// [`estimate_view`] with the view's depth hint already made.
+fn estimate_view_hinted(
+    service: &dyn PoseService,
+    cfg: &PleuraConfig,
+    model: Option<&str>,
+    (hint, w1): (PersonHint, Option<String>),
+    color: &ColorImage,
+) -> (Result<PoseResult, PoseError>, Option<String>) {
     let (hint, w2) = detect(service, cfg, color, hint);
     let warning = match (w1, w2) {
         (Some(a), Some(b)) => Some(format!("{a}; {b}")),
@@ -149,8 +159,37 @@ pub fn keypoints_from_model(
 ) -> Vec<String> {
     let name = model.unwrap_or(&cfg.pose.model).to_owned();
     let mut warnings = Vec::new();
-    for (view, sv) in capture.views.iter().zip(scene.views.iter_mut()) {
-        let (r, w) = estimate_view(service, cfg, Some(&name), sv, &view.color);
+    // The views' depth hints are independent: made in parallel (a scoped
+    // thread per view after the first), then the model runs view by view
+    // on its worker.
+    let hints: Vec<(PersonHint, Option<String>)> = std::thread::scope(|s| {
+        let others = scene.views.get(1..).unwrap_or_default();
+        let rest: Vec<_> = others
+            .iter()
+            .map(|v| s.spawn(move || view_hint(cfg, v)))
+            .collect();
+        let mut hints: Vec<_> = scene
+            .views
+            .first()
+            .map(|v| view_hint(cfg, v))
+            .into_iter()
+            .collect();
+        for (h, v) in rest.into_iter().zip(others) {
+            // A panic in the hint is the depth code's bug: the whole image then.
+            hints.push(h.join().unwrap_or_else(|_| {
+                (
+                    PersonHint::default(),
+                    Some(format!(
+                        "{}: person region from depth failed; using the whole image",
+                        v.name
+                    )),
+                )
+            }));
+        }
+        hints
+    });
+    for ((view, sv), hint) in capture.views.iter().zip(scene.views.iter_mut()).zip(hints) {
+        let (r, w) = estimate_view_hinted(service, cfg, Some(&name), hint, &view.color);
         warnings.extend(w);
         match r {
             Ok(r) => sv.keypoints = Some(crate::pose::to_keypoints(&r.keypoints)),

@@ -843,3 +843,103 @@ fn a_seeded_soak_of_malformed_lines_from_several_clients_moves_nothing() {
         "something moved"
     );
 }
+
+/// The component named `name` in a status reply.
+fn component(status: &Value, name: &str) -> Value {
+    status["components"]
+        .as_array()
+        .and_then(|a| a.iter().find(|c| c["name"] == name))
+        .unwrap_or_else(|| panic!("{name} in {status}"))
+        .clone()
+}
+
+#[test]
+fn a_failed_camera_task_is_restarted_with_backoff_reported_and_recovers() {
+    let d = Daemon::start(
+        "camera-restart",
+        &[(
+            "daemon",
+            "restart_backoff_s = 0.2\nrestart_backoff_max_s = 1.0\ncapture_timeout_s = 2.0",
+        )],
+    );
+    let mut c = d.client();
+    let s = c.ask(json!({"cmd": "status"}));
+    for cam in ["camera cam0", "camera cam1"] {
+        let k = component(&s, cam);
+        assert_eq!(k["state"], "active", "{k}");
+        assert_eq!(k["restarts"], 0, "{k}");
+    }
+    // Streaming at camera_fps (30): frames delivered, the unread ones
+    // replaced in the slot and counted as dropped.
+    std::thread::sleep(Duration::from_millis(500));
+    let k = component(&c.ask(json!({"cmd": "status"})), "camera cam0");
+    assert!(k["delivered"].as_u64().expect("n") >= 10, "{k}");
+    assert!(k["dropped"].as_u64().expect("n") >= 5, "{k}");
+    // cam1's depth file vanishes: the task fails, says why, backs off, retries.
+    let depth = d.dir.join("camera/cam1_depth.png");
+    let saved = std::fs::read(&depth).expect("depth");
+    std::fs::remove_file(&depth).expect("the camera goes");
+    let e = c.until(10.0, |e| {
+        e["event"] == "component" && e["component"] == "camera cam1" && e["state"] == "recovering"
+    });
+    assert!(
+        e["error"]
+            .as_str()
+            .expect("error")
+            .contains("cam1_depth.png"),
+        "{e}"
+    );
+    assert!(e["retry_in_s"].as_f64().expect("s") > 0.0, "{e}");
+    // Retried with back-off (0.2 s, then 0.4, 0.8, 1.0): more restarts.
+    c.until(10.0, |e| {
+        e["event"] == "component"
+            && e["component"] == "camera cam1"
+            && e["state"] == "recovering"
+            && e["restarts"].as_u64() >= Some(3)
+    });
+    let s = c.ask(json!({"cmd": "status"}));
+    assert_eq!(component(&s, "camera cam0")["state"], "active", "{s}");
+    assert_eq!(
+        s["state"], "Idle",
+        "a camera recovering is not a session fault"
+    );
+    // Meanwhile a localization is refused, naming the camera and the cause.
+    let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+    assert_eq!(r["error"]["kind"], "capture_failed", "{r}");
+    let m = r["error"]["message"].as_str().expect("message");
+    assert!(
+        m.contains("camera cam1") && m.contains("cam1_depth.png"),
+        "{r}"
+    );
+    // The file is back: the task recovers by itself, and localizing works.
+    std::fs::write(&depth, saved).expect("back");
+    c.until(10.0, |e| {
+        e["event"] == "component" && e["component"] == "camera cam1" && e["state"] == "active"
+    });
+    c.localize();
+    let k = component(&c.ask(json!({"cmd": "status"})), "camera cam1");
+    assert!(k["restarts"].as_u64().expect("n") >= 3, "{k}");
+    assert!(
+        k["last_error"]
+            .as_str()
+            .expect("kept")
+            .contains("cam1_depth.png"),
+        "{k}"
+    );
+    // Journaled.
+    let db = d.dir.join("journal.sqlite3");
+    let out = pleura(&[
+        "journal",
+        "--journal",
+        db.to_str().expect("utf-8"),
+        "show",
+        "1",
+        "--kind",
+        "component",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("recovering") && text.contains("cam1_depth.png"),
+        "{text}"
+    );
+}

@@ -20,7 +20,7 @@ pub use format::{
 };
 pub use frame::{ColorImage, DepthImage};
 pub use replay::{
-    keypoints_file_name, read_capture, read_keypoints_named, write_capture, write_keypoints_named,
-    Capture, View,
+    keypoints_file_name, read_capture, read_keypoints_named, write_capture,
+    write_capture_compressed, write_keypoints_named, Capture, PngCompression, View,
 };
 pub use source::{ReplaySource, RgbdSource, SourceState};

@@ -169,21 +169,60 @@ fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<(), Capture
     std::fs::write(path, text + "\n").map_err(|e| write_err(path, e))
 }
 
+/// How hard PNG files are compressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PngCompression {
+    /// The encoder's default (smaller files).
+    Default,
+    /// Fast: for a recorder that must keep up (the daemon's journal).
+    Fast,
+}
+
+fn png_encoder<W: std::io::Write>(w: W, c: PngCompression) -> image::codecs::png::PngEncoder<W> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    match c {
+        PngCompression::Default => PngEncoder::new(w),
+        PngCompression::Fast => {
+            PngEncoder::new_with_quality(w, CompressionType::Fast, FilterType::Adaptive)
+        }
+    }
+}
+
 /// Encode an RGB image as PNG bytes.
 pub fn encode_png_rgb(img: &ColorImage) -> Result<Vec<u8>, image::ImageError> {
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut out).write_image(
+    encode_png(
         &img.rgb,
         img.width,
         img.height,
         image::ExtendedColorType::Rgb8,
-    )?;
+        PngCompression::Default,
+    )
+}
+
+fn encode_png(
+    bytes: &[u8],
+    width: u32,
+    height: u32,
+    kind: image::ExtendedColorType,
+    c: PngCompression,
+) -> Result<Vec<u8>, image::ImageError> {
+    let mut out = Vec::new();
+    png_encoder(&mut out, c).write_image(bytes, width, height, kind)?;
     Ok(out)
 }
 
 /// Write a capture folder. Colour files are written as PNG whatever their
 /// name's extension says, unless the name ends in `.jpg`/`.jpeg`.
 pub fn write_capture(dir: &Path, capture: &Capture) -> Result<(), CaptureError> {
+    write_capture_compressed(dir, capture, PngCompression::Default)
+}
+
+/// [`write_capture`] with the PNG files compressed as `c` says.
+pub fn write_capture_compressed(
+    dir: &Path,
+    capture: &Capture,
+    c: PngCompression,
+) -> Result<(), CaptureError> {
     std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
     write_json(&dir.join("capture.json"), &capture.meta)?;
     for view in &capture.views {
@@ -202,18 +241,39 @@ pub fn write_capture(dir: &Path, capture: &Capture) -> Result<(), CaptureError> 
             buf.save_with_format(&cpath, image::ImageFormat::Jpeg)
                 .map_err(|e| write_err(&cpath, e))?;
         } else {
-            let bytes = encode_png_rgb(&view.color).map_err(|e| write_err(&cpath, e))?;
+            let bytes = encode_png(
+                &view.color.rgb,
+                view.color.width,
+                view.color.height,
+                image::ExtendedColorType::Rgb8,
+                c,
+            )
+            .map_err(|e| write_err(&cpath, e))?;
             std::fs::write(&cpath, bytes).map_err(|e| write_err(&cpath, e))?;
         }
         let dpath = dir.join(&view.meta.depth);
-        let buf = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+        if view.depth.raw.len() != view.depth.width as usize * view.depth.height as usize {
+            return Err(write_err(
+                &dpath,
+                "depth buffer size does not match its dimensions",
+            ));
+        }
+        // The encoder takes 16-bit samples in native byte order.
+        let ne: Vec<u8> = view
+            .depth
+            .raw
+            .iter()
+            .flat_map(|v| v.to_ne_bytes())
+            .collect();
+        let bytes = encode_png(
+            &ne,
             view.depth.width,
             view.depth.height,
-            view.depth.raw.clone(),
+            image::ExtendedColorType::L16,
+            c,
         )
-        .ok_or_else(|| write_err(&dpath, "depth buffer size does not match its dimensions"))?;
-        buf.save_with_format(&dpath, image::ImageFormat::Png)
-            .map_err(|e| write_err(&dpath, e))?;
+        .map_err(|e| write_err(&dpath, e))?;
+        std::fs::write(&dpath, bytes).map_err(|e| write_err(&dpath, e))?;
     }
     if let Some(kp) = &capture.keypoints {
         write_json(&dir.join("keypoints.json"), kp)?;

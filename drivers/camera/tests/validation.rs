@@ -398,3 +398,29 @@ fn special_files_oversized_files_and_truncated_images_are_refused_naming_the_fil
     std::fs::write(d.join("cam0_color.png"), &jpg).expect("write");
     read_capture(&d).expect("a whole JPEG reads");
 }
+
+#[test]
+fn both_compressions_round_trip_every_sample_exactly() {
+    for (name, c) in [
+        ("png-default", pleura_camera::PngCompression::Default),
+        ("png-fast", pleura_camera::PngCompression::Fast),
+    ] {
+        let mut cap = capture();
+        for (i, v) in cap.views.iter_mut().enumerate() {
+            for (j, d) in v.depth.raw.iter_mut().enumerate() {
+                // Both bytes vary: a swapped byte order would show.
+                *d = (j as u16 * 1031 + i as u16 * 7) | 0x0100;
+            }
+            for (j, p) in v.color.rgb.iter_mut().enumerate() {
+                *p = (j * 37 % 251) as u8;
+            }
+        }
+        let d = tmp(name);
+        pleura_camera::write_capture_compressed(&d, &cap, c).expect("writes");
+        let back = read_capture(&d).expect("reads");
+        for (a, b) in cap.views.iter().zip(&back.views) {
+            assert_eq!(a.depth.raw, b.depth.raw, "{name}");
+            assert_eq!(a.color.rgb, b.color.rgb, "{name}");
+        }
+    }
+}

@@ -1,7 +1,7 @@
 //! The cell's blocking work, run on tokio's blocking pool one job at a
-//! time: taking a capture (replay: the configured folder, read afresh each
-//! time, stamped with the time it was taken), pose + targets through the
-//! shared pipeline, and the patient check before an approach.
+//! time: taking a capture (the camera tasks' first frames after the
+//! request, cameras.rs), pose + targets through the shared pipeline, and
+//! the patient check before an approach.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -21,8 +21,10 @@ pub struct Taken {
     pub capture: Capture,
     /// Wall time it was taken (s since the Unix epoch).
     pub at_s: f64,
-    /// How long reading the frames took (ms).
+    /// How long taking the frames took (ms).
     pub read_ms: f64,
+    /// The spread of the cameras' frame times (ms).
+    pub skew_ms: f64,
 }
 
 /// A finished localization: the record the session moves on, the scene
@@ -33,6 +35,8 @@ pub struct Done {
     pub localized: Localized,
     /// Where its frames were written (`pleura-capture/1`), if they were.
     pub capture_dir: Option<String>,
+    /// The spread of the cameras' frame times (ms).
+    pub camera_skew_ms: f64,
 }
 
 /// The neighbourhood of a target the patient check compares (m).
@@ -43,6 +47,8 @@ pub struct Cell {
     pub cfg: PleuraConfig,
     pub opts: LocalizeOptions,
     pub pose: Option<Arc<dyn PoseService>>,
+    /// The capture tasks.
+    pub cameras: super::cameras::Cameras,
     /// Where localizations' frames are written (`None`: not written).
     pub captures: Option<PathBuf>,
 }
@@ -55,33 +61,17 @@ pub fn now_s() -> f64 {
 }
 
 impl Cell {
-    fn source(&self, posture: Posture) -> Result<PathBuf, String> {
-        let s = match posture {
-            Posture::Front => &self.cfg.daemon.replay_front,
-            Posture::Side => &self.cfg.daemon.replay_side,
-        };
-        if s.is_empty() {
-            return Err(format!(
-                "no camera source for the {posture:?} posture ([daemon] replay_{} is empty)",
-                match posture {
-                    Posture::Front => "front",
-                    Posture::Side => "side",
-                }
-            ));
-        }
-        Ok(PathBuf::from(s))
-    }
-
-    /// Take both views (replay: read the folder now).
+    /// Take both views: each camera task's first frame after now.
     pub fn capture(&self, posture: Posture) -> Result<Taken, String> {
-        let dir = self.source(posture)?;
-        let at_s = now_s();
         let t = std::time::Instant::now();
-        let capture = pleura_camera::read_capture(&dir).map_err(|e| format!("camera: {e}"))?;
+        // Inside the job's own timeout, so the camera's reason is the one told.
+        let wait = std::time::Duration::from_secs_f64(0.9 * self.cfg.daemon.capture_timeout_s);
+        let (capture, at_s, skew_ms) = self.cameras.capture(posture, wait)?;
         Ok(Taken {
             capture,
             at_s,
             read_ms: t.elapsed().as_secs_f64() * 1e3,
+            skew_ms,
         })
     }
 
@@ -117,17 +107,27 @@ impl Cell {
             .localization
             .timing_ms
             .insert("capture".to_owned(), taken.read_ms);
+        let t = std::time::Instant::now();
         let capture_dir = match &self.captures {
             None => None,
             Some(root) => {
                 let dir = root.join(&id);
                 let mut c = taken.capture.clone();
                 c.keypoints = Some(keypoints_file(&localized.scene));
-                pleura_camera::write_capture(&dir, &c)
-                    .map_err(|e| format!("journal: writing the frames: {e}"))?;
+                // Fast compression: the journal must keep up with the cell.
+                pleura_camera::write_capture_compressed(
+                    &dir,
+                    &c,
+                    pleura_camera::PngCompression::Fast,
+                )
+                .map_err(|e| format!("journal: writing the frames: {e}"))?;
                 Some(dir.to_string_lossy().into_owned())
             }
         };
+        localized
+            .localization
+            .timing_ms
+            .insert("journal_frames".to_owned(), t.elapsed().as_secs_f64() * 1e3);
         let targets = localized
             .localization
             .targets
@@ -144,6 +144,7 @@ impl Cell {
             scene: localized.scene.clone(),
             localized,
             capture_dir,
+            camera_skew_ms: taken.skew_ms,
         })
     }
 

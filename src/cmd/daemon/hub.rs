@@ -69,6 +69,8 @@ pub struct Hub {
     next_id: u64,
     pub exiting: bool,
     journal: Journal,
+    /// The supervised components (cameras, pose).
+    registry: super::components::Registry,
     /// The motion thread's last heartbeat.
     motion_cycles: u64,
     motion_phase: pleura::motion::events::Phase,
@@ -91,6 +93,7 @@ impl Hub {
         events: broadcast::Sender<String>,
         tx: mpsc::Sender<Msg>,
         journal: Journal,
+        registry: super::components::Registry,
     ) -> Self {
         Self {
             session,
@@ -104,6 +107,7 @@ impl Hub {
             next_id: 0,
             exiting: false,
             journal,
+            registry,
             motion_cycles: 0,
             motion_phase: pleura::motion::events::Phase::Idle,
         }
@@ -281,7 +285,23 @@ impl Hub {
         v["motion_cycles"] = json!(self.motion_cycles.max(self.motion.cycles()));
         v["motion_phase"] = json!(self.motion_phase);
         v["shutting_down"] = json!(self.session.shutting_down());
+        v["components"] = json!(self.registry.snapshots());
         v
+    }
+
+    /// A component's lifecycle changed: an event (journaled). A camera
+    /// or the pose worker recovering is reported, not a fault: the
+    /// session refuses what needs it, typed, while it recovers.
+    pub fn component(&self, c: &super::components::Change, lost: u64) {
+        self.emit(&json!({
+            "event": "component",
+            "component": c.name,
+            "state": c.state,
+            "error": c.error,
+            "restarts": c.restarts,
+            "retry_in_s": c.retry_in_s,
+            "changes_lost": lost,
+        }));
     }
 
     /// One request from a client.
@@ -398,6 +418,7 @@ impl Hub {
                                 "localization_id": done.record.id,
                                 "captured_at_s": done.record.captured_at_s,
                                 "capture": done.capture_dir,
+                                "camera_skew_ms": done.camera_skew_ms,
                                 "keypoints": loc.keypoints,
                                 "targets": loc.targets,
                                 "warnings": loc.warnings,
@@ -408,6 +429,7 @@ impl Hub {
                             "localization_id": done.record.id,
                             "captured_at_s": done.record.captured_at_s,
                             "capture": done.capture_dir,
+                            "camera_skew_ms": done.camera_skew_ms,
                             "targets": loc.targets,
                             "warnings": loc.warnings,
                             "timing_ms": loc.timing_ms,

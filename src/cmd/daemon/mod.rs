@@ -8,11 +8,15 @@
 //! command: motion is refused from then on, the arm is stopped and brought
 //! to rest, and the process exits within `[daemon] shutdown_grace_s`.
 
+mod cameras;
 mod cell;
+mod components;
 mod hub;
 pub mod journal;
 mod motion;
 mod notify;
+#[cfg_attr(not(feature = "onnx"), allow(dead_code))]
+mod pose;
 mod server;
 
 use std::sync::Arc;
@@ -42,6 +46,11 @@ const HUB_QUEUE: usize = 64;
 const MOTION_QUEUE: usize = 1024;
 /// Events awaiting each client's writer.
 const EVENT_QUEUE: usize = 1024;
+/// Component lifecycle changes awaiting the session task (full: dropped
+/// and counted; `status` always shows the current state).
+const COMPONENT_QUEUE: usize = 256;
+/// The health monitor's period.
+const HEALTH_EVERY: Duration = Duration::from_secs(1);
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let mut cfg = cfg.clone();
@@ -72,9 +81,33 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         .listen_addr()
         .map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
     let notifier = notify::Notifier::from_env();
-    // Loading a pose model (and, next, the cameras) may take a while.
-    notifier.send("EXTEND_TIMEOUT_USEC=60000000\nSTATUS=starting: pose worker, arm, journal");
-    let pose = start_pose(&cfg)?;
+    // Loading a pose model, starting the cameras and the arm may take a while.
+    notifier
+        .send("EXTEND_TIMEOUT_USEC=60000000\nSTATUS=starting: cameras, pose worker, arm, journal");
+    let (changes_tx, mut changes_rx) = mpsc::channel(COMPONENT_QUEUE);
+    let lost_changes = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let registry = components::Registry::default();
+    let backoff = components::Backoff::new(
+        Duration::from_secs_f64(cfg.daemon.restart_backoff_s),
+        Duration::from_secs_f64(cfg.daemon.restart_backoff_max_s),
+    );
+    let source = |s: &str| (!s.is_empty()).then(|| std::path::PathBuf::from(s));
+    let cameras = cameras::Cameras::start(
+        cameras::Sources {
+            front: source(&cfg.daemon.replay_front),
+            side: source(&cfg.daemon.replay_side),
+        },
+        cameras::Timing {
+            period: Duration::from_secs_f64(1.0 / cfg.daemon.camera_fps),
+            backoff_initial: Duration::from_secs_f64(cfg.daemon.restart_backoff_s),
+            backoff_max: Duration::from_secs_f64(cfg.daemon.restart_backoff_max_s),
+        },
+        &registry,
+        &changes_tx,
+        &lost_changes,
+    )
+    .map_err(|e| Failure::config(anyhow::anyhow!("[daemon] replay: {e}")))?;
+    let pose = start_pose(&cfg, &registry, &changes_tx, &lost_changes, backoff)?;
     let driver =
         motion::driver(&cfg).map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
     let arm = driver.describe();
@@ -114,19 +147,34 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             "replay_side": cfg.daemon.replay_side,
         }),
     );
+    // Ready once the cameras stream (or, degraded, after the capture
+    // timeout: they go on recovering).
+    let cameras_up = {
+        let wait = Duration::from_secs_f64(cfg.daemon.capture_timeout_s);
+        let c = cameras;
+        tokio::task::spawn_blocking(move || {
+            let up = c.wait_active(wait);
+            (c, up)
+        })
+        .await
+        .map_err(|e| Failure::other(anyhow::anyhow!(e)))?
+    };
+    let (cameras, _) = cameras_up;
     let cell = Arc::new(cell::Cell {
         cfg: cfg.clone(),
         opts,
-        pose,
+        pose: pose.clone().map(|p| p as Arc<dyn pleura_pose::PoseService>),
+        cameras,
         captures: cfg.journal.write_captures.then(|| journal.captures.clone()),
     });
     let mut hub = hub::Hub::new(
         Session::new(limits),
-        cell,
+        cell.clone(),
         motion,
         events.clone(),
         hub_tx.clone(),
         journal,
+        registry.clone(),
     );
     // The server's STOP fast path: the flag the motion loop reads first
     // every cycle, set directly (no queue, no hop through the session).
@@ -141,14 +189,20 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     let server = tokio::spawn(server::serve(listener, shared));
     println!("pleura daemon: listening on {local}");
     tracing::info!(%local, "pleura daemon ready");
-    notifier.send(&format!("READY=1\nSTATUS={}", readiness(&cfg, &local, arm)));
+    notifier.send(&format!(
+        "READY=1\nSTATUS={}",
+        readiness(&cfg, &local, arm, &registry)
+    ));
     // WATCHDOG=1 at half the period, and only while every component's
     // heartbeat is fresh: the motion loop has cycled since the last ping,
-    // the journal's writer runs (the session task is the one pinging).
+    // the journal's writer runs, every camera task and the pose worker's
+    // supervisor have run their loops (the session task is the one
+    // pinging; the health monitor below keeps the pose beat honest).
     let ping_every = notifier
         .watchdog
         .map_or(Duration::from_secs(3600), |w| w / 2);
     let mut ping = tokio::time::interval(ping_every);
+    let mut health = tokio::time::interval(HEALTH_EVERY);
     let mut last_cycles = hub.motion().cycles();
     let mut sigterm = signal(tokio::signal::unix::SignalKind::terminate())?;
     let mut sigint = signal(tokio::signal::unix::SignalKind::interrupt())?;
@@ -158,12 +212,19 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             Some(m) = hub_rx.recv() => hub.result(m),
             _ = sigterm.recv() => shutdown_request(&mut hub, "SIGTERM"),
             _ = sigint.recv() => shutdown_request(&mut hub, "SIGINT"),
+            Some(c) = changes_rx.recv() => hub.component(&c, lost_changes.load(std::sync::atomic::Ordering::Relaxed)),
+            _ = health.tick() => {
+                if let Some(p) = &pose {
+                    p.check();
+                }
+            }
             _ = ping.tick(), if notifier.watchdog.is_some() => {
                 let cycles = hub.motion().cycles();
-                if cycles > last_cycles && hub.journal().alive() {
+                let fresh = registry.heartbeats_fresh(ping_every.max(HEALTH_EVERY * 2));
+                if cycles > last_cycles && hub.journal().alive() && fresh.is_ok() {
                     notifier.send("WATCHDOG=1");
                 } else {
-                    tracing::error!(cycles, "a component's heartbeat is stale: the service watchdog is not fed");
+                    tracing::error!(cycles, stale = ?fresh.err(), "a component's heartbeat is stale: the service watchdog is not fed");
                 }
                 last_cycles = cycles;
             }
@@ -193,6 +254,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     tokio::time::sleep(Duration::from_millis(50)).await;
     server.abort();
     let (motion, journal) = hub.into_parts();
+    cell.cameras.shutdown();
     journal.close(cell::now_s());
     if rested {
         motion.join();
@@ -208,8 +270,14 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
 
 /// What `STATUS=` says once ready: where it listens, and what runs
 /// degraded.
-fn readiness(cfg: &PleuraConfig, local: &std::net::SocketAddr, arm: &str) -> String {
-    let mut degraded = Vec::new();
+fn readiness(
+    cfg: &PleuraConfig,
+    local: &std::net::SocketAddr,
+    arm: &str,
+    registry: &components::Registry,
+) -> String {
+    let not_up = registry.degraded();
+    let mut degraded: Vec<&str> = not_up.iter().map(String::as_str).collect();
     if cfg.daemon.replay_front.is_empty() {
         degraded.push("no camera source for the front posture");
     }
@@ -247,17 +315,54 @@ fn signal(kind: tokio::signal::unix::SignalKind) -> Result<tokio::signal::unix::
         .map_err(|e| Failure::other(anyhow::anyhow!("signal handler: {e}")))
 }
 
+type Pose = Option<Arc<pose::SupervisedPose>>;
+
 #[cfg(feature = "onnx")]
-fn start_pose(cfg: &PleuraConfig) -> Result<Option<Arc<dyn pleura_pose::PoseService>>, Failure> {
+fn start_pose(
+    cfg: &PleuraConfig,
+    registry: &components::Registry,
+    changes: &mpsc::Sender<components::Change>,
+    lost: &Arc<std::sync::atomic::AtomicU64>,
+    backoff: components::Backoff,
+) -> Result<Pose, Failure> {
     if cfg.daemon.keypoints != pleura::config::KeypointSourceConfig::Model {
         return Ok(None);
     }
-    let w = super::pose::start_worker(cfg, std::slice::from_ref(&cfg.pose.model))?;
-    Ok(Some(Arc::new(w)))
+    // A model that cannot load at start is the configuration's fault: exit 64.
+    let first = super::pose::start_worker(cfg, std::slice::from_ref(&cfg.pose.model))?;
+    let status = Arc::new(components::Status::new(
+        "pose",
+        changes.clone(),
+        lost.clone(),
+    ));
+    registry.add(status.clone());
+    let first = std::sync::Mutex::new(Some(first));
+    let c = cfg.clone();
+    let factory: pose::Factory = Box::new(move || {
+        if let Some(w) = first
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take()
+        {
+            return Ok(Box::new(w) as Box<dyn pleura_pose::PoseService>);
+        }
+        super::pose::start_worker(&c, std::slice::from_ref(&c.pose.model))
+            .map(|w| Box::new(w) as Box<dyn pleura_pose::PoseService>)
+            .map_err(|e| e.error.to_string())
+    });
+    Ok(Some(Arc::new(pose::SupervisedPose::start(
+        factory, status, backoff,
+    ))))
 }
 
 #[cfg(not(feature = "onnx"))]
-fn start_pose(cfg: &PleuraConfig) -> Result<Option<Arc<dyn pleura_pose::PoseService>>, Failure> {
+fn start_pose(
+    cfg: &PleuraConfig,
+    _: &components::Registry,
+    _: &mpsc::Sender<components::Change>,
+    _: &Arc<std::sync::atomic::AtomicU64>,
+    _: components::Backoff,
+) -> Result<Pose, Failure> {
     if cfg.daemon.keypoints == pleura::config::KeypointSourceConfig::Model {
         return Err(Failure::config(anyhow::anyhow!(
             "[daemon] keypoints = \"model\" needs pleura built with the `onnx` feature"
