@@ -419,6 +419,10 @@ pub struct JournalConfig {
     /// Write each localization's frames (a recorded session then replays
     /// through `pleura localize` unchanged).
     pub write_captures: bool,
+    /// The database may grow to this size (MiB); past it every write fails
+    /// and the daemon stops the arm and refuses requests (frames, written
+    /// beside it, are not counted).
+    pub max_size_mb: f64,
 }
 
 impl Default for JournalConfig {
@@ -426,6 +430,7 @@ impl Default for JournalConfig {
         Self {
             path: "pleura-journal.sqlite3".into(),
             write_captures: true,
+            max_size_mb: 4096.0,
         }
     }
 }
@@ -434,6 +439,12 @@ impl JournalConfig {
     pub fn validate(&self) -> Result<(), String> {
         if self.path.trim().is_empty() {
             return Err("path must not be empty".into());
+        }
+        if !(0.01..=1_048_576.0).contains(&self.max_size_mb) {
+            return Err(format!(
+                "max_size_mb = {} not in [0.01, 1048576]",
+                self.max_size_mb
+            ));
         }
         Ok(())
     }

@@ -943,3 +943,65 @@ fn a_failed_camera_task_is_restarted_with_backoff_reported_and_recovers() {
         "{text}"
     );
 }
+
+#[test]
+fn a_journal_that_cannot_be_written_stops_the_arm_and_refuses_all_but_stop() {
+    // A journal bounded to a few pages fills within a cycle or two.
+    let d = Daemon::start("journal-full", &[("journal", "max_size_mb = 0.06")]);
+    let mut c = d.client();
+    let is_fault = |e: &Value| {
+        e["event"] == "fault"
+            && e["reason"]
+                .as_str()
+                .is_some_and(|r| r.contains("journal cannot be written"))
+    };
+    let mut failed = false;
+    for _ in 0..20 {
+        let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+        if r["ok"] != true {
+            assert_eq!(r["error"]["kind"], "journal_unavailable", "{r}");
+            failed = true;
+            break;
+        }
+        let id = r["localization_id"].as_str().expect("id").to_owned();
+        let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+        if r["ok"] != true {
+            assert_eq!(r["error"]["kind"], "journal_unavailable", "{r}");
+            failed = true;
+            break;
+        }
+        // The move ends on its own or by the journal's failure.
+        c.until(60.0, |e| e["event"] == "finished" || is_fault(e));
+        if c.log.iter().any(is_fault) {
+            failed = true;
+            break;
+        }
+        c.until(5.0, |e| e["event"] == "state" && e["state"] == "Localized");
+    }
+    assert!(failed, "the journal never filled");
+    // The failure is seen within the health monitor's second: a fault, the
+    // arm brought to rest.
+    c.until(5.0, is_fault);
+    let t = Instant::now();
+    loop {
+        let s = c.ask(json!({"cmd": "status"}));
+        if s["state"] == "Faulted"
+            && ["idle", "faulted"].contains(&s["motion_phase"].as_str().unwrap_or(""))
+        {
+            break;
+        }
+        assert!(t.elapsed() < Duration::from_secs(20), "{s}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    for cmd in [
+        json!({"cmd": "localize", "posture": "front"}),
+        json!({"cmd": "move", "target": "T1", "localization_id": "L1"}),
+        json!({"cmd": "clear_fault"}),
+    ] {
+        let r = c.ask(cmd.clone());
+        assert_eq!(r["error"]["kind"], "journal_unavailable", "{cmd}: {r}");
+    }
+    // STOP is always accepted.
+    let r = c.ask(json!({"cmd": "stop"}));
+    assert_ne!(r["error"]["kind"], "journal_unavailable", "{r}");
+}

@@ -71,6 +71,8 @@ pub struct Hub {
     journal: Journal,
     /// The supervised components (cameras, pose).
     registry: super::components::Registry,
+    /// A journal failure was acted on.
+    journal_failed: bool,
     /// The motion thread's last heartbeat.
     motion_cycles: u64,
     motion_phase: pleura::motion::events::Phase,
@@ -108,6 +110,7 @@ impl Hub {
             exiting: false,
             journal,
             registry,
+            journal_failed: false,
             motion_cycles: 0,
             motion_phase: pleura::motion::events::Phase::Idle,
         }
@@ -318,6 +321,15 @@ impl Hub {
             return;
         };
         let stop = req == Request::Stop;
+        if !stop {
+            if let Some(e) = self.journal.failed() {
+                let _ = slot.0.send(error(
+                    "journal_unavailable",
+                    &format!("the journal cannot be written ({e}): nothing is done that could not be recorded"),
+                ));
+                return;
+            }
+        }
         if !stop && !self.journal.has_room() {
             let _ = slot.0.send(error(
                 "journal_unavailable",
@@ -455,8 +467,27 @@ impl Hub {
         }
     }
 
+    /// A journal that cannot be written stops the arm (it would move
+    /// unrecorded) and faults the session, once; requests are refused
+    /// meanwhile (`request`).
+    pub fn check_journal(&mut self) {
+        if self.journal_failed {
+            return;
+        }
+        let Some(e) = self.journal.failed() else {
+            return;
+        };
+        self.journal_failed = true;
+        tracing::error!("the journal cannot be written ({e}): stopping the arm");
+        self.motion.stop();
+        let why = format!("the journal cannot be written: {e}");
+        self.emit(&json!({"event": "fault", "reason": why}));
+        let _ = self.feed(Input::Fault(why));
+    }
+
     /// A message of the motion thread.
     pub fn motion_msg(&mut self, m: MotionMsg) {
+        self.check_journal();
         match m {
             MotionMsg::Begun { target } => {
                 if let Some(slot) = self.pending.motion.take() {

@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use rusqlite::{params, Connection};
@@ -65,6 +65,9 @@ pub struct Journal {
     pub interrupted: Vec<i64>,
     /// Where localizations' frames are written (`pleura-capture/1`).
     pub captures: PathBuf,
+    /// Why a write failed (the journal is then refused to every request
+    /// but STOP, and the arm is stopped: hub.rs).
+    failed: Arc<Mutex<Option<String>>>,
 }
 
 /// Open (or create) the database and its schema, in WAL mode with full
@@ -94,8 +97,19 @@ pub fn connect(path: &Path) -> Result<Connection, String> {
 impl Journal {
     /// Open the journal at `path`, mark sessions left open as interrupted,
     /// and begin a new session.
-    pub fn open(path: &Path, now_s: f64) -> Result<Self, String> {
+    pub fn open(path: &Path, now_s: f64, max_size_mb: f64) -> Result<Self, String> {
         let mut c = connect(path)?;
+        // Bounded: past this size every write fails (SQLITE_FULL), which the
+        // daemon treats as a journal failure.
+        let page: f64 = c
+            .query_row("PRAGMA page_size", [], |r| r.get(0))
+            .map_err(|e| e.to_string())?;
+        let pages = (max_size_mb * 1_048_576.0 / page).ceil().max(1.0) as u64;
+        let _: i64 = c
+            .query_row(&format!("PRAGMA max_page_count = {pages}"), [], |r| {
+                r.get(0)
+            })
+            .map_err(|e| format!("{}: max_page_count: {e}", path.display()))?;
         let tx_ = c.transaction().map_err(|e| e.to_string())?;
         let interrupted: Vec<i64> = {
             let mut q = tx_
@@ -120,9 +134,11 @@ impl Journal {
         let (tx, rx) = sync_channel(QUEUE);
         let waiting = Arc::new(AtomicUsize::new(0));
         let w2 = waiting.clone();
+        let failed = Arc::new(Mutex::new(None));
+        let f2 = failed.clone();
         let join = std::thread::Builder::new()
             .name("pleura-journal".into())
-            .spawn(move || write(c, session, &rx, &w2))
+            .spawn(move || write(c, session, &rx, &w2, &f2))
             .map_err(|e| format!("cannot start the journal thread: {e}"))?;
         let mut captures = path.as_os_str().to_owned();
         captures.push(".captures");
@@ -133,7 +149,16 @@ impl Journal {
             session,
             interrupted,
             captures: PathBuf::from(captures),
+            failed,
         })
+    }
+
+    /// Why the journal could not be written, once it could not.
+    pub fn failed(&self) -> Option<String> {
+        self.failed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
     }
 
     /// The writer thread runs (its heartbeat for the service watchdog).
@@ -202,7 +227,13 @@ impl Journal {
     }
 }
 
-fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, waiting: &AtomicUsize) {
+fn write(
+    mut c: Connection,
+    session: i64,
+    rx: &Receiver<Job>,
+    waiting: &AtomicUsize,
+    failed: &Mutex<Option<String>>,
+) {
     let mut closed = None;
     while closed.is_none() {
         let Ok(first) = rx.recv() else { break };
@@ -214,25 +245,28 @@ fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, waiting: &AtomicUs
             }
         }
         let n = batch.len();
+        // Every reply is taken first: a failing insert still answers
+        // (journal_unavailable) for itself and the rest of the batch.
         let mut replies = Vec::new();
+        for job in &mut batch {
+            if let Job::Record { then, .. } = job {
+                replies.extend(then.take());
+            }
+        }
         let r = (|| -> rusqlite::Result<()> {
             let t = c.transaction()?;
             {
                 let mut ins = t.prepare_cached(
                     "INSERT INTO records (session, at_s, kind, body) VALUES (?1, ?2, ?3, ?4)",
                 )?;
-                for job in batch {
+                for job in &batch {
                     match job {
                         Job::Record {
-                            at_s,
-                            kind,
-                            body,
-                            then,
+                            at_s, kind, body, ..
                         } => {
                             ins.execute(params![session, at_s, kind, body])?;
-                            replies.extend(then);
                         }
-                        Job::Close(at) => closed = Some(at),
+                        Job::Close(at) => closed = Some(*at),
                     }
                 }
             }
@@ -253,6 +287,10 @@ fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, waiting: &AtomicUs
             }
             Err(e) => {
                 tracing::error!("journal write failed: {e}");
+                failed
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .get_or_insert_with(|| e.to_string());
                 for (reply, _) in replies {
                     let _ = reply.send(super::hub::error(
                         "journal_unavailable",

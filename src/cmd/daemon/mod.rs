@@ -127,8 +127,12 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         max_displacement_m: cfg.daemon.max_displacement_m,
     };
     let grace = Duration::from_secs_f64(cfg.daemon.shutdown_grace_s);
-    let journal = journal::Journal::open(std::path::Path::new(&cfg.journal.path), cell::now_s())
-        .map_err(|e| Failure::config(anyhow::anyhow!("[journal] {e}")))?;
+    let journal = journal::Journal::open(
+        std::path::Path::new(&cfg.journal.path),
+        cell::now_s(),
+        cfg.journal.max_size_mb,
+    )
+    .map_err(|e| Failure::config(anyhow::anyhow!("[journal] {e}")))?;
     for s in &journal.interrupted {
         tracing::warn!(
             session = s,
@@ -217,6 +221,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
                 if let Some(p) = &pose {
                     p.check();
                 }
+                hub.check_journal();
             }
             _ = ping.tick(), if notifier.watchdog.is_some() => {
                 let cycles = hub.motion().cycles();
