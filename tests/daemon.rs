@@ -157,6 +157,18 @@ impl Client {
         serde_json::from_str(l.trim()).unwrap_or_else(|e| panic!("{l:?}: {e}"))
     }
 
+    /// The next line that is not an event (events are logged).
+    fn reply(&mut self) -> Value {
+        loop {
+            let l = self.line();
+            if l.get("event").is_some() {
+                self.log.push(l);
+            } else {
+                return l;
+            }
+        }
+    }
+
     fn send_raw(&mut self, text: &str) {
         self.w.write_all(text.as_bytes()).expect("send");
         self.w.write_all(b"\n").expect("send");
@@ -484,7 +496,7 @@ fn abuse_of_the_protocol_gets_errors_and_never_the_session() {
     let mut c = d.client();
     // A line over the bound: refused, the connection stays.
     c.send_raw(&"x".repeat(70_000));
-    let l = c.line();
+    let l = c.reply();
     assert_eq!(l["error"]["kind"], "line_too_long", "{l}");
     for (bad, kind) in [
         ("{not json", "bad_request"),
@@ -492,7 +504,7 @@ fn abuse_of_the_protocol_gets_errors_and_never_the_session() {
         ("", "bad_request"),
     ] {
         c.send_raw(bad);
-        let l = c.line();
+        let l = c.reply();
         assert_eq!(l["error"]["kind"], kind, "{bad}: {l}");
     }
     assert_eq!(c.ask(json!({"cmd": "status"}))["state"], "Idle");
