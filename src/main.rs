@@ -81,13 +81,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("PLEURA_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .init();
+    cmd::logging::init();
     // A usage error (an unknown flag, a number out of range, NaN) is exit
     // 64 like a bad configuration; help and version are not errors.
     let cli = match Cli::try_parse() {

@@ -618,3 +618,58 @@ fn bench_daemon_times_the_daemon_against_the_in_process_pipeline() {
         assert!(s.contains(want), "{want}: {s}");
     }
 }
+
+#[test]
+fn the_log_speaks_journalds_stream_under_systemd_and_has_no_colour_on_a_file() {
+    use std::os::unix::fs::MetadataExt;
+    let dir = tmp("journal-stream");
+    let run = |name: &str, journal: bool| {
+        let path = dir.join(name);
+        let f = std::fs::File::create(&path).expect("stderr file");
+        let m = f.metadata().expect("meta");
+        let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
+        c.args(["localize".as_ref(), sim().as_os_str()])
+            .env_remove("PLEURA_LOG")
+            .env_remove("JOURNAL_STREAM")
+            .stdout(std::process::Stdio::null())
+            .stderr(f);
+        if journal {
+            // What systemd sets when stderr is the journal's stream.
+            c.env("JOURNAL_STREAM", format!("{}:{}", m.dev(), m.ino()));
+        }
+        let st = c.status().expect("runs");
+        assert_eq!(st.code(), Some(0));
+        std::fs::read_to_string(&path).expect("log")
+    };
+    // The replayed capture's posture is unknown: a warning is logged.
+    let plain = run("plain.log", false);
+    assert!(
+        plain.contains("WARN") && plain.contains("posture unknown"),
+        "{plain}"
+    );
+    assert!(
+        !plain.contains('\u{1b}'),
+        "colour codes on a file: {plain:?}"
+    );
+    let j = run("journal.log", true);
+    let line = j
+        .lines()
+        .find(|l| l.contains("posture unknown"))
+        .unwrap_or_else(|| panic!("{j}"));
+    assert!(line.starts_with("<4>pleura::cmd::localize: "), "{line:?}");
+    assert!(!j.contains('\u{1b}') && !j.contains("WARN"), "{j:?}");
+    // A JOURNAL_STREAM that is not stderr (inherited from elsewhere) is ignored.
+    let path = dir.join("other.log");
+    let f = std::fs::File::create(&path).expect("stderr file");
+    let st = Command::new(env!("CARGO_BIN_EXE_pleura"))
+        .args(["localize".as_ref(), sim().as_os_str()])
+        .env_remove("PLEURA_LOG")
+        .env("JOURNAL_STREAM", "1:1")
+        .stdout(std::process::Stdio::null())
+        .stderr(f)
+        .status()
+        .expect("runs");
+    assert_eq!(st.code(), Some(0));
+    let other = std::fs::read_to_string(&path).expect("log");
+    assert!(other.contains("WARN") && !other.starts_with('<'), "{other}");
+}

@@ -15,6 +15,7 @@ pub mod eval;
 pub mod fit;
 pub mod fixture;
 pub mod localize;
+pub mod logging;
 pub mod pool;
 #[cfg(feature = "onnx")]
 pub mod pose;
