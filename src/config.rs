@@ -199,6 +199,7 @@ impl CellConfig {
 pub struct MotionConfig {
     pub envelope: crate::motion::envelope::EnvelopeConfig,
     pub approach: crate::motion::plan::ApproachConfig,
+    pub park: crate::motion::plan::ParkConfig,
 }
 
 /// Which arm driver the daemon runs.
@@ -549,6 +550,10 @@ impl PleuraConfig {
             .approach
             .validate()
             .map_err(|e| format!("[motion.approach]: {e}"))?;
+        cfg.motion
+            .park
+            .validate()
+            .map_err(|e| format!("[motion.park]: {e}"))?;
         if cfg.motion.approach.contact_force_n > cfg.motion.envelope.max_contact_force_n {
             return Err(format!(
                 "[motion.approach] contact_force_n = {} exceeds [motion.envelope] max_contact_force_n = {}",

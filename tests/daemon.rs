@@ -545,7 +545,10 @@ fn sigterm_during_a_move_stops_the_arm_and_exits_cleanly() {
     let id = c.localize();
     let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
     assert_eq!(r["ok"], true, "{r}");
-    c.until(30.0, |e| e["event"] == "phase" && e["phase"] == "transit");
+    // In the contact search, far from the park pose: STOP, retract, park.
+    c.until(30.0, |e| {
+        e["event"] == "phase" && e["phase"] == "contact_search"
+    });
     let pid = d.child.id().to_string();
     assert!(Command::new("kill")
         .args(["-TERM", &pid])
@@ -565,6 +568,47 @@ fn sigterm_during_a_move_stops_the_arm_and_exits_cleanly() {
     assert!(
         status.success(),
         "exit {status:?}: the arm came to rest in the grace period"
+    );
+    // At rest, it was parked: [motion.park] pose, by validated moves,
+    // journaled.
+    let db = d.dir.join("journal.sqlite3");
+    let db = db.to_str().expect("utf-8");
+    let out = pleura(&["journal", "--journal", db, "show", "1", "--kind", "parked"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    let parked: Value = serde_json::from_str(
+        text.lines()
+            .next()
+            .unwrap_or_else(|| panic!("parked: {text}")),
+    )
+    .expect("json");
+    let body = if parked.get("body").is_some() {
+        &parked["body"]
+    } else {
+        &parked
+    };
+    assert_eq!(body["ok"], true, "{parked}");
+    let out = pleura(&["journal", "--journal", db, "show", "1", "--kind", "command"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last: Value = serde_json::from_str(
+        text.lines()
+            .rfind(|l| l.contains("\"linear\""))
+            .unwrap_or_else(|| panic!("{text}")),
+    )
+    .expect("json");
+    let last = if last.get("body").is_some() {
+        &last["body"]
+    } else {
+        &last
+    };
+    let p: Vec<f64> = last["pose"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{text}"))
+        .iter()
+        .map(|v| v.as_f64().expect("n"))
+        .collect();
+    assert!(
+        (p[0] - 0.3).abs() < 1e-9 && p[1].abs() < 1e-9 && (p[2] - 0.3).abs() < 1e-9,
+        "the last command goes to the park pose: {last}"
     );
 }
 

@@ -390,3 +390,82 @@ fn transit_legs(
     legs.push(leg("descent to the stand-off", &at, standoff, Some(*n))?);
     Ok(legs)
 }
+
+/// `[motion.park]`: where the arm rests when the daemon stops.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ParkConfig {
+    /// Park the arm at shutdown (from rest only; a faulted arm stays put).
+    pub enabled: bool,
+    /// The park pose, base frame `[x, y, z, rx, ry, rz]` (m, rotation vector).
+    pub pose: [f64; 6],
+}
+
+impl Default for ParkConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            pose: [0.3, 0.0, 0.3, std::f64::consts::PI, 0.0, 0.0],
+        }
+    }
+}
+
+impl ParkConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.pose.iter().all(|v| v.is_finite()) {
+            Ok(())
+        } else {
+            Err("pose must be 6 finite numbers".into())
+        }
+    }
+}
+
+/// The way to the park pose from `from`, validated: up to
+/// `max(arm z, park z)` (the arm's own orientation), across at that height
+/// (turning to the park orientation), down onto the park pose. Empty when
+/// the arm is already there (within 1 mm).
+pub fn plan_park(
+    from: &ToolPose,
+    park: &ToolPose,
+    env: &Envelope,
+    cfg: &ApproachConfig,
+) -> Result<Vec<ValidatedMove>, PlanError> {
+    let f = from.position_in_base;
+    let p = park.position_in_base;
+    let z = f.z.max(p.z);
+    let stops = [
+        ToolPose {
+            position_in_base: Point3::new(f.x, f.y, z),
+            base_from_tool: from.base_from_tool,
+        },
+        ToolPose {
+            position_in_base: Point3::new(p.x, p.y, z),
+            base_from_tool: park.base_from_tool,
+        },
+        *park,
+    ];
+    let mut legs = Vec::with_capacity(3);
+    let mut at = *from;
+    for (i, next) in stops.iter().enumerate() {
+        if (next.position_in_base - at.position_in_base).norm() < MIN_LEG_M {
+            continue;
+        }
+        let m = env
+            .validate_move(MoveRequest {
+                kind: MoveKind::Transit,
+                from: at,
+                target: *next,
+                speed_mps: env.speed_limit(MoveKind::Transit),
+                accel_mps2: cfg.transit_accel_mps2,
+                normal_in_base: None,
+            })
+            .map_err(|source| PlanError::Envelope {
+                target: "park".into(),
+                step: ["rise to park height", "transit to park", "descent to park"][i],
+                source,
+            })?;
+        legs.push(m);
+        at = *next;
+    }
+    Ok(legs)
+}

@@ -373,3 +373,34 @@ fn stale_future_and_degenerate_fixes_are_not_planned() {
         })
     ));
 }
+
+#[test]
+fn parking_rises_first_crosses_high_and_is_empty_when_there() {
+    use super::plan::plan_park;
+    let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
+    let cfg = ApproachConfig::default();
+    let down = Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
+    let park = pose(Point3::new(0.3, 0.0, 0.3), down);
+    // From a stand-off on the chest: straight up to the park height, across.
+    let legs =
+        plan_park(&pose(Point3::new(0.35, 0.1, 0.1), down), &park, &env, &cfg).expect("plan");
+    let ends: Vec<Point3<f64>> = legs.iter().map(|m| m.target().position_in_base).collect();
+    assert_eq!(ends.len(), 2, "{ends:?}");
+    assert!((ends[0] - Point3::new(0.35, 0.1, 0.3)).norm() < 1e-12);
+    assert!((ends[1] - park.position_in_base).norm() < 1e-12);
+    // From above: across at its own height, then down.
+    let legs =
+        plan_park(&pose(Point3::new(0.2, -0.1, 0.4), down), &park, &env, &cfg).expect("plan");
+    let ends: Vec<Point3<f64>> = legs.iter().map(|m| m.target().position_in_base).collect();
+    assert_eq!(ends.len(), 2, "{ends:?}");
+    assert!((ends[0] - Point3::new(0.3, 0.0, 0.4)).norm() < 1e-12);
+    assert!((ends[1] - park.position_in_base).norm() < 1e-12);
+    // There already: nothing to do.
+    assert!(plan_park(&park, &park, &env, &cfg)
+        .expect("plan")
+        .is_empty());
+    // A park pose outside the envelope is refused, named.
+    let far = pose(Point3::new(0.9, 0.0, 0.3), down);
+    let e = plan_park(&park, &far, &env, &cfg).expect_err("outside");
+    assert!(e.to_string().contains("park"), "{e}");
+}

@@ -519,6 +519,15 @@ impl Hub {
                     "pose": pose, "speed_mps": speed_mps}),
                 );
             }
+            MotionMsg::Parked(r) => {
+                let v = match r {
+                    Ok(()) => {
+                        json!({"event": "parked", "ok": true, "pose": self.cell.cfg.motion.park.pose})
+                    }
+                    Err(e) => json!({"event": "parked", "ok": false, "reason": e}),
+                };
+                self.emit(&v);
+            }
             MotionMsg::Alive { cycles, phase } => {
                 self.motion_cycles = cycles;
                 self.motion_phase = phase;

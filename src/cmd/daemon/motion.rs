@@ -14,15 +14,16 @@ use std::time::{Duration, Instant};
 
 use pleura::config::PleuraConfig;
 use pleura::motion::envelope::Envelope;
+use pleura::motion::envelope::ToolPose;
 use pleura::motion::events::{
     Command, Event, MotionError, Observation, OperatorInput, Phase, Step,
 };
 use pleura::motion::executor::Executor;
-use pleura::motion::plan::TargetFix;
+use pleura::motion::plan::{plan_park, ParkConfig, TargetFix};
 use pleura::motion::runner::apply;
 use pleura_robot::motion::ContactModel;
 use pleura_robot::sim::SimRobot;
-use pleura_robot::{Lifecycle, Robot};
+use pleura_robot::{Lifecycle, MotionStatus, Robot};
 use tokio::sync::mpsc;
 
 /// What the motion thread is asked.
@@ -68,6 +69,8 @@ pub enum MotionMsg {
         pose: Option<[f64; 6]>,
         speed_mps: Option<f64>,
     },
+    /// Parking at shutdown ended: `Ok` at the park pose, or why not.
+    Parked(Result<(), String>),
     /// The loop's heartbeat: cycles run so far.
     Alive {
         cycles: u64,
@@ -275,13 +278,14 @@ pub fn spawn(
         cfg.motion.approach,
         cfg.robot.checks.stop_decel_mps2,
     )?;
+    let park = cfg.motion.park;
     let (tx, rx) = sync_channel(QUEUE);
     let stop = Arc::new(AtomicBool::new(false));
     let cycles = Arc::new(AtomicU64::new(0));
     let (s2, c2) = (stop.clone(), cycles.clone());
     let join = std::thread::Builder::new()
         .name("pleura-motion".into())
-        .spawn(move || run(driver, exec, &rx, &s2, &c2, &events))
+        .spawn(move || run(driver, exec, park, &rx, &s2, &c2, &events))
         .map_err(|e| format!("cannot start the motion thread: {e}"))?;
     Ok(MotionHandle {
         tx,
@@ -355,6 +359,7 @@ fn commanded(c: &Command) -> MotionMsg {
 fn run(
     driver: Driver,
     exec: Executor,
+    park: ParkConfig,
     rx: &Receiver<MotionCmd>,
     stop: &AtomicBool,
     cycles: &AtomicU64,
@@ -398,8 +403,16 @@ fn run(
             Ok(MotionCmd::Shutdown) | Err(TryRecvError::Disconnected) => shutting_down = true,
             Err(TryRecvError::Empty) => {}
         }
-        // At rest (a latched fault is at rest too): the thread may end.
+        // At rest (a latched fault is at rest too): park (from rest
+        // only: a faulted arm is not moved), then the thread may end.
         if shutting_down && matches!(l.exec.phase(), Phase::Idle | Phase::Faulted) {
+            if l.exec.phase() == Phase::Idle && park.enabled {
+                let r = park_arm(&mut l, stop, &park);
+                if let Err(e) = &r {
+                    tracing::warn!("the arm was not parked: {e}");
+                }
+                l.emit(MotionMsg::Parked(r));
+            }
             l.driver.robot().shutdown();
             return;
         }
@@ -445,6 +458,71 @@ fn run(
             l.emit(MotionMsg::Alive { cycles: n, phase });
         }
     }
+}
+
+/// Drive the arm to the park pose, leg by leg (each validated by the
+/// envelope), watching every cycle: a STOP, a read that fails, a safety or
+/// program state that forbids motion, an unexpected status or an overrun
+/// stops the arm and ends the parking with the reason.
+fn park_arm(l: &mut Loop<'_>, stop: &AtomicBool, park: &ParkConfig) -> Result<(), String> {
+    // The shutdown's own STOP has been served (the arm is at rest); any
+    // STOP from here on ends the parking.
+    stop.store(false, Ordering::SeqCst);
+    let robot = l.driver.robot();
+    let s = robot
+        .read_state()
+        .map_err(|e| format!("the arm cannot be read: {e}"))?;
+    let from = ToolPose::from_pose6(&s.tcp_pose);
+    let to = ToolPose::from_pose6(&park.pose);
+    let legs =
+        plan_park(&from, &to, l.exec.envelope(), l.exec.config()).map_err(|e| e.to_string())?;
+    let period = Duration::from_secs_f64(robot.cycle_s());
+    let margin = l.exec.config().phase_margin_s;
+    for leg in legs {
+        l.driver
+            .robot()
+            .start_linear(&leg)
+            .map_err(|e| format!("the park move was refused: {e}"))?;
+        l.emit(commanded(&Command::Linear(leg)));
+        let budget = leg.length_m() / leg.speed_mps() + leg.speed_mps() / leg.accel_mps2() + margin;
+        let deadline = Instant::now() + Duration::from_secs_f64(budget);
+        loop {
+            std::thread::sleep(period);
+            let robot = l.driver.robot();
+            let halt = |robot: &mut dyn Robot, why: String| {
+                let _ = robot.stop();
+                Err(why)
+            };
+            if stop.swap(false, Ordering::SeqCst) {
+                return halt(robot, "STOP while parking".into());
+            }
+            let s = match robot.read_state() {
+                Ok(s) => s,
+                Err(e) => return halt(robot, format!("the arm cannot be read while parking: {e}")),
+            };
+            if !s.safety.allows_motion() || !s.program_running {
+                return halt(
+                    robot,
+                    format!(
+                        "safety {:?}, program running {} while parking",
+                        s.safety, s.program_running
+                    ),
+                );
+            }
+            match s.motion {
+                MotionStatus::Reached => break,
+                MotionStatus::Moving if Instant::now() <= deadline => {}
+                MotionStatus::Moving => {
+                    return halt(
+                        robot,
+                        format!("the park move took longer than {budget:.1} s"),
+                    )
+                }
+                other => return halt(robot, format!("the park move ended {other:?}")),
+            }
+        }
+    }
+    Ok(())
 }
 
 fn begin(l: &mut Loop<'_>, fix: &TargetFix, now_s: f64) {
