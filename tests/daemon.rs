@@ -332,6 +332,19 @@ fn one_cycle(d: &Daemon) -> Client {
         .find(|e| e["event"] == "finished")
         .expect("finished");
     assert_eq!(f["outcome"], "completed");
+    // The arm's feedback summary rides with it (and so into the journal).
+    assert_eq!(f["report"]["target"], "T1", "{f}");
+    let phases: Vec<&str> = f["report"]["phases_s"]
+        .as_array()
+        .expect("phases")
+        .iter()
+        .map(|p| p[0].as_str().expect("phase"))
+        .collect();
+    assert_eq!(
+        phases,
+        ["transit", "contact_search", "hold", "retract"],
+        "{f}"
+    );
     // Force was streamed while in contact, about 10 Hz over the 0.3 s hold.
     assert!(forces(&c).len() >= 3, "{:?}", forces(&c));
     let s = c.ask(json!({"cmd": "status"}));

@@ -546,7 +546,7 @@ impl Hub {
                     }
                     Event::Fault(f) => json!({"event": "fault", "reason": f.to_string()}),
                     Event::Warning(w) => json!({"event": "warning", "message": w}),
-                    Event::Finished(o) => json!({"event": "finished", "outcome": outcome_name(o)}),
+                    Event::Finished(o) => finished(o),
                 };
                 self.emit(&v);
                 let finished = matches!(e, Event::Finished(_));
@@ -576,6 +576,35 @@ impl Hub {
     pub fn clear_motion_fault(&self) {
         let _ = self.motion.send(MotionCmd::ClearFault);
     }
+}
+
+/// The `finished` event: the outcome and the arm's feedback summary.
+fn finished(o: &Outcome) -> Value {
+    let mut v = json!({"event": "finished", "outcome": outcome_name(o)});
+    match o {
+        Outcome::Completed(r) => {
+            v["report"] = json!({
+                "target": r.target,
+                "contact_travel_m": r.contact_travel_m,
+                "contact_force_n": r.contact_force_n,
+                "detected_by": r.detected_by,
+                "phases_s": r.phases.iter().map(|(p, s)| json!([p, s])).collect::<Vec<_>>(),
+            });
+        }
+        Outcome::Stopped { phase, retracted } | Outcome::Aborted { phase, retracted } => {
+            v["phase"] = json!(phase);
+            v["retracted"] = json!(retracted);
+        }
+        Outcome::NoContact {
+            travel_m,
+            retracted,
+        } => {
+            v["travel_m"] = json!(travel_m);
+            v["retracted"] = json!(retracted);
+        }
+        Outcome::Faulted(f) => v["fault"] = json!(f.to_string()),
+    }
+    v
 }
 
 fn outcome_name(o: &Outcome) -> &'static str {
