@@ -289,12 +289,21 @@ fn ten_thousand_connections_leave_no_descriptor_behind() {
         after <= before + 4,
         "{before} descriptors before, {after} after"
     );
-    // And it still answers.
-    let s = TcpStream::connect(f.dashboard_addr).expect("connect");
-    let mut r = BufReader::new(s);
-    let mut line = String::new();
-    r.read_line(&mut line).expect("greeting");
-    assert!(line.starts_with("Connected"));
+    // And it still answers. (Connects the storm gave up on may still be
+    // completed by the kernel and accepted late, filling the fake's 32
+    // places for a moment: a refused greeting is retried, within 5 s.)
+    let t = Instant::now();
+    let line = loop {
+        let s = TcpStream::connect(f.dashboard_addr).expect("connect");
+        let mut r = BufReader::new(s);
+        let mut line = String::new();
+        let _ = r.read_line(&mut line);
+        if line.starts_with("Connected") || t.elapsed() > Duration::from_secs(5) {
+            break line;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(line.starts_with("Connected"), "{line:?}");
 }
 
 #[test]
