@@ -259,6 +259,11 @@ fn forces(c: &Client) -> Vec<f64> {
         .collect()
 }
 
+/// The replay cell's arm: the fake UR controller in-process through
+/// `ur_rtde` (each test gives it its own loopback address).
+#[cfg(feature = "ur-rtde")]
+const FAKE_UR: (&str, &str) = ("robot", "driver = \"fake-ur\"");
+
 /// The main job's arm: the fake UR controller in-process, driven through
 /// the real `ur_rtde` (its own loopback address: `ur_rtde`'s ports are fixed).
 #[cfg(feature = "ur-rtde")]
@@ -266,10 +271,7 @@ fn forces(c: &Client) -> Vec<f64> {
 fn the_cycle_through_real_ur_rtde_and_the_in_process_fake_controller() {
     let d = Daemon::start(
         "cycle-ur",
-        &[
-            ("robot", "driver = \"fake-ur\""),
-            ("robot.ur_rtde", "host = \"127.0.0.150\""),
-        ],
+        &[FAKE_UR, ("robot.ur_rtde", "host = \"127.0.0.150\"")],
     );
     let c = one_cycle(&d);
     // The controller's contact detection fires first (the fake's
@@ -765,7 +767,7 @@ fn a_robot_link_dropping_under_ur_rtde_ends_faulted_latched_and_journaled() {
     let d = Daemon::start(
         "faults-ur",
         &[
-            ("robot", "driver = \"fake-ur\""),
+            FAKE_UR,
             ("robot.ur_rtde", "host = \"127.0.0.151\""),
             ("robot.sim.faults", "disconnect_at_s = 9.0"),
         ],

@@ -153,17 +153,15 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     );
     // Ready once the cameras stream (or, degraded, after the capture
     // timeout: they go on recovering).
-    let cameras_up = {
-        let wait = Duration::from_secs_f64(cfg.daemon.capture_timeout_s);
-        let c = cameras;
-        tokio::task::spawn_blocking(move || {
-            let up = c.wait_active(wait);
-            (c, up)
-        })
-        .await
-        .map_err(|e| Failure::other(anyhow::anyhow!(e)))?
-    };
-    let (cameras, _) = cameras_up;
+    let wait = Duration::from_secs_f64(cfg.daemon.capture_timeout_s);
+    let cameras = tokio::task::spawn_blocking(move || {
+        if !cameras.wait_active(wait) {
+            tracing::warn!("not every camera streams yet: starting degraded (STATUS= names them)");
+        }
+        cameras
+    })
+    .await
+    .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
     let cell = Arc::new(cell::Cell {
         cfg: cfg.clone(),
         opts,

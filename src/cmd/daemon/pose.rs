@@ -198,6 +198,55 @@ mod tests {
         }
     }
 
+    /// A stand-in worker that never answers in time.
+    struct Hung;
+
+    impl PoseService for Hung {
+        fn estimate(
+            &self,
+            _: Option<&str>,
+            _: OwnedImage,
+            _: PersonHint,
+            t: Duration,
+        ) -> Result<PoseResult, PoseError> {
+            Err(PoseError::Timeout {
+                after_s: t.as_secs_f64(),
+            })
+        }
+    }
+
+    #[test]
+    fn a_worker_past_its_timeout_twice_in_a_row_is_replaced() {
+        let starts = Arc::new(AtomicU32::new(0));
+        let s2 = starts.clone();
+        let factory: Factory = Box::new(move || {
+            s2.fetch_add(1, Ordering::SeqCst);
+            Ok(Box::new(Hung))
+        });
+        let (tx, _rx) = tokio::sync::mpsc::channel(64);
+        let status = Arc::new(Status::new("pose", tx, Arc::new(AtomicU64::new(0))));
+        let p = SupervisedPose::start(
+            factory,
+            status.clone(),
+            Backoff::new(Duration::from_millis(20), Duration::from_millis(100)),
+        );
+        let t = Duration::from_millis(10);
+        // One timeout may be a slow frame: kept.
+        assert!(matches!(
+            p.estimate(None, image(), PersonHint::default(), t),
+            Err(PoseError::Timeout { .. })
+        ));
+        assert_eq!(status.state(), Lifecycle::Active);
+        // Two in a row: hung, dropped, recovering; a new one after the back-off.
+        let _ = p.estimate(None, image(), PersonHint::default(), t);
+        assert_eq!(status.state(), Lifecycle::Recovering);
+        let snap = status.snapshot();
+        assert!(snap.last_error.expect("why").contains("past their timeout"));
+        std::thread::sleep(Duration::from_millis(30));
+        let _ = p.estimate(None, image(), PersonHint::default(), t);
+        assert_eq!(starts.load(Ordering::SeqCst), 2);
+    }
+
     fn image() -> OwnedImage {
         OwnedImage {
             width: 1,
