@@ -401,6 +401,7 @@ pub fn render(spec: &TorsoSpec) -> Capture {
                 depth_intrinsics: dmeta,
                 color_from_depth: Some(rows4(&color_from_depth)),
                 base_from_color: *bfc,
+                device: None,
             },
             color,
             depth: DepthImage {

@@ -454,6 +454,7 @@ pub fn render_subject(
                 depth_intrinsics: dmeta,
                 color_from_depth: Some(rows4(&color_from_depth)),
                 base_from_color: rows4(&base_from_color),
+                device: None,
             },
             color,
             depth: DepthImage {

@@ -38,6 +38,74 @@ pub enum Problem {
     NotRigid { why: String },
     #[error("{0}")]
     Invalid(String),
+    /// A camera (or the recording playing in its place) failed.
+    #[error("camera fault ({kind}): {detail}")]
+    Camera { kind: CameraFault, detail: String },
+}
+
+/// What went wrong with a camera, typed so that the daemon and the operator
+/// can tell a missing device from a stalled stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CameraFault {
+    /// librealsense itself is unusable (no context, wrong version).
+    Library,
+    /// No device with the configured serial is connected.
+    NotFound,
+    /// The device or recording is not the one configured (serial, streams).
+    Mismatch,
+    /// The recording cannot be opened or read.
+    Recording,
+    /// No frame within the frame timeout (a stalled or unplugged camera,
+    /// or a recording that ended).
+    FrameTimeout,
+    /// The device did not come back after a hardware reset in time.
+    ResetTimeout,
+    /// A frame arrived without a stream it must have, or malformed.
+    BadFrame,
+    /// The views were not captured close enough in time.
+    Skew,
+    /// The camera's task is not running (stopped, or busy with another capture).
+    Unavailable,
+}
+
+impl std::fmt::Display for CameraFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Library => "library",
+            Self::NotFound => "not_found",
+            Self::Mismatch => "mismatch",
+            Self::Recording => "recording",
+            Self::FrameTimeout => "frame_timeout",
+            Self::ResetTimeout => "reset_timeout",
+            Self::BadFrame => "bad_frame",
+            Self::Skew => "skew",
+            Self::Unavailable => "unavailable",
+        })
+    }
+}
+
+impl CaptureError {
+    /// A camera fault of the camera at `origin` (its recording or serial),
+    /// `camera` its name.
+    pub fn camera(origin: impl Into<PathBuf>, camera: &str, kind: CameraFault, detail: impl Into<String>) -> Self {
+        Self::new(
+            origin,
+            camera,
+            Problem::Camera {
+                kind,
+                detail: detail.into(),
+            },
+        )
+    }
+
+    /// The camera fault, when this is one.
+    #[must_use]
+    pub fn camera_fault(&self) -> Option<CameraFault> {
+        match &self.problem {
+            Problem::Camera { kind, .. } => Some(*kind),
+            _ => None,
+        }
+    }
 }
 
 /// An error reading or validating a capture folder.

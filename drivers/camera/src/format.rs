@@ -71,6 +71,46 @@ pub struct CameraMeta {
     pub color_from_depth: Option<[[f64; 4]; 4]>,
     /// Colour-sensor frame to robot base frame (eye-to-hand calibration).
     pub base_from_color: [[f64; 4]; 4],
+    /// What the device reported for the frames (captures from a camera or a
+    /// librealsense recording; absent in synthetic and older captures).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<DeviceRecord>,
+}
+
+/// One frame's stamps as librealsense gave them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameStamp {
+    /// The device's frame counter.
+    pub number: u64,
+    /// The frame's timestamp (ms) in `domain`'s clock.
+    pub timestamp_ms: f64,
+    /// librealsense's timestamp domain: `hardware_clock`, `system_time`,
+    /// `global_time`.
+    pub domain: String,
+    /// When the host received the frame (s since the Unix epoch).
+    pub host_s: f64,
+}
+
+/// The device side of one camera's view in a capture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceRecord {
+    /// Product name (e.g. `Intel RealSense D415`).
+    pub product: String,
+    pub firmware: String,
+    /// USB type descriptor (`3.2`, `2.1`; empty when not reported).
+    pub usb: String,
+    /// The recording played in place of the device, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub playback: Option<String>,
+    /// The visual preset in force (`recorded` for a recording).
+    pub preset: String,
+    pub color: FrameStamp,
+    /// The newest depth frame that went into the view.
+    pub depth: FrameStamp,
+    /// How many depth frames the temporal median combined (1 = none).
+    pub depth_frames: u32,
 }
 
 /// `capture.json`.

@@ -6,19 +6,26 @@
 //! It depends on `image`, `serde`, `nalgebra` and `thiserror` only, so it
 //! builds on a machine without librealsense. See `README.md` in this folder.
 
+pub mod config;
 pub mod error;
 pub mod format;
 pub mod frame;
+pub mod median;
 pub mod read;
 pub mod replay;
 pub mod source;
 
-pub use error::{CaptureError, Problem};
+#[cfg(feature = "realsense")]
+pub mod realsense;
+
+pub use config::{RealSenseConfig, StreamMode, VisualPreset};
+pub use error::{CameraFault, CaptureError, Problem};
 pub use format::{
-    CameraMeta, CaptureMeta, DistortionModel, IntrinsicsMeta, KeypointsFile, Posture, TruthFile,
+    CameraMeta, CaptureMeta, DeviceRecord, DistortionModel, FrameStamp, IntrinsicsMeta, KeypointsFile, Posture, TruthFile,
     TruthTarget, FORMAT_V1,
 };
 pub use frame::{ColorImage, DepthImage};
+pub use median::DepthMedian;
 pub use replay::{
     keypoints_file_name, read_capture, read_keypoints_named, write_capture,
     write_capture_compressed, write_keypoints_named, Capture, PngCompression, View,

@@ -51,6 +51,7 @@ fn capture() -> Capture {
                 depth_intrinsics: k(8, 6),
                 color_from_depth: None,
                 base_from_color: identity(),
+                device: None,
             },
             color: ColorImage::new(8, 6),
             depth: DepthImage {
