@@ -355,6 +355,11 @@ pub struct DaemonConfig {
     pub shutdown_grace_s: f64,
     /// The replay cameras stream their recorded frame at this rate (Hz).
     pub camera_fps: f64,
+    /// `[[cameras]]`: views further apart in time than this are taken
+    /// again (three tries), then the capture fails (ms). Free-running
+    /// cameras are up to one frame period apart; hardware sync makes it
+    /// well under a millisecond (docs/cameras.md).
+    pub max_camera_skew_ms: f64,
     /// A failed camera or pose task is restarted after this wait, doubled
     /// after each failure up to `restart_backoff_max_s` (s).
     pub restart_backoff_s: f64,
@@ -372,6 +377,7 @@ impl Default for DaemonConfig {
             localize_timeout_s: 30.0,
             shutdown_grace_s: 10.0,
             camera_fps: 30.0,
+            max_camera_skew_ms: 50.0,
             restart_backoff_s: 0.5,
             restart_backoff_max_s: 10.0,
         }
@@ -386,6 +392,7 @@ impl DaemonConfig {
             ("localize_timeout_s", self.localize_timeout_s, 1.0, 600.0),
             ("shutdown_grace_s", self.shutdown_grace_s, 1.0, 120.0),
             ("camera_fps", self.camera_fps, 1.0, 90.0),
+            ("max_camera_skew_ms", self.max_camera_skew_ms, 0.1, 1000.0),
             ("restart_backoff_s", self.restart_backoff_s, 0.05, 60.0),
             (
                 "restart_backoff_max_s",
@@ -472,6 +479,10 @@ pub struct PleuraConfig {
     pub daemon: DaemonConfig,
     /// The daemon's journal.
     pub journal: JournalConfig,
+    /// `[[cameras]]`: the RealSense cameras (by serial, or recordings
+    /// played in their place; docs/cameras.md). Empty: the daemon's
+    /// cameras are the replay captures of `[daemon]`.
+    pub cameras: Vec<pleura_camera::RealSenseConfig>,
 }
 
 /// The prefix of an environment override: `PLEURA__SECTION__KEY=value`
@@ -566,6 +577,8 @@ impl PleuraConfig {
         cfg.journal
             .validate()
             .map_err(|e| format!("[journal] {e}"))?;
+        pleura_camera::config::validate_cameras(&cfg.cameras)
+            .map_err(|e| format!("[[cameras]]: {e}"))?;
         Ok(cfg)
     }
 

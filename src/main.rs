@@ -25,7 +25,7 @@ Exit codes:
   3   ran, and refused at least one target (pose: no person found)
   64  bad configuration (a pose model that does not run as configured included), ratios file or command line
   65  malformed or unusable input data (fit, eval: no capture could be used)
-  69  ctl: the daemon cannot be reached or did not answer in time";
+  69  ctl: the daemon cannot be reached or did not answer in time; cameras, capture: a camera is missing or failed";
 
 #[derive(Parser)]
 #[command(
@@ -63,6 +63,11 @@ enum Command {
     /// STOP latency: `ur_rtde` driver → fake UR controller, in control cycles.
     #[cfg(feature = "ur-rtde")]
     BenchStop(cmd::bench_stop::Args),
+    /// List the RealSense devices connected (serial, firmware, USB link).
+    Cameras(cmd::cameras::ListArgs),
+    /// One capture of the configured [[cameras]] (live or playback),
+    /// written as a pleura-capture/1 folder.
+    Capture(cmd::cameras::CaptureArgs),
     /// Run the fake UR controller (dashboard, script and RTDE servers).
     SimUr(cmd::sim_ur::Args),
     /// Run the bedside service: the operator protocol over TCP, the scan
@@ -108,6 +113,8 @@ fn main() -> ExitCode {
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
         Command::BenchDaemon(a) => cmd::bench_daemon::run(&a, &cfg),
+        Command::Cameras(a) => cmd::cameras::list(&a),
+        Command::Capture(a) => cmd::cameras::capture(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),
         Command::Daemon(a) => cmd::daemon::run(&a, &cfg),
         Command::Ctl(a) => cmd::ctl::run(&a),

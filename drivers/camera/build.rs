@@ -1,9 +1,9 @@
-//! With the `realsense` feature: tell the linker where librealsense lives at
-//! run time (realsense-sys links it but cannot set a search path for the
-//! binaries that use it), and link libpython when the librealsense found is
-//! the one inside PyPI's pyrealsense2 (scripts/setup_realsense.sh), whose
-//! Python C API symbols must then come from the process. The pleura
-//! package's build.rs includes this file. Without the feature: nothing.
+// With the `realsense` feature: tell the linker where librealsense lives at
+// run time (realsense-sys links it but cannot set a search path for the
+// binaries that use it), and link libpython when the librealsense found is
+// the one inside PyPI's pyrealsense2 (scripts/setup_realsense.sh), whose
+// Python C API symbols must then come from the process. The pleura
+// package's build.rs includes this file. Without the feature: nothing.
 
 use std::process::Command;
 

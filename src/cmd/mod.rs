@@ -8,6 +8,7 @@ pub mod bench_eval;
 pub mod bench_pose;
 #[cfg(feature = "ur-rtde")]
 pub mod bench_stop;
+pub mod cameras;
 pub mod ctl;
 pub mod daemon;
 pub mod dataset;

@@ -200,7 +200,10 @@ impl RealSenseConfig {
         }
         if let Some(s) = &self.serial {
             if s.is_empty() || !s.chars().all(|c| c.is_ascii_alphanumeric()) {
-                return Err(format!("camera {}: serial {s:?} is not a serial number", self.name));
+                return Err(format!(
+                    "camera {}: serial {s:?} is not a serial number",
+                    self.name
+                ));
             }
         }
         match (&self.base_from_color, &self.calibration) {
@@ -216,20 +219,33 @@ impl RealSenseConfig {
                     self.name
                 ))
             }
-            (Some(m), None) => validate_rigid(m, Path::new("config"), &format!("cameras.{}.base_from_color", self.name))
-                .map_err(|e| e.to_string())?,
+            (Some(m), None) => validate_rigid(
+                m,
+                Path::new("config"),
+                &format!("cameras.{}.base_from_color", self.name),
+            )
+            .map_err(|e| e.to_string())?,
             (None, Some(_)) => {}
         }
         for (what, m) in [("depth", self.depth), ("color", self.color)] {
             if !(16..=4096).contains(&m.width) || !(16..=4096).contains(&m.height) {
-                return Err(format!("camera {}: {what} size {}x{} not in 16..4096", self.name, m.width, m.height));
+                return Err(format!(
+                    "camera {}: {what} size {}x{} not in 16..4096",
+                    self.name, m.width, m.height
+                ));
             }
             if !(1..=90).contains(&m.fps) {
-                return Err(format!("camera {}: {what} fps {} not in 1..=90", self.name, m.fps));
+                return Err(format!(
+                    "camera {}: {what} fps {} not in 1..=90",
+                    self.name, m.fps
+                ));
             }
         }
         if self.settle_frames > 300 {
-            return Err(format!("camera {}: settle_frames {} > 300", self.name, self.settle_frames));
+            return Err(format!(
+                "camera {}: settle_frames {} > 300",
+                self.name, self.settle_frames
+            ));
         }
         if !(100..=60_000).contains(&self.frame_timeout_ms) {
             return Err(format!(
@@ -250,7 +266,10 @@ impl RealSenseConfig {
             ));
         }
         if !(1..=15).contains(&self.median_frames) {
-            return Err(format!("camera {}: median_frames {} not in 1..=15", self.name, self.median_frames));
+            return Err(format!(
+                "camera {}: median_frames {} not in 1..=15",
+                self.name, self.median_frames
+            ));
         }
         Ok(())
     }
@@ -327,11 +346,20 @@ mod tests {
 
     #[test]
     fn defaults_and_refusals() {
-        let c: RealSenseConfig = toml_like(r#"{"name":"cam0","serial":"821622000000","base_from_color":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#);
+        let c: RealSenseConfig = toml_like(
+            r#"{"name":"cam0","serial":"821622000000","base_from_color":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#,
+        );
         assert_eq!(c.preset, VisualPreset::HighAccuracy);
         assert_eq!(c.settle_frames, 30);
         assert_eq!(c.frame_timeout_ms, 5000);
-        assert_eq!(c.depth, StreamMode { width: 640, height: 480, fps: 30 });
+        assert_eq!(
+            c.depth,
+            StreamMode {
+                width: 640,
+                height: 480,
+                fps: 30
+            }
+        );
         c.validate().expect("valid");
         let bad = |f: &dyn Fn(&mut RealSenseConfig), want: &str| {
             let mut c = cam("cam0", "821622000000");
@@ -343,7 +371,17 @@ mod tests {
         bad(&|c| c.serial = Some("82 16".into()), "not a serial");
         bad(&|c| c.base_from_color = None, "no calibration");
         bad(&|c| c.calibration = Some("c.json".into()), "not both");
-        bad(&|c| c.base_from_color = Some([[2.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]), "rigid");
+        bad(
+            &|c| {
+                c.base_from_color = Some([
+                    [2.0, 0.0, 0.0, 0.0],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ])
+            },
+            "rigid",
+        );
         bad(&|c| c.inter_cam_sync_mode = 3, "inter_cam_sync_mode");
         bad(&|c| c.median_frames = 0, "median_frames");
         bad(&|c| c.frame_timeout_ms = 10, "frame_timeout_ms");
@@ -352,7 +390,10 @@ mod tests {
         assert!(validate_cameras(&[cam("a", "1"), cam("a", "2")]).is_err());
         assert!(validate_cameras(&[cam("a", "1"), cam("b", "1")]).is_err());
         assert!(validate_cameras(&[cam("a", "1"), cam("b", "2")]).is_ok());
-        assert!(serde_json::from_str::<RealSenseConfig>(r#"{"name":"a","serial":"1","sereal":"2"}"#).is_err());
+        assert!(serde_json::from_str::<RealSenseConfig>(
+            r#"{"name":"a","serial":"1","sereal":"2"}"#
+        )
+        .is_err());
     }
 
     fn toml_like(s: &str) -> RealSenseConfig {
@@ -363,8 +404,16 @@ mod tests {
     fn the_calibration_file_is_read_and_checked() {
         let dir = std::env::temp_dir().join(format!("pleura-cal-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("dir");
-        std::fs::write(dir.join("ok.json"), r#"{"base_from_color": [[1,0,0,0.5],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#).expect("write");
-        std::fs::write(dir.join("bad.json"), r#"{"base_from_color": [[1,0,0,0.5],[0,1,0,0],[0,0,3,0],[0,0,0,1]]}"#).expect("write");
+        std::fs::write(
+            dir.join("ok.json"),
+            r#"{"base_from_color": [[1,0,0,0.5],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"#,
+        )
+        .expect("write");
+        std::fs::write(
+            dir.join("bad.json"),
+            r#"{"base_from_color": [[1,0,0,0.5],[0,1,0,0],[0,0,3,0],[0,0,0,1]]}"#,
+        )
+        .expect("write");
         let mut c = cam("cam0", "1");
         c.base_from_color = None;
         c.calibration = Some("ok.json".into());

@@ -87,7 +87,12 @@ impl std::fmt::Display for CameraFault {
 impl CaptureError {
     /// A camera fault of the camera at `origin` (its recording or serial),
     /// `camera` its name.
-    pub fn camera(origin: impl Into<PathBuf>, camera: &str, kind: CameraFault, detail: impl Into<String>) -> Self {
+    pub fn camera(
+        origin: impl Into<PathBuf>,
+        camera: &str,
+        kind: CameraFault,
+        detail: impl Into<String>,
+    ) -> Self {
         Self::new(
             origin,
             camera,

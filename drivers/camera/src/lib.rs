@@ -21,8 +21,8 @@ pub mod realsense;
 pub use config::{RealSenseConfig, StreamMode, VisualPreset};
 pub use error::{CameraFault, CaptureError, Problem};
 pub use format::{
-    CameraMeta, CaptureMeta, DeviceRecord, DistortionModel, FrameStamp, IntrinsicsMeta, KeypointsFile, Posture, TruthFile,
-    TruthTarget, FORMAT_V1,
+    CameraMeta, CaptureMeta, DeviceRecord, DistortionModel, FrameStamp, IntrinsicsMeta,
+    KeypointsFile, Posture, TruthFile, TruthTarget, FORMAT_V1,
 };
 pub use frame::{ColorImage, DepthImage};
 pub use median::DepthMedian;

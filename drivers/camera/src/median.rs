@@ -56,7 +56,8 @@ impl DepthMedian {
     /// or scale than those held starts the window afresh.
     pub fn push(&mut self, d: DepthImage) {
         if let Some(f) = self.frames.front() {
-            if (f.width, f.height) != (d.width, d.height) || f.scale_m.to_bits() != d.scale_m.to_bits()
+            if (f.width, f.height) != (d.width, d.height)
+                || f.scale_m.to_bits() != d.scale_m.to_bits()
             {
                 self.frames.clear();
             }

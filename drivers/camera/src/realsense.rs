@@ -323,7 +323,9 @@ impl RealSenseCamera {
             return Ok(());
         }
         let serial = self.cfg.serial.clone().unwrap_or_default();
-        let mut dev = self.find(&ctx, &serial).map_err(|seen| self.not_found(&serial, &seen))?;
+        let mut dev = self
+            .find(&ctx, &serial)
+            .map_err(|seen| self.not_found(&serial, &seen))?;
         if self.cfg.hardware_reset {
             dev.hardware_reset();
             dev = self.wait_reenumerated(&ctx, &serial)?;
@@ -399,7 +401,8 @@ impl RealSenseCamera {
         let limit = Duration::from_millis(self.cfg.reset_timeout_ms);
         // It takes a moment to leave; do not mistake the old handle's
         // enumeration for the new one.
-        while start.elapsed() < limit.min(Duration::from_secs(3)) && self.find(ctx, serial).is_ok() {
+        while start.elapsed() < limit.min(Duration::from_secs(3)) && self.find(ctx, serial).is_ok()
+        {
             std::thread::sleep(Duration::from_millis(100));
         }
         loop {
@@ -425,7 +428,10 @@ impl RealSenseCamera {
         if self.state != SourceState::Connected {
             return Err(self.fault(
                 CameraFault::Unavailable,
-                format!("activate needs a connected camera, this one is {:?}", self.state),
+                format!(
+                    "activate needs a connected camera, this one is {:?}",
+                    self.state
+                ),
             ));
         }
         let Some(ctx) = self.ctx.as_ref() else {
@@ -493,7 +499,11 @@ impl RealSenseCamera {
                     CameraFault::Mismatch,
                     format!(
                         "the {} is serial {}, the configuration says {want}",
-                        if playback.is_some() { "recording" } else { "device" },
+                        if playback.is_some() {
+                            "recording"
+                        } else {
+                            "device"
+                        },
                         dev_summary.serial
                     ),
                 ));
@@ -508,9 +518,10 @@ impl RealSenseCamera {
         self.streams = Some(streams);
         self.pipe = Some(pipe);
         if self.cfg.align_depth_to_color {
-            self.align = Some(Align::new(Rs2StreamKind::Color, 1).map_err(|e| {
-                self.fault(CameraFault::Library, format!("no align block: {e}"))
-            })?);
+            self.align =
+                Some(Align::new(Rs2StreamKind::Color, 1).map_err(|e| {
+                    self.fault(CameraFault::Library, format!("no align block: {e}"))
+                })?);
         }
         self.state = SourceState::Active;
         let timeout = Duration::from_millis(self.cfg.frame_timeout_ms);
@@ -561,12 +572,10 @@ impl RealSenseCamera {
                 .iter()
                 .find(|p| p.kind() == kind && p.format() == fmt)
         };
-        let depth = find(Rs2StreamKind::Depth, Rs2Format::Z16).ok_or_else(|| {
-            self.fault(CameraFault::Mismatch, "no Z16 depth stream")
-        })?;
-        let color = find(Rs2StreamKind::Color, Rs2Format::Rgb8).ok_or_else(|| {
-            self.fault(CameraFault::Mismatch, "no RGB8 colour stream")
-        })?;
+        let depth = find(Rs2StreamKind::Depth, Rs2Format::Z16)
+            .ok_or_else(|| self.fault(CameraFault::Mismatch, "no Z16 depth stream"))?;
+        let color = find(Rs2StreamKind::Color, Rs2Format::Rgb8)
+            .ok_or_else(|| self.fault(CameraFault::Mismatch, "no RGB8 colour stream"))?;
         let di = intrinsics_meta(depth)
             .map_err(|e| self.fault(CameraFault::Mismatch, format!("depth intrinsics: {e}")))?;
         let ci = intrinsics_meta(color)
@@ -655,11 +664,17 @@ impl RealSenseCamera {
     }
 
     /// Use one frameset: `Some(view)` once the median has its frames.
-    fn take(&mut self, fs: CompositeFrame, host_s: f64) -> Result<Option<CameraFrame>, CaptureError> {
+    fn take(
+        &mut self,
+        fs: CompositeFrame,
+        host_s: f64,
+    ) -> Result<Option<CameraFrame>, CaptureError> {
         let fs = match self.align.as_mut() {
             None => fs,
             Some(a) => {
-                let r = a.queue(fs).and_then(|()| a.wait(Duration::from_millis(1000)));
+                let r = a
+                    .queue(fs)
+                    .and_then(|()| a.wait(Duration::from_millis(1000)));
                 r.map_err(|e| {
                     CaptureError::camera(
                         self.cfg.origin(),
@@ -685,7 +700,11 @@ impl RealSenseCamera {
             return Err(self.fault(CameraFault::Unavailable, "not streaming"));
         };
         let aligned = self.align.is_some();
-        let want_depth = if aligned { &streams.color } else { &streams.depth };
+        let want_depth = if aligned {
+            &streams.color
+        } else {
+            &streams.depth
+        };
         let scale = depth
             .depth_units()
             .map(f64::from)
@@ -821,7 +840,10 @@ fn color_image(f: &ColorFrame) -> Result<ColorImage, String> {
     // the fields named by their colour (r read at offset 0): take the
     // fields by name, whichever variant carries them.
     if f.stream_profile().format() != Rs2Format::Rgb8 {
-        return Err(format!("colour frame is {:?}, not RGB8", f.stream_profile().format()));
+        return Err(format!(
+            "colour frame is {:?}, not RGB8",
+            f.stream_profile().format()
+        ));
     }
     for p in f.iter() {
         match p {
@@ -832,7 +854,10 @@ fn color_image(f: &ColorFrame) -> Result<ColorImage, String> {
         }
     }
     if rgb.len() != w * h * 3 {
-        return Err(format!("colour frame has {} bytes, not {w}x{h}x3", rgb.len()));
+        return Err(format!(
+            "colour frame has {} bytes, not {w}x{h}x3",
+            rgb.len()
+        ));
     }
     Ok(ColorImage {
         width: w as u32,
@@ -915,7 +940,12 @@ impl CameraWorker {
             .name(format!("pleura-rs-{name}"))
             .spawn(move || worker(&cfg, base_from_color, backoff, &rx, &q, &h, hook.as_ref()))
             .map_err(|e| {
-                CaptureError::camera(origin, &name, CameraFault::Unavailable, format!("no thread: {e}"))
+                CaptureError::camera(
+                    origin,
+                    &name,
+                    CameraFault::Unavailable,
+                    format!("no thread: {e}"),
+                )
             })?;
         Ok(Self {
             name,
@@ -947,7 +977,9 @@ impl CameraWorker {
     #[must_use]
     pub fn grab_budget(&self) -> Duration {
         self.frame_timeout
-            + Duration::from_secs_f64(f64::from(self.median_frames + 1) / f64::from(self.fps.max(1)))
+            + Duration::from_secs_f64(
+                f64::from(self.median_frames + 1) / f64::from(self.fps.max(1)),
+            )
     }
 
     /// Ask for one view from frames that arrive after now; the answer
@@ -1021,7 +1053,12 @@ fn set_health(h: &Mutex<Health>, hook: Option<&HealthHook>, name: &str, v: Healt
 
 /// Wait `d`, answering requests with `err` meanwhile; `false` when told
 /// to quit (or nobody can ask any more).
-fn wait_answering(d: Duration, rx: &Receiver<Reply>, quit: &AtomicBool, err: &CaptureError) -> bool {
+fn wait_answering(
+    d: Duration,
+    rx: &Receiver<Reply>,
+    quit: &AtomicBool,
+    err: &CaptureError,
+) -> bool {
     let end = Instant::now() + d;
     loop {
         if quit.load(Ordering::SeqCst) {
@@ -1212,9 +1249,11 @@ impl RealSenseSource {
             };
             frames.push(f);
         }
-        let (lo, hi) = frames.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), f| {
-            (lo.min(f.host_s), hi.max(f.host_s))
-        });
+        let (lo, hi) = frames
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), f| {
+                (lo.min(f.host_s), hi.max(f.host_s))
+            });
         Ok((frames, (hi - lo) * 1e3))
     }
 }
@@ -1227,7 +1266,11 @@ impl RgbdSource for RealSenseSource {
             return Err(Self::invalid("connect", self.state));
         }
         if self.cams.is_empty() {
-            return Err(CaptureError::new("", "", Problem::Invalid("no cameras configured".into())));
+            return Err(CaptureError::new(
+                "",
+                "",
+                Problem::Invalid("no cameras configured".into()),
+            ));
         }
         for (cfg, bfc) in &self.cams {
             let w = CameraWorker::spawn(cfg.clone(), *bfc, self.backoff, self.hook.clone())?;
@@ -1242,7 +1285,10 @@ impl RgbdSource for RealSenseSource {
                     return Err(error);
                 }
                 other => {
-                    let e = w.unavailable(&format!("did not start within {:.1} s: {other:?}", budget.as_secs_f64()));
+                    let e = w.unavailable(&format!(
+                        "did not start within {:.1} s: {other:?}",
+                        budget.as_secs_f64()
+                    ));
                     self.shutdown()?;
                     return Err(e);
                 }

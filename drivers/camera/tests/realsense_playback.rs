@@ -42,7 +42,11 @@ fn config(rec: &Recordings, name: &str, want: &Capture) -> RealSenseConfig {
     c
 }
 
-fn source(rec: &Recordings, want: &Capture, tweak: impl Fn(&mut RealSenseConfig)) -> RealSenseSource {
+fn source(
+    rec: &Recordings,
+    want: &Capture,
+    tweak: impl Fn(&mut RealSenseConfig),
+) -> RealSenseSource {
     let cams = want
         .views
         .iter()
@@ -93,7 +97,10 @@ fn playback_two_devices_by_serial_carry_the_fixture_and_their_stamps() {
         assert_eq!(d.firmware, "5.16.0.1");
         assert_eq!(d.usb, "3.2");
         assert_eq!(d.preset, "recorded");
-        assert_eq!(d.playback.as_deref(), Some(file.display().to_string().as_str()));
+        assert_eq!(
+            d.playback.as_deref(),
+            Some(file.display().to_string().as_str())
+        );
         assert_eq!(d.depth_frames, 1);
         assert_eq!(d.depth.domain, "hardware_clock");
         // The script stamps frame n at n / 30 s on the device clock.
@@ -107,8 +114,16 @@ fn playback_two_devices_by_serial_carry_the_fixture_and_their_stamps() {
     // Captures are taken from frames that arrive after the request.
     let again = src.capture().expect("second capture");
     for (a, b) in got.views.iter().zip(&again.views) {
-        let (a, b) = (a.meta.device.as_ref().expect("d"), b.meta.device.as_ref().expect("d"));
-        assert!(b.color.host_s > a.color.host_s, "{} then {}", a.color.host_s, b.color.host_s);
+        let (a, b) = (
+            a.meta.device.as_ref().expect("d"),
+            b.meta.device.as_ref().expect("d"),
+        );
+        assert!(
+            b.color.host_s > a.color.host_s,
+            "{} then {}",
+            a.color.host_s,
+            b.color.host_s
+        );
     }
     src.shutdown().expect("shutdown");
 }
@@ -129,7 +144,11 @@ fn playback_aligned_depth_matches_an_independent_reprojection() {
     src.activate().expect("activate");
     let got = src.capture().expect("capture");
     for w in &want.views {
-        let g = got.views.iter().find(|g| g.meta.name == w.meta.name).expect("view");
+        let g = got
+            .views
+            .iter()
+            .find(|g| g.meta.name == w.meta.name)
+            .expect("view");
         assert!(g.meta.depth_registered_to_color);
         assert_eq!(g.meta.depth_intrinsics, g.meta.color_intrinsics);
         let (ci, di) = (&w.meta.color_intrinsics, &w.meta.depth_intrinsics);
@@ -200,7 +219,10 @@ fn playback_aligned_depth_matches_an_independent_reprojection() {
             agree += usize::from(*a + 1 >= lo && *a <= hi + 1);
         }
         let n = &w.meta.name;
-        assert!(ours_n > 10_000, "{n}: our reprojection covers {ours_n} pixels");
+        assert!(
+            ours_n > 10_000,
+            "{n}: our reprojection covers {ours_n} pixels"
+        );
         assert!(
             (theirs_n as f64 - ours_n as f64).abs() <= 0.01 * ours_n as f64,
             "{n}: aligned depth covers {theirs_n} pixels, the reprojection {ours_n}"
@@ -216,7 +238,11 @@ fn playback_aligned_depth_matches_an_independent_reprojection() {
 /// it, the median of five distinct frames gives the recording back.
 #[test]
 fn playback_temporal_median_restores_noisy_recordings() {
-    let Some(rec) = recordings::make("noisy", &recordings::torso(), &["--frames", "30", "--noise-every", "5"]) else {
+    let Some(rec) = recordings::make(
+        "noisy",
+        &recordings::torso(),
+        &["--frames", "30", "--noise-every", "5"],
+    ) else {
         return;
     };
     let want = fixture();
@@ -225,7 +251,13 @@ fn playback_temporal_median_restores_noisy_recordings() {
     one.activate().expect("activate");
     let single = one.capture().expect("capture");
     for (g, w) in single.views.iter().zip(&want.views) {
-        let off = g.depth.raw.iter().zip(&w.depth.raw).filter(|(a, b)| a != b).count();
+        let off = g
+            .depth
+            .raw
+            .iter()
+            .zip(&w.depth.raw)
+            .filter(|(a, b)| a != b)
+            .count();
         let valid = w.depth.raw.iter().filter(|v| **v != 0).count();
         assert!(
             (off as f64) > 0.1 * valid as f64,
@@ -263,11 +295,18 @@ fn playback_recording_that_ends_is_a_frame_timeout_fault_then_recovers() {
             initial: Duration::from_millis(100),
             max: Duration::from_millis(400),
         },
-        Some(Arc::new(move |_, h: &Health| s2.lock().expect("lock").push(h.clone()))),
+        Some(Arc::new(move |_, h: &Health| {
+            s2.lock().expect("lock").push(h.clone())
+        })),
     )
     .expect("spawn");
-    assert!(matches!(w.wait_started(Duration::from_secs(10)), Health::Streaming { .. }));
-    let first = w.grab(Duration::from_secs(5)).expect("a frame while it plays");
+    assert!(matches!(
+        w.wait_started(Duration::from_secs(10)),
+        Health::Streaming { .. }
+    ));
+    let first = w
+        .grab(Duration::from_secs(5))
+        .expect("a frame while it plays");
     common::suite::same_frames(
         &Capture {
             views: vec![first.view],
@@ -287,7 +326,10 @@ fn playback_recording_that_ends_is_a_frame_timeout_fault_then_recovers() {
         }
     };
     assert!(
-        matches!(err.camera_fault(), Some(CameraFault::FrameTimeout | CameraFault::Unavailable)),
+        matches!(
+            err.camera_fault(),
+            Some(CameraFault::FrameTimeout | CameraFault::Unavailable)
+        ),
         "{err}"
     );
     let end = Instant::now() + Duration::from_secs(10);
@@ -315,7 +357,8 @@ fn playback_recording_that_ends_is_a_frame_timeout_fault_then_recovers() {
         .expect("fault");
     assert!(msg.contains("Frame didn't arrive within 300 ms"), "{msg}");
     assert!(msg.contains("cam0"), "{msg}");
-    w.grab(Duration::from_secs(5)).expect("a frame after recovery");
+    w.grab(Duration::from_secs(5))
+        .expect("a frame after recovery");
     w.stop();
     assert_eq!(w.health(), Health::Stopped);
 }
@@ -363,19 +406,30 @@ fn playback_corrupt_or_missing_recording_is_refused() {
         cam.connect().expect("the file exists");
         let e = match cam.activate(&quit) {
             Err(e) => e,
-            Ok(()) => cam.grab(&quit).expect_err("a corrupt recording gives no frames"),
+            Ok(()) => cam
+                .grab(&quit)
+                .expect_err("a corrupt recording gives no frames"),
         };
         assert!(
-            matches!(e.camera_fault(), Some(CameraFault::Recording | CameraFault::FrameTimeout)),
+            matches!(
+                e.camera_fault(),
+                Some(CameraFault::Recording | CameraFault::FrameTimeout)
+            ),
             "{name}: {e}"
         );
         assert!(e.to_string().contains(name), "{name}: {e}");
     }
-    let mut cam = camera(RealSenseConfig::playback("cam0", Path::new("/nonexistent/x.bag")));
+    let mut cam = camera(RealSenseConfig::playback(
+        "cam0",
+        Path::new("/nonexistent/x.bag"),
+    ));
     let e = cam.connect().expect_err("missing");
     assert_eq!(e.problem, Problem::MissingFile);
     let mut cam = camera(RealSenseConfig::playback("cam0", &rec.dir));
-    assert_eq!(cam.connect().expect_err("a folder").problem, Problem::NotARegularFile);
+    assert_eq!(
+        cam.connect().expect_err("a folder").problem,
+        Problem::NotARegularFile
+    );
 }
 
 /// A rotated depth-to-colour extrinsic and distortion coefficients survive
@@ -391,7 +445,8 @@ fn playback_rotated_extrinsic_and_distortion_round_trip() {
         std::fs::copy(&f, dir.join(f.file_name().expect("name"))).expect("copy");
     }
     let mut meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("capture.json")).expect("read")).expect("json");
+        serde_json::from_str(&std::fs::read_to_string(dir.join("capture.json")).expect("read"))
+            .expect("json");
     // 5° about an oblique axis: not symmetric, so a transpose shows.
     let (a, k) = (5f64.to_radians(), [0.6f64, 0.0, 0.8]);
     let (s, c) = a.sin_cos();
@@ -417,9 +472,15 @@ fn playback_rotated_extrinsic_and_distortion_round_trip() {
         cam["color_intrinsics"]["model"] = "inverse_brown_conrady".into();
         cam["color_intrinsics"]["coeffs"] = serde_json::json!([0.12, -0.25, 0.001, -0.0005, 0.09]);
     }
-    std::fs::write(dir.join("capture.json"), serde_json::to_string_pretty(&meta).expect("json")).expect("write");
+    std::fs::write(
+        dir.join("capture.json"),
+        serde_json::to_string_pretty(&meta).expect("json"),
+    )
+    .expect("write");
     let want = read_capture(&dir).expect("edited capture reads");
-    let Some(rec) = recordings::make("rotated", &dir, &["--frames", "10"]) else { return };
+    let Some(rec) = recordings::make("rotated", &dir, &["--frames", "10"]) else {
+        return;
+    };
     let mut src = source(&rec, &want, |_| {});
     src.connect().expect("connect");
     src.activate().expect("activate");

@@ -9,8 +9,18 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Mutex, OnceLock};
 
+/// The checkout (the first folder up from the crate with the script; this
+/// file is shared by the camera crate's and the pleura package's tests).
 pub fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+    let mut d = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    while !d.join("scripts/make_recordings.py").is_file() {
+        assert!(
+            d.pop(),
+            "no scripts/make_recordings.py above {}",
+            env!("CARGO_MANIFEST_DIR")
+        );
+    }
+    d
 }
 
 pub fn torso() -> PathBuf {
@@ -23,12 +33,14 @@ fn ci() -> bool {
 
 /// The venv's Python, or `None` (skip) — a panic under CI.
 pub fn python() -> Option<PathBuf> {
-    let venv = std::env::var_os("PLEURA_RS_VENV").map(PathBuf::from).or_else(|| {
-        std::env::var_os("XDG_CACHE_HOME")
-            .map(PathBuf::from)
-            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-            .map(|c| c.join("pleura/rs-venv"))
-    })?;
+    let venv = std::env::var_os("PLEURA_RS_VENV")
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("XDG_CACHE_HOME")
+                .map(PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+                .map(|c| c.join("pleura/rs-venv"))
+        })?;
     let py = venv.join("bin/python");
     if py.is_file() {
         return Some(py);
@@ -59,7 +71,9 @@ static MADE: OnceLock<Mutex<BTreeMap<String, Recordings>>> = OnceLock::new();
 pub fn make(key: &str, capture: &Path, args: &[&str]) -> Option<Recordings> {
     let py = python()?;
     let made = MADE.get_or_init(|| Mutex::new(BTreeMap::new()));
-    let mut g = made.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let mut g = made
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     if let Some(r) = g.get(key) {
         return Some(r.clone());
     }

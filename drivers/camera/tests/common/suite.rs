@@ -31,7 +31,12 @@ pub fn same_frames(got: &Capture, want: &Capture) {
         ] {
             assert_eq!((gi.width, gi.height), (wi.width, wi.height), "{n} {s} size");
             assert_eq!(gi.model, wi.model, "{n} {s} model");
-            for (a, b, f) in [(gi.fx, wi.fx, "fx"), (gi.fy, wi.fy, "fy"), (gi.cx, wi.cx, "cx"), (gi.cy, wi.cy, "cy")] {
+            for (a, b, f) in [
+                (gi.fx, wi.fx, "fx"),
+                (gi.fy, wi.fy, "fy"),
+                (gi.cx, wi.cx, "cx"),
+                (gi.cy, wi.cy, "cy"),
+            ] {
                 close(a, b, &format!("{n} {s} {f}"));
             }
             for (a, b) in gi.coeffs.iter().zip(&wi.coeffs) {
@@ -48,8 +53,15 @@ pub fn same_frames(got: &Capture, want: &Capture) {
             }
             (a, b) => assert_eq!(a.is_some(), b.is_some(), "{n} color_from_depth"),
         }
-        assert_eq!(g.meta.base_from_color, w.meta.base_from_color, "{n} base_from_color");
-        close(g.meta.depth_scale_m, w.meta.depth_scale_m, &format!("{n} depth scale"));
+        assert_eq!(
+            g.meta.base_from_color, w.meta.base_from_color,
+            "{n} base_from_color"
+        );
+        close(
+            g.meta.depth_scale_m,
+            w.meta.depth_scale_m,
+            &format!("{n} depth scale"),
+        );
         assert_eq!(g.depth.raw, w.depth.raw, "{n} depth values");
         assert_eq!(g.color.rgb, w.color.rgb, "{n} colour values");
     }
@@ -62,7 +74,11 @@ pub fn lifecycle<S: RgbdSource>(mut src: S, want: &Capture) {
     assert!(src.capture().is_err(), "capture before connect");
     assert!(src.activate().is_err(), "activate before connect");
     assert!(src.deactivate().is_err(), "deactivate before connect");
-    assert_eq!(src.state(), SourceState::Constructed, "refusals change nothing");
+    assert_eq!(
+        src.state(),
+        SourceState::Constructed,
+        "refusals change nothing"
+    );
     src.connect().expect("connect");
     assert_eq!(src.state(), SourceState::Connected);
     assert!(src.connect().is_err(), "connect twice");
