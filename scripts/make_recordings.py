@@ -18,12 +18,14 @@ frames restores the capture exactly and a single frame does not.
 
 Usage: make_recordings.py CAPTURE_DIR OUT_DIR [--frames N] [--fps F]
        [--noise-every K] [--serials S1,S2,...]
-Writes OUT_DIR/<camera>.bag and OUT_DIR/recordings.json.
+Writes OUT_DIR/<camera>.bag, OUT_DIR/recordings.json and, when the capture
+has one, a copy of its keypoints.json (the keypoints belong to the images).
 Needs the venv of scripts/setup_realsense.sh (pyrealsense2, numpy, pillow).
 """
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 
@@ -153,6 +155,11 @@ def main():
             os.remove(path)
         record(a.capture, cam, serial, path, a.frames, a.fps, a.noise_every)
         out.append({"name": cam["name"], "serial": serial, "file": os.path.basename(path)})
+    # The keypoints belong to the images: keep them beside the recordings
+    # (the daemon's `keypoints = "file"` reads them for playback cameras).
+    kp = os.path.join(a.capture, "keypoints.json")
+    if os.path.exists(kp):
+        shutil.copyfile(kp, os.path.join(a.out, "keypoints.json"))
     with open(os.path.join(a.out, "recordings.json"), "w") as f:
         json.dump({"capture": os.path.abspath(a.capture), "frames": a.frames, "fps": a.fps,
                    "noise_every": a.noise_every, "cameras": out}, f, indent=2)

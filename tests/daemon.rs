@@ -4,6 +4,10 @@
 
 #[path = "common/mod.rs"]
 mod common;
+#[cfg(feature = "realsense")]
+#[allow(dead_code)]
+#[path = "../drivers/camera/tests/common/recordings.rs"]
+mod recordings;
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::TcpStream;
@@ -1075,4 +1079,146 @@ fn a_journal_that_cannot_be_written_stops_the_arm_and_refuses_all_but_stop() {
     // STOP is always accepted.
     let r = c.ask(json!({"cmd": "stop"}));
     assert_ne!(r["error"]["kind"], "journal_unavailable", "{r}");
+}
+
+/// The daemon's cameras as RealSense playback devices through the real
+/// librealsense (`[[cameras]]` playing recordings of torso-01).
+#[cfg(feature = "realsense")]
+mod playback {
+    use super::*;
+
+    fn matrix(m: &[[f64; 4]; 4]) -> String {
+        let rows: Vec<String> = m
+            .iter()
+            .map(|r| {
+                format!(
+                    "[{}]",
+                    r.iter()
+                        .map(|v| format!("{v:?}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })
+            .collect();
+        format!("[{}]", rows.join(", "))
+    }
+
+    /// A daemon whose [[cameras]] play `rec`; `cam1` as `cam1_extra` says.
+    fn start(name: &str, rec: &recordings::Recordings, cam1_extra: &str) -> Daemon {
+        let dir = std::env::temp_dir().join(format!("pleura-daemon-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let fixture = pleura_camera::read_capture(&recordings::torso()).expect("fixture");
+        let mut text = format!(
+            "[server]\nlisten = \"127.0.0.1:0\"\n[daemon]\nkeypoints = \"file\"\nmax_camera_skew_ms = 200.0\nrestart_backoff_s = 0.2\nrestart_backoff_max_s = 1.0\ncapture_timeout_s = 5.0\n[journal]\npath = {:?}\n[motion.approach]\nhold_s = 0.3\n",
+            dir.join("journal.sqlite3").to_string_lossy()
+        );
+        for v in &fixture.views {
+            let (serial, file) = &rec.cameras[&v.meta.name];
+            text += &format!(
+                "\n[[cameras]]\nname = \"{}\"\nserial = \"{serial}\"\nplayback = {:?}\nsettle_frames = 2\nbase_from_color = {}\n{}\n",
+                v.meta.name,
+                file.to_string_lossy(),
+                matrix(&v.meta.base_from_color),
+                if v.meta.name == "cam1" { cam1_extra } else { "loop_playback = true" }
+            );
+        }
+        std::fs::write(dir.join("cell.toml"), text).expect("config");
+        Daemon::spawn(dir)
+    }
+
+    #[test]
+    fn playback_cameras_drive_a_full_cycle_and_their_frames_are_journaled() {
+        let Some(rec) = recordings::make("daemon", &recordings::torso(), &["--frames", "20"])
+        else {
+            return;
+        };
+        let d = start("rs-cycle", &rec, "loop_playback = true");
+        let mut c = d.client();
+        let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+        assert_eq!(r["ok"], true, "{r}");
+        // A live capture is of the posture asked for: front targets only.
+        for t in ["T1", "T2", "T1L", "T2L"] {
+            assert_eq!(r["targets"][t]["usable"], true, "{t}: {}", r["targets"][t]);
+        }
+        assert!(r["targets"].get("T4").is_none(), "{r}");
+        let id = r["localization_id"].as_str().expect("id").to_owned();
+        let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
+        assert_eq!(r["ok"], true, "{r}");
+        let f = c.until(60.0, |e| e["event"] == "finished");
+        assert_eq!(f["outcome"], "completed", "{f}");
+        c.until(5.0, state_is("Localized"));
+        let s = c.ask(json!({"cmd": "status"}));
+        for cam in ["camera cam0", "camera cam1"] {
+            let k = component(&s, cam);
+            assert_eq!(k["state"], "active", "{k}");
+            assert!(k["delivered"].as_u64().expect("n") >= 1, "{k}");
+        }
+        // The localization's frames, written beside the journal, carry what
+        // the devices said.
+        let captures = d.dir.join("journal.sqlite3.captures");
+        let written = std::fs::read_dir(&captures)
+            .expect("captures written")
+            .next()
+            .expect("one")
+            .expect("entry")
+            .path();
+        let got = pleura_camera::read_capture(&written).expect("the journaled capture reads");
+        let want = pleura_camera::read_capture(&recordings::torso()).expect("fixture");
+        for (g, w) in got.views.iter().zip(&want.views) {
+            assert_eq!(
+                g.meta.serial.as_deref(),
+                Some(rec.cameras[&w.meta.name].0.as_str())
+            );
+            assert_eq!(g.depth.raw, w.depth.raw, "{}", w.meta.name);
+            let dev = g.meta.device.as_ref().expect("device record");
+            assert_eq!(dev.firmware, "5.16.0.1");
+        }
+    }
+
+    #[test]
+    fn playback_recording_that_ends_is_a_camera_fault_reported_then_recovered() {
+        let Some(rec) = recordings::make("daemon-end", &recordings::torso(), &["--frames", "30"])
+        else {
+            return;
+        };
+        let d = start(
+            "rs-end",
+            &rec,
+            "loop_playback = false\nframe_timeout_ms = 400",
+        );
+        let mut c = d.client();
+        // 30 frames at 30 Hz: cam1's recording ends about a second in.
+        let e = c.until(20.0, |e| {
+            e["event"] == "component"
+                && e["component"] == "camera cam1"
+                && e["state"] == "recovering"
+        });
+        let m = e["error"].as_str().expect("error");
+        assert!(
+            m.contains("frame_timeout") && m.contains("Frame didn't arrive within 400 ms"),
+            "{e}"
+        );
+        assert!(e["retry_in_s"].as_f64().expect("s") > 0.0, "{e}");
+        // Reopened (a recording starts over): active again by itself.
+        c.until(20.0, |e| {
+            e["event"] == "component" && e["component"] == "camera cam1" && e["state"] == "active"
+        });
+        let s = c.ask(json!({"cmd": "status"}));
+        assert_eq!(component(&s, "camera cam0")["state"], "active", "{s}");
+        let out = pleura(&[
+            "journal",
+            "--journal",
+            d.dir.join("journal.sqlite3").to_str().expect("utf-8"),
+            "show",
+            "1",
+            "--kind",
+            "component",
+        ]);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            text.contains("recovering") && text.contains("Frame didn't arrive"),
+            "{text}"
+        );
+    }
 }

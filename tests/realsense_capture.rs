@@ -6,6 +6,7 @@
 //! recording` selects these.
 #![cfg(feature = "realsense")]
 
+#[allow(dead_code)]
 #[path = "../drivers/camera/tests/common/recordings.rs"]
 mod recordings;
 

@@ -146,14 +146,20 @@ pub fn capture(args: &CaptureArgs, cfg: &PleuraConfig) -> Result<u8, Failure> {
         )));
     }
     let mut src = source(cfg)?;
-    let hook: pleura_camera::realsense::HealthHook = std::sync::Arc::new(|name, h| match h {
-        pleura_camera::realsense::Health::Streaming { device, warnings } => {
+    let hook: pleura_camera::realsense::HealthHook = std::sync::Arc::new(|name, r| match r {
+        pleura_camera::realsense::Report::Health(pleura_camera::realsense::Health::Streaming {
+            device,
+            warnings,
+        }) => {
             tracing::info!(camera = name, serial = %device.serial, firmware = %device.firmware, usb = %device.usb, "streaming");
             for w in warnings {
                 tracing::warn!(camera = name, "{w}");
             }
         }
-        pleura_camera::realsense::Health::Fault { error, .. } => {
+        pleura_camera::realsense::Report::Health(pleura_camera::realsense::Health::Fault {
+            error,
+            ..
+        }) => {
             tracing::warn!(camera = name, "{error}");
         }
         _ => {}

@@ -220,6 +220,8 @@ pub struct RealSenseCamera {
     last_depth: Option<u64>,
     warnings: Vec<String>,
     preset: String,
+    /// Called whenever the camera waits (a heartbeat for its owner).
+    beat: Option<Box<dyn Fn()>>,
 }
 
 impl RealSenseCamera {
@@ -241,6 +243,13 @@ impl RealSenseCamera {
             last_depth: None,
             warnings: Vec::new(),
             preset: String::new(),
+            beat: None,
+        }
+    }
+
+    fn beat(&self) {
+        if let Some(b) = &self.beat {
+            b();
         }
     }
 
@@ -406,6 +415,7 @@ impl RealSenseCamera {
             std::thread::sleep(Duration::from_millis(100));
         }
         loop {
+            self.beat();
             if let Ok(d) = self.find(ctx, serial) {
                 return Ok(d);
             }
@@ -593,6 +603,7 @@ impl RealSenseCamera {
 
     /// The next frameset within `wait` (`None`: none came).
     fn wait_frames(&mut self, wait: Duration) -> Result<Option<CompositeFrame>, CaptureError> {
+        self.beat();
         let Some(pipe) = self.pipe.as_mut() else {
             return Err(self.fault(CameraFault::Unavailable, "not streaming"));
         };
@@ -885,8 +896,19 @@ pub enum Health {
     Stopped,
 }
 
-/// Called on every change of a worker's health (from its thread).
-pub type HealthHook = Arc<dyn Fn(&str, &Health) + Send + Sync>;
+/// What a worker reports, from its thread.
+#[derive(Debug)]
+pub enum Report<'a> {
+    /// Its health changed.
+    Health(&'a Health),
+    /// Its loop ran (at least every 100 ms while it lives): a heartbeat.
+    Beat,
+    /// It answered a request with a view.
+    Delivered,
+}
+
+/// Called with everything a worker reports (camera name, report).
+pub type HealthHook = Arc<dyn Fn(&str, Report<'_>) + Send + Sync>;
 
 /// The back-off of a worker's reopen attempts.
 #[derive(Debug, Clone, Copy)]
@@ -1046,7 +1068,7 @@ impl Drop for CameraWorker {
 
 fn set_health(h: &Mutex<Health>, hook: Option<&HealthHook>, name: &str, v: Health) {
     if let Some(f) = hook {
-        f(name, &v);
+        f(name, Report::Health(&v));
     }
     *h.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = v;
 }
@@ -1058,9 +1080,11 @@ fn wait_answering(
     rx: &Receiver<Reply>,
     quit: &AtomicBool,
     err: &CaptureError,
+    beat: &dyn Fn(),
 ) -> bool {
     let end = Instant::now() + d;
     loop {
+        beat();
         if quit.load(Ordering::SeqCst) {
             return false;
         }
@@ -1094,6 +1118,10 @@ fn worker(
         set_health(health, hook, name, Health::Starting);
         let started = Instant::now();
         let mut cam = RealSenseCamera::new(cfg.clone(), base_from_color);
+        if let Some(h) = hook {
+            let (h, n) = (h.clone(), cfg.name.clone());
+            cam.beat = Some(Box::new(move || h(&n, Report::Beat)));
+        }
         let opened = cam.connect().and_then(|()| cam.activate(quit));
         let fault = match opened {
             Err(e) => e,
@@ -1124,6 +1152,9 @@ fn worker(
                             Ok(f) => {
                                 last_frame = Instant::now();
                                 let _ = reply.try_send(Ok(f));
+                                if let Some(h) = hook {
+                                    h(name, Report::Delivered);
+                                }
                             }
                             Err(e) => {
                                 let _ = reply.try_send(Err(e.clone()));
@@ -1163,7 +1194,12 @@ fn worker(
                 retry_in: wait,
             },
         );
-        if !wait_answering(wait, rx, quit, &fault) {
+        let beat = || {
+            if let Some(h) = hook {
+                h(name, Report::Beat);
+            }
+        };
+        if !wait_answering(wait, rx, quit, &fault, &beat) {
             break;
         }
         wait = (wait * 2).min(backoff.max);

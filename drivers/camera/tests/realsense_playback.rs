@@ -12,7 +12,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::recordings::{self, Recordings};
-use pleura_camera::realsense::{Backoff, CameraWorker, Health, RealSenseCamera, RealSenseSource};
+use pleura_camera::realsense::{
+    Backoff, CameraWorker, Health, RealSenseCamera, RealSenseSource, Report,
+};
 use pleura_camera::{read_capture, CameraFault, Capture, Problem, RealSenseConfig, RgbdSource};
 
 fn fixture() -> Capture {

@@ -5,8 +5,9 @@
 //! every camera that begins after the request, so it is never older than
 //! the request.
 //!
-//! The replay camera stands in for a D415 (the `RealSense` driver is the
-//! next step): it streams the recorded frame of its view at
+//! With `[[cameras]]` (feature `realsense`) the RealSense driver's workers
+//! take their place (live_cameras.rs). Without, the replay camera stands
+//! in for a D415: it streams the recorded frame of its view at
 //! `[daemon] camera_fps`, stamped when streamed, decoding the files again
 //! only when they change on disk (a test shifting the body, a recording
 //! swapped) and failing — then recovering with back-off — when they
@@ -114,6 +115,9 @@ pub struct Cameras {
     cams: Vec<Camera>,
     shared: Arc<Shared>,
     sources: Sources,
+    /// `[[cameras]]`: the RealSense cameras instead of the replay tasks.
+    #[cfg(feature = "realsense")]
+    live: Option<super::live_cameras::Live>,
 }
 
 /// A modification stamp of a file (changes when it is rewritten).
@@ -301,6 +305,31 @@ impl Cameras {
             cams,
             shared,
             sources,
+            #[cfg(feature = "realsense")]
+            live: None,
+        })
+    }
+
+    /// The RealSense cameras of `[[cameras]]` (one driver worker each).
+    #[cfg(feature = "realsense")]
+    pub fn start_live(
+        cfg: &pleura::config::PleuraConfig,
+        registry: &Registry,
+        changes: &tokio::sync::mpsc::Sender<super::components::Change>,
+        lost: &Arc<std::sync::atomic::AtomicU64>,
+    ) -> Result<Self, String> {
+        let live = super::live_cameras::Live::start(cfg, registry, changes, lost)?;
+        Ok(Self {
+            cams: Vec::new(),
+            shared: Arc::new(Shared {
+                posture: Mutex::new(Posture::Front),
+                quit: AtomicBool::new(false),
+            }),
+            sources: Sources {
+                front: None,
+                side: None,
+            },
+            live: Some(live),
         })
     }
 
@@ -313,6 +342,10 @@ impl Cameras {
         posture: Posture,
         timeout: Duration,
     ) -> Result<(Capture, f64, f64), String> {
+        #[cfg(feature = "realsense")]
+        if let Some(live) = &self.live {
+            return live.capture(posture, timeout);
+        }
         if self.sources.get(posture).is_none() {
             return Err(format!(
                 "no camera source for the {posture:?} posture ([daemon] replay_{} is empty)",
@@ -351,6 +384,10 @@ impl Cameras {
 
     /// End the tasks (each marks itself finalized).
     pub fn shutdown(&self) {
+        #[cfg(feature = "realsense")]
+        if let Some(live) = &self.live {
+            live.shutdown();
+        }
         self.shared.quit.store(true, Ordering::SeqCst);
         for c in &self.cams {
             let j = c
@@ -366,6 +403,10 @@ impl Cameras {
 
     /// Every camera is streaming (or `timeout` passed): `false` then.
     pub fn wait_active(&self, timeout: Duration) -> bool {
+        #[cfg(feature = "realsense")]
+        if let Some(live) = &self.live {
+            return live.wait_active(timeout);
+        }
         let end = Instant::now() + timeout;
         loop {
             if self

@@ -13,6 +13,8 @@ mod cell;
 mod components;
 mod hub;
 pub mod journal;
+#[cfg(feature = "realsense")]
+mod live_cameras;
 mod motion;
 mod notify;
 #[cfg_attr(not(feature = "onnx"), allow(dead_code))]
@@ -91,22 +93,11 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         Duration::from_secs_f64(cfg.daemon.restart_backoff_s),
         Duration::from_secs_f64(cfg.daemon.restart_backoff_max_s),
     );
-    let source = |s: &str| (!s.is_empty()).then(|| std::path::PathBuf::from(s));
-    let cameras = cameras::Cameras::start(
-        cameras::Sources {
-            front: source(&cfg.daemon.replay_front),
-            side: source(&cfg.daemon.replay_side),
-        },
-        cameras::Timing {
-            period: Duration::from_secs_f64(1.0 / cfg.daemon.camera_fps),
-            backoff_initial: Duration::from_secs_f64(cfg.daemon.restart_backoff_s),
-            backoff_max: Duration::from_secs_f64(cfg.daemon.restart_backoff_max_s),
-        },
-        &registry,
-        &changes_tx,
-        &lost_changes,
-    )
-    .map_err(|e| Failure::config(anyhow::anyhow!("[daemon] replay: {e}")))?;
+    let cameras = if cfg.cameras.is_empty() {
+        replay_cameras(&cfg, &registry, &changes_tx, &lost_changes)?
+    } else {
+        live_cameras(&cfg, &registry, &changes_tx, &lost_changes)?
+    };
     let pose = start_pose(&cfg, &registry, &changes_tx, &lost_changes, backoff)?;
     let driver =
         motion::driver(&cfg).map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
@@ -149,6 +140,9 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             "robot": arm,
             "replay_front": cfg.daemon.replay_front,
             "replay_side": cfg.daemon.replay_side,
+            "cameras": cfg.cameras.iter().map(|c| serde_json::json!({
+                "name": c.name, "serial": c.serial, "playback": c.playback,
+            })).collect::<Vec<_>>(),
         }),
     );
     // Ready once the cameras stream (or, degraded, after the capture
@@ -372,4 +366,53 @@ fn start_pose(
         )));
     }
     Ok(None)
+}
+
+/// The replay cameras of `[daemon] replay_front` / `replay_side`.
+fn replay_cameras(
+    cfg: &PleuraConfig,
+    registry: &components::Registry,
+    changes_tx: &mpsc::Sender<components::Change>,
+    lost_changes: &Arc<std::sync::atomic::AtomicU64>,
+) -> Result<cameras::Cameras, Failure> {
+    let source = |s: &str| (!s.is_empty()).then(|| std::path::PathBuf::from(s));
+    cameras::Cameras::start(
+        cameras::Sources {
+            front: source(&cfg.daemon.replay_front),
+            side: source(&cfg.daemon.replay_side),
+        },
+        cameras::Timing {
+            period: Duration::from_secs_f64(1.0 / cfg.daemon.camera_fps),
+            backoff_initial: Duration::from_secs_f64(cfg.daemon.restart_backoff_s),
+            backoff_max: Duration::from_secs_f64(cfg.daemon.restart_backoff_max_s),
+        },
+        registry,
+        changes_tx,
+        lost_changes,
+    )
+    .map_err(|e| Failure::config(anyhow::anyhow!("[daemon] replay: {e}")))
+}
+
+/// The RealSense cameras of `[[cameras]]`.
+#[cfg(feature = "realsense")]
+fn live_cameras(
+    cfg: &PleuraConfig,
+    registry: &components::Registry,
+    changes_tx: &mpsc::Sender<components::Change>,
+    lost_changes: &Arc<std::sync::atomic::AtomicU64>,
+) -> Result<cameras::Cameras, Failure> {
+    cameras::Cameras::start_live(cfg, registry, changes_tx, lost_changes)
+        .map_err(|e| Failure::config(anyhow::anyhow!("[[cameras]]: {e}")))
+}
+
+#[cfg(not(feature = "realsense"))]
+fn live_cameras(
+    _: &PleuraConfig,
+    _: &components::Registry,
+    _: &mpsc::Sender<components::Change>,
+    _: &Arc<std::sync::atomic::AtomicU64>,
+) -> Result<cameras::Cameras, Failure> {
+    Err(Failure::config(anyhow::anyhow!(
+        "[[cameras]] needs a pleura built with the `realsense` feature (scripts/setup_realsense.sh; docs/cameras.md)"
+    )))
 }
