@@ -1105,6 +1105,7 @@ mod playback {
 
     /// A daemon whose [[cameras]] play `rec`; `cam1` as `cam1_extra` says.
     fn start(name: &str, rec: &recordings::Recordings, cam1_extra: &str) -> Daemon {
+        use std::fmt::Write as _;
         let dir = std::env::temp_dir().join(format!("pleura-daemon-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("dir");
@@ -1115,7 +1116,8 @@ mod playback {
         );
         for v in &fixture.views {
             let (serial, file) = &rec.cameras[&v.meta.name];
-            text += &format!(
+            let _ = write!(
+                text,
                 "\n[[cameras]]\nname = \"{}\"\nserial = \"{serial}\"\nplayback = {:?}\nsettle_frames = 2\nbase_from_color = {}\n{}\n",
                 v.meta.name,
                 file.to_string_lossy(),

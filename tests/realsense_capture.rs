@@ -1,5 +1,5 @@
 //! `pleura capture` through the real librealsense playing recordings of
-//! sim-fixtures/torso-01 (scripts/make_recordings.py): the folder it writes
+//! sim-fixtures/torso-01 (`scripts/make_recordings.py`): the folder it writes
 //! reproduces the fixture, and `pleura localize` on it places the fixture's
 //! targets (within the fixture's own truth tolerance, and as on the
 //! original). `cargo test --features realsense -- realsense playback
@@ -61,10 +61,12 @@ fn config(
     fixture: &pleura_camera::Capture,
     extra: &str,
 ) -> PathBuf {
+    use std::fmt::Write as _;
     let mut text = String::from("[daemon]\nmax_camera_skew_ms = 200.0\n");
     for v in &fixture.views {
         let (serial, file) = &rec.cameras[&v.meta.name];
-        text += &format!(
+        let _ = write!(
+            text,
             "\n[[cameras]]\nname = \"{}\"\nserial = \"{serial}\"\nplayback = \"{}\"\nloop_playback = true\nsettle_frames = 2\nframe_timeout_ms = 2000\nbase_from_color = {}\n{extra}",
             v.meta.name,
             file.display(),

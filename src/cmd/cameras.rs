@@ -135,11 +135,7 @@ pub fn source(cfg: &PleuraConfig) -> Result<pleura_camera::realsense::RealSenseS
 pub fn capture(args: &CaptureArgs, cfg: &PleuraConfig) -> Result<u8, Failure> {
     use anyhow::Context as _;
     use pleura_camera::RgbdSource;
-    if args.out.exists()
-        && std::fs::read_dir(&args.out)
-            .map(|mut d| d.next().is_some())
-            .unwrap_or(true)
-    {
+    if args.out.exists() && std::fs::read_dir(&args.out).map_or(true, |mut d| d.next().is_some()) {
         return Err(Failure::config(anyhow::anyhow!(
             "{} exists and is not empty: a capture never overwrites one",
             args.out.display()

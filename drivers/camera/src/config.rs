@@ -277,6 +277,10 @@ impl RealSenseConfig {
     /// The calibrated `base_from_color`: the inline matrix or the file's,
     /// checked rigid. `base` resolves a relative `calibration` path.
     pub fn base_from_color(&self, base: &Path) -> Result<[[f64; 4]; 4], CaptureError> {
+        #[derive(Deserialize)]
+        struct Calibration {
+            base_from_color: [[f64; 4]; 4],
+        }
         if let Some(m) = self.base_from_color {
             return Ok(m);
         }
@@ -289,10 +293,6 @@ impl RealSenseConfig {
         };
         let file = base.join(file);
         let text = crate::read::read_text_bounded(&file)?;
-        #[derive(Deserialize)]
-        struct Calibration {
-            base_from_color: [[f64; 4]; 4],
-        }
         let c: Calibration = serde_json::from_str(&text)
             .map_err(|e| CaptureError::new(&file, "", Problem::Json(e.to_string())))?;
         validate_rigid(&c.base_from_color, &file, "base_from_color")?;
@@ -378,7 +378,7 @@ mod tests {
                     [0.0, 1.0, 0.0, 0.0],
                     [0.0, 0.0, 1.0, 0.0],
                     [0.0, 0.0, 0.0, 1.0],
-                ])
+                ]);
             },
             "rigid",
         );
@@ -417,7 +417,7 @@ mod tests {
         let mut c = cam("cam0", "1");
         c.base_from_color = None;
         c.calibration = Some("ok.json".into());
-        assert_eq!(c.base_from_color(&dir).expect("reads")[0][3], 0.5);
+        assert!((c.base_from_color(&dir).expect("reads")[0][3] - 0.5).abs() < 1e-12);
         c.calibration = Some("bad.json".into());
         assert!(c.base_from_color(&dir).is_err());
         c.calibration = Some("missing.json".into());

@@ -280,7 +280,7 @@ impl RealSenseCamera {
         &self.warnings
     }
 
-    fn find(&self, ctx: &Context, serial: &str) -> Result<Device, Vec<String>> {
+    fn find(ctx: &Context, serial: &str) -> Result<Device, Vec<String>> {
         let mut seen = Vec::new();
         for d in ctx.query_devices(HashSet::new()) {
             let s = info(&d, Rs2CameraInfo::SerialNumber);
@@ -332,9 +332,7 @@ impl RealSenseCamera {
             return Ok(());
         }
         let serial = self.cfg.serial.clone().unwrap_or_default();
-        let mut dev = self
-            .find(&ctx, &serial)
-            .map_err(|seen| self.not_found(&serial, &seen))?;
+        let mut dev = Self::find(&ctx, &serial).map_err(|seen| self.not_found(&serial, &seen))?;
         if self.cfg.hardware_reset {
             dev.hardware_reset();
             dev = self.wait_reenumerated(&ctx, &serial)?;
@@ -410,13 +408,13 @@ impl RealSenseCamera {
         let limit = Duration::from_millis(self.cfg.reset_timeout_ms);
         // It takes a moment to leave; do not mistake the old handle's
         // enumeration for the new one.
-        while start.elapsed() < limit.min(Duration::from_secs(3)) && self.find(ctx, serial).is_ok()
+        while start.elapsed() < limit.min(Duration::from_secs(3)) && Self::find(ctx, serial).is_ok()
         {
             std::thread::sleep(Duration::from_millis(100));
         }
         loop {
             self.beat();
-            if let Ok(d) = self.find(ctx, serial) {
+            if let Ok(d) = Self::find(ctx, serial) {
                 return Ok(d);
             }
             if start.elapsed() >= limit {
@@ -683,9 +681,7 @@ impl RealSenseCamera {
         let fs = match self.align.as_mut() {
             None => fs,
             Some(a) => {
-                let r = a
-                    .queue(fs)
-                    .and_then(|()| a.wait(Duration::from_millis(1000)));
+                let r = a.queue(fs).and_then(|()| a.wait(Duration::from_secs(1)));
                 r.map_err(|e| {
                     CaptureError::camera(
                         self.cfg.origin(),
@@ -827,7 +823,7 @@ impl Drop for RealSenseCamera {
 fn depth_image(f: &DepthFrame, scale_m: f64) -> Result<DepthImage, String> {
     let (w, h) = (f.width(), f.height());
     let mut raw = Vec::with_capacity(w * h);
-    for p in f.iter() {
+    for p in f {
         match p {
             PixelKind::Z16 { depth } => raw.push(*depth),
             other => return Err(format!("depth pixel is {other:?}, not Z16")),
@@ -856,7 +852,7 @@ fn color_image(f: &ColorFrame) -> Result<ColorImage, String> {
             f.stream_profile().format()
         ));
     }
-    for p in f.iter() {
+    for p in f {
         match p {
             PixelKind::Rgb8 { r, g, b } | PixelKind::Bgr8 { r, g, b } => {
                 rgb.extend_from_slice(&[*r, *g, *b]);
@@ -1123,57 +1119,56 @@ fn worker(
             cam.beat = Some(Box::new(move || h(&n, Report::Beat)));
         }
         let opened = cam.connect().and_then(|()| cam.activate(quit));
-        let fault = match opened {
-            Err(e) => e,
-            Ok(()) => {
-                set_health(
-                    health,
-                    hook,
-                    name,
-                    Health::Streaming {
-                        device: cam.summary().cloned().unwrap_or_else(|| DeviceSummary {
-                            serial: String::new(),
-                            product: String::new(),
-                            firmware: String::new(),
-                            usb: String::new(),
-                            product_line: String::new(),
-                            playback: None,
-                        }),
-                        warnings: cam.warnings().to_vec(),
+        let fault = if let Err(e) = opened {
+            e
+        } else {
+            set_health(
+                health,
+                hook,
+                name,
+                Health::Streaming {
+                    device: cam.summary().cloned().unwrap_or_else(|| DeviceSummary {
+                        serial: String::new(),
+                        product: String::new(),
+                        firmware: String::new(),
+                        usb: String::new(),
+                        product_line: String::new(),
+                        playback: None,
+                    }),
+                    warnings: cam.warnings().to_vec(),
+                },
+            );
+            let mut last_frame = Instant::now();
+            loop {
+                if quit.load(Ordering::SeqCst) {
+                    break 'life;
+                }
+                match rx.try_recv() {
+                    Ok(reply) => match cam.grab(quit) {
+                        Ok(f) => {
+                            last_frame = Instant::now();
+                            let _ = reply.try_send(Ok(f));
+                            if let Some(h) = hook {
+                                h(name, Report::Delivered);
+                            }
+                        }
+                        Err(e) => {
+                            let _ = reply.try_send(Err(e.clone()));
+                            if quit.load(Ordering::SeqCst) {
+                                break 'life;
+                            }
+                            break e;
+                        }
                     },
-                );
-                let mut last_frame = Instant::now();
-                loop {
-                    if quit.load(Ordering::SeqCst) {
-                        break 'life;
-                    }
-                    match rx.try_recv() {
-                        Ok(reply) => match cam.grab(quit) {
-                            Ok(f) => {
-                                last_frame = Instant::now();
-                                let _ = reply.try_send(Ok(f));
-                                if let Some(h) = hook {
-                                    h(name, Report::Delivered);
-                                }
-                            }
-                            Err(e) => {
-                                let _ = reply.try_send(Err(e.clone()));
-                                if quit.load(Ordering::SeqCst) {
-                                    break 'life;
-                                }
-                                break e;
-                            }
-                        },
-                        Err(TryRecvError::Disconnected) => break 'life,
-                        Err(TryRecvError::Empty) => match cam.idle(Duration::from_millis(50)) {
-                            Ok(true) => last_frame = Instant::now(),
-                            Ok(false) if last_frame.elapsed() >= frame_timeout => {
-                                break cam.timeout_fault(0);
-                            }
-                            Ok(false) => {}
-                            Err(e) => break e,
-                        },
-                    }
+                    Err(TryRecvError::Disconnected) => break 'life,
+                    Err(TryRecvError::Empty) => match cam.idle(Duration::from_millis(50)) {
+                        Ok(true) => last_frame = Instant::now(),
+                        Ok(false) if last_frame.elapsed() >= frame_timeout => {
+                            break cam.timeout_fault(0);
+                        }
+                        Ok(false) => {}
+                        Err(e) => break e,
+                    },
                 }
             }
         };

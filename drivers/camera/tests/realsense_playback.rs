@@ -1,6 +1,6 @@
 //! The RealSense driver through the real librealsense, playing recordings
 //! of capture folders made with pyrealsense2's software device and recorder
-//! (scripts/make_recordings.py). `cargo test --features realsense --
+//! (`scripts/make_recordings.py`). `cargo test --features realsense --
 //! realsense playback recording` selects these.
 #![cfg(feature = "realsense")]
 
@@ -131,7 +131,7 @@ fn playback_two_devices_by_serial_carry_the_fixture_and_their_stamps() {
 }
 
 /// librealsense's align against our own reprojection: each depth pixel
-/// deprojected with the depth intrinsics, moved by color_from_depth,
+/// deprojected with the depth intrinsics, moved by `color_from_depth`,
 /// its footprint (the projections of its corners) filled in colour, the
 /// nearest surface kept — what librealsense's align block is documented to
 /// do. Where both have depth, 99 % of the values lie within the range of
@@ -297,8 +297,10 @@ fn playback_recording_that_ends_is_a_frame_timeout_fault_then_recovers() {
             initial: Duration::from_millis(100),
             max: Duration::from_millis(400),
         },
-        Some(Arc::new(move |_, h: &Health| {
-            s2.lock().expect("lock").push(h.clone())
+        Some(Arc::new(move |_, r: Report<'_>| {
+            if let Report::Health(h) = r {
+                s2.lock().expect("lock").push(h.clone());
+            }
         })),
     )
     .expect("spawn");

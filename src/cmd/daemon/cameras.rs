@@ -6,7 +6,7 @@
 //! the request.
 //!
 //! With `[[cameras]]` (feature `realsense`) the RealSense driver's workers
-//! take their place (live_cameras.rs). Without, the replay camera stands
+//! take their place (`live_cameras.rs`). Without, the replay camera stands
 //! in for a D415: it streams the recorded frame of its view at
 //! `[daemon] camera_fps`, stamped when streamed, decoding the files again
 //! only when they change on disk (a test shifting the body, a recording

@@ -1,6 +1,6 @@
 //! librealsense recordings of capture folders, made once per test process
-//! with scripts/make_recordings.py in the venv of
-//! scripts/setup_realsense.sh (pyrealsense2's software device and
+//! with `scripts/make_recordings.py` in the venv of
+//! `scripts/setup_realsense.sh` (pyrealsense2's software device and
 //! recorder). Without that venv a test skips, saying so — but fails under
 //! CI, which must run the playback tests.
 
