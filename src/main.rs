@@ -60,6 +60,9 @@ enum Command {
     BenchEval(cmd::bench_eval::Args),
     /// Time trigger -> targets through the daemon over TCP (p50, p99).
     BenchDaemon(cmd::bench_daemon::Args),
+    /// Time the configured [[cameras]] → capture model: raw, aligned, median.
+    #[cfg(feature = "realsense")]
+    BenchCameras(cmd::bench_cameras::Args),
     /// STOP latency: `ur_rtde` driver → fake UR controller, in control cycles.
     #[cfg(feature = "ur-rtde")]
     BenchStop(cmd::bench_stop::Args),
@@ -113,6 +116,8 @@ fn main() -> ExitCode {
         Command::Eval(a) => cmd::eval::run(&a, &cfg),
         Command::BenchEval(a) => cmd::bench_eval::run(&a, &cfg),
         Command::BenchDaemon(a) => cmd::bench_daemon::run(&a, &cfg),
+        #[cfg(feature = "realsense")]
+        Command::BenchCameras(a) => cmd::bench_cameras::run(&a, &cfg),
         Command::Cameras(a) => cmd::cameras::list(&a),
         Command::Capture(a) => cmd::cameras::capture(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),

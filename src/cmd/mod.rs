@@ -2,6 +2,8 @@
 
 pub mod args;
 pub mod bench;
+#[cfg(feature = "realsense")]
+pub mod bench_cameras;
 pub mod bench_daemon;
 pub mod bench_eval;
 #[cfg(feature = "onnx")]

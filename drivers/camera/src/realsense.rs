@@ -201,6 +201,35 @@ pub struct CameraFrame {
     /// When the host received the newest frame of the view (s since the
     /// Unix epoch).
     pub host_s: f64,
+    /// What making the view cost on the host.
+    pub cost: FrameCost,
+}
+
+/// Host time spent making one view (ms), summed over its frames.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrameCost {
+    /// Framesets that went into it (the median's window).
+    pub frames: u32,
+    /// librealsense's align block (depth onto colour).
+    pub align_ms: f64,
+    /// Depth frames copied out of librealsense.
+    pub depth_ms: f64,
+    /// The temporal median.
+    pub median_ms: f64,
+    /// The colour frame copied out.
+    pub color_ms: f64,
+}
+
+impl FrameCost {
+    /// All of it.
+    #[must_use]
+    pub fn total_ms(&self) -> f64 {
+        self.align_ms + self.depth_ms + self.median_ms + self.color_ms
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
 }
 
 /// One D415 or one recording of one.
@@ -222,6 +251,8 @@ pub struct RealSenseCamera {
     preset: String,
     /// Called whenever the camera waits (a heartbeat for its owner).
     beat: Option<Box<dyn Fn()>>,
+    /// The view being made.
+    cost: FrameCost,
 }
 
 impl RealSenseCamera {
@@ -244,6 +275,7 @@ impl RealSenseCamera {
             warnings: Vec::new(),
             preset: String::new(),
             beat: None,
+            cost: FrameCost::default(),
         }
     }
 
@@ -652,6 +684,7 @@ impl RealSenseCamera {
         }
         self.drain()?;
         self.median.clear();
+        self.cost = FrameCost::default();
         let timeout = Duration::from_millis(self.cfg.frame_timeout_ms);
         let mut last = Instant::now();
         loop {
@@ -678,6 +711,7 @@ impl RealSenseCamera {
         fs: CompositeFrame,
         host_s: f64,
     ) -> Result<Option<CameraFrame>, CaptureError> {
+        let t_align = Instant::now();
         let fs = match self.align.as_mut() {
             None => fs,
             Some(a) => {
@@ -699,6 +733,9 @@ impl RealSenseCamera {
             // A partial set (streams starting up): wait for a whole one.
             return Ok(None);
         };
+        if self.align.is_some() {
+            self.cost.align_ms += ms(t_align);
+        }
         if self.last_depth == Some(depth.frame_number()) && self.median.window() > 1 {
             return Ok(None);
         }
@@ -719,23 +756,16 @@ impl RealSenseCamera {
         if !(scale.is_finite() && scale > 0.0) {
             return Err(self.fault(CameraFault::BadFrame, format!("depth units {scale}")));
         }
+        let t = Instant::now();
         let d = depth_image(&depth, scale).map_err(|e| self.fault(CameraFault::BadFrame, e))?;
-        let c = color_image(&color).map_err(|e| self.fault(CameraFault::BadFrame, e))?;
-        if (d.width, d.height) != (want_depth.width, want_depth.height)
-            || (c.width, c.height) != (streams.color.width, streams.color.height)
-        {
+        self.cost.depth_ms += ms(t);
+        self.cost.frames += 1;
+        if (d.width, d.height) != (want_depth.width, want_depth.height) {
             return Err(self.fault(
                 CameraFault::BadFrame,
                 format!(
-                    "frames are depth {}x{} and colour {}x{}, the streams say {}x{} and {}x{}",
-                    d.width,
-                    d.height,
-                    c.width,
-                    c.height,
-                    want_depth.width,
-                    want_depth.height,
-                    streams.color.width,
-                    streams.color.height
+                    "the depth frame is {}x{}, the stream says {}x{}",
+                    d.width, d.height, want_depth.width, want_depth.height
                 ),
             ));
         }
@@ -745,6 +775,7 @@ impl RealSenseCamera {
             domain: domain_name(depth.timestamp_domain()),
             host_s,
         };
+        let t = Instant::now();
         self.median.push(d);
         if !self.median.ready() {
             return Ok(None);
@@ -752,6 +783,22 @@ impl RealSenseCamera {
         let Some(d) = self.median.median() else {
             return Ok(None);
         };
+        if self.median.window() > 1 {
+            self.cost.median_ms += ms(t);
+        }
+        // Colour only for the frame that makes the view.
+        let t = Instant::now();
+        let c = color_image(&color).map_err(|e| self.fault(CameraFault::BadFrame, e))?;
+        self.cost.color_ms += ms(t);
+        if (c.width, c.height) != (streams.color.width, streams.color.height) {
+            return Err(self.fault(
+                CameraFault::BadFrame,
+                format!(
+                    "the colour frame is {}x{}, the stream says {}x{}",
+                    c.width, c.height, streams.color.width, streams.color.height
+                ),
+            ));
+        }
         let s = self.summary.clone().unwrap_or_else(|| DeviceSummary {
             serial: String::new(),
             product: String::new(),
@@ -799,6 +846,7 @@ impl RealSenseCamera {
                 depth: d,
             },
             host_s,
+            cost: std::mem::take(&mut self.cost),
         }))
     }
 
@@ -1267,6 +1315,33 @@ impl RealSenseSource {
         )
     }
 
+    /// One capture's views with their stamps and costs (within the skew
+    /// bound, as [`RgbdSource::capture`] takes them).
+    pub fn capture_views(&mut self) -> Result<Vec<CameraFrame>, CaptureError> {
+        if self.state != SourceState::Active {
+            return Err(Self::invalid("capture", self.state));
+        }
+        let mut last = 0.0;
+        for _ in 0..self.attempts {
+            let (frames, skew_ms) = self.once()?;
+            last = skew_ms;
+            if skew_ms <= self.max_skew.as_secs_f64() * 1e3 {
+                self.last_skew_ms = Some(skew_ms);
+                return Ok(frames);
+            }
+        }
+        Err(CaptureError::camera(
+            "",
+            "",
+            CameraFault::Skew,
+            format!(
+                "the views arrived {last:.1} ms apart ({} attempts), more than the {:.1} ms allowed",
+                self.attempts,
+                self.max_skew.as_secs_f64() * 1e3
+            ),
+        ))
+    }
+
     fn once(&mut self) -> Result<(Vec<CameraFrame>, f64), CaptureError> {
         let mut pending = Vec::with_capacity(self.workers.len());
         for w in &self.workers {
@@ -1340,48 +1415,29 @@ impl RgbdSource for RealSenseSource {
     }
 
     fn capture(&mut self) -> Result<Capture, CaptureError> {
-        if self.state != SourceState::Active {
-            return Err(Self::invalid("capture", self.state));
-        }
-        let mut last = 0.0;
-        for _ in 0..self.attempts {
-            let (frames, skew_ms) = self.once()?;
-            last = skew_ms;
-            if skew_ms <= self.max_skew.as_secs_f64() * 1e3 {
-                self.last_skew_ms = Some(skew_ms);
-                let serials: Vec<String> = frames
-                    .iter()
-                    .map(|f| f.view.meta.serial.clone().unwrap_or_else(|| "?".into()))
-                    .collect();
-                let views: Vec<View> = frames.into_iter().map(|f| f.view).collect();
-                return Ok(Capture {
-                    dir: PathBuf::new(),
-                    meta: CaptureMeta {
-                        format: FORMAT_V1.into(),
-                        posture: Posture::Unknown,
-                        source: format!(
-                            "pleura realsense: {} (views {skew_ms:.1} ms apart)",
-                            serials.join(", ")
-                        ),
-                        cameras: views.iter().map(|v| v.meta.clone()).collect(),
-                        head_direction_in_base: None,
-                    },
-                    views,
-                    keypoints: None,
-                    truth: None,
-                });
-            }
-        }
-        Err(CaptureError::camera(
-            "",
-            "",
-            CameraFault::Skew,
-            format!(
-                "the views arrived {last:.1} ms apart ({} attempts), more than the {:.1} ms allowed",
-                self.attempts,
-                self.max_skew.as_secs_f64() * 1e3
-            ),
-        ))
+        let frames = self.capture_views()?;
+        let skew_ms = self.last_skew_ms.unwrap_or(0.0);
+        let serials: Vec<String> = frames
+            .iter()
+            .map(|f| f.view.meta.serial.clone().unwrap_or_else(|| "?".into()))
+            .collect();
+        let views: Vec<View> = frames.into_iter().map(|f| f.view).collect();
+        Ok(Capture {
+            dir: PathBuf::new(),
+            meta: CaptureMeta {
+                format: FORMAT_V1.into(),
+                posture: Posture::Unknown,
+                source: format!(
+                    "pleura realsense: {} (views {skew_ms:.1} ms apart)",
+                    serials.join(", ")
+                ),
+                cameras: views.iter().map(|v| v.meta.clone()).collect(),
+                head_direction_in_base: None,
+            },
+            views,
+            keypoints: None,
+            truth: None,
+        })
     }
 
     fn deactivate(&mut self) -> Result<(), CaptureError> {
