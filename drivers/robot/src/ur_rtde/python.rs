@@ -117,7 +117,25 @@ fn connect_receive(py: Python<'_>, cfg: &UrRtdeConfig, st: &mut Py3) -> Reply {
     {
         let _ = path.insert(0, site.display().to_string());
     }
-    let m = py.import("rtde_receive").map_err(connect)?;
+    // ur_rtde's extension modules carry their own instantiations of
+    // standard-library and Boost templates (std::regex among them, which
+    // its dashboard client uses). Another C++ library already in the
+    // process's global scope — librealsense in a build with the
+    // `realsense` feature, whose copies were compiled by another GCC —
+    // would otherwise win the lookup of those weak symbols and corrupt the
+    // heap (`free(): invalid pointer` in DashboardClient::polyscopeVersion).
+    // RTLD_DEEPBIND makes the modules and their librtde bind to their own
+    // first. Restored after the imports.
+    let deep = set_deepbind(py, &sys);
+    let m = py.import("rtde_receive").and_then(|m| {
+        py.import("rtde_control")?;
+        py.import("dashboard_client")?;
+        Ok(m)
+    });
+    if let Some(old) = deep {
+        let _ = sys.call_method1("setdlopenflags", (old,));
+    }
+    let m = m.map_err(connect)?;
     let r = m
         .getattr("RTDEReceiveInterface")
         .and_then(|c| c.call1((cfg.host.as_str(), cfg.frequency_hz)))
@@ -126,6 +144,16 @@ fn connect_receive(py: Python<'_>, cfg: &UrRtdeConfig, st: &mut Py3) -> Reply {
         st.graveyard.push(old);
     }
     Ok(Answer::Done)
+}
+
+/// Add `RTLD_DEEPBIND` to Python's dlopen flags; the previous flags, to
+/// restore (`None`: unchanged).
+fn set_deepbind(py: Python<'_>, sys: &Bound<'_, PyAny>) -> Option<i64> {
+    let os = py.import("os").ok()?;
+    let deep: i64 = os.getattr("RTLD_DEEPBIND").ok()?.extract().ok()?;
+    let old: i64 = sys.call_method0("getdlopenflags").ok()?.extract().ok()?;
+    sys.call_method1("setdlopenflags", (old | deep,)).ok()?;
+    Some(old)
 }
 
 fn control<'py>(py: Python<'py>, st: &Py3) -> Result<Bound<'py, PyAny>, RobotError> {
