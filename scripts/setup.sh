@@ -39,6 +39,8 @@ fi
 # librealsense 2.56.5 (PyPI's pyrealsense2) for the RealSense driver and its
 # playback tests (docs/cameras.md).
 ./scripts/setup_realsense.sh
+# OpenCV from PyPI: the tests cross-check the hand-eye solvers against it.
+./scripts/setup_opencv.sh
 # With the ur_rtde driver: the main job drives the fake controller through
 # it; with the RealSense driver: `pleura cameras`, `pleura capture` and
 # [[cameras]] work from this binary.

@@ -5,6 +5,7 @@
 //! into scenes; `pipeline` composes capture → pose → targets for every
 //! caller. See `ARCHITECTURE.md`.
 
+pub mod calib;
 pub mod clock;
 pub mod config;
 pub mod eval;

@@ -1,0 +1,151 @@
+use super::handeye::{
+    difference, leave_one_out, rotation_span_deg, solve, CalibError, Options, Solver,
+};
+use super::poses::{samples, Truth};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+fn err(sol: &super::handeye::Solution, t: &Truth) -> (f64, f64, f64, f64) {
+    let (a, b) = difference(&sol.base_from_camera, &t.base_from_camera);
+    let (c, d) = difference(&sol.gripper_from_tag, &t.gripper_from_tag);
+    (a, b, c, d)
+}
+
+#[test]
+fn every_solver_recovers_exact_truth() {
+    let t = Truth::reference_like();
+    let s = samples(&t, 30, 35.0, 0.0, 0.0, 1);
+    for solver in Solver::ALL {
+        let sol = solve(&s, solver, &Options::default()).expect("solves");
+        let (a, b, c, d) = err(&sol, &t);
+        assert!(
+            a < 1e-6 && b < 1e-6 && c < 1e-6 && d < 1e-6,
+            "{solver:?}: {a} mm {b}° / {c} mm {d}°"
+        );
+        assert!(sol.rms_translation_mm < 1e-6, "{solver:?}");
+        assert!(sol.warnings.is_empty(), "{:?}", sol.warnings);
+        assert!(sol.rotation_span_deg > 30.0);
+    }
+}
+
+#[test]
+fn noise_degrades_gracefully_and_leave_one_out_is_honest() {
+    let t = Truth::reference_like();
+    for (mm, deg, limit_mm, limit_deg) in [(0.3, 0.05, 1.0, 0.1), (1.0, 0.2, 3.0, 0.4)] {
+        let s = samples(&t, 30, 35.0, mm, deg, 7);
+        for solver in Solver::ALL {
+            let sol = solve(&s, solver, &Options::default()).expect("solves");
+            let (a, b, _, _) = err(&sol, &t);
+            assert!(
+                a < limit_mm && b < limit_deg,
+                "{solver:?} at {mm} mm: {a} mm {b}°"
+            );
+            // Residuals reflect the noise, not zero and not wild.
+            assert!(
+                sol.rms_translation_mm > 0.2 * mm && sol.rms_translation_mm < 10.0 * mm,
+                "{}",
+                sol.rms_translation_mm
+            );
+            let loo = leave_one_out(&s, solver, &Options::default()).expect("loo");
+            let mean = loo.iter().map(|r| r.0).sum::<f64>() / loo.len() as f64;
+            // A left-out sample is predicted about as well as the noise allows.
+            assert!(
+                mean > 0.5 * mm && mean < 10.0 * mm,
+                "{solver:?}: loo {mean} mm"
+            );
+        }
+    }
+}
+
+#[test]
+fn an_outlier_sample_is_flagged() {
+    let t = Truth::reference_like();
+    let mut s = samples(&t, 30, 35.0, 0.2, 0.03, 3);
+    s[11].camera_from_tag = Isometry3::from_parts(
+        Translation3::new(0.02, 0.0, 0.0),
+        UnitQuaternion::identity(),
+    ) * s[11].camera_from_tag;
+    let sol = solve(&s, Solver::Park, &Options::default()).expect("solves");
+    let flagged: Vec<usize> = sol
+        .residuals
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.outlier)
+        .map(|(i, _)| i)
+        .collect();
+    assert!(flagged.contains(&11), "{flagged:?}");
+    assert!(
+        sol.warnings.iter().any(|w| w.contains("outlier")),
+        "{:?}",
+        sol.warnings
+    );
+}
+
+#[test]
+fn degenerate_data_is_refused_or_warned_never_silently_solved() {
+    let t = Truth::reference_like();
+    // Fewer than three samples.
+    let s = samples(&t, 2, 35.0, 0.0, 0.0, 1);
+    assert!(matches!(
+        solve(&s, Solver::Park, &Options::default()),
+        Err(CalibError::TooFewSamples { found: 2 })
+    ));
+    // One orientation for all: every pair pure translation.
+    let mut s = samples(&t, 20, 35.0, 0.0, 0.0, 1);
+    let r0 = s[0].base_from_gripper.rotation;
+    for x in &mut s {
+        x.base_from_gripper.rotation = r0;
+        x.camera_from_tag = t.base_from_camera.inverse() * x.base_from_gripper * t.gripper_from_tag;
+    }
+    for solver in Solver::ALL {
+        let e = solve(&s, solver, &Options::default()).expect_err("one orientation");
+        assert!(matches!(e, CalibError::Degenerate(_)), "{e}");
+        assert!(e.to_string().contains("turn"), "{e}");
+    }
+    // Rotations about a single axis only.
+    let mut s = samples(&t, 20, 35.0, 0.0, 0.0, 1);
+    for (k, x) in s.iter_mut().enumerate() {
+        x.base_from_gripper.rotation =
+            r0 * UnitQuaternion::from_scaled_axis(Vector3::z() * (k as f64 * 0.1));
+        x.camera_from_tag = t.base_from_camera.inverse() * x.base_from_gripper * t.gripper_from_tag;
+    }
+    let e = solve(&s, Solver::Park, &Options::default()).expect_err("one axis");
+    assert!(e.to_string().contains("one axis"), "{e}");
+    // A small span solves but is warned about: every orientation within
+    // 6° of one.
+    let mut s = samples(&t, 20, 35.0, 0.0, 0.0, 5);
+    let axes = [
+        Vector3::x(),
+        Vector3::y(),
+        Vector3::z(),
+        Vector3::new(1.0, 1.0, 0.0).normalize(),
+    ];
+    for (k, x) in s.iter_mut().enumerate() {
+        let tilt = UnitQuaternion::from_scaled_axis(
+            axes[k % 4] * (((k % 5) as f64 + 1.0) * 1.2).to_radians(),
+        );
+        x.base_from_gripper.rotation = r0 * tilt;
+        x.camera_from_tag = t.base_from_camera.inverse() * x.base_from_gripper * t.gripper_from_tag;
+    }
+    assert!(rotation_span_deg(&s) < 30.0);
+    let sol = solve(
+        &s,
+        Solver::Park,
+        &Options {
+            min_pair_rotation_deg: 1.0,
+            ..Options::default()
+        },
+    )
+    .expect("solves");
+    assert!(
+        sol.warnings.iter().any(|w| w.contains("span")),
+        "{:?}",
+        sol.warnings
+    );
+    // Not finite.
+    let mut s = samples(&t, 10, 35.0, 0.0, 0.0, 1);
+    s[4].camera_from_tag.translation.vector.x = f64::NAN;
+    assert!(matches!(
+        solve(&s, Solver::Tsai, &Options::default()),
+        Err(CalibError::NotFinite { index: 4, .. })
+    ));
+}
