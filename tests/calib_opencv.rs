@@ -1,6 +1,6 @@
 //! pleura's own hand-eye solvers (nalgebra, `pleura::calib`) against
 //! OpenCV's `calibrateHandEye` (PyPI opencv-python-headless 4.10, in the
-//! venv of scripts/setup_opencv.sh) on the same eye-to-hand samples:
+//! venv of `scripts/setup_opencv.sh`) on the same eye-to-hand samples:
 //! exact data, and noisy data with every pair used as OpenCV uses them.
 //! Without the venv the test skips, saying so — and fails under CI.
 
