@@ -54,9 +54,9 @@ pub fn samples(
                 rng.uniform(-0.25, 0.05),
                 rng.uniform(0.10, 0.30),
             );
-            // The tag's z towards the camera.
+            // The tag's z (into the tag) away from the camera: its face towards it.
             let to_cam = (cam.translation.vector - p).normalize();
-            let face = UnitQuaternion::rotation_between(&Vector3::z(), &to_cam)
+            let face = UnitQuaternion::rotation_between(&Vector3::z(), &-to_cam)
                 .unwrap_or_else(UnitQuaternion::identity);
             let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal());
             let tilt = UnitQuaternion::from_scaled_axis(

@@ -149,3 +149,84 @@ fn degenerate_data_is_refused_or_warned_never_silently_solved() {
         Err(CalibError::NotFinite { index: 4, .. })
     ));
 }
+
+#[test]
+fn the_square_pose_recovers_a_tag_through_distortion() {
+    use super::pnp::square_pose;
+    use super::tag::{Family, TagSpec};
+    use crate::geometry::camera::{Distortion, PinholeCamera};
+    use nalgebra::Point2;
+    let mut cam = PinholeCamera::ideal(640, 480, 613.2, 612.1, 318.2, 235.9);
+    let tag = TagSpec {
+        family: Family::TagStandard41h12,
+        id: 0,
+        size_m: 0.072,
+    };
+    for (k, distortion) in [
+        Distortion::None,
+        Distortion::BrownConrady([0.08, -0.2, 0.001, -0.0008, 0.05]),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        cam.distortion = distortion;
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.03, -0.02, 0.45),
+            UnitQuaternion::from_euler_angles(0.5, -0.3, 0.2 + k as f64),
+        );
+        let obj = tag.corners();
+        let px: [Point2<f64>; 4] =
+            std::array::from_fn(|i| cam.project(&(truth * obj[i])).expect("in view"));
+        let got = square_pose(&cam, &obj, &px).expect("pose");
+        let (t, r) = difference(&got.camera_from_tag, &truth);
+        assert!(
+            t < 1e-6 && r < 1e-6 && got.rms_px < 1e-6,
+            "{k}: {t} mm {r}° {} px",
+            got.rms_px
+        );
+    }
+}
+
+#[test]
+fn a_rendered_tag_shows_its_cells_where_the_corners_put_them() {
+    use super::render::{render, Look};
+    use super::tag::{bitmap, Family, TagSpec};
+    use nalgebra::Point2;
+    let tag = TagSpec {
+        family: Family::Tag36h11,
+        id: 3,
+        size_m: 0.08,
+    };
+    let b = bitmap(tag.family, tag.id).expect("bitmap");
+    // An axis-aligned tag: border square 80 px wide centred at (100, 80).
+    let c = [
+        Point2::new(60.0, 120.0),
+        Point2::new(140.0, 120.0),
+        Point2::new(140.0, 40.0),
+        Point2::new(60.0, 40.0),
+    ];
+    let img = render(
+        200,
+        160,
+        &tag,
+        &b,
+        &c,
+        &Look {
+            blur_px: 0.0,
+            noise_grey: 0.0,
+            seed: 1,
+        },
+    )
+    .expect("render");
+    // 10 px per cell; the border square spans cells 1..9 of 10. The tag
+    // frame's y is down like the image's: corner (−s/2, +s/2) is the
+    // bottom-left one, so row 0 of the bitmap is the image's top.
+    let at = |x: usize, y: usize| img[y * 200 + x];
+    for (r, row) in b.white.chunks(10).enumerate() {
+        for (col, &w) in row.iter().enumerate() {
+            let x = 50 + col * 10 + 5;
+            let y = 30 + r * 10 + 5;
+            assert_eq!(at(x, y) > 128, w, "cell ({col}, {r})");
+        }
+    }
+}

@@ -10,6 +10,7 @@ pub mod bench_eval;
 pub mod bench_pose;
 #[cfg(feature = "ur-rtde")]
 pub mod bench_stop;
+pub mod calibrate;
 pub mod cameras;
 pub mod ctl;
 pub mod daemon;

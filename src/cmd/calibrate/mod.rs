@@ -1,0 +1,674 @@
+//! `pleura calibrate`: eye-to-hand calibration with an AprilTag on the
+//! gripper (docs/calibration.md).
+//!
+//! - `synth --out DIR`: a calibration folder rendered from a known cell
+//!   (the real tag bitmap, a D415-like colour camera, corner noise, blur,
+//!   sensor noise) with its `truth.json`;
+//! - `solve DIR`: detect the tag in every image (feature `apriltag`), its
+//!   pose by the square-tag PnP, the hand-eye closed form, the joint
+//!   refinement, residuals and leave-one-out; writes a calibration file;
+//! - `bench`: the table of every solver against noise on rendered data.
+
+// Without detection only `synth` runs; the solver's imports idle.
+#![cfg_attr(not(feature = "apriltag"), allow(unused_imports))]
+
+#[cfg(feature = "apriltag")]
+pub mod detect;
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Isometry3, Point2};
+use pleura::calib::folder::{CameraFile, SampleEntry, SamplesFile, TruthFile};
+use pleura::calib::handeye::{self, rows, Options, Sample, Solver};
+use pleura::calib::poses::Truth;
+use pleura::calib::render::{render, Look};
+use pleura::calib::tag::{bitmap, Family, TagSpec};
+use pleura::geometry::camera::PinholeCamera;
+use pleura::synth::rng::Rng;
+use pleura_camera::{DistortionModel, IntrinsicsMeta};
+
+use super::Failure;
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: Sub,
+}
+
+#[derive(clap::Subcommand)]
+pub enum Sub {
+    /// Render a calibration folder from a known cell, with truth.json.
+    Synth(SynthArgs),
+    /// Solve a calibration folder (detection needs the `apriltag` feature).
+    Solve(SolveArgs),
+    /// Every solver against corner noise on rendered data (a table).
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args)]
+pub struct SynthArgs {
+    /// The folder to write (must not exist or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Samples (gripper poses), 3 to 200.
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(3..=200))]
+    pub samples: u32,
+    /// Corner noise σ (px): each corner displaced by that much per axis.
+    #[arg(long, default_value_t = 0.0)]
+    pub noise_px: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// tag36h11 or tagStandard41h12 (the reference's).
+    #[arg(long, default_value = "tagStandard41h12")]
+    pub family: String,
+    /// Tag size (m): the side of its border square.
+    #[arg(long, default_value_t = 0.072)]
+    pub size_m: f64,
+    /// Defocus: Gaussian blur σ (px).
+    #[arg(long, default_value_t = 0.6)]
+    pub blur_px: f64,
+}
+
+#[derive(clap::Args)]
+pub struct SolveArgs {
+    pub dir: PathBuf,
+    #[arg(long, default_value = "park")]
+    pub solver: String,
+    /// Skip the joint reprojection refinement (the closed form only).
+    #[arg(long)]
+    pub no_refine: bool,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Write the calibration file (what `[[cameras]] calibration` reads).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(3..=200))]
+    pub samples: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+pub fn run(args: &Args) -> Result<u8, Failure> {
+    match &args.command {
+        Sub::Synth(a) => synth(a),
+        Sub::Solve(a) => solve(a),
+        Sub::Bench(a) => bench(a),
+    }
+}
+
+fn family(s: &str) -> Result<Family, Failure> {
+    match s {
+        "tag36h11" => Ok(Family::Tag36h11),
+        "tagStandard41h12" => Ok(Family::TagStandard41h12),
+        _ => Err(Failure::config(anyhow::anyhow!(
+            "unknown tag family {s:?} (tag36h11, tagStandard41h12)"
+        ))),
+    }
+}
+
+/// The synthetic camera: the D415 colour intrinsics of the project's
+/// capture (640 × 480, no distortion).
+fn synth_camera() -> IntrinsicsMeta {
+    IntrinsicsMeta {
+        width: 640,
+        height: 480,
+        fx: 613.220_275_88,
+        fy: 612.145_812_99,
+        cx: 318.161_682_13,
+        cy: 235.910_720_83,
+        model: DistortionModel::None,
+        coeffs: [0.0; 5],
+    }
+}
+
+/// One rendered sample: the grey image, the gripper pose.
+pub struct Rendered {
+    pub grey: Vec<u8>,
+    pub base_from_gripper: Isometry3<f64>,
+}
+
+/// `n` rendered samples of `truth` (poses whose tag lies well inside the
+/// image, facing the camera, at least 40 px wide), corners displaced by
+/// `noise_px`.
+pub fn render_samples(
+    truth: &Truth,
+    k: &IntrinsicsMeta,
+    spec: &TagSpec,
+    n: usize,
+    noise_px: f64,
+    blur_px: f64,
+    seed: u64,
+) -> Result<Vec<Rendered>, String> {
+    let cam = pleura::ingest::camera_from_meta(k);
+    let bm = bitmap(spec.family, spec.id).ok_or_else(|| {
+        format!(
+            "no bitmap for {} id {} (ids 0-29 are carried)",
+            spec.family.name(),
+            spec.id
+        )
+    })?;
+    let mut rng = Rng::new(&[seed, 0xc0_4e]);
+    let pool = pleura::calib::poses::samples(truth, 20 * n, 35.0, 0.0, 0.0, seed);
+    let mut out = Vec::with_capacity(n);
+    for s in pool {
+        if out.len() == n {
+            break;
+        }
+        let obj = spec.corners();
+        let mut px = [Point2::origin(); 4];
+        let mut ok = true;
+        for (i, o) in obj.iter().enumerate() {
+            let q = s.camera_from_tag * o;
+            match cam.project(&q) {
+                Some(p)
+                    if q.z > 0.1
+                        && p.x > 20.0
+                        && p.y > 20.0
+                        && p.x < f64::from(k.width) - 20.0
+                        && p.y < f64::from(k.height) - 20.0 =>
+                {
+                    px[i] = p;
+                }
+                _ => ok = false,
+            }
+        }
+        // Facing the camera: the tag's z (into it) points away.
+        let z = s.camera_from_tag.rotation * nalgebra::Vector3::z();
+        let view = s.camera_from_tag.translation.vector.normalize();
+        if !ok || z.dot(&view) < 0.3 || (px[0] - px[1]).norm() < 40.0 {
+            continue;
+        }
+        for p in &mut px {
+            p.x += rng.normal() * noise_px;
+            p.y += rng.normal() * noise_px;
+        }
+        let grey = render(
+            k.width,
+            k.height,
+            spec,
+            &bm,
+            &px,
+            &Look {
+                blur_px,
+                noise_grey: 2.0,
+                seed: seed.wrapping_mul(1000).wrapping_add(out.len() as u64),
+            },
+        )
+        .ok_or("the tag's homography is degenerate")?;
+        out.push(Rendered {
+            grey,
+            base_from_gripper: s.base_from_gripper,
+        });
+    }
+    if out.len() < n {
+        return Err(format!(
+            "only {} of {n} poses put the tag well in view",
+            out.len()
+        ));
+    }
+    Ok(out)
+}
+
+fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), Failure> {
+    let text = serde_json::to_string_pretty(v).map_err(Failure::other)?;
+    std::fs::write(path, text + "\n")
+        .map_err(|e| Failure::other(anyhow::anyhow!("{}: {e}", path.display())))
+}
+
+fn synth(a: &SynthArgs) -> Result<u8, Failure> {
+    if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
+        return Err(Failure::config(anyhow::anyhow!(
+            "{} exists and is not empty",
+            a.out.display()
+        )));
+    }
+    if !(a.noise_px.is_finite() && (0.0..=10.0).contains(&a.noise_px)) {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--noise-px {} not in [0, 10]",
+            a.noise_px
+        )));
+    }
+    if !(a.blur_px.is_finite() && (0.0..=5.0).contains(&a.blur_px)) {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--blur-px {} not in [0, 5]",
+            a.blur_px
+        )));
+    }
+    let spec = TagSpec {
+        family: family(&a.family)?,
+        id: 0,
+        size_m: a.size_m,
+    };
+    spec.validate()
+        .map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
+    let truth = Truth::reference_like();
+    let k = synth_camera();
+    let rendered = render_samples(
+        &truth,
+        &k,
+        &spec,
+        a.samples as usize,
+        a.noise_px,
+        a.blur_px,
+        a.seed,
+    )
+    .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+    std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
+    let mut entries = Vec::new();
+    for (i, r) in rendered.iter().enumerate() {
+        let name = format!("{i:03}.png");
+        let rgb: Vec<u8> = r.grey.iter().flat_map(|&g| [g, g, g]).collect();
+        let img = image::RgbImage::from_raw(k.width, k.height, rgb)
+            .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?;
+        img.save(a.out.join(&name)).map_err(Failure::other)?;
+        entries.push(SampleEntry {
+            image: name,
+            base_from_gripper: rows(&r.base_from_gripper),
+        });
+    }
+    write_json(
+        &a.out.join("camera.json"),
+        &CameraFile {
+            serial: Some("821622000000".into()),
+            intrinsics: k,
+        },
+    )?;
+    write_json(&a.out.join("tag.json"), &spec)?;
+    write_json(
+        &a.out.join("samples.json"),
+        &SamplesFile { samples: entries },
+    )?;
+    write_json(
+        &a.out.join("truth.json"),
+        &TruthFile {
+            base_from_camera: rows(&truth.base_from_camera),
+            gripper_from_tag: rows(&truth.gripper_from_tag),
+        },
+    )?;
+    println!(
+        "wrote {} ({} samples, {} id 0, {} m, corner noise {} px)",
+        a.out.display(),
+        rendered.len(),
+        spec.family.name(),
+        spec.size_m,
+        a.noise_px
+    );
+    Ok(0)
+}
+
+#[cfg(feature = "apriltag")]
+/// A solved calibration and what it rests on.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Report {
+    pub solver: String,
+    pub refined: bool,
+    pub base_from_camera: [[f64; 4]; 4],
+    /// The same, under the name `[[cameras]] calibration` reads (the
+    /// camera frame is the colour sensor's).
+    pub base_from_color: [[f64; 4]; 4],
+    pub gripper_from_tag: [[f64; 4]; 4],
+    pub samples_used: usize,
+    pub skipped: Vec<(String, String)>,
+    /// RMS over samples of the disagreement between the solution and the
+    /// `base_from_camera` each sample implies.
+    pub residual_translation_mm: f64,
+    pub residual_rotation_deg: f64,
+    /// RMS corner reprojection error of the solution (px).
+    pub reprojection_px: f64,
+    /// Leave-one-out: each sample predicted by the solution of the others
+    /// (mean tag-pose error, mm and deg; mean corner error, px).
+    pub loo_translation_mm: f64,
+    pub loo_rotation_deg: f64,
+    pub loo_reprojection_px: f64,
+    pub rotation_span_deg: f64,
+    pub pairs_used: usize,
+    pub pairs_rejected: usize,
+    pub per_sample: Vec<serde_json::Value>,
+    pub warnings: Vec<String>,
+    /// Against truth.json, when the folder has one.
+    pub truth_error: Option<serde_json::Value>,
+}
+
+#[cfg(feature = "apriltag")]
+/// What detection gives: the samples and their corners, and the skipped.
+pub struct Detected {
+    pub samples: Vec<Sample>,
+    pub observations: Vec<pleura::calib::refine::Observation>,
+    pub names: Vec<String>,
+    pub pnp_px: Vec<f64>,
+    /// The detector's decision margin and corrected bits per sample.
+    pub detection: Vec<(f32, usize)>,
+    pub skipped: Vec<(String, String)>,
+}
+
+#[cfg(feature = "apriltag")]
+/// Solve detected samples: closed form, refinement, residuals, LOO.
+pub fn solve_detected(
+    d: &Detected,
+    cam: &PinholeCamera,
+    spec: &TagSpec,
+    solver: Solver,
+    refine: bool,
+    truth: Option<&TruthFile>,
+) -> Result<Report, String> {
+    use pleura::calib::refine as rf;
+    let opts = Options::default();
+    let closed = handeye::solve(&d.samples, solver, &opts).map_err(|e| e.to_string())?;
+    let obj = spec.corners();
+    let (mut x, mut y) = (closed.base_from_camera, closed.gripper_from_tag);
+    let mut refined = false;
+    if refine {
+        if let Some((rx, ry)) = rf::refine(cam, &obj, &d.observations, &x, &y) {
+            x = rx;
+            y = ry;
+            refined = true;
+        }
+    }
+    let mut per_sample = Vec::new();
+    let (mut st, mut sr, mut sp) = (0.0, 0.0, 0.0);
+    let res = rf::residuals(cam, &obj, &d.observations, &x, &y)
+        .ok_or("a tag corner falls behind the camera")?;
+    for (i, s) in d.samples.iter().enumerate() {
+        let implied = s.base_from_gripper * y * s.camera_from_tag.inverse();
+        let (t, r) = handeye::difference(&x, &implied);
+        let px = (res[i * 8..i * 8 + 8].iter().map(|v| v * v).sum::<f64>() / 4.0).sqrt();
+        st += t * t;
+        sr += r * r;
+        sp += px * px;
+        per_sample.push(serde_json::json!({
+            "image": d.names[i], "translation_mm": t, "rotation_deg": r,
+            "reprojection_px": px, "pnp_px": d.pnp_px[i],
+            "decision_margin": d.detection.get(i).map(|x| x.0), "bits_corrected": d.detection.get(i).map(|x| x.1),
+            "outlier": closed.residuals[i].outlier,
+        }));
+    }
+    let n = d.samples.len() as f64;
+    // Leave-one-out with the same pipeline (closed form + refinement).
+    let (mut lt, mut lr, mut lp) = (0.0, 0.0, 0.0);
+    for i in 0..d.samples.len() {
+        let rest: Vec<Sample> = d
+            .samples
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, s)| *s)
+            .collect();
+        let obs: Vec<rf::Observation> = d
+            .observations
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, o)| *o)
+            .collect();
+        let c = handeye::solve(&rest, solver, &opts)
+            .map_err(|e| format!("leave-one-out without sample {i}: {e}"))?;
+        let (mut xi, mut yi) = (c.base_from_camera, c.gripper_from_tag);
+        if refine {
+            if let Some((a, b)) = rf::refine(cam, &obj, &obs, &xi, &yi) {
+                xi = a;
+                yi = b;
+            }
+        }
+        let s = &d.samples[i];
+        let (t, r) = handeye::difference(&(s.base_from_gripper * yi), &(xi * s.camera_from_tag));
+        let one = rf::residuals(cam, &obj, &d.observations[i..=i], &xi, &yi).unwrap_or_default();
+        lt += t;
+        lr += r;
+        lp += (one.iter().map(|v| v * v).sum::<f64>() / 4.0).sqrt();
+    }
+    let mut warnings = closed.warnings.clone();
+    let rms_t = (st / n).sqrt();
+    let rms_px = (sp / n).sqrt();
+    if rms_t > 5.0 || rms_px > 2.0 {
+        warnings.push(format!(
+            "large residuals ({rms_t:.1} mm, {rms_px:.2} px): check the tag's size (tag.json size_m), the intrinsics and the gripper poses"
+        ));
+    }
+    if !d.skipped.is_empty() {
+        warnings.push(format!("{} images skipped (see skipped)", d.skipped.len()));
+    }
+    let truth_error = truth.map(|t| {
+        let (a, b) = handeye::difference(&x, &handeye::isometry(&t.base_from_camera));
+        let (c, e) = handeye::difference(&y, &handeye::isometry(&t.gripper_from_tag));
+        let (f, g) = handeye::difference(
+            &closed.base_from_camera,
+            &handeye::isometry(&t.base_from_camera),
+        );
+        serde_json::json!({
+            "base_from_camera_mm": a, "base_from_camera_deg": b,
+            "gripper_from_tag_mm": c, "gripper_from_tag_deg": e,
+            "closed_form_base_from_camera_mm": f, "closed_form_base_from_camera_deg": g,
+        })
+    });
+    Ok(Report {
+        solver: solver.name().into(),
+        refined,
+        base_from_camera: rows(&x),
+        base_from_color: rows(&x),
+        gripper_from_tag: rows(&y),
+        samples_used: d.samples.len(),
+        skipped: d.skipped.clone(),
+        residual_translation_mm: rms_t,
+        residual_rotation_deg: (sr / n).sqrt(),
+        reprojection_px: rms_px,
+        loo_translation_mm: lt / n,
+        loo_rotation_deg: lr / n,
+        loo_reprojection_px: lp / n,
+        rotation_span_deg: closed.rotation_span_deg,
+        pairs_used: closed.pairs_used,
+        pairs_rejected: closed.pairs_rejected,
+        per_sample,
+        warnings,
+        truth_error,
+    })
+}
+
+#[cfg(feature = "apriltag")]
+fn read_text(p: &Path) -> Result<String, Failure> {
+    pleura_camera::read::read_text_bounded(p).map_err(Failure::data)
+}
+
+#[cfg(not(feature = "apriltag"))]
+fn solve(_: &SolveArgs) -> Result<u8, Failure> {
+    Err(Failure::config(anyhow::anyhow!(
+        "tag detection needs a pleura built with the `apriltag` feature"
+    )))
+}
+
+#[cfg(not(feature = "apriltag"))]
+fn bench(_: &BenchArgs) -> Result<u8, Failure> {
+    Err(Failure::config(anyhow::anyhow!(
+        "tag detection needs a pleura built with the `apriltag` feature"
+    )))
+}
+
+/// Detect and pose the tag in grey images.
+#[cfg(feature = "apriltag")]
+pub fn detect_all(
+    images: &[(String, Vec<u8>, Isometry3<f64>)],
+    k: &IntrinsicsMeta,
+    spec: &TagSpec,
+) -> Result<Detected, String> {
+    let cam = pleura::ingest::camera_from_meta(k);
+    let mut det = detect::TagDetector::new(spec.family)?;
+    let mut d = Detected {
+        samples: Vec::new(),
+        observations: Vec::new(),
+        names: Vec::new(),
+        pnp_px: Vec::new(),
+        detection: Vec::new(),
+        skipped: Vec::new(),
+    };
+    let obj = spec.corners();
+    for (name, grey, g) in images {
+        match det.find(grey, k.width as usize, k.height as usize, spec)? {
+            None => d.skipped.push((
+                name.clone(),
+                format!("tag {} id {} not found", spec.family.name(), spec.id),
+            )),
+            Some(f) => match pleura::calib::pnp::square_pose(&cam, &obj, &f.corners) {
+                None => d
+                    .skipped
+                    .push((name.clone(), "no pose from the corners".into())),
+                Some(p) => {
+                    d.samples.push(Sample {
+                        base_from_gripper: *g,
+                        camera_from_tag: p.camera_from_tag,
+                    });
+                    d.observations.push(pleura::calib::refine::Observation {
+                        base_from_gripper: *g,
+                        corners_px: f.corners,
+                    });
+                    d.names.push(name.clone());
+                    d.pnp_px.push(p.rms_px);
+                    d.detection.push((f.margin, f.hamming));
+                }
+            },
+        }
+    }
+    Ok(d)
+}
+
+#[cfg(feature = "apriltag")]
+fn grey_of(img: &pleura_camera::ColorImage) -> Vec<u8> {
+    img.rgb
+        .chunks_exact(3)
+        .map(|p| {
+            ((299 * u32::from(p[0]) + 587 * u32::from(p[1]) + 114 * u32::from(p[2]) + 500) / 1000)
+                as u8
+        })
+        .collect()
+}
+
+#[cfg(feature = "apriltag")]
+fn solve(a: &SolveArgs) -> Result<u8, Failure> {
+    let solver: Solver = a
+        .solver
+        .parse()
+        .map_err(|e: String| Failure::config(anyhow::anyhow!(e)))?;
+    let dir = &a.dir;
+    let cam = pleura::calib::folder::parse_camera(&read_text(&dir.join("camera.json"))?)
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let spec = pleura::calib::folder::parse_tag(&read_text(&dir.join("tag.json"))?)
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let samples = pleura::calib::folder::parse_samples(&read_text(&dir.join("samples.json"))?)
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let truth_path = dir.join("truth.json");
+    let truth = if truth_path.exists() {
+        Some(
+            pleura::calib::folder::parse_truth(&read_text(&truth_path)?)
+                .map_err(|e| Failure::data(anyhow::anyhow!(e)))?,
+        )
+    } else {
+        None
+    };
+    let k = &cam.intrinsics;
+    let mut images = Vec::new();
+    for e in &samples.samples {
+        let img = pleura_camera::replay::read_color(&dir.join(&e.image), k.width, k.height)
+            .map_err(Failure::data)?;
+        images.push((
+            e.image.clone(),
+            grey_of(&img),
+            handeye::isometry(&e.base_from_gripper),
+        ));
+    }
+    let d = detect_all(&images, k, &spec).map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let pc = pleura::ingest::camera_from_meta(k);
+    let report = solve_detected(&d, &pc, &spec, solver, !a.no_refine, truth.as_ref())
+        .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", dir.display())))?;
+    if let Some(out) = &a.out {
+        write_json(out, &report)?;
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).map_err(Failure::other)?
+        );
+    } else {
+        println!(
+            "{} ({}), {} samples ({} skipped): residual {:.2} mm {:.3}°, reprojection {:.3} px; leave-one-out {:.2} mm {:.3}° {:.3} px; span {:.1}°",
+            report.solver,
+            if report.refined { "refined" } else { "closed form" },
+            report.samples_used,
+            report.skipped.len(),
+            report.residual_translation_mm,
+            report.residual_rotation_deg,
+            report.reprojection_px,
+            report.loo_translation_mm,
+            report.loo_rotation_deg,
+            report.loo_reprojection_px,
+            report.rotation_span_deg
+        );
+        if let Some(t) = &report.truth_error {
+            println!("against truth.json: {t}");
+        }
+        for w in &report.warnings {
+            println!("warning: {w}");
+        }
+        for (name, why) in &report.skipped {
+            println!("skipped {name}: {why}");
+        }
+    }
+    Ok(0)
+}
+
+#[cfg(feature = "apriltag")]
+fn bench(a: &BenchArgs) -> Result<u8, Failure> {
+    let truth = Truth::reference_like();
+    let k = synth_camera();
+    let spec = TagSpec {
+        family: Family::TagStandard41h12,
+        id: 0,
+        size_m: 0.072,
+    };
+    let tf = TruthFile {
+        base_from_camera: rows(&truth.base_from_camera),
+        gripper_from_tag: rows(&truth.gripper_from_tag),
+    };
+    let pc = pleura::ingest::camera_from_meta(&k);
+    println!(
+        "calibrate bench: {} samples, tagStandard41h12 72 mm, D415-like colour camera 640x480, blur 0.6 px, seed {}",
+        a.samples, a.seed
+    );
+    println!(
+        "{:>9} {:>11} | {:>21} | {:>21} | {:>9}",
+        "noise px", "solver", "closed form mm / deg", "refined mm / deg", "loo mm"
+    );
+    for noise in [0.0, 0.3, 1.0] {
+        let r = render_samples(&truth, &k, &spec, a.samples as usize, noise, 0.6, a.seed)
+            .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+        let images: Vec<(String, Vec<u8>, Isometry3<f64>)> = r
+            .into_iter()
+            .enumerate()
+            .map(|(i, s)| (format!("{i:03}"), s.grey, s.base_from_gripper))
+            .collect();
+        let d = detect_all(&images, &k, &spec).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+        for solver in Solver::ALL {
+            let rep = solve_detected(&d, &pc, &spec, solver, true, Some(&tf))
+                .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+            let t = rep.truth_error.unwrap_or_default();
+            let g = |k: &str| t[k].as_f64().unwrap_or(f64::NAN);
+            println!(
+                "{noise:>9.1} {:>11} | {:>9.3} / {:>9.4} | {:>9.3} / {:>9.4} | {:>9.3}{}",
+                solver.name(),
+                g("closed_form_base_from_camera_mm"),
+                g("closed_form_base_from_camera_deg"),
+                g("base_from_camera_mm"),
+                g("base_from_camera_deg"),
+                rep.loo_translation_mm,
+                if d.skipped.is_empty() {
+                    String::new()
+                } else {
+                    format!("  ({} not detected)", d.skipped.len())
+                }
+            );
+        }
+    }
+    Ok(0)
+}

@@ -1,0 +1,188 @@
+//! `pleura calibrate` end to end on rendered folders (feature `apriltag`):
+//! the real tag bitmap rendered through a known cell, detected by the real
+//! AprilTag library, posed, solved, refined — against the folder's truth.
+#![cfg(feature = "apriltag")]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn pleura(args: &[&std::ffi::OsStr]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pleura"))
+        .args(args)
+        .output()
+        .expect("run pleura")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("pleura-calib-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn synth(dir: &Path, extra: &[&str]) {
+    let mut args: Vec<&std::ffi::OsStr> = vec![
+        "calibrate".as_ref(),
+        "synth".as_ref(),
+        "--out".as_ref(),
+        dir.as_os_str(),
+    ];
+    args.extend(extra.iter().map(std::ffi::OsStr::new));
+    let out = pleura(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn solve(dir: &Path, extra: &[&str]) -> (Output, serde_json::Value) {
+    let mut args: Vec<&std::ffi::OsStr> = vec![
+        "calibrate".as_ref(),
+        "solve".as_ref(),
+        dir.as_os_str(),
+        "--json".as_ref(),
+    ];
+    args.extend(extra.iter().map(std::ffi::OsStr::new));
+    let out = pleura(&args);
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null);
+    (out, v)
+}
+
+#[test]
+fn every_solver_recovers_the_rendered_truth_and_writes_the_calibration_file() {
+    let dir = tmp("exact");
+    synth(&dir, &["--samples", "30"]);
+    for solver in ["park", "tsai", "daniilidis"] {
+        let file = dir.join(format!("calibration-{solver}.json"));
+        let (out, v) = solve(
+            &dir,
+            &["--solver", solver, "--out", file.to_str().expect("utf-8")],
+        );
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let t = &v["truth_error"];
+        let (mm, deg) = (
+            t["base_from_camera_mm"].as_f64().expect("mm"),
+            t["base_from_camera_deg"].as_f64().expect("deg"),
+        );
+        assert!(mm < 1.0 && deg < 0.1, "{solver}: {mm} mm {deg}°");
+        assert!(v["reprojection_px"].as_f64().expect("px") < 0.3, "{v}");
+        assert_eq!(v["refined"], true);
+        for k in [
+            "base_from_camera",
+            "residual_translation_mm",
+            "residual_rotation_deg",
+            "loo_translation_mm",
+        ] {
+            assert!(!v[k].is_null(), "{k}");
+        }
+        // The camera config reads the file it writes.
+        let mut cam = pleura_camera::RealSenseConfig::playback("cam0", "x.bag");
+        cam.calibration = Some(file.clone());
+        let m = cam
+            .base_from_color(Path::new("/"))
+            .expect("the calibration file reads");
+        assert_eq!(serde_json::json!(m), v["base_from_camera"]);
+    }
+}
+
+#[test]
+fn noise_degrades_the_refined_solution_gracefully() {
+    let dir = tmp("noisy");
+    synth(
+        &dir,
+        &["--samples", "30", "--noise-px", "1.0", "--seed", "4"],
+    );
+    let (out, v) = solve(&dir, &[]);
+    assert!(out.status.success());
+    let mm = v["truth_error"]["base_from_camera_mm"]
+        .as_f64()
+        .expect("mm");
+    let deg = v["truth_error"]["base_from_camera_deg"]
+        .as_f64()
+        .expect("deg");
+    assert!(mm < 2.0 && deg < 0.5, "{mm} mm {deg}°");
+    // The residuals tell of the noise: the corners are about 1 px off.
+    let px = v["reprojection_px"].as_f64().expect("px");
+    assert!((0.5..3.0).contains(&px), "{px}");
+}
+
+#[test]
+fn degenerate_folders_are_refused_or_warned_never_silently_solved() {
+    // Fewer than three samples.
+    let dir = tmp("few");
+    synth(&dir, &["--samples", "3"]);
+    let samples = dir.join("samples.json");
+    let mut s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&samples).expect("read")).expect("json");
+    s["samples"].as_array_mut().expect("array").truncate(2);
+    std::fs::write(&samples, s.to_string()).expect("write");
+    let (out, _) = solve(&dir, &[]);
+    assert_eq!(out.status.code(), Some(65));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("at least 3"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The tag missing from some images: skipped, named, the rest solved.
+    let dir = tmp("missing");
+    synth(&dir, &["--samples", "20"]);
+    for i in [3, 7] {
+        let p = dir.join(format!("{i:03}.png"));
+        let blank = image::RgbImage::from_pixel(640, 480, image::Rgb([120, 120, 120]));
+        blank.save(&p).expect("blank");
+    }
+    let (out, v) = solve(&dir, &[]);
+    assert!(out.status.success());
+    let skipped: Vec<String> = v["skipped"]
+        .as_array()
+        .expect("skipped")
+        .iter()
+        .map(|s| s[0].as_str().expect("name").to_owned())
+        .collect();
+    assert!(
+        skipped.contains(&"003.png".to_owned()) && skipped.contains(&"007.png".to_owned()),
+        "{skipped:?}"
+    );
+    assert!(v["warnings"].to_string().contains("skipped"));
+    // A wrong tag size: the poses scale, the samples disagree, and it says so.
+    let dir = tmp("size");
+    synth(&dir, &["--samples", "20"]);
+    std::fs::write(
+        dir.join("tag.json"),
+        r#"{"family": "tagStandard41h12", "id": 0, "size_m": 0.06}"#,
+    )
+    .expect("write");
+    let (out, v) = solve(&dir, &[]);
+    assert!(out.status.success());
+    assert!(
+        v["warnings"].to_string().contains("check the tag's size"),
+        "{}",
+        v["warnings"]
+    );
+    // One orientation for every pose: refused, saying why.
+    let dir = tmp("one-orientation");
+    synth(&dir, &["--samples", "10"]);
+    let mut s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("samples.json")).expect("read"))
+            .expect("json");
+    let first = s["samples"][0]["base_from_gripper"].clone();
+    for e in s["samples"].as_array_mut().expect("array") {
+        for r in 0..3 {
+            for c in 0..3 {
+                e["base_from_gripper"][r][c] = first[r][c].clone();
+            }
+        }
+    }
+    std::fs::write(dir.join("samples.json"), s.to_string()).expect("write");
+    let (out, _) = solve(&dir, &[]);
+    assert_eq!(out.status.code(), Some(65));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("degenerate"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
