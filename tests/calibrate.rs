@@ -186,3 +186,46 @@ fn degenerate_folders_are_refused_or_warned_never_silently_solved() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn check_draws_the_corners_and_catches_a_drifted_calibration() {
+    let dir = tmp("check");
+    synth(&dir, &["--samples", "15"]);
+    let cal = dir.join("cal.json");
+    let (out, v) = solve(&dir, &["--out", cal.to_str().expect("utf-8")]);
+    assert!(out.status.success());
+    let overlays = dir.join("overlays");
+    let run = |cal: &Path| {
+        pleura(&[
+            "calibrate".as_ref(),
+            "check".as_ref(),
+            dir.as_os_str(),
+            "--calibration".as_ref(),
+            cal.as_os_str(),
+            "--out".as_ref(),
+            overlays.as_os_str(),
+        ])
+    };
+    let ok = run(&cal);
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stdout)
+    );
+    assert!(overlays.join("000_check.png").is_file());
+    // The camera moved 8 mm since: the corners no longer meet.
+    let mut drifted = v.clone();
+    let x = drifted["base_from_camera"][0][3].as_f64().expect("x");
+    drifted["base_from_camera"][0][3] = serde_json::json!(x + 0.008);
+    let bad = dir.join("drifted.json");
+    std::fs::write(&bad, drifted.to_string()).expect("write");
+    let out = run(&bad);
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("drifted"));
+}

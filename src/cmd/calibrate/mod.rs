@@ -43,6 +43,23 @@ pub enum Sub {
     Solve(SolveArgs),
     /// Every solver against corner noise on rendered data (a table).
     Bench(BenchArgs),
+    /// Overlay, on each image of a folder, the tag corners it shows
+    /// (green) and where a calibration puts them (red); print the gaps.
+    Check(CheckArgs),
+}
+
+#[derive(clap::Args)]
+pub struct CheckArgs {
+    pub dir: PathBuf,
+    /// The calibration file (`calibrate solve --out`).
+    #[arg(long)]
+    pub calibration: PathBuf,
+    /// Where the overlay PNGs go.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Exit 3 when the mean corner gap exceeds this (px).
+    #[arg(long, default_value_t = 2.0)]
+    pub max_px: f64,
 }
 
 #[derive(clap::Args)]
@@ -98,6 +115,7 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
         Sub::Synth(a) => synth(a),
         Sub::Solve(a) => solve(a),
         Sub::Bench(a) => bench(a),
+        Sub::Check(a) => check(a),
     }
 }
 
@@ -481,6 +499,13 @@ fn solve(_: &SolveArgs) -> Result<u8, Failure> {
 }
 
 #[cfg(not(feature = "apriltag"))]
+fn check(_: &CheckArgs) -> Result<u8, Failure> {
+    Err(Failure::config(anyhow::anyhow!(
+        "tag detection needs a pleura built with the `apriltag` feature"
+    )))
+}
+
+#[cfg(not(feature = "apriltag"))]
 fn bench(_: &BenchArgs) -> Result<u8, Failure> {
     Err(Failure::config(anyhow::anyhow!(
         "tag detection needs a pleura built with the `apriltag` feature"
@@ -669,6 +694,121 @@ fn bench(a: &BenchArgs) -> Result<u8, Failure> {
                 }
             );
         }
+    }
+    Ok(0)
+}
+
+#[cfg(feature = "apriltag")]
+fn line(img: &mut pleura_camera::ColorImage, a: Point2<f64>, b: Point2<f64>, c: [u8; 3]) {
+    let n = ((b - a).norm().ceil() as usize).clamp(1, 4000);
+    for i in 0..=n {
+        let p = a + (b - a) * (i as f64 / n as f64);
+        img.put(p.x.round() as i64, p.y.round() as i64, c);
+    }
+}
+
+#[cfg(feature = "apriltag")]
+fn check(a: &CheckArgs) -> Result<u8, Failure> {
+    #[derive(serde::Deserialize)]
+    struct CalFile {
+        base_from_camera: [[f64; 4]; 4],
+        gripper_from_tag: [[f64; 4]; 4],
+    }
+    let dir = &a.dir;
+    let cam = pleura::calib::folder::parse_camera(&read_text(&dir.join("camera.json"))?)
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let spec = pleura::calib::folder::parse_tag(&read_text(&dir.join("tag.json"))?)
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let samples = pleura::calib::folder::parse_samples(&read_text(&dir.join("samples.json"))?)
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let cal: CalFile = serde_json::from_str(&read_text(&a.calibration)?)
+        .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", a.calibration.display())))?;
+    for (m, f) in [
+        (&cal.base_from_camera, "base_from_camera"),
+        (&cal.gripper_from_tag, "gripper_from_tag"),
+    ] {
+        pleura_camera::format::validate_rigid(m, &a.calibration, f).map_err(Failure::data)?;
+    }
+    let (x, y) = (
+        handeye::isometry(&cal.base_from_camera),
+        handeye::isometry(&cal.gripper_from_tag),
+    );
+    let k = &cam.intrinsics;
+    let pc = pleura::ingest::camera_from_meta(k);
+    let mut det =
+        detect::TagDetector::new(spec.family).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+    std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
+    let obj = spec.corners();
+    let (mut sum, mut n) = (0.0, 0usize);
+    for e in &samples.samples {
+        let mut img = pleura_camera::replay::read_color(&dir.join(&e.image), k.width, k.height)
+            .map_err(Failure::data)?;
+        let g = handeye::isometry(&e.base_from_gripper);
+        let predicted: Vec<Option<Point2<f64>>> = obj
+            .iter()
+            .map(|p| pc.project(&(x.inverse() * g * y * p)))
+            .collect();
+        let found = det
+            .find(&grey_of(&img), k.width as usize, k.height as usize, &spec)
+            .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+        let mut gap = None;
+        if let Some(f) = found {
+            for i in 0..4 {
+                line(&mut img, f.corners[i], f.corners[(i + 1) % 4], [0, 220, 0]);
+            }
+            let d: Vec<f64> = predicted
+                .iter()
+                .zip(&f.corners)
+                .filter_map(|(p, c)| p.map(|p| (p - c).norm()))
+                .collect();
+            if d.len() == 4 {
+                let m = d.iter().sum::<f64>() / 4.0;
+                gap = Some(m);
+                sum += m;
+                n += 1;
+            }
+        }
+        if predicted.iter().all(Option::is_some) {
+            let p: Vec<Point2<f64>> = predicted.iter().flatten().copied().collect();
+            for i in 0..4 {
+                line(&mut img, p[i], p[(i + 1) % 4], [230, 0, 0]);
+            }
+        }
+        let stem = e
+            .image
+            .rsplit_once('.')
+            .map_or(e.image.as_str(), |(s, _)| s);
+        let out = a.out.join(format!("{stem}_check.png"));
+        let png = image::RgbImage::from_raw(img.width, img.height, img.rgb)
+            .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?;
+        png.save(&out).map_err(Failure::other)?;
+        match gap {
+            Some(m) => println!(
+                "{}: corners {m:.2} px from where the calibration puts them",
+                e.image
+            ),
+            None => println!(
+                "{}: tag not seen (only the calibration's corners drawn)",
+                e.image
+            ),
+        }
+    }
+    if n == 0 {
+        return Err(Failure::data(anyhow::anyhow!(
+            "the tag was not seen in any image"
+        )));
+    }
+    let mean = sum / n as f64;
+    println!(
+        "mean corner gap {mean:.2} px over {n} images; overlays in {}",
+        a.out.display()
+    );
+    if mean > a.max_px {
+        println!(
+            "the calibration has drifted: mean gap {mean:.2} px > {} px",
+            a.max_px
+        );
+        return Ok(crate::EXIT_REFUSED);
     }
     Ok(0)
 }
