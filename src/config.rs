@@ -458,6 +458,82 @@ impl JournalConfig {
     }
 }
 
+/// `[calibration]`: the tag on the gripper and how to plan its poses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationConfig {
+    pub family: crate::calib::tag::Family,
+    pub id: u32,
+    /// The side of the tag's border square (m).
+    pub size_m: f64,
+    /// The tag's nominal mounting on the flange (4×4, row-major): used to
+    /// plan poses only; the calibration solves for it.
+    pub gripper_from_tag: [[f64; 4]; 4],
+    pub samples: u32,
+    pub tilt_deg: f64,
+    pub min_distance_m: f64,
+    pub max_distance_m: f64,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        Self {
+            family: crate::calib::tag::Family::TagStandard41h12,
+            id: 0,
+            size_m: 0.072,
+            gripper_from_tag: [
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, -1.0, 0.0, 0.0],
+                [0.0, 0.0, -1.0, 0.06],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+            samples: 30,
+            tilt_deg: 35.0,
+            min_distance_m: 0.30,
+            max_distance_m: 0.70,
+        }
+    }
+}
+
+impl CalibrationConfig {
+    /// The tag as the detector and the renderer take it.
+    #[must_use]
+    pub fn tag(&self) -> crate::calib::tag::TagSpec {
+        crate::calib::tag::TagSpec {
+            family: self.family,
+            id: self.id,
+            size_m: self.size_m,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        self.tag().validate()?;
+        pleura_camera::format::validate_rigid(
+            &self.gripper_from_tag,
+            std::path::Path::new("config"),
+            "calibration.gripper_from_tag",
+        )
+        .map_err(|e| e.to_string())?;
+        if !(3..=200).contains(&self.samples) {
+            return Err(format!("samples = {} not in 3..=200", self.samples));
+        }
+        let ranges = [
+            ("tilt_deg", self.tilt_deg, 0.0, 80.0),
+            ("min_distance_m", self.min_distance_m, 0.1, 3.0),
+            ("max_distance_m", self.max_distance_m, 0.1, 3.0),
+        ];
+        for (key, v, lo, hi) in ranges {
+            if !(lo..=hi).contains(&v) {
+                return Err(format!("{key} = {v} not in [{lo}, {hi}]"));
+            }
+        }
+        if self.max_distance_m <= self.min_distance_m {
+            return Err("max_distance_m must exceed min_distance_m".into());
+        }
+        Ok(())
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -479,6 +555,8 @@ pub struct PleuraConfig {
     pub daemon: DaemonConfig,
     /// The daemon's journal.
     pub journal: JournalConfig,
+    /// Eye-to-hand calibration (`pleura calibrate`).
+    pub calibration: CalibrationConfig,
     /// `[[cameras]]`: the RealSense cameras (by serial, or recordings
     /// played in their place; docs/cameras.md). Empty: the daemon's
     /// cameras are the replay captures of `[daemon]`.
@@ -577,6 +655,9 @@ impl PleuraConfig {
         cfg.journal
             .validate()
             .map_err(|e| format!("[journal] {e}"))?;
+        cfg.calibration
+            .validate()
+            .map_err(|e| format!("[calibration] {e}"))?;
         pleura_camera::config::validate_cameras(&cfg.cameras)
             .map_err(|e| format!("[[cameras]]: {e}"))?;
         Ok(cfg)

@@ -66,7 +66,7 @@ enum Command {
     /// STOP latency: `ur_rtde` driver → fake UR controller, in control cycles.
     #[cfg(feature = "ur-rtde")]
     BenchStop(cmd::bench_stop::Args),
-    /// Eye-to-hand calibration with an AprilTag: synth, solve, bench.
+    /// Eye-to-hand calibration with an AprilTag: plan, synth, solve, check, bench.
     Calibrate(cmd::calibrate::Args),
     /// List the RealSense devices connected (serial, firmware, USB link).
     Cameras(cmd::cameras::ListArgs),
@@ -120,7 +120,7 @@ fn main() -> ExitCode {
         Command::BenchDaemon(a) => cmd::bench_daemon::run(&a, &cfg),
         #[cfg(feature = "realsense")]
         Command::BenchCameras(a) => cmd::bench_cameras::run(&a, &cfg),
-        Command::Calibrate(a) => cmd::calibrate::run(&a),
+        Command::Calibrate(a) => cmd::calibrate::run(&a, &cfg),
         Command::Cameras(a) => cmd::cameras::list(&a),
         Command::Capture(a) => cmd::cameras::capture(&a, &cfg),
         Command::SimUr(a) => cmd::sim_ur::run(&a),

@@ -5,6 +5,7 @@
 
 pub mod folder;
 pub mod handeye;
+pub mod plan;
 pub mod pnp;
 pub mod poses;
 pub mod refine;

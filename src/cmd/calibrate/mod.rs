@@ -43,9 +43,25 @@ pub enum Sub {
     Solve(SolveArgs),
     /// Every solver against corner noise on rendered data (a table).
     Bench(BenchArgs),
+    /// Well-spread gripper poses for one camera: in view, reachable,
+    /// inside the envelope.
+    Plan(PlanArgs),
     /// Overlay, on each image of a folder, the tag corners it shows
     /// (green) and where a calibration puts them (red); print the gaps.
     Check(CheckArgs),
+}
+
+#[derive(clap::Args)]
+pub struct PlanArgs {
+    /// The camera: a `[[cameras]]` name, or a camera of `[daemon]
+    /// replay_front`'s capture.
+    #[arg(long)]
+    pub camera: String,
+    /// Write the plan (JSON) here; otherwise print it.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -110,8 +126,9 @@ pub struct BenchArgs {
     pub seed: u64,
 }
 
-pub fn run(args: &Args) -> Result<u8, Failure> {
+pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
     match &args.command {
+        Sub::Plan(a) => plan(a, cfg),
         Sub::Synth(a) => synth(a),
         Sub::Solve(a) => solve(a),
         Sub::Bench(a) => bench(a),
@@ -809,6 +826,97 @@ fn check(a: &CheckArgs) -> Result<u8, Failure> {
             a.max_px
         );
         return Ok(crate::EXIT_REFUSED);
+    }
+    Ok(0)
+}
+
+/// Where a camera is and how it sees: a `[[cameras]]` entry (its
+/// calibration, nominal D415 colour intrinsics for its mode) or a camera
+/// of the replay capture (its recorded calibration and intrinsics).
+pub fn placement(cfg: &pleura::config::PleuraConfig, name: &str) -> Result<(Isometry3<f64>, IntrinsicsMeta), Failure> {
+    if let Some(c) = cfg.cameras.iter().find(|c| c.name == name) {
+        let m = c.base_from_color(Path::new(".")).map_err(Failure::config)?;
+        let (w, h) = (c.color.width, c.color.height);
+        // A D415's colour camera in a 4:3 mode: fx ≈ fy ≈ 0.958 × width.
+        let f = 0.958 * f64::from(w);
+        let k = IntrinsicsMeta {
+            width: w,
+            height: h,
+            fx: f,
+            fy: f,
+            cx: f64::from(w) / 2.0,
+            cy: f64::from(h) / 2.0,
+            model: DistortionModel::None,
+            coeffs: [0.0; 5],
+        };
+        return Ok((handeye::isometry(&m), k));
+    }
+    let dir = Path::new(&cfg.daemon.replay_front);
+    if !cfg.daemon.replay_front.is_empty() {
+        let p = dir.join("capture.json");
+        let meta = pleura_camera::format::parse_capture_meta(&read_text_any(&p)?, &p).map_err(Failure::data)?;
+        if let Some(c) = meta.cameras.iter().find(|c| c.name == name) {
+            return Ok((handeye::isometry(&c.base_from_color), c.color_intrinsics.clone()));
+        }
+    }
+    Err(Failure::config(anyhow::anyhow!(
+        "no camera {name:?} in [[cameras]] or in [daemon] replay_front's capture"
+    )))
+}
+
+fn read_text_any(p: &Path) -> Result<String, Failure> {
+    pleura_camera::read::read_text_bounded(p).map_err(Failure::data)
+}
+
+fn plan(a: &PlanArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
+    let (x, k) = placement(cfg, &a.camera)?;
+    let env = pleura_envelope::Envelope::new(cfg.motion.envelope.clone()).map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
+    let c = &cfg.calibration;
+    let spec = pleura::calib::plan::PlanSpec {
+        samples: c.samples as usize,
+        tilt_deg: c.tilt_deg,
+        min_distance_m: c.min_distance_m,
+        max_distance_m: c.max_distance_m,
+        margin_px: 25.0,
+        seed: a.seed,
+    };
+    let y = handeye::isometry(&c.gripper_from_tag);
+    let cam = pleura::ingest::camera_from_meta(&k);
+    let p = pleura::calib::plan::plan(&env, &cam, &x, &y, &c.tag(), &spec)
+        .map_err(|e| Failure::data(anyhow::anyhow!("camera {}: {e}", a.camera)))?;
+    let poses: Vec<serde_json::Value> = p
+        .base_from_gripper
+        .iter()
+        .map(|g| {
+            let t = pleura_envelope::ToolPose {
+                position_in_base: nalgebra::Point3::from(g.translation.vector),
+                base_from_tool: g.rotation.to_rotation_matrix().into_inner(),
+            };
+            serde_json::json!({"base_from_gripper": rows(g), "pose6": t.to_pose6()})
+        })
+        .collect();
+    let v = serde_json::json!({
+        "camera": a.camera,
+        "tag": c.tag(),
+        "base_from_camera_nominal": rows(&x),
+        "intrinsics": k,
+        "rotation_span_deg": p.rotation_span_deg,
+        "candidates": p.candidates,
+        "poses": poses,
+    });
+    match &a.out {
+        Some(out) => {
+            write_json(out, &v)?;
+            println!(
+                "planned {} poses for camera {} (rotation span {:.1}°, from {} candidates): {}",
+                p.base_from_gripper.len(),
+                a.camera,
+                p.rotation_span_deg,
+                p.candidates,
+                out.display()
+            );
+        }
+        None => println!("{}", serde_json::to_string_pretty(&v).map_err(Failure::other)?),
     }
     Ok(0)
 }
