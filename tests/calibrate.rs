@@ -229,3 +229,126 @@ fn check_draws_the_corners_and_catches_a_drifted_calibration() {
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("drifted"));
 }
+
+/// `calibrate run` on the simulated cell: the in-process arm driven
+/// through a plan by validated moves, the tag rendered from where the arm
+/// says it is through the true calibration of sim-fixtures/torso-01's
+/// cameras; the calibration it solves, put into the capture, places the
+/// same targets as the true one.
+#[test]
+fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_targets() {
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let torso = repo.join("sim-fixtures/torso-01");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(torso.join("capture.json")).expect("read"))
+            .expect("json");
+    let work = tmp("run");
+    std::fs::create_dir_all(&work).expect("dir");
+    // The tag's true mounting differs from the nominal one (3°, a few mm).
+    let (c, s) = (3f64.to_radians().cos(), 3f64.to_radians().sin());
+    let y = serde_json::json!([
+        [c, s, 0.0, 0.004],
+        [s, -c, 0.0, -0.003],
+        [0.0, 0.0, -1.0, 0.062],
+        [0.0, 0.0, 0.0, 1.0]
+    ]);
+    let runs: Vec<_> = ["cam0", "cam1"]
+        .iter()
+        .enumerate()
+        .map(|(i, cam)| {
+            let truth = work.join(format!("{cam}-truth.json"));
+            let x = meta["cameras"][i]["base_from_color"].clone();
+            std::fs::write(
+                &truth,
+                serde_json::json!({"base_from_camera": x, "gripper_from_tag": y}).to_string(),
+            )
+            .expect("truth");
+            let out = work.join(*cam);
+            let child = Command::new(env!("CARGO_BIN_EXE_pleura"))
+                .current_dir(&repo)
+                .env("PLEURA__CALIBRATION__SAMPLES", "10")
+                .env("PLEURA__MOTION__ENVELOPE__TRANSIT_SPEED_MPS", "0.25")
+                .env("PLEURA__MOTION__ENVELOPE__MAX_SPEED_MPS", "0.25")
+                .env("PLEURA__MOTION__APPROACH__TRANSIT_ACCEL_MPS2", "0.5")
+                .env("PLEURA__ROBOT__DRIVER", "sim")
+                .args(["calibrate", "run", "--camera", cam, "--out"])
+                .arg(&out)
+                .arg("--render-truth")
+                .arg(&truth)
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .expect("run");
+            (out, child)
+        })
+        .collect();
+    let mut solved = Vec::new();
+    for (out, child) in runs {
+        let o = child.wait_with_output().expect("wait");
+        assert!(
+            o.status.success(),
+            "{}\n{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(String::from_utf8_lossy(&o.stdout).contains("pose 9: reached"));
+        let cal: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("calibration.json")).expect("calibration"),
+        )
+        .expect("json");
+        let e = &cal["truth_error"];
+        assert!(
+            e["base_from_camera_mm"].as_f64().expect("mm") < 1.0
+                && e["base_from_camera_deg"].as_f64().expect("deg") < 0.1,
+            "{e}"
+        );
+        solved.push(cal["base_from_color"].clone());
+    }
+    // The capture with the solved calibrations in place of the true ones.
+    let calibrated = work.join("calibrated");
+    std::fs::create_dir_all(&calibrated).expect("dir");
+    for f in std::fs::read_dir(&torso).expect("torso") {
+        let f = f.expect("entry").path();
+        std::fs::copy(&f, calibrated.join(f.file_name().expect("name"))).expect("copy");
+    }
+    let mut m = meta.clone();
+    for (i, x) in solved.iter().enumerate() {
+        m["cameras"][i]["base_from_color"] = x.clone();
+    }
+    std::fs::write(calibrated.join("capture.json"), m.to_string()).expect("write");
+    let loc = |dir: &Path| {
+        let o = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .arg("localize")
+            .arg("--json")
+            .arg(dir)
+            .output()
+            .expect("localize");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("json")["targets"].clone()
+    };
+    let (a, b) = (loc(&torso), loc(&calibrated));
+    for t in ["T1", "T2", "T4", "T1L", "T2L", "T4L"] {
+        assert_eq!(b[t]["usable"], true, "{t}: {}", b[t]);
+        let p = |v: &serde_json::Value| -> Vec<f64> {
+            v["position_in_base"]
+                .as_array()
+                .expect("p")
+                .iter()
+                .map(|x| x.as_f64().expect("f"))
+                .collect()
+        };
+        let d = p(&a[t])
+            .iter()
+            .zip(p(&b[t]))
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        // The solved cameras are within 0.05 mm / 0.07° of the truth: at
+        // 0.6 m that moves a surface point by under 1 mm, and the fused
+        // surface's 2 mm voxels then pick neighbouring points.
+        assert!(
+            d < 2e-3,
+            "{t}: {d} m from the target placed with the true calibration"
+        );
+    }
+}

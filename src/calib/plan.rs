@@ -51,7 +51,14 @@ pub struct Plan {
 
 /// Whether the tag, with the gripper at `g`, is well in view.
 #[must_use]
-pub fn in_view(cam: &PinholeCamera, x: &Isometry3<f64>, y: &Isometry3<f64>, tag: &TagSpec, g: &Isometry3<f64>, margin_px: f64) -> bool {
+pub fn in_view(
+    cam: &PinholeCamera,
+    x: &Isometry3<f64>,
+    y: &Isometry3<f64>,
+    tag: &TagSpec,
+    g: &Isometry3<f64>,
+    margin_px: f64,
+) -> bool {
     let c = x.inverse() * g * y;
     let z = c.rotation * Vector3::z();
     if z.dot(&c.translation.vector.normalize()) < 0.3 {
@@ -61,7 +68,10 @@ pub fn in_view(cam: &PinholeCamera, x: &Isometry3<f64>, y: &Isometry3<f64>, tag:
         let q = c * p;
         q.z > 0.05
             && cam.project(&q).is_some_and(|u: Point2<f64>| {
-                u.x > margin_px && u.y > margin_px && u.x < f64::from(cam.width) - margin_px && u.y < f64::from(cam.height) - margin_px
+                u.x > margin_px
+                    && u.y > margin_px
+                    && u.x < f64::from(cam.width) - margin_px
+                    && u.y < f64::from(cam.height) - margin_px
             })
     })
 }
@@ -76,7 +86,7 @@ pub fn plan(
     tag: &TagSpec,
     spec: &PlanSpec,
 ) -> Result<Plan, String> {
-    let mut rng = Rng::new(&[spec.seed, 0x91a_4]);
+    let mut rng = Rng::new(&[spec.seed, 0x91a4]);
     let mut cands: Vec<Isometry3<f64>> = Vec::new();
     for _ in 0..(400 * spec.samples.max(1)) {
         if cands.len() >= 40 * spec.samples {
@@ -88,9 +98,13 @@ pub fn plan(
         let p_cam = cam.deproject(&Point2::new(u, v), d);
         let p = base_from_camera * p_cam;
         let to_cam = (base_from_camera.translation.vector - p.coords).normalize();
-        let face = UnitQuaternion::rotation_between(&Vector3::z(), &-to_cam).unwrap_or_else(UnitQuaternion::identity);
-        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal()).try_normalize(1e-9).unwrap_or_else(Vector3::x);
-        let tilt = UnitQuaternion::from_scaled_axis(axis * rng.uniform(0.0, spec.tilt_deg).to_radians());
+        let face = UnitQuaternion::rotation_between(&Vector3::z(), &-to_cam)
+            .unwrap_or_else(UnitQuaternion::identity);
+        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal())
+            .try_normalize(1e-9)
+            .unwrap_or_else(Vector3::x);
+        let tilt =
+            UnitQuaternion::from_scaled_axis(axis * rng.uniform(0.0, spec.tilt_deg).to_radians());
         let spin = UnitQuaternion::from_scaled_axis(to_cam * rng.uniform(-0.7, 0.7));
         let base_from_tag = Isometry3::from_parts(Translation3::from(p.coords), spin * tilt * face);
         let g = base_from_tag * gripper_from_tag.inverse();
@@ -98,7 +112,14 @@ pub fn plan(
         if env.check_position(&gp).is_err() {
             continue;
         }
-        if !in_view(cam, base_from_camera, gripper_from_tag, tag, &g, spec.margin_px) {
+        if !in_view(
+            cam,
+            base_from_camera,
+            gripper_from_tag,
+            tag,
+            &g,
+            spec.margin_px,
+        ) {
             continue;
         }
         cands.push(g);

@@ -240,19 +240,39 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
     let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
     let cam = PinholeCamera::ideal(640, 480, 613.2, 612.1, 318.2, 235.9);
     let t = Truth::reference_like();
-    let tag = TagSpec { family: Family::TagStandard41h12, id: 0, size_m: 0.072 };
-    let p = plan(&env, &cam, &t.base_from_camera, &t.gripper_from_tag, &tag, &PlanSpec::default()).expect("plans");
+    let tag = TagSpec {
+        family: Family::TagStandard41h12,
+        id: 0,
+        size_m: 0.072,
+    };
+    let p = plan(
+        &env,
+        &cam,
+        &t.base_from_camera,
+        &t.gripper_from_tag,
+        &tag,
+        &PlanSpec::default(),
+    )
+    .expect("plans");
     assert_eq!(p.base_from_gripper.len(), 30);
     assert!(p.rotation_span_deg > 40.0, "{}", p.rotation_span_deg);
     for g in &p.base_from_gripper {
         let at = nalgebra::Point3::from(g.translation.vector);
         assert!(env.check_position(&at).is_ok(), "{at}");
-        assert!(in_view(&cam, &t.base_from_camera, &t.gripper_from_tag, &tag, g, 25.0));
+        assert!(in_view(
+            &cam,
+            &t.base_from_camera,
+            &t.gripper_from_tag,
+            &tag,
+            g,
+            25.0
+        ));
     }
     // Spread: no two poses closer than 1 cm and 2° at once.
     for (i, a) in p.base_from_gripper.iter().enumerate() {
         for b in &p.base_from_gripper[i + 1..] {
-            let far = (a.translation.vector - b.translation.vector).norm() > 0.01 || a.rotation.angle_to(&b.rotation).to_degrees() > 2.0;
+            let far = (a.translation.vector - b.translation.vector).norm() > 0.01
+                || a.rotation.angle_to(&b.rotation).to_degrees() > 2.0;
             assert!(far);
         }
     }
@@ -260,12 +280,23 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
     let s: Vec<super::handeye::Sample> = p
         .base_from_gripper
         .iter()
-        .map(|g| super::handeye::Sample { base_from_gripper: *g, camera_from_tag: t.base_from_camera.inverse() * g * t.gripper_from_tag })
+        .map(|g| super::handeye::Sample {
+            base_from_gripper: *g,
+            camera_from_tag: t.base_from_camera.inverse() * g * t.gripper_from_tag,
+        })
         .collect();
     let sol = solve(&s, Solver::Park, &Options::default()).expect("solves");
     assert!(difference(&sol.base_from_camera, &t.base_from_camera).0 < 1e-6);
     // A camera looking up at the ceiling sees nothing reachable.
     let away = Isometry3::from_parts(t.base_from_camera.translation, UnitQuaternion::identity());
-    let e = plan(&env, &cam, &away, &t.gripper_from_tag, &tag, &PlanSpec::default()).expect_err("nothing in view");
+    let e = plan(
+        &env,
+        &cam,
+        &away,
+        &t.gripper_from_tag,
+        &tag,
+        &PlanSpec::default(),
+    )
+    .expect_err("nothing in view");
     assert!(e.contains("reachable poses"), "{e}");
 }

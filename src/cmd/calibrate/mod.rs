@@ -46,6 +46,9 @@ pub enum Sub {
     /// Well-spread gripper poses for one camera: in view, reachable,
     /// inside the envelope.
     Plan(PlanArgs),
+    /// Move the arm through a plan (validated moves), take an image at
+    /// each pose, write the calibration folder and solve it.
+    Run(RunArgs),
     /// Overlay, on each image of a folder, the tag corners it shows
     /// (green) and where a calibration puts them (red); print the gaps.
     Check(CheckArgs),
@@ -60,6 +63,28 @@ pub struct PlanArgs {
     /// Write the plan (JSON) here; otherwise print it.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// The camera (`[[cameras]]` name, or a replay capture's camera).
+    #[arg(long)]
+    pub camera: String,
+    /// The calibration folder to write (must not exist or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A plan from `calibrate plan --out` (default: planned now).
+    #[arg(long)]
+    pub plan: Option<PathBuf>,
+    /// Simulated cell: render the tag from the arm's reported pose through
+    /// this truth (`{"base_from_camera", "gripper_from_tag"}`) instead of
+    /// reading a camera.
+    #[arg(long)]
+    pub render_truth: Option<PathBuf>,
+    #[arg(long, default_value = "park")]
+    pub solver: String,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
 }
@@ -129,6 +154,7 @@ pub struct BenchArgs {
 pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
     match &args.command {
         Sub::Plan(a) => plan(a, cfg),
+        Sub::Run(a) => run_cell(a, cfg),
         Sub::Synth(a) => synth(a),
         Sub::Solve(a) => solve(a),
         Sub::Bench(a) => bench(a),
@@ -833,7 +859,10 @@ fn check(a: &CheckArgs) -> Result<u8, Failure> {
 /// Where a camera is and how it sees: a `[[cameras]]` entry (its
 /// calibration, nominal D415 colour intrinsics for its mode) or a camera
 /// of the replay capture (its recorded calibration and intrinsics).
-pub fn placement(cfg: &pleura::config::PleuraConfig, name: &str) -> Result<(Isometry3<f64>, IntrinsicsMeta), Failure> {
+pub fn placement(
+    cfg: &pleura::config::PleuraConfig,
+    name: &str,
+) -> Result<(Isometry3<f64>, IntrinsicsMeta), Failure> {
     if let Some(c) = cfg.cameras.iter().find(|c| c.name == name) {
         let m = c.base_from_color(Path::new(".")).map_err(Failure::config)?;
         let (w, h) = (c.color.width, c.color.height);
@@ -854,9 +883,13 @@ pub fn placement(cfg: &pleura::config::PleuraConfig, name: &str) -> Result<(Isom
     let dir = Path::new(&cfg.daemon.replay_front);
     if !cfg.daemon.replay_front.is_empty() {
         let p = dir.join("capture.json");
-        let meta = pleura_camera::format::parse_capture_meta(&read_text_any(&p)?, &p).map_err(Failure::data)?;
+        let meta = pleura_camera::format::parse_capture_meta(&read_text_any(&p)?, &p)
+            .map_err(Failure::data)?;
         if let Some(c) = meta.cameras.iter().find(|c| c.name == name) {
-            return Ok((handeye::isometry(&c.base_from_color), c.color_intrinsics.clone()));
+            return Ok((
+                handeye::isometry(&c.base_from_color),
+                c.color_intrinsics.clone(),
+            ));
         }
     }
     Err(Failure::config(anyhow::anyhow!(
@@ -869,8 +902,35 @@ fn read_text_any(p: &Path) -> Result<String, Failure> {
 }
 
 fn plan(a: &PlanArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
-    let (x, k) = placement(cfg, &a.camera)?;
-    let env = pleura_envelope::Envelope::new(cfg.motion.envelope.clone()).map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
+    let v = plan_json(cfg, &a.camera, a.seed)?;
+    match &a.out {
+        Some(out) => {
+            write_json(out, &v)?;
+            println!(
+                "planned {} poses for camera {} (rotation span {:.1}°, from {} candidates): {}",
+                v["poses"].as_array().map_or(0, Vec::len),
+                a.camera,
+                v["rotation_span_deg"].as_f64().unwrap_or(f64::NAN),
+                v["candidates"],
+                out.display()
+            );
+        }
+        None => println!(
+            "{}",
+            serde_json::to_string_pretty(&v).map_err(Failure::other)?
+        ),
+    }
+    Ok(0)
+}
+
+fn plan_json(
+    cfg: &pleura::config::PleuraConfig,
+    camera: &str,
+    seed: u64,
+) -> Result<serde_json::Value, Failure> {
+    let (x, k) = placement(cfg, camera)?;
+    let env = pleura_envelope::Envelope::new(cfg.motion.envelope)
+        .map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
     let c = &cfg.calibration;
     let spec = pleura::calib::plan::PlanSpec {
         samples: c.samples as usize,
@@ -878,12 +938,12 @@ fn plan(a: &PlanArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure>
         min_distance_m: c.min_distance_m,
         max_distance_m: c.max_distance_m,
         margin_px: 25.0,
-        seed: a.seed,
+        seed,
     };
     let y = handeye::isometry(&c.gripper_from_tag);
     let cam = pleura::ingest::camera_from_meta(&k);
     let p = pleura::calib::plan::plan(&env, &cam, &x, &y, &c.tag(), &spec)
-        .map_err(|e| Failure::data(anyhow::anyhow!("camera {}: {e}", a.camera)))?;
+        .map_err(|e| Failure::data(anyhow::anyhow!("camera {camera}: {e}")))?;
     let poses: Vec<serde_json::Value> = p
         .base_from_gripper
         .iter()
@@ -895,28 +955,190 @@ fn plan(a: &PlanArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure>
             serde_json::json!({"base_from_gripper": rows(g), "pose6": t.to_pose6()})
         })
         .collect();
-    let v = serde_json::json!({
-        "camera": a.camera,
+    Ok(serde_json::json!({
+        "camera": camera,
         "tag": c.tag(),
         "base_from_camera_nominal": rows(&x),
         "intrinsics": k,
         "rotation_span_deg": p.rotation_span_deg,
         "candidates": p.candidates,
         "poses": poses,
-    });
-    match &a.out {
-        Some(out) => {
-            write_json(out, &v)?;
-            println!(
-                "planned {} poses for camera {} (rotation span {:.1}°, from {} candidates): {}",
-                p.base_from_gripper.len(),
-                a.camera,
-                p.rotation_span_deg,
-                p.candidates,
-                out.display()
-            );
+    }))
+}
+
+/// Move the arm to `to` by validated legs (up to the higher height,
+/// across, down), watching each: anything but "reached" in time stops it.
+fn move_to(
+    robot: &mut dyn pleura_robot::Robot,
+    env: &pleura_envelope::Envelope,
+    approach: &pleura::motion::plan::ApproachConfig,
+    to: &pleura_envelope::ToolPose,
+) -> Result<pleura_robot::RobotState, String> {
+    use pleura_robot::MotionStatus;
+    let s = robot
+        .read_state()
+        .map_err(|e| format!("the arm cannot be read: {e}"))?;
+    let from = pleura_envelope::ToolPose::from_pose6(&s.tcp_pose);
+    let legs =
+        pleura::motion::plan::plan_park(&from, to, env, approach).map_err(|e| e.to_string())?;
+    let period = std::time::Duration::from_secs_f64(robot.cycle_s());
+    for leg in legs {
+        robot
+            .start_linear(&leg)
+            .map_err(|e| format!("the move was refused: {e}"))?;
+        let budget = leg.length_m() / leg.speed_mps()
+            + leg.speed_mps() / leg.accel_mps2()
+            + approach.phase_margin_s;
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(budget);
+        loop {
+            std::thread::sleep(period);
+            let s = match robot.read_state() {
+                Ok(s) => s,
+                Err(e) => {
+                    let _ = robot.stop();
+                    return Err(format!("the arm cannot be read: {e}"));
+                }
+            };
+            if !s.safety.allows_motion() || !s.program_running {
+                let _ = robot.stop();
+                return Err(format!(
+                    "safety {:?}, program running {}",
+                    s.safety, s.program_running
+                ));
+            }
+            match s.motion {
+                MotionStatus::Reached => break,
+                MotionStatus::Moving if std::time::Instant::now() <= deadline => {}
+                other => {
+                    let _ = robot.stop();
+                    return Err(format!("the move ended {other:?} (budget {budget:.1} s)"));
+                }
+            }
         }
-        None => println!("{}", serde_json::to_string_pretty(&v).map_err(Failure::other)?),
     }
-    Ok(0)
+    robot
+        .read_state()
+        .map_err(|e| format!("the arm cannot be read: {e}"))
+}
+
+fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
+    if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
+        return Err(Failure::config(anyhow::anyhow!(
+            "{} exists and is not empty",
+            a.out.display()
+        )));
+    }
+    let plan = match &a.plan {
+        Some(p) => serde_json::from_str::<serde_json::Value>(&read_text_any(p)?)
+            .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", p.display())))?,
+        None => plan_json(cfg, &a.camera, a.seed)?,
+    };
+    let (_, k) = placement(cfg, &a.camera)?;
+    let spec = cfg.calibration.tag();
+    let truth = match &a.render_truth {
+        Some(p) => Some(
+            pleura::calib::folder::parse_truth(&read_text_any(p)?)
+                .map_err(|e| Failure::data(anyhow::anyhow!(e)))?,
+        ),
+        None => None,
+    };
+    let Some(truth) = truth else {
+        return Err(Failure::config(anyhow::anyhow!(
+            "calibrate run reads the camera through --render-truth (a simulated cell) in this build; a live camera's capture is the next step (docs/calibration.md)"
+        )));
+    };
+    let (tx, ty) = (
+        handeye::isometry(&truth.base_from_camera),
+        handeye::isometry(&truth.gripper_from_tag),
+    );
+    let bm = bitmap(spec.family, spec.id)
+        .ok_or_else(|| Failure::config(anyhow::anyhow!("no bitmap for tag id {}", spec.id)))?;
+    let cam = pleura::ingest::camera_from_meta(&k);
+    let env = pleura_envelope::Envelope::new(cfg.motion.envelope)
+        .map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
+    let mut driver = super::daemon::motion::driver(cfg)
+        .map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
+    println!(
+        "calibrate run: camera {}, arm: {}",
+        a.camera,
+        driver.describe()
+    );
+    std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
+    let poses = plan["poses"].as_array().cloned().unwrap_or_default();
+    let mut entries = Vec::new();
+    for (i, p) in poses.iter().enumerate() {
+        let m: [[f64; 4]; 4] = serde_json::from_value(p["base_from_gripper"].clone())
+            .map_err(|e| Failure::data(anyhow::anyhow!("plan pose {i}: {e}")))?;
+        let g = handeye::isometry(&m);
+        let to = pleura_envelope::ToolPose {
+            position_in_base: nalgebra::Point3::from(g.translation.vector),
+            base_from_tool: g.rotation.to_rotation_matrix().into_inner(),
+        };
+        let s = move_to(driver.robot(), &env, &cfg.motion.approach, &to)
+            .map_err(|e| Failure::other(anyhow::anyhow!("pose {i}: {e}")))?;
+        // Where the arm says it is, not where it was sent.
+        let at = pleura_envelope::ToolPose::from_pose6(&s.tcp_pose);
+        let actual = Isometry3::from_parts(
+            nalgebra::Translation3::from(at.position_in_base.coords),
+            nalgebra::UnitQuaternion::from_rotation_matrix(
+                &nalgebra::Rotation3::from_matrix_unchecked(at.base_from_tool),
+            ),
+        );
+        let c = tx.inverse() * actual * ty;
+        let corners: Vec<Point2<f64>> = spec
+            .corners()
+            .iter()
+            .filter_map(|o| cam.project(&(c * o)))
+            .collect();
+        let grey = if corners.len() == 4 {
+            render(
+                k.width,
+                k.height,
+                &spec,
+                &bm,
+                &[corners[0], corners[1], corners[2], corners[3]],
+                &Look {
+                    seed: a.seed * 1000 + i as u64,
+                    ..Look::default()
+                },
+            )
+        } else {
+            None
+        }
+        .unwrap_or_else(|| vec![110; (k.width * k.height) as usize]);
+        let name = format!("{i:03}.png");
+        let rgb: Vec<u8> = grey.iter().flat_map(|&v| [v, v, v]).collect();
+        image::RgbImage::from_raw(k.width, k.height, rgb)
+            .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?
+            .save(a.out.join(&name))
+            .map_err(Failure::other)?;
+        entries.push(SampleEntry {
+            image: name,
+            base_from_gripper: rows(&actual),
+        });
+        println!(
+            "pose {i}: reached ({:+.3}, {:+.3}, {:+.3}) m",
+            at.position_in_base.x, at.position_in_base.y, at.position_in_base.z
+        );
+    }
+    write_json(
+        &a.out.join("camera.json"),
+        &CameraFile {
+            serial: None,
+            intrinsics: k.clone(),
+        },
+    )?;
+    write_json(&a.out.join("tag.json"), &spec)?;
+    write_json(
+        &a.out.join("samples.json"),
+        &SamplesFile { samples: entries },
+    )?;
+    write_json(&a.out.join("truth.json"), &truth)?;
+    solve(&SolveArgs {
+        dir: a.out.clone(),
+        solver: a.solver.clone(),
+        no_refine: false,
+        json: false,
+        out: Some(a.out.join("calibration.json")),
+    })
 }

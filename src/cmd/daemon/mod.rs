@@ -15,7 +15,7 @@ mod hub;
 pub mod journal;
 #[cfg(feature = "realsense")]
 mod live_cameras;
-mod motion;
+pub(crate) mod motion;
 mod notify;
 #[cfg_attr(not(feature = "onnx"), allow(dead_code))]
 mod pose;

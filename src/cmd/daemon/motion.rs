@@ -151,7 +151,7 @@ pub enum Driver {
 }
 
 impl Driver {
-    fn robot(&mut self) -> &mut dyn Robot {
+    pub fn robot(&mut self) -> &mut dyn Robot {
         match self {
             Self::Sim(r) => r,
             #[cfg(feature = "ur-rtde")]
