@@ -247,11 +247,21 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
     // The tag's true mounting differs from the nominal one (3°, a few mm).
     let (c, s) = (3f64.to_radians().cos(), 3f64.to_radians().sin());
     let y = serde_json::json!([
-        [c, s, 0.0, 0.004],
-        [s, -c, 0.0, -0.003],
-        [0.0, 0.0, -1.0, 0.062],
+        [c, -s, 0.0, 0.062],
+        [s, c, 0.0, -0.003],
+        [0.0, 0.0, 1.0, 0.004],
         [0.0, 0.0, 0.0, 1.0]
     ]);
+    // cam0 through the fake UR controller and the real ur_rtde when built
+    // with them (its ports are fixed: one run at a time), cam1 on the
+    // in-process simulator beside it.
+    let driver_for = |cam: &str| {
+        if cfg!(feature = "ur-rtde") && cam == "cam0" {
+            "fake-ur"
+        } else {
+            "sim"
+        }
+    };
     let runs: Vec<_> = ["cam0", "cam1"]
         .iter()
         .enumerate()
@@ -264,13 +274,14 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
             )
             .expect("truth");
             let out = work.join(*cam);
+            let driver = driver_for(cam);
             let child = Command::new(env!("CARGO_BIN_EXE_pleura"))
                 .current_dir(&repo)
                 .env("PLEURA__CALIBRATION__SAMPLES", "10")
                 .env("PLEURA__MOTION__ENVELOPE__TRANSIT_SPEED_MPS", "0.25")
                 .env("PLEURA__MOTION__ENVELOPE__MAX_SPEED_MPS", "0.25")
                 .env("PLEURA__MOTION__APPROACH__TRANSIT_ACCEL_MPS2", "0.5")
-                .env("PLEURA__ROBOT__DRIVER", "sim")
+                .env("PLEURA__ROBOT__DRIVER", driver)
                 .args(["calibrate", "run", "--camera", cam, "--out"])
                 .arg(&out)
                 .arg("--render-truth")

@@ -2,7 +2,8 @@
 //! the tag in the camera's view (all four corners inside the image, at a
 //! working distance, facing the camera, tilted about varied axes), the
 //! gripper inside the envelope (workspace box, UR3e reach from the
-//! shoulder, outside the keep-out). Candidates are drawn along the
+//! shoulder, outside the keep-out) with a UR3e joint solution near the
+//! home configuration. Candidates are drawn along the
 //! camera's rays, then chosen greedily, each the farthest (in position and
 //! orientation together) from those already chosen. Pure and seeded.
 
@@ -76,8 +77,52 @@ pub fn in_view(
     })
 }
 
-/// Plan `spec.samples` poses; an error when the camera sees too little of
-/// the reachable workspace for that many.
+/// The legs the run moves by (up to the higher height keeping the
+/// orientation, across while turning, down), followed step by step (1 cm,
+/// 2°) with a UR3e joint solution near the previous one at every step and
+/// no joint jumping more than 0.3 rad: the joints at the end, or `None`
+/// where the arm would stop (a singularity, a joint limit, a branch jump).
+#[must_use]
+pub fn route(from: &Isometry3<f64>, to: &Isometry3<f64>, q: [f64; 6]) -> Option<[f64; 6]> {
+    use pleura_robot::ur3e;
+    let z = from.translation.z.max(to.translation.z);
+    let rise = Isometry3::from_parts(
+        Translation3::new(from.translation.x, from.translation.y, z),
+        from.rotation,
+    );
+    let over = Isometry3::from_parts(
+        Translation3::new(to.translation.x, to.translation.y, z),
+        to.rotation,
+    );
+    let mut q = q;
+    let mut at = *from;
+    for next in [rise, over, *to] {
+        let d = (next.translation.vector - at.translation.vector).norm();
+        let a = at.rotation.angle_to(&next.rotation).to_degrees();
+        let n = ((d / 0.01).max(a / 2.0).ceil() as usize).max(1);
+        for k in 1..=n {
+            let f = k as f64 / n as f64;
+            let p = at.translation.vector.lerp(&next.translation.vector, f);
+            let r = at.rotation.slerp(&next.rotation, f);
+            let tool = pleura_envelope::ToolPose {
+                position_in_base: Point3::from(p),
+                base_from_tool: r.to_rotation_matrix().into_inner(),
+            };
+            let qn = ur3e::inverse(&tool.to_pose6(), &q).ok()?;
+            if qn.iter().zip(&q).any(|(a, b)| (a - b).abs() > 0.3) {
+                return None;
+            }
+            q = qn;
+        }
+        at = next;
+    }
+    Some(q)
+}
+
+/// Plan `spec.samples` poses, in the order the arm visits them from
+/// `start` (each reached from the previous by legs it can follow); an
+/// error when the camera sees too little of the reachable workspace for
+/// that many.
 pub fn plan(
     env: &Envelope,
     cam: &PinholeCamera,
@@ -85,6 +130,7 @@ pub fn plan(
     gripper_from_tag: &Isometry3<f64>,
     tag: &TagSpec,
     spec: &PlanSpec,
+    start: &Isometry3<f64>,
 ) -> Result<Plan, String> {
     let mut rng = Rng::new(&[spec.seed, 0x91a4]);
     let mut cands: Vec<Isometry3<f64>> = Vec::new();
@@ -110,6 +156,14 @@ pub fn plan(
         let g = base_from_tag * gripper_from_tag.inverse();
         let gp = Point3::from(g.translation.vector);
         if env.check_position(&gp).is_err() {
+            continue;
+        }
+        // A UR3e joint solution exists (the controller stops where none does).
+        let tool = pleura_envelope::ToolPose {
+            position_in_base: gp,
+            base_from_tool: g.rotation.to_rotation_matrix().into_inner(),
+        };
+        if pleura_robot::ur3e::inverse(&tool.to_pose6(), &pleura_robot::ur3e::HOME).is_err() {
             continue;
         }
         if !in_view(
@@ -138,9 +192,10 @@ pub fn plan(
         let dr = a.rotation.angle_to(&b.rotation).to_degrees() / 30.0;
         dp.hypot(dr)
     };
+    let want = spec.samples + spec.samples / 2;
     let mut chosen = vec![cands.swap_remove(0)];
     let mut nearest: Vec<f64> = cands.iter().map(|c| dist(c, &chosen[0])).collect();
-    while chosen.len() < spec.samples {
+    while chosen.len() < want && !cands.is_empty() {
         let (i, _) = nearest
             .iter()
             .enumerate()
@@ -153,6 +208,39 @@ pub fn plan(
         }
         chosen.push(c);
     }
+    // The visiting order: from the start, the nearest pose the arm can
+    // reach by its legs, until enough.
+    let start_tool = pleura_envelope::ToolPose {
+        position_in_base: Point3::from(start.translation.vector),
+        base_from_tool: start.rotation.to_rotation_matrix().into_inner(),
+    };
+    let mut q = pleura_robot::ur3e::inverse_any(&start_tool.to_pose6())
+        .map_err(|e| format!("the start pose has no joint solution: {e}"))?;
+    let mut at = *start;
+    let mut order = Vec::with_capacity(spec.samples);
+    let mut left = chosen;
+    while order.len() < spec.samples && !left.is_empty() {
+        left.sort_by(|a, b| dist(a, &at).total_cmp(&dist(b, &at)));
+        let Some((i, qn)) = left
+            .iter()
+            .enumerate()
+            .find_map(|(i, g)| route(&at, g, q).map(|qn| (i, qn)))
+        else {
+            break;
+        };
+        let g = left.remove(i);
+        q = qn;
+        at = g;
+        order.push(g);
+    }
+    if order.len() < spec.samples {
+        return Err(format!(
+            "only {} of {} poses can be visited in turn without a singularity or a joint limit on the way",
+            order.len(),
+            spec.samples
+        ));
+    }
+    let chosen = order;
     let as_samples: Vec<Sample> = chosen
         .iter()
         .map(|g| Sample {

@@ -245,6 +245,10 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
         id: 0,
         size_m: 0.072,
     };
+    let start = Isometry3::from_parts(
+        Translation3::new(0.3, 0.0, 0.3),
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+    );
     let p = plan(
         &env,
         &cam,
@@ -252,6 +256,7 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
         &t.gripper_from_tag,
         &tag,
         &PlanSpec::default(),
+        &start,
     )
     .expect("plans");
     assert_eq!(p.base_from_gripper.len(), 30);
@@ -296,6 +301,7 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
         &t.gripper_from_tag,
         &tag,
         &PlanSpec::default(),
+        &start,
     )
     .expect_err("nothing in view");
     assert!(e.contains("reachable poses"), "{e}");

@@ -485,7 +485,7 @@ pub fn solve_detected(
     let mut warnings = closed.warnings.clone();
     let rms_t = (st / n).sqrt();
     let rms_px = (sp / n).sqrt();
-    if rms_t > 5.0 || rms_px > 2.0 {
+    if rms_px > 1.0 || rms_t > 20.0 {
         warnings.push(format!(
             "large residuals ({rms_t:.1} mm, {rms_px:.2} px): check the tag's size (tag.json size_m), the intrinsics and the gripper poses"
         ));
@@ -942,7 +942,19 @@ fn plan_json(
     };
     let y = handeye::isometry(&c.gripper_from_tag);
     let cam = pleura::ingest::camera_from_meta(&k);
-    let p = pleura::calib::plan::plan(&env, &cam, &x, &y, &c.tag(), &spec)
+    let start = handeye::isometry(&{
+        let t = pleura_envelope::ToolPose::from_pose6(&cfg.robot.sim.start_pose);
+        let mut m = [[0.0; 4]; 4];
+        for r in 0..3 {
+            for k in 0..3 {
+                m[r][k] = t.base_from_tool[(r, k)];
+            }
+            m[r][3] = t.position_in_base[r];
+        }
+        m[3][3] = 1.0;
+        m
+    });
+    let p = pleura::calib::plan::plan(&env, &cam, &x, &y, &c.tag(), &spec, &start)
         .map_err(|e| Failure::data(anyhow::anyhow!("camera {camera}: {e}")))?;
     let poses: Vec<serde_json::Value> = p
         .base_from_gripper
