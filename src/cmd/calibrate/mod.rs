@@ -942,18 +942,12 @@ fn plan_json(
     };
     let y = handeye::isometry(&c.gripper_from_tag);
     let cam = pleura::ingest::camera_from_meta(&k);
-    let start = handeye::isometry(&{
-        let t = pleura_envelope::ToolPose::from_pose6(&cfg.robot.sim.start_pose);
-        let mut m = [[0.0; 4]; 4];
-        for r in 0..3 {
-            for k in 0..3 {
-                m[r][k] = t.base_from_tool[(r, k)];
-            }
-            m[r][3] = t.position_in_base[r];
-        }
-        m[3][3] = 1.0;
-        m
-    });
+    // Where the arm starts (the simulator's and the fake's start pose).
+    let sp = &cfg.robot.sim.start_pose;
+    let start = Isometry3::from_parts(
+        nalgebra::Translation3::new(sp[0], sp[1], sp[2]),
+        nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::new(sp[3], sp[4], sp[5])),
+    );
     let p = pleura::calib::plan::plan(&env, &cam, &x, &y, &c.tag(), &spec, &start)
         .map_err(|e| Failure::data(anyhow::anyhow!("camera {camera}: {e}")))?;
     let poses: Vec<serde_json::Value> = p
