@@ -73,9 +73,33 @@ fn our_solvers_agree_with_opencv_calibrate_hand_eye() {
     // Exact data: both recover the truth, so they agree to rounding.
     // Noisy data (0.5 mm, 0.1°): every pair used, as OpenCV does.
     for (noise_mm, noise_deg, tol_mm, tol_deg, seed) in
-        [(0.0, 0.0, 1e-6, 1e-6, 11), (0.5, 0.1, 0.05, 0.01, 12)]
+        [(0.0, 0.0, 1e-6, 1e-6, 11), (0.5, 0.1, 1e-6, 1e-6, 12)]
     {
-        let s = samples(&t, 25, 35.0, noise_mm, noise_deg, seed);
+        // OpenCV's Tsai takes each motion's rotation as the quaternion of
+        // Shepperd's largest-element branch without fixing its sign: past
+        // 120° (trace ≤ 0) that quaternion may be −q, and its modified
+        // Rodrigues vector flips, so pairs that turn that far enter its
+        // system with a sign ours (angle in [0, π]) does not have. On data
+        // whose motions all turn less than that the two are the same
+        // computation; keep those samples.
+        let pool = samples(&t, 80, 35.0, noise_mm, noise_deg, seed);
+        let mut s: Vec<pleura::calib::handeye::Sample> = Vec::new();
+        for c in pool {
+            let turn = |a: &pleura::calib::handeye::Sample| {
+                (c.base_from_gripper.rotation * a.base_from_gripper.rotation.inverse())
+                    .angle()
+                    .to_degrees()
+                    .max(
+                        (c.camera_from_tag.rotation * a.camera_from_tag.rotation.inverse())
+                            .angle()
+                            .to_degrees(),
+                    )
+            };
+            if s.len() < 25 && s.iter().all(|a| turn(a) < 110.0) {
+                s.push(c);
+            }
+        }
+        assert_eq!(s.len(), 25);
         let cv = opencv(&py, &s);
         let opts = Options {
             min_pair_rotation_deg: 0.0,
@@ -86,20 +110,27 @@ fn our_solvers_agree_with_opencv_calibrate_hand_eye() {
             let theirs = isometry(&matrix(&cv[solver.name()]));
             let (dt, dr) = difference(&ours, &theirs);
             let (et, er) = difference(&ours, &t.base_from_camera);
+            let (ct, cr) = difference(&theirs, &t.base_from_camera);
             eprintln!(
-                "{:<11} noise {noise_mm} mm: ours vs OpenCV {dt:.6} mm {dr:.6}°, ours vs truth {et:.4} mm {er:.4}°",
+                "{:<11} noise {noise_mm} mm: ours vs OpenCV {dt:.6} mm {dr:.6}°, ours vs truth {et:.4} mm {er:.4}°, OpenCV vs truth {ct:.4} mm {cr:.4}°",
                 solver.name()
             );
-            // Park and Daniilidis are the same computation as OpenCV's; its
-            // Tsai solves the translation from its own pair equations, so
-            // on noisy data it differs by a few micrometres.
-            let (tm, td) = if solver == Solver::Tsai {
-                (tol_mm, tol_deg)
+            // OpenCV's Tsai differs from the paper's equations by a few
+            // micrometres and thousandths of a degree on noisy data (its
+            // least squares of the same system lands slightly elsewhere);
+            // ours is checked against a numpy transcription of the paper to
+            // rounding, and against OpenCV to that small margin.
+            let (tol_mm, tol_deg) = if solver == Solver::Tsai && noise_mm > 0.0 {
+                let numpy = isometry(&matrix(&cv["tsai_numpy"]));
+                let (nt, nr) = difference(&ours, &numpy);
+                eprintln!("tsai        ours vs the paper in numpy {nt:.9} mm {nr:.9}°");
+                assert!(nt < 1e-6 && nr < 1e-6, "Tsai vs numpy: {nt} mm {nr}°");
+                (0.05, 0.01)
             } else {
-                (1e-6, 1e-6)
+                (tol_mm, tol_deg)
             };
             assert!(
-                dt < tm && dr < td,
+                dt < tol_mm && dr < tol_deg,
                 "{solver:?} at {noise_mm} mm: {dt} mm {dr}° from OpenCV"
             );
         }
