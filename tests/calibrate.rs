@@ -214,6 +214,18 @@ fn check_draws_the_corners_and_catches_a_drifted_calibration() {
         String::from_utf8_lossy(&ok.stdout)
     );
     assert!(overlays.join("000_check.png").is_file());
+    // Against the truth the detected corners sit where the rendering put
+    // them: within a tenth of a pixel on average (the detector's pixel
+    // convention is the intrinsics', not half a pixel off).
+    let exact = run(&dir.join("truth.json"));
+    let text = String::from_utf8_lossy(&exact.stdout).into_owned();
+    let mean: f64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("mean corner gap "))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no mean gap in {text}"));
+    assert!(mean < 0.1, "{text}");
     // The camera moved 8 mm since: the corners no longer meet.
     let mut drifted = v.clone();
     let x = drifted["base_from_camera"][0][3].as_f64().expect("x");
@@ -362,4 +374,157 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
             "{t}: {d} m from the target placed with the true calibration"
         );
     }
+}
+
+/// A 4×4 row-major transform as the UR's pose: x,y,z,rx,ry,rz.
+fn pose6(m: &serde_json::Value) -> String {
+    let r = |i: usize, j: usize| m[i][j].as_f64().expect("number");
+    let rot = nalgebra::Rotation3::from_matrix(&nalgebra::Matrix3::new(
+        r(0, 0),
+        r(0, 1),
+        r(0, 2),
+        r(1, 0),
+        r(1, 1),
+        r(1, 2),
+        r(2, 0),
+        r(2, 1),
+        r(2, 2),
+    ));
+    let v = rot.scaled_axis();
+    format!(
+        "{},{},{},{},{},{}",
+        r(0, 3),
+        r(1, 3),
+        r(2, 3),
+        v.x,
+        v.y,
+        v.z
+    )
+}
+
+/// `calibrate check` on a pleura-capture/1 folder: sim-fixtures/torso-01
+/// with cam0's colour image replaced by a rendered view of the tag (a
+/// known cell), the arm's pose given as the UR reports it. Checked against
+/// the capture's own calibration and the configured mounting, and against
+/// a calibration file; a wrong arm pose shows as drift; a capture without
+/// the arm's pose is refused.
+#[test]
+fn check_on_a_capture_reprojects_the_tag_through_its_calibration() {
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let dir = tmp("check-capture");
+    let folder = dir.join("folder");
+    synth(&folder, &["--samples", "3", "--seed", "4"]);
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+    };
+    let truth = read(&folder.join("truth.json"));
+    let samples = read(&folder.join("samples.json"));
+    let cap = dir.join("capture");
+    std::fs::create_dir_all(&cap).expect("dir");
+    for f in std::fs::read_dir(repo.join("sim-fixtures/torso-01")).expect("torso") {
+        let f = f.expect("entry").path();
+        std::fs::copy(&f, cap.join(f.file_name().expect("name"))).expect("copy");
+    }
+    let image = samples["samples"][0]["image"].as_str().expect("image");
+    std::fs::copy(folder.join(image), cap.join("cam0_color.png")).expect("copy");
+    let mut meta = read(&cap.join("capture.json"));
+    meta["cameras"][0]["base_from_color"] = truth["base_from_camera"].clone();
+    meta["cameras"][0]["color_intrinsics"] =
+        read(&folder.join("camera.json"))["intrinsics"].clone();
+    std::fs::write(cap.join("capture.json"), meta.to_string()).expect("write");
+    let y: Vec<String> = (0..4)
+        .map(|i| {
+            format!(
+                "[{}]",
+                (0..4)
+                    .map(|j| format!("{:?}", truth["gripper_from_tag"][i][j].as_f64().expect("n")))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })
+        .collect();
+    let cfg = dir.join("pleura.toml");
+    std::fs::write(
+        &cfg,
+        format!("[calibration]\ngripper_from_tag = [{}]\n", y.join(", ")),
+    )
+    .expect("config");
+    let g = &samples["samples"][0]["base_from_gripper"];
+    let overlays = dir.join("overlays");
+    let check = |extra: &[&std::ffi::OsStr]| {
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            "--config".as_ref(),
+            cfg.as_os_str(),
+            "calibrate".as_ref(),
+            "check".as_ref(),
+            cap.as_os_str(),
+            "--camera".as_ref(),
+            "cam0".as_ref(),
+            "--out".as_ref(),
+            overlays.as_os_str(),
+        ];
+        args.extend_from_slice(extra);
+        pleura(&args)
+    };
+    let gap = |o: &Output| -> f64 {
+        let s = String::from_utf8_lossy(&o.stdout).into_owned();
+        let line = s
+            .lines()
+            .find(|l| l.starts_with("cam0: corners "))
+            .unwrap_or_else(|| panic!("no gap in {s}\n{}", String::from_utf8_lossy(&o.stderr)));
+        line["cam0: corners ".len()..]
+            .split(' ')
+            .next()
+            .and_then(|v| v.parse().ok())
+            .expect("gap")
+    };
+    let at = pose6(g);
+    let ok = check(&["--tcp-pose".as_ref(), at.as_ref()]);
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    // The rendered corners and the detector agree to a fraction of a pixel.
+    assert!(gap(&ok) < 0.5, "{}", String::from_utf8_lossy(&ok.stdout));
+    assert!(overlays.join("cam0_check.png").is_file());
+    // Against a calibration file (the truth has both transforms).
+    let file = folder.join("truth.json");
+    let ok = check(&[
+        "--tcp-pose".as_ref(),
+        at.as_ref(),
+        "--calibration".as_ref(),
+        file.as_os_str(),
+    ]);
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(gap(&ok) < 0.5);
+    // The arm was 1 cm elsewhere than said: the corners no longer meet.
+    let mut moved: Vec<f64> = at.split(',').map(|v| v.parse().expect("n")).collect();
+    moved[0] += 0.01;
+    let moved = moved
+        .iter()
+        .map(|v| format!("{v:?}"))
+        .collect::<Vec<_>>()
+        .join(",");
+    let bad = check(&["--tcp-pose".as_ref(), moved.as_ref()]);
+    assert_eq!(
+        bad.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&bad.stdout)
+    );
+    assert!(gap(&bad) > 5.0);
+    assert!(String::from_utf8_lossy(&bad.stdout).contains("drifted"));
+    // A capture does not say where the arm was: refused, with the fix.
+    let none = check(&[]);
+    assert_eq!(none.status.code(), Some(64));
+    assert!(String::from_utf8_lossy(&none.stderr).contains("--tcp-pose"));
+    let garbled = check(&["--tcp-pose".as_ref(), "1,2,nan".as_ref()]);
+    assert_eq!(garbled.status.code(), Some(64));
 }

@@ -219,3 +219,224 @@ fn realsense_capture_refuses_a_missing_device_and_an_empty_config() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert!(v.is_array(), "{v}");
 }
+
+/// `calibrate check` and `calibrate run` on a live camera: the real
+/// librealsense playing a recording whose colour frames show the tag where
+/// a known cell puts it with the arm at one pose (rendered by `calibrate
+/// run --render-truth`), the in-process arm.
+#[cfg(feature = "apriltag")]
+mod calibrate_live {
+    use super::{matrix, ok, recordings, tmp};
+    use std::path::Path;
+    use std::process::{Command, Output};
+
+    fn read(p: &Path) -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+    }
+
+    fn arm_cmd(cfg: Option<&Path>) -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
+        c.current_dir(recordings::repo())
+            .env_remove("PLEURA_LOG")
+            .env("PLEURA__ROBOT__DRIVER", "sim")
+            .env("PLEURA__MOTION__ENVELOPE__TRANSIT_SPEED_MPS", "0.25")
+            .env("PLEURA__MOTION__ENVELOPE__MAX_SPEED_MPS", "0.25")
+            .env("PLEURA__MOTION__APPROACH__TRANSIT_ACCEL_MPS2", "0.5");
+        if let Some(cfg) = cfg {
+            c.arg("--config").arg(cfg);
+        }
+        c
+    }
+
+    fn m4(v: &serde_json::Value) -> [[f64; 4]; 4] {
+        serde_json::from_value(v.clone()).expect("4x4")
+    }
+
+    fn pose6(m: &[[f64; 4]; 4]) -> String {
+        let r = nalgebra::Rotation3::from_matrix(&nalgebra::Matrix3::from_fn(|i, j| m[i][j]));
+        let v = r.scaled_axis();
+        format!(
+            "[{:?}, {:?}, {:?}, {:?}, {:?}, {:?}]",
+            m[0][3], m[1][3], m[2][3], v.x, v.y, v.z
+        )
+    }
+
+    fn gap(o: &Output) -> f64 {
+        let s = String::from_utf8_lossy(&o.stdout).into_owned();
+        let line = s
+            .lines()
+            .find(|l| l.starts_with("cam0: corners "))
+            .unwrap_or_else(|| panic!("no gap in {s}\n{}", String::from_utf8_lossy(&o.stderr)));
+        line["cam0: corners ".len()..]
+            .split(' ')
+            .next()
+            .and_then(|v| v.parse().ok())
+            .expect("gap")
+    }
+
+    #[test]
+    fn live_check_and_run_read_the_camera_through_librealsense() {
+        let torso = recordings::torso();
+        if recordings::python().is_none() {
+            return; // (it said why)
+        }
+        let dir = tmp("calib-live");
+        let meta = read(&torso.join("capture.json"));
+        let bfc = m4(&meta["cameras"][0]["base_from_color"]);
+        // A three-pose plan for cam0's placement, and the tag rendered at
+        // its first pose through the true cell.
+        let plan = dir.join("plan.json");
+        ok(&arm_cmd(None)
+            .args(["calibrate", "plan", "--camera", "cam0", "--out"])
+            .arg(&plan)
+            .output()
+            .expect("plan"));
+        let mut p = read(&plan);
+        p["poses"].as_array_mut().expect("poses").truncate(3);
+        std::fs::write(&plan, p.to_string()).expect("write");
+        let y = [
+            [1.0, 0.0, 0.0, 0.06],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let truth = dir.join("truth.json");
+        std::fs::write(
+            &truth,
+            serde_json::json!({"base_from_camera": bfc, "gripper_from_tag": y}).to_string(),
+        )
+        .expect("truth");
+        let rendered = dir.join("rendered");
+        let _ = arm_cmd(None)
+            .args([
+                "calibrate",
+                "run",
+                "--camera",
+                "cam0",
+                "--settle-ms",
+                "0",
+                "--plan",
+            ])
+            .arg(&plan)
+            .arg("--render-truth")
+            .arg(&truth)
+            .arg("--out")
+            .arg(&rendered)
+            .output()
+            .expect("render");
+        let first = read(&rendered.join("samples.json"))["samples"][0].clone();
+        let at = m4(&first["base_from_gripper"]);
+        // A capture showing it, recorded as a D415 would stream it.
+        let cap = dir.join("capture");
+        std::fs::create_dir_all(&cap).expect("dir");
+        for f in std::fs::read_dir(&torso).expect("torso") {
+            let f = f.expect("entry").path();
+            std::fs::copy(&f, cap.join(f.file_name().expect("name"))).expect("copy");
+        }
+        std::fs::copy(
+            rendered.join(first["image"].as_str().expect("image")),
+            cap.join("cam0_color.png"),
+        )
+        .expect("copy");
+        let rec = recordings::make("calib-tag", &cap, &["--frames", "10"]).expect("recordings");
+        let (serial, file) = &rec.cameras["cam0"];
+        let camera = format!(
+            "[calibration]\ngripper_from_tag = {}\n\n[[cameras]]\nname = \"cam0\"\nserial = \"{serial}\"\nplayback = \"{}\"\nloop_playback = true\nsettle_frames = 2\nframe_timeout_ms = 2000\nbase_from_color = {}\n",
+            matrix(&y),
+            file.display(),
+            matrix(&bfc)
+        );
+        // The arm held where the tag was rendered: the live check sees the
+        // corners where the calibration puts them.
+        let held = dir.join("held.toml");
+        std::fs::write(
+            &held,
+            format!("[robot.sim]\nstart_pose = {}\n\n{camera}", pose6(&at)),
+        )
+        .expect("config");
+        let overlays = dir.join("overlays");
+        let out = arm_cmd(Some(&held))
+            .args(["calibrate", "check", "--camera", "cam0", "--out"])
+            .arg(&overlays)
+            .output()
+            .expect("check");
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(gap(&out) < 0.5, "{}", String::from_utf8_lossy(&out.stdout));
+        assert!(overlays.join("cam0_check.png").is_file());
+        // The same view against a calibration 1 cm off: drift, exit 3.
+        let mut off = bfc;
+        off[1][3] += 0.01;
+        let drifted = dir.join("drifted.json");
+        std::fs::write(
+            &drifted,
+            serde_json::json!({"base_from_camera": off, "gripper_from_tag": y}).to_string(),
+        )
+        .expect("write");
+        let out = arm_cmd(Some(&held))
+            .args(["calibrate", "check", "--camera", "cam0", "--calibration"])
+            .arg(&drifted)
+            .arg("--out")
+            .arg(&overlays)
+            .output()
+            .expect("check");
+        assert_eq!(
+            out.status.code(),
+            Some(3),
+            "{}",
+            String::from_utf8_lossy(&out.stdout)
+        );
+        assert!(gap(&out) > 5.0);
+        // The arm moves through the plan while the camera's view never
+        // changes (a tag that does not ride on the gripper): every image
+        // is taken from the stream, and the solve refuses the motion.
+        let moving = dir.join("moving.toml");
+        std::fs::write(&moving, &camera).expect("config");
+        let run = dir.join("run");
+        let out = arm_cmd(Some(&moving))
+            .args([
+                "calibrate",
+                "run",
+                "--camera",
+                "cam0",
+                "--settle-ms",
+                "0",
+                "--plan",
+            ])
+            .arg(&plan)
+            .arg("--out")
+            .arg(&run)
+            .output()
+            .expect("run");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(65), "{err}");
+        assert!(err.contains("the gripper must turn"), "{err}");
+        for i in 0..3 {
+            assert!(run.join(format!("{i:03}.png")).is_file());
+        }
+        assert!(!run.join("truth.json").exists(), "a live run has no truth");
+        let cam = read(&run.join("camera.json"));
+        assert_eq!(cam["serial"].as_str(), Some(serial.as_str()));
+        // The device's own intrinsics (librealsense carries them as f32).
+        let (got, want) = (&cam["intrinsics"], &meta["cameras"][0]["color_intrinsics"]);
+        for k in ["fx", "fy", "cx", "cy"] {
+            let (g, w) = (got[k].as_f64().expect(k), want[k].as_f64().expect(k));
+            assert!((g - w).abs() < 1e-4, "{k}: {g} vs {w}");
+        }
+        assert_eq!(
+            (&got["width"], &got["height"]),
+            (&want["width"], &want["height"])
+        );
+        // A camera the configuration does not have cannot be read live.
+        let out = arm_cmd(Some(&moving))
+            .args(["calibrate", "run", "--camera", "cam1", "--out"])
+            .arg(dir.join("none"))
+            .output()
+            .expect("run");
+        assert_eq!(out.status.code(), Some(64));
+    }
+}

@@ -1,6 +1,15 @@
 //! AprilTag detection (feature `apriltag`): the AprilTag 3 C library
 //! through the `apriltag` crate, on a grey image; sub-pixel corners from
-//! its edge refinement, in its order (the tag frame of `pleura::calib::tag`).
+//! its edge refinement, in its order (the tag frame of `pleura::calib::tag`),
+//! in the pixel convention of pleura's intrinsics.
+//!
+//! The AprilTag library puts a pixel's centre at (i + ½, j + ½) (its
+//! `value_for_pixel` samples at `px − 0.5`; its line fit adds 0.5 "for
+//! pixel center bias"); librealsense's and OpenCV's intrinsics, and so the
+//! pinhole model here, put it at (i, j). Its corners are shifted by −½ px
+//! on both axes on the way out: uncorrected, every corner sits half a pixel
+//! right of and below where the intrinsics project it, which biases every
+//! tag pose (about 0.05° of camera rotation, ~1 mm at the tag) the same way.
 
 use nalgebra::Point2;
 use pleura::calib::tag::{Family, TagSpec};
@@ -63,7 +72,7 @@ impl TagDetector {
             .into_iter()
             .filter(|d| d.id() == spec.id as usize)
             .map(|d| Found {
-                corners: d.corners().map(|c| Point2::new(c[0], c[1])),
+                corners: d.corners().map(|c| Point2::new(c[0] - 0.5, c[1] - 0.5)),
                 hamming: d.hamming(),
                 margin: d.decision_margin(),
             })

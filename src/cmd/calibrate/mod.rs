@@ -14,6 +14,7 @@
 
 #[cfg(feature = "apriltag")]
 pub mod detect;
+mod live;
 
 use std::path::{Path, PathBuf};
 
@@ -87,14 +88,31 @@ pub struct RunArgs {
     pub solver: String,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// A live camera: wait this long (ms) after the arm reports arrival
+    /// before taking the view (the arm rings down, exposure settles).
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(0..=10_000))]
+    pub settle_ms: u64,
 }
 
 #[derive(clap::Args)]
 pub struct CheckArgs {
-    pub dir: PathBuf,
-    /// The calibration file (`calibrate solve --out`).
+    /// A calibration folder (samples.json) or a pleura-capture/1 folder
+    /// (capture.json); left out: the live camera and arm, now.
+    pub dir: Option<PathBuf>,
+    /// The calibration file (`calibrate solve --out`). Needed for a
+    /// calibration folder; for a capture or the live cell it defaults to
+    /// the camera's `base_from_color` (the capture's, or its
+    /// `[[cameras]]` calibration) and `[calibration] gripper_from_tag`.
     #[arg(long)]
-    pub calibration: PathBuf,
+    pub calibration: Option<PathBuf>,
+    /// The camera: a capture's view, or a `[[cameras]]` entry (live).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// The arm's TCP pose when the capture was taken, as the UR reports it:
+    /// x,y,z,rx,ry,rz (m; rotation vector, rad). A capture needs it; the
+    /// live cell reads it from the arm.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, num_args = 1)]
+    pub tcp_pose: Option<Vec<f64>>,
     /// Where the overlay PNGs go.
     #[arg(long)]
     pub out: PathBuf,
@@ -125,6 +143,9 @@ pub struct SynthArgs {
     /// Defocus: Gaussian blur σ (px).
     #[arg(long, default_value_t = 0.6)]
     pub blur_px: f64,
+    /// Sensor noise: Gaussian σ in grey levels (0–255), added per pixel.
+    #[arg(long, default_value_t = 2.0)]
+    pub sensor_noise: f64,
 }
 
 #[derive(clap::Args)]
@@ -158,7 +179,7 @@ pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failur
         Sub::Synth(a) => synth(a),
         Sub::Solve(a) => solve(a),
         Sub::Bench(a) => bench(a),
-        Sub::Check(a) => check(a),
+        Sub::Check(a) => check(a, cfg),
     }
 }
 
@@ -203,6 +224,7 @@ pub fn render_samples(
     n: usize,
     noise_px: f64,
     blur_px: f64,
+    sensor_noise: f64,
     seed: u64,
 ) -> Result<Vec<Rendered>, String> {
     let cam = pleura::ingest::camera_from_meta(k);
@@ -256,7 +278,7 @@ pub fn render_samples(
             &px,
             &Look {
                 blur_px,
-                noise_grey: 2.0,
+                noise_grey: sensor_noise,
                 seed: seed.wrapping_mul(1000).wrapping_add(out.len() as u64),
             },
         )
@@ -300,6 +322,12 @@ fn synth(a: &SynthArgs) -> Result<u8, Failure> {
             a.blur_px
         )));
     }
+    if !(a.sensor_noise.is_finite() && (0.0..=50.0).contains(&a.sensor_noise)) {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--sensor-noise {} not in [0, 50]",
+            a.sensor_noise
+        )));
+    }
     let spec = TagSpec {
         family: family(&a.family)?,
         id: 0,
@@ -316,6 +344,7 @@ fn synth(a: &SynthArgs) -> Result<u8, Failure> {
         a.samples as usize,
         a.noise_px,
         a.blur_px,
+        a.sensor_noise,
         a.seed,
     )
     .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
@@ -542,7 +571,7 @@ fn solve(_: &SolveArgs) -> Result<u8, Failure> {
 }
 
 #[cfg(not(feature = "apriltag"))]
-fn check(_: &CheckArgs) -> Result<u8, Failure> {
+fn check(_: &CheckArgs, _: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
     Err(Failure::config(anyhow::anyhow!(
         "tag detection needs a pleura built with the `apriltag` feature"
     )))
@@ -709,8 +738,19 @@ fn bench(a: &BenchArgs) -> Result<u8, Failure> {
         "noise px", "solver", "closed form mm / deg", "refined mm / deg", "loo mm"
     );
     for noise in [0.0, 0.3, 1.0] {
-        let r = render_samples(&truth, &k, &spec, a.samples as usize, noise, 0.6, a.seed)
-            .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+        // Without noise is without any: no corner noise, no sensor noise.
+        let sensor = if noise == 0.0 { 0.0 } else { 2.0 };
+        let r = render_samples(
+            &truth,
+            &k,
+            &spec,
+            a.samples as usize,
+            noise,
+            0.6,
+            sensor,
+            a.seed,
+        )
+        .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
         let images: Vec<(String, Vec<u8>, Isometry3<f64>)> = r
             .into_iter()
             .enumerate()
@@ -750,54 +790,267 @@ fn line(img: &mut pleura_camera::ColorImage, a: Point2<f64>, b: Point2<f64>, c: 
     }
 }
 
+/// One image to check: what it shows and where the arm was.
 #[cfg(feature = "apriltag")]
-fn check(a: &CheckArgs) -> Result<u8, Failure> {
+struct CheckImage {
+    name: String,
+    image: pleura_camera::ColorImage,
+    base_from_gripper: Isometry3<f64>,
+}
+
+/// What `check` compares: the images, the camera's intrinsics, the tag,
+/// and the calibration (`base_from_camera`, `gripper_from_tag`).
+#[cfg(feature = "apriltag")]
+struct CheckSet {
+    images: Vec<CheckImage>,
+    intrinsics: IntrinsicsMeta,
+    spec: TagSpec,
+    x: Isometry3<f64>,
+    y: Isometry3<f64>,
+}
+
+/// A calibration file's two transforms, validated.
+#[cfg(feature = "apriltag")]
+fn calibration_file(p: &Path) -> Result<(Isometry3<f64>, Isometry3<f64>), Failure> {
     #[derive(serde::Deserialize)]
     struct CalFile {
         base_from_camera: [[f64; 4]; 4],
         gripper_from_tag: [[f64; 4]; 4],
     }
-    let dir = &a.dir;
+    let cal: CalFile = serde_json::from_str(&read_text(p)?)
+        .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", p.display())))?;
+    for (m, f) in [
+        (&cal.base_from_camera, "base_from_camera"),
+        (&cal.gripper_from_tag, "gripper_from_tag"),
+    ] {
+        pleura_camera::format::validate_rigid(m, p, f).map_err(Failure::data)?;
+    }
+    Ok((
+        handeye::isometry(&cal.base_from_camera),
+        handeye::isometry(&cal.gripper_from_tag),
+    ))
+}
+
+/// The TCP pose `x,y,z,rx,ry,rz` as `base_from_gripper`.
+#[cfg(feature = "apriltag")]
+fn tcp_pose(v: &[f64]) -> Result<Isometry3<f64>, Failure> {
+    let ok = v.len() == 6
+        && v.iter().all(|x| x.is_finite())
+        && v[..3].iter().all(|x| x.abs() <= 2.0)
+        && nalgebra::Vector3::new(v[3], v[4], v[5]).norm() <= 2.0 * std::f64::consts::PI;
+    if !ok {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--tcp-pose {v:?}: six finite numbers x,y,z (m, within 2 m of the base), rx,ry,rz (a rotation vector, rad)"
+        )));
+    }
+    Ok(pose6_isometry(&[v[0], v[1], v[2], v[3], v[4], v[5]]))
+}
+
+#[cfg(feature = "apriltag")]
+fn pose6_isometry(p: &[f64; 6]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        nalgebra::Translation3::new(p[0], p[1], p[2]),
+        nalgebra::UnitQuaternion::from_scaled_axis(nalgebra::Vector3::new(p[3], p[4], p[5])),
+    )
+}
+
+/// A calibration folder: every image with its gripper pose.
+#[cfg(feature = "apriltag")]
+fn check_folder(dir: &Path, a: &CheckArgs) -> Result<CheckSet, Failure> {
     let cam = pleura::calib::folder::parse_camera(&read_text(&dir.join("camera.json"))?)
         .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
     let spec = pleura::calib::folder::parse_tag(&read_text(&dir.join("tag.json"))?)
         .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
     let samples = pleura::calib::folder::parse_samples(&read_text(&dir.join("samples.json"))?)
         .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
-    let cal: CalFile = serde_json::from_str(&read_text(&a.calibration)?)
-        .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", a.calibration.display())))?;
-    for (m, f) in [
-        (&cal.base_from_camera, "base_from_camera"),
-        (&cal.gripper_from_tag, "gripper_from_tag"),
-    ] {
-        pleura_camera::format::validate_rigid(m, &a.calibration, f).map_err(Failure::data)?;
+    let cal = a.calibration.as_ref().ok_or_else(|| {
+        Failure::config(anyhow::anyhow!(
+            "a calibration folder is checked against a calibration file: give --calibration"
+        ))
+    })?;
+    let (x, y) = calibration_file(cal)?;
+    let k = cam.intrinsics;
+    let mut images = Vec::with_capacity(samples.samples.len());
+    for e in &samples.samples {
+        images.push(CheckImage {
+            name: e.image.clone(),
+            image: pleura_camera::replay::read_color(&dir.join(&e.image), k.width, k.height)
+                .map_err(Failure::data)?,
+            base_from_gripper: handeye::isometry(&e.base_from_gripper),
+        });
     }
-    let (x, y) = (
-        handeye::isometry(&cal.base_from_camera),
-        handeye::isometry(&cal.gripper_from_tag),
-    );
-    let k = &cam.intrinsics;
-    let pc = pleura::ingest::camera_from_meta(k);
+    Ok(CheckSet {
+        images,
+        intrinsics: k,
+        spec,
+        x,
+        y,
+    })
+}
+
+/// The calibration to check a capture or the live cell against: the file,
+/// or the camera's own with the configured tag mounting.
+#[cfg(feature = "apriltag")]
+fn calibration_or(
+    a: &CheckArgs,
+    cfg: &pleura::config::PleuraConfig,
+    base_from_camera: &[[f64; 4]; 4],
+) -> Result<(Isometry3<f64>, Isometry3<f64>), Failure> {
+    match &a.calibration {
+        Some(p) => calibration_file(p),
+        None => Ok((
+            handeye::isometry(base_from_camera),
+            handeye::isometry(&cfg.calibration.gripper_from_tag),
+        )),
+    }
+}
+
+/// A pleura-capture/1 folder: the chosen view, the arm where `--tcp-pose`
+/// says it was.
+#[cfg(feature = "apriltag")]
+fn check_capture(
+    dir: &Path,
+    a: &CheckArgs,
+    cfg: &pleura::config::PleuraConfig,
+) -> Result<CheckSet, Failure> {
+    let capture = pleura_camera::read_capture(dir).map_err(Failure::data)?;
+    let names: Vec<&str> = capture.views.iter().map(|v| v.meta.name.as_str()).collect();
+    let view = match &a.camera {
+        Some(c) => capture.views.iter().find(|v| &v.meta.name == c),
+        None if capture.views.len() == 1 => capture.views.first(),
+        None => None,
+    }
+    .ok_or_else(|| {
+        Failure::config(anyhow::anyhow!(
+            "{}: give --camera, one of {names:?}",
+            dir.display()
+        ))
+    })?;
+    let pose = a.tcp_pose.as_ref().ok_or_else(|| {
+        Failure::config(anyhow::anyhow!(
+            "a capture does not record the arm: give --tcp-pose x,y,z,rx,ry,rz (the pose the arm reported when it was taken)"
+        ))
+    })?;
+    let (x, y) = calibration_or(a, cfg, &view.meta.base_from_color)?;
+    Ok(CheckSet {
+        images: vec![CheckImage {
+            name: view.meta.name.clone(),
+            image: view.color.clone(),
+            base_from_gripper: tcp_pose(pose)?,
+        }],
+        intrinsics: view.meta.color_intrinsics.clone(),
+        spec: cfg.calibration.tag(),
+        x,
+        y,
+    })
+}
+
+/// The live cell: a view from the camera now, the pose the arm reports.
+#[cfg(feature = "apriltag")]
+fn check_live(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<CheckSet, Failure> {
+    let name = a.camera.as_ref().ok_or_else(|| {
+        Failure::config(anyhow::anyhow!(
+            "give a folder to check, or --camera NAME to check the live cell"
+        ))
+    })?;
+    if a.tcp_pose.is_some() {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--tcp-pose belongs to a capture; the live cell reads the arm"
+        )));
+    }
+    let mut camera = live::LiveCamera::open(cfg, name)?;
+    let mut driver = super::daemon::motion::driver(cfg)
+        .map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
+    let state = driver
+        .robot()
+        .read_state()
+        .map_err(|e| Failure::other(anyhow::anyhow!("the arm cannot be read: {e}")))?;
+    let f = camera.grab()?;
+    // The arm must not have moved while the view was taken.
+    let after = driver
+        .robot()
+        .read_state()
+        .map_err(|e| Failure::other(anyhow::anyhow!("the arm cannot be read: {e}")))?;
+    let moved = (0..3)
+        .map(|i| (after.tcp_pose[i] - state.tcp_pose[i]).abs())
+        .fold(0.0, f64::max);
+    if moved > 0.0005 {
+        return Err(Failure::data(anyhow::anyhow!(
+            "the arm moved {:.1} mm while the view was taken: hold it still",
+            moved * 1e3
+        )));
+    }
+    let (x, y) = calibration_or(a, cfg, &f.view.meta.base_from_color)?;
+    Ok(CheckSet {
+        images: vec![CheckImage {
+            name: name.clone(),
+            image: f.view.color,
+            base_from_gripper: pose6_isometry(&state.tcp_pose),
+        }],
+        intrinsics: f.view.meta.color_intrinsics,
+        spec: cfg.calibration.tag(),
+        x,
+        y,
+    })
+}
+
+#[cfg(feature = "apriltag")]
+fn check(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
+    let set = match &a.dir {
+        Some(d) if d.join("samples.json").exists() => check_folder(d, a)?,
+        Some(d) if d.join("capture.json").exists() => check_capture(d, a, cfg)?,
+        Some(d) => {
+            return Err(Failure::data(anyhow::anyhow!(
+                "{}: neither a calibration folder (samples.json) nor a capture (capture.json)",
+                d.display()
+            )))
+        }
+        None => check_live(a, cfg)?,
+    };
+    let CheckSet {
+        images,
+        intrinsics: k,
+        spec,
+        x,
+        y,
+    } = set;
+    let pc = pleura::ingest::camera_from_meta(&k);
     let mut det =
         detect::TagDetector::new(spec.family).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
     std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
     let obj = spec.corners();
     let (mut sum, mut n) = (0.0, 0usize);
-    for e in &samples.samples {
-        let mut img = pleura_camera::replay::read_color(&dir.join(&e.image), k.width, k.height)
-            .map_err(Failure::data)?;
-        let g = handeye::isometry(&e.base_from_gripper);
+    for CheckImage {
+        name,
+        mut image,
+        base_from_gripper: g,
+    } in images
+    {
+        if (image.width, image.height) != (k.width, k.height) {
+            return Err(Failure::data(anyhow::anyhow!(
+                "{name}: the image is {}x{}, the intrinsics {}x{}",
+                image.width,
+                image.height,
+                k.width,
+                k.height
+            )));
+        }
         let predicted: Vec<Option<Point2<f64>>> = obj
             .iter()
             .map(|p| pc.project(&(x.inverse() * g * y * p)))
             .collect();
         let found = det
-            .find(&grey_of(&img), k.width as usize, k.height as usize, &spec)
+            .find(&grey_of(&image), k.width as usize, k.height as usize, &spec)
             .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
         let mut gap = None;
         if let Some(f) = found {
             for i in 0..4 {
-                line(&mut img, f.corners[i], f.corners[(i + 1) % 4], [0, 220, 0]);
+                line(
+                    &mut image,
+                    f.corners[i],
+                    f.corners[(i + 1) % 4],
+                    [0, 220, 0],
+                );
             }
             let d: Vec<f64> = predicted
                 .iter()
@@ -814,36 +1067,29 @@ fn check(a: &CheckArgs) -> Result<u8, Failure> {
         if predicted.iter().all(Option::is_some) {
             let p: Vec<Point2<f64>> = predicted.iter().flatten().copied().collect();
             for i in 0..4 {
-                line(&mut img, p[i], p[(i + 1) % 4], [230, 0, 0]);
+                line(&mut image, p[i], p[(i + 1) % 4], [230, 0, 0]);
             }
         }
-        let stem = e
-            .image
-            .rsplit_once('.')
-            .map_or(e.image.as_str(), |(s, _)| s);
+        let stem = name.rsplit_once('.').map_or(name.as_str(), |(s, _)| s);
         let out = a.out.join(format!("{stem}_check.png"));
-        let png = image::RgbImage::from_raw(img.width, img.height, img.rgb)
+        let png = image::RgbImage::from_raw(image.width, image.height, image.rgb)
             .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?;
         png.save(&out).map_err(Failure::other)?;
         match gap {
-            Some(m) => println!(
-                "{}: corners {m:.2} px from where the calibration puts them",
-                e.image
-            ),
-            None => println!(
-                "{}: tag not seen (only the calibration's corners drawn)",
-                e.image
-            ),
+            Some(m) => println!("{name}: corners {m:.2} px from where the calibration puts them"),
+            None => println!("{name}: tag not seen (only the calibration's corners drawn)"),
         }
     }
     if n == 0 {
         return Err(Failure::data(anyhow::anyhow!(
-            "the tag was not seen in any image"
+            "the tag was not seen in any image (overlays of where the calibration puts it in {})",
+            a.out.display()
         )));
     }
     let mean = sum / n as f64;
     println!(
-        "mean corner gap {mean:.2} px over {n} images; overlays in {}",
+        "mean corner gap {mean:.2} px over {n} image{}; overlays in {}",
+        if n == 1 { "" } else { "s" },
         a.out.display()
     );
     if mean > a.max_px {
@@ -1027,6 +1273,90 @@ fn move_to(
         .map_err(|e| format!("the arm cannot be read: {e}"))
 }
 
+/// Where `calibrate run` gets its images.
+enum Eye {
+    /// A simulated cell: the tag rendered where the truth puts it.
+    Rendered {
+        truth: TruthFile,
+        x: Isometry3<f64>,
+        y: Isometry3<f64>,
+        bitmap: pleura::calib::tag::Bitmap,
+    },
+    /// A configured camera; `seen`: the serial and colour intrinsics of the
+    /// first view (every later view must match them).
+    Live {
+        camera: live::LiveCamera,
+        settle: std::time::Duration,
+        seen: Option<(Option<String>, IntrinsicsMeta)>,
+    },
+}
+
+impl Eye {
+    /// The image at the arm's reported pose `actual`.
+    fn image(
+        &mut self,
+        actual: &Isometry3<f64>,
+        k: &IntrinsicsMeta,
+        spec: &TagSpec,
+        seed: u64,
+    ) -> Result<pleura_camera::ColorImage, Failure> {
+        match self {
+            Self::Rendered { x, y, bitmap, .. } => {
+                let cam = pleura::ingest::camera_from_meta(k);
+                let c = x.inverse() * actual * *y;
+                let corners: Vec<Point2<f64>> = spec
+                    .corners()
+                    .iter()
+                    .filter_map(|o| cam.project(&(c * o)))
+                    .collect();
+                let grey = if corners.len() == 4 {
+                    render(
+                        k.width,
+                        k.height,
+                        spec,
+                        bitmap,
+                        &[corners[0], corners[1], corners[2], corners[3]],
+                        &Look {
+                            seed,
+                            ..Look::default()
+                        },
+                    )
+                } else {
+                    None
+                }
+                .unwrap_or_else(|| vec![110; (k.width * k.height) as usize]);
+                Ok(pleura_camera::ColorImage {
+                    width: k.width,
+                    height: k.height,
+                    rgb: grey.iter().flat_map(|&v| [v, v, v]).collect(),
+                })
+            }
+            Self::Live {
+                camera,
+                settle,
+                seen,
+            } => {
+                std::thread::sleep(*settle);
+                let f = camera.grab()?;
+                let now = (
+                    f.view.meta.serial.clone(),
+                    f.view.meta.color_intrinsics.clone(),
+                );
+                match seen {
+                    None => *seen = Some(now),
+                    Some(first) if *first != now => {
+                        return Err(Failure::data(anyhow::anyhow!(
+                            "the camera changed mid-run (serial or colour intrinsics): {first:?} then {now:?}"
+                        )))
+                    }
+                    Some(_) => {}
+                }
+                Ok(f.view.color)
+            }
+        }
+    }
+}
+
 fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
     if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
         return Err(Failure::config(anyhow::anyhow!(
@@ -1048,18 +1378,24 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         ),
         None => None,
     };
-    let Some(truth) = truth else {
-        return Err(Failure::config(anyhow::anyhow!(
-            "calibrate run reads the camera through --render-truth (a simulated cell) in this build; a live camera's capture is the next step (docs/calibration.md)"
-        )));
+    // The eye: rendered through the truth (a simulated cell), or the
+    // configured camera, opened before the arm moves.
+    let mut eye = match truth {
+        Some(truth) => Eye::Rendered {
+            x: handeye::isometry(&truth.base_from_camera),
+            y: handeye::isometry(&truth.gripper_from_tag),
+            bitmap: bitmap(spec.family, spec.id).ok_or_else(|| {
+                Failure::config(anyhow::anyhow!("no bitmap for tag id {}", spec.id))
+            })?,
+            truth,
+        },
+        None => Eye::Live {
+            camera: live::LiveCamera::open(cfg, &a.camera)?,
+            settle: std::time::Duration::from_millis(a.settle_ms),
+            seen: None,
+        },
     };
-    let (tx, ty) = (
-        handeye::isometry(&truth.base_from_camera),
-        handeye::isometry(&truth.gripper_from_tag),
-    );
-    let bm = bitmap(spec.family, spec.id)
-        .ok_or_else(|| Failure::config(anyhow::anyhow!("no bitmap for tag id {}", spec.id)))?;
-    let cam = pleura::ingest::camera_from_meta(&k);
+    let mut k = k;
     let env = pleura_envelope::Envelope::new(cfg.motion.envelope)
         .map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
     let mut driver = super::daemon::motion::driver(cfg)
@@ -1090,31 +1426,9 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
                 &nalgebra::Rotation3::from_matrix_unchecked(at.base_from_tool),
             ),
         );
-        let c = tx.inverse() * actual * ty;
-        let corners: Vec<Point2<f64>> = spec
-            .corners()
-            .iter()
-            .filter_map(|o| cam.project(&(c * o)))
-            .collect();
-        let grey = if corners.len() == 4 {
-            render(
-                k.width,
-                k.height,
-                &spec,
-                &bm,
-                &[corners[0], corners[1], corners[2], corners[3]],
-                &Look {
-                    seed: a.seed * 1000 + i as u64,
-                    ..Look::default()
-                },
-            )
-        } else {
-            None
-        }
-        .unwrap_or_else(|| vec![110; (k.width * k.height) as usize]);
+        let img = eye.image(&actual, &k, &spec, a.seed * 1000 + i as u64)?;
         let name = format!("{i:03}.png");
-        let rgb: Vec<u8> = grey.iter().flat_map(|&v| [v, v, v]).collect();
-        image::RgbImage::from_raw(k.width, k.height, rgb)
+        image::RgbImage::from_raw(img.width, img.height, img.rgb)
             .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?
             .save(a.out.join(&name))
             .map_err(Failure::other)?;
@@ -1127,10 +1441,22 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
             at.position_in_base.x, at.position_in_base.y, at.position_in_base.z
         );
     }
+    // The intrinsics the images were taken with: the device's own for a
+    // live camera.
+    let serial = match &eye {
+        Eye::Live {
+            seen: Some((serial, intrinsics)),
+            ..
+        } => {
+            k = intrinsics.clone();
+            serial.clone()
+        }
+        _ => None,
+    };
     write_json(
         &a.out.join("camera.json"),
         &CameraFile {
-            serial: None,
+            serial,
             intrinsics: k.clone(),
         },
     )?;
@@ -1139,7 +1465,10 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         &a.out.join("samples.json"),
         &SamplesFile { samples: entries },
     )?;
-    write_json(&a.out.join("truth.json"), &truth)?;
+    if let Eye::Rendered { truth, .. } = &eye {
+        write_json(&a.out.join("truth.json"), truth)?;
+    }
+    drop(eye);
     solve(&SolveArgs {
         dir: a.out.clone(),
         solver: a.solver.clone(),
