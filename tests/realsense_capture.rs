@@ -396,15 +396,25 @@ mod calibrate_live {
         // is taken from the stream, and the solve refuses the motion.
         let moving = dir.join("moving.toml");
         std::fs::write(&moving, &camera).expect("config");
+        // Through the fake UR controller and the real ur_rtde when built
+        // with them: its watchdog (10 Hz) stops the program unless the arm
+        // is read while each view is taken (300 ms of settling, then the
+        // view) — a run that paused the reads failed at pose 1.
         let run = dir.join("run");
+        let driver = if cfg!(feature = "ur-rtde") {
+            "fake-ur"
+        } else {
+            "sim"
+        };
         let out = arm_cmd(Some(&moving))
+            .env("PLEURA__ROBOT__DRIVER", driver)
             .args([
                 "calibrate",
                 "run",
                 "--camera",
                 "cam0",
                 "--settle-ms",
-                "0",
+                "300",
                 "--plan",
             ])
             .arg(&plan)

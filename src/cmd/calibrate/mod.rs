@@ -965,19 +965,14 @@ fn check_live(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<Check
         .robot()
         .read_state()
         .map_err(|e| Failure::other(anyhow::anyhow!("the arm cannot be read: {e}")))?;
-    let f = camera.grab()?;
-    // The arm must not have moved while the view was taken.
-    let after = driver
-        .robot()
-        .read_state()
-        .map_err(|e| Failure::other(anyhow::anyhow!("the arm cannot be read: {e}")))?;
-    let moved = (0..3)
-        .map(|i| (after.tcp_pose[i] - state.tcp_pose[i]).abs())
-        .fold(0.0, f64::max);
-    if moved > 0.0005 {
+    // The arm held (read every cycle) while the view is taken; it must not
+    // move meanwhile.
+    let (f, moved_mm) = hold_while(driver.robot(), &state, || camera.grab())
+        .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+    let f = f?;
+    if moved_mm > 0.5 {
         return Err(Failure::data(anyhow::anyhow!(
-            "the arm moved {:.1} mm while the view was taken: hold it still",
-            moved * 1e3
+            "the arm moved {moved_mm:.1} mm while the view was taken: hold it still"
         )));
     }
     let (x, y) = calibration_or(a, cfg, &f.view.meta.base_from_color)?;
@@ -1357,6 +1352,55 @@ impl Eye {
     }
 }
 
+/// Run `work` on a scoped thread while this one holds the arm: its state
+/// read every control cycle (what kicks the controller's watchdog), a
+/// safety or program change or an unreadable arm stops it and ends the
+/// hold. Returns the work's result and how far (mm) the TCP drifted from
+/// `at` meanwhile.
+fn hold_while<T: Send>(
+    robot: &mut dyn pleura_robot::Robot,
+    at: &pleura_robot::RobotState,
+    work: impl FnOnce() -> T + Send,
+) -> Result<(T, f64), String> {
+    let period = std::time::Duration::from_secs_f64(robot.cycle_s());
+    let mut moved = 0.0f64;
+    std::thread::scope(|scope| {
+        let h = std::thread::Builder::new()
+            .name("calibrate-image".into())
+            .spawn_scoped(scope, work)
+            .map_err(|e| format!("cannot start the image task: {e}"))?;
+        let mut fault = None;
+        while !h.is_finished() {
+            std::thread::sleep(period);
+            match robot.read_state() {
+                Ok(s) if !s.safety.allows_motion() || !s.program_running => {
+                    let _ = robot.stop();
+                    fault.get_or_insert(format!(
+                        "while the image was taken: safety {:?}, program running {}",
+                        s.safety, s.program_running
+                    ));
+                }
+                Ok(s) => {
+                    let d = (0..3)
+                        .map(|i| (s.tcp_pose[i] - at.tcp_pose[i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
+                    moved = moved.max(d * 1e3);
+                }
+                Err(e) => {
+                    let _ = robot.stop();
+                    fault.get_or_insert(format!("the arm cannot be read: {e}"));
+                }
+            }
+        }
+        let out = h.join().map_err(|_| "the image task panicked".to_owned())?;
+        match fault {
+            Some(f) => Err(f),
+            None => Ok((out, moved)),
+        }
+    })
+}
+
 fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
     if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
         return Err(Failure::config(anyhow::anyhow!(
@@ -1426,7 +1470,19 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
                 &nalgebra::Rotation3::from_matrix_unchecked(at.base_from_tool),
             ),
         );
-        let img = eye.image(&actual, &k, &spec, a.seed * 1000 + i as u64)?;
+        // The image is taken while the arm is held: its state read every
+        // cycle (the controller's watchdog is kicked by those reads; a pause
+        // longer than its period stops the program), and it must not move.
+        let seed = a.seed * 1000 + i as u64;
+        let (img, moved_mm) =
+            hold_while(driver.robot(), &s, || eye.image(&actual, &k, &spec, seed))
+                .map_err(|e| Failure::other(anyhow::anyhow!("pose {i}: {e}")))?;
+        let img = img?;
+        if moved_mm > 0.5 {
+            return Err(Failure::other(anyhow::anyhow!(
+                "pose {i}: the arm moved {moved_mm:.1} mm while the image was taken"
+            )));
+        }
         let name = format!("{i:03}.png");
         image::RgbImage::from_raw(img.width, img.height, img.rgb)
             .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?
