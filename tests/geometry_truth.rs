@@ -266,3 +266,43 @@ fn fusion_is_bounded_by_its_voxel_budget_and_its_parameters_by_range() {
     assert!(e.to_string().contains("256 blocks"), "{e}");
     assert_eq!(small.block_count(), 0, "nothing allocated past the check");
 }
+
+#[test]
+fn depth_exactly_at_the_truncation_is_fused_as_open3d_fuses_it() {
+    // Open3D's `ConvertDepthToFloatImage` divides in f32 and compares the
+    // f32 against the f64 truncation: a raw 1150 mm is 1.15f32 =
+    // 1.14999998 m, under a 1.15 m truncation, so it is fused. Comparing in
+    // f32 (1.15f32 >= 1.15f32) dropped it — and on synthetic scenes with a
+    // table 1.15 m away, a thousand zero-crossing points with it (found
+    // against Open3D 0.19, docs/benchmarks.md).
+    use pleura::geometry::tsdf::fused_depth_m;
+    assert_eq!(fused_depth_m(1150, 0.001, 1.15), Some(1150f32 / 1000f32));
+    assert_eq!(fused_depth_m(1151, 0.001, 1.15), None);
+    assert_eq!(fused_depth_m(0, 0.001, 1.15), None);
+    assert_eq!(fused_depth_m(4000, 0.001, 4.0), None, "4.0f32 is 4.0");
+    // A wall exactly at the truncation is a surface.
+    let raw = vec![1150u16; 640 * 480];
+    let wall = |trunc: f64| {
+        let mut t = Tsdf::new(TsdfParams {
+            depth_trunc_m: trunc,
+            ..TsdfParams::default()
+        })
+        .expect("params");
+        t.integrate(
+            &DepthFrame {
+                camera: camera(),
+                camera_from_base: Matrix4::identity(),
+                raw: &raw,
+                scale_m: 0.001,
+            },
+            None,
+            2,
+        )
+        .expect("fuses");
+        t.extract_points(2)
+    };
+    let at = wall(1.15);
+    assert!(!at.is_empty());
+    assert!(at.iter().all(|p| (p.z - 1.15).abs() < 0.002), "on the wall");
+    assert!(wall(1.1499).is_empty());
+}

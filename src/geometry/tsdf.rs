@@ -95,6 +95,15 @@ pub struct DepthFrame<'a> {
     pub scale_m: f64,
 }
 
+/// A raw depth sample in metres as fusion takes it (`Open3D`'s
+/// `ConvertDepthToFloatImage`): divided by the depth scale in f32; `None`
+/// for no data or at or beyond `trunc_m` (compared in f64).
+#[must_use]
+pub fn fused_depth_m(raw: u16, scale_m: f64, trunc_m: f64) -> Option<f32> {
+    let d = f32::from(raw) / (1.0 / scale_m) as f32;
+    (d > 0.0 && f64::from(d) < trunc_m).then_some(d)
+}
+
 /// An axis-aligned box in the base frame (a bound may be infinite).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RoiBox {
@@ -258,19 +267,16 @@ impl Tsdf {
             .camera_from_base
             .try_inverse()
             .ok_or(TsdfError::SingularExtrinsic)?;
-        // Depth in metres as Open3D's float image, truncated.
-        let trunc = self.params.depth_trunc_m as f32;
+        // Depth in metres as Open3D's float image (`ConvertDepthToFloatImage`):
+        // the raw value divided by the depth scale in f32, then compared,
+        // as an f32 against the f64 truncation, `>=` (a raw 1150 at a 1.15 m
+        // truncation is 1.15f32 = 1.14999998 < 1.15 and is kept; comparing
+        // in f32 dropped it, and every pixel at exactly the truncation).
+        let trunc = self.params.depth_trunc_m;
         let depth: Vec<f32> = frame
             .raw
             .iter()
-            .map(|&r| {
-                let d = (f64::from(r) * frame.scale_m) as f32;
-                if d >= trunc {
-                    0.0
-                } else {
-                    d
-                }
-            })
+            .map(|&r| fused_depth_m(r, frame.scale_m, trunc).unwrap_or(0.0))
             .collect();
         let cam = &frame.camera;
         let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);

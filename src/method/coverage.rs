@@ -43,7 +43,9 @@ pub fn view_depth(scene: &Scene, range_m: [f64; 2], trunc_m: f64) -> Vec<ViewDep
                 let d = f64::from(r) * v.depth_scale_m;
                 if !(range_m[0]..=range_m[1]).contains(&d) {
                     out += 1;
-                } else if d >= trunc_m {
+                } else if crate::geometry::tsdf::fused_depth_m(r, v.depth_scale_m, trunc_m)
+                    .is_none()
+                {
                     beyond += 1;
                 } else {
                     used += 1;
