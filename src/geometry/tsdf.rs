@@ -443,20 +443,27 @@ impl Tsdf {
         let key = self.keys[b];
         let origin =
             Vector3::new(f64::from(key[0]), f64::from(key[1]), f64::from(key[2])) * self.unit_m;
-        if !self.blocks[b].near_surface {
+        let blk = &self.blocks[b];
+        if !blk.near_surface {
             return;
         }
         // The blocks after this one along x, y, z (looked up once, not per voxel).
-        let next: [Option<usize>; 3] = std::array::from_fn(|a| {
+        let next: [Option<&Block>; 3] = std::array::from_fn(|a| {
             let mut k = key;
             k[a] += 1;
-            self.map.get(&k).copied()
+            self.map.get(&k).map(|&i| &self.blocks[i])
         });
+        let (tsdf, weight) = (&blk.tsdf[..], &blk.weight[..]);
+        // Linear index strides of x, y, z (index = (x·r + y)·r + z).
+        let stride = [r * r, r, 1];
+        let near = |f: f32| (-0.98..0.98).contains(&f);
         for x in 0..r {
             for y in 0..r {
+                let base = (x * r + y) * r;
                 for z in 0..r {
-                    let (f0, w0) = self.voxel(b, x, y, z);
-                    if !(w0 != 0.0 && (-0.98..0.98).contains(&f0)) {
+                    let i = base + z;
+                    let (f0, w0) = (tsdf[i], weight[i]);
+                    if !(w0 != 0.0 && near(f0)) {
                         continue;
                     }
                     let p0 = Vector3::new(
@@ -464,17 +471,17 @@ impl Tsdf {
                         half + vl * y as f64,
                         half + vl * z as f64,
                     ) + origin;
+                    let at = [x, y, z];
                     for axis in 0..3 {
-                        let mut idx = [x, y, z];
-                        idx[axis] += 1;
-                        let (f1, w1) = if idx[axis] < r {
-                            self.voxel(b, idx[0], idx[1], idx[2])
+                        let (f1, w1) = if at[axis] + 1 < r {
+                            let j = i + stride[axis];
+                            (tsdf[j], weight[j])
                         } else {
-                            idx[axis] = 0;
-                            next[axis]
-                                .map_or((0.0, 0.0), |nb| self.voxel(nb, idx[0], idx[1], idx[2]))
+                            // Index 0 along `axis` in the next block.
+                            let j = i - (r - 1) * stride[axis];
+                            next[axis].map_or((0.0, 0.0), |nb| (nb.tsdf[j], nb.weight[j]))
                         };
-                        if w1 != 0.0 && (-0.98..0.98).contains(&f1) && f0 * f1 < 0.0 {
+                        if w1 != 0.0 && near(f1) && f0 * f1 < 0.0 {
                             let (r0, r1) = (f0.abs(), f1.abs());
                             let mut p = p0;
                             let p1 = p0[axis] + vl;
