@@ -48,6 +48,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let scene = super::scene_of(&capture, cfg);
     let runs = args.runs as usize;
     let mut totals = Vec::with_capacity(runs);
+    // Default mode by patches: the whole region fused, timed in the same
+    // runs (interleaved), is the baseline.
+    let baseline = (opts.mode == Mode::Default && opts.surface.patches).then(|| {
+        let mut o = opts;
+        o.surface.patches = false;
+        o
+    });
+    let mut base_totals = Vec::with_capacity(runs);
     let mut last = None;
     for _ in 0..runs {
         let t = std::time::Instant::now();
@@ -55,8 +63,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             localize_timed(&scene, &opts, Some(&super::WallClock::new())).map_err(Failure::data)?;
         totals.push(t.elapsed().as_secs_f64() * 1e3);
         last = Some(loc);
+        if let Some(b) = &baseline {
+            let t = std::time::Instant::now();
+            localize_timed(&scene, b, None).map_err(Failure::data)?;
+            base_totals.push(t.elapsed().as_secs_f64() * 1e3);
+        }
     }
     totals.sort_by(f64::total_cmp);
+    base_totals.sort_by(f64::total_cmp);
     let median = totals[totals.len() / 2];
     let p90 = totals[(totals.len() * 9 / 10).min(totals.len() - 1)];
     println!("capture      {}", dir.display());
@@ -67,6 +81,12 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         median / GOAL_MS
     );
     println!("min / p90    {:.1} / {p90:.1} ms", totals[0]);
+    if let Some(&b) = base_totals.get(base_totals.len() / 2) {
+        println!(
+            "whole region {b:.1} ms median, same runs (patches off): patches {:.2}× faster",
+            b / median
+        );
+    }
     if let Some(loc) = last {
         let stages: Vec<String> = loc
             .timing_ms

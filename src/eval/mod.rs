@@ -133,6 +133,12 @@ pub fn prepare_case(
     click_noise_px: f64,
 ) -> Result<Case, CaseError> {
     let body = TruthBody::from_truth(&truth.subject).map_err(CaseError::Truth)?;
+    // Every case is kept for every fold: its surface fused whole, not by
+    // patches that would keep the volume and the depth maps alive to grow
+    // (the same answers, tests/patches.rs).
+    let mut opts = *opts;
+    opts.surface.patches = false;
+    let opts = &opts;
     let prepared = prepare(scene, opts)?;
     let gt = ground_truth_setups(id, scene, &truth, &prepared, click_noise_px);
     let mut light = scene.clone();

@@ -95,6 +95,18 @@ pub struct DepthFrame<'a> {
     pub scale_m: f64,
 }
 
+/// One block to integrate: the block, its key, its column mask.
+type Work<'b, 'm> = (&'b mut Block, [i32; 3], Option<&'m [bool]>);
+
+/// A depth map ready for the kernel ([`Tsdf::prepare_frame`]), owned so
+/// that it can be integrated into more blocks later.
+#[derive(Debug, Clone)]
+pub struct PreparedFrame {
+    depth_mult: Vec<[f32; 2]>,
+    camera: PinholeCamera,
+    camera_from_base: Matrix4<f64>,
+}
+
 /// A raw depth sample in metres as fusion takes it (`Open3D`'s
 /// `ConvertDepthToFloatImage`): divided by the depth scale in f32; `None`
 /// for no data or at or beyond `trunc_m` (compared in f64).
@@ -255,6 +267,65 @@ impl Tsdf {
         roi: Option<&RoiBox>,
         threads: usize,
     ) -> Result<(), TsdfError> {
+        let prepared = self.prepare_frame(frame)?;
+        let touched = self.touched_blocks(frame, roi)?;
+        let all: Vec<([i32; 3], Option<Vec<bool>>)> =
+            touched.into_iter().map(|k| (k, None)).collect();
+        self.integrate_prepared(&prepared, &all, threads)
+    }
+
+    /// The depth map as the kernel reads it: metres (`Open3D`'s float image,
+    /// truncated) beside each pixel's ray-length multiplier.
+    pub fn prepare_frame(&self, frame: &DepthFrame<'_>) -> Result<PreparedFrame, TsdfError> {
+        let (w, h) = (frame.camera.width as usize, frame.camera.height as usize);
+        if frame.raw.len() != w * h {
+            return Err(TsdfError::SizeMismatch {
+                got: frame.raw.len(),
+                w: frame.camera.width,
+                h: frame.camera.height,
+            });
+        }
+        frame
+            .camera_from_base
+            .try_inverse()
+            .ok_or(TsdfError::SingularExtrinsic)?;
+        // Depth in metres as Open3D's float image (`ConvertDepthToFloatImage`):
+        // the raw value divided by the depth scale in f32, then compared,
+        // as an f32 against the f64 truncation, `>=` (a raw 1150 at a 1.15 m
+        // truncation is 1.15f32 = 1.14999998 < 1.15 and is kept; comparing
+        // in f32 dropped it, and every pixel at exactly the truncation).
+        let trunc = self.params.depth_trunc_m;
+        let cam = &frame.camera;
+        let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+        let (ifx, ify) = (1.0 / fx, 1.0 / fy);
+        let xx: Vec<f32> = (0..w).map(|u| (u as f32 - cx) * ifx).collect();
+        let yy: Vec<f32> = (0..h).map(|v| (v as f32 - cy) * ify).collect();
+        let depth_mult: Vec<[f32; 2]> = frame
+            .raw
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| {
+                let d = fused_depth_m(r, frame.scale_m, trunc).unwrap_or(0.0);
+                let m = (1.0 + xx[i % w] * xx[i % w] + yy[i / w] * yy[i / w]).sqrt();
+                [d, m]
+            })
+            .collect();
+        Ok(PreparedFrame {
+            depth_mult,
+            camera: *cam,
+            camera_from_base: frame.camera_from_base,
+        })
+    }
+
+    /// The blocks a depth map touches (`Open3D`'s rule: each stride-th depth
+    /// sample, inside `roi` when given, opens the blocks within
+    /// `sdf_trunc` of it), checked against the voxel budget with the
+    /// blocks already held.
+    pub fn touched_blocks(
+        &self,
+        frame: &DepthFrame<'_>,
+        roi: Option<&RoiBox>,
+    ) -> Result<Vec<[i32; 3]>, TsdfError> {
         let (w, h) = (frame.camera.width as usize, frame.camera.height as usize);
         if frame.raw.len() != w * h {
             return Err(TsdfError::SizeMismatch {
@@ -267,28 +338,8 @@ impl Tsdf {
             .camera_from_base
             .try_inverse()
             .ok_or(TsdfError::SingularExtrinsic)?;
-        // Depth in metres as Open3D's float image (`ConvertDepthToFloatImage`):
-        // the raw value divided by the depth scale in f32, then compared,
-        // as an f32 against the f64 truncation, `>=` (a raw 1150 at a 1.15 m
-        // truncation is 1.15f32 = 1.14999998 < 1.15 and is kept; comparing
-        // in f32 dropped it, and every pixel at exactly the truncation).
         let trunc = self.params.depth_trunc_m;
-        let depth: Vec<f32> = frame
-            .raw
-            .iter()
-            .map(|&r| fused_depth_m(r, frame.scale_m, trunc).unwrap_or(0.0))
-            .collect();
         let cam = &frame.camera;
-        let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
-        let (ifx, ify) = (1.0 / fx, 1.0 / fy);
-        let xx: Vec<f32> = (0..w).map(|u| (u as f32 - cx) * ifx).collect();
-        let yy: Vec<f32> = (0..h).map(|v| (v as f32 - cy) * ify).collect();
-        let mult: Vec<f32> = (0..w * h)
-            .map(|i| (1.0 + xx[i % w] * xx[i % w] + yy[i / w] * yy[i / w]).sqrt())
-            .collect();
-
-        let depth_mult: Vec<[f32; 2]> = depth.iter().zip(&mult).map(|(&d, &m)| [d, m]).collect();
-        // Blocks this view touches.
         let t = self.params.sdf_trunc_m;
         let stride = self.params.depth_sampling_stride;
         // Samples a few pixels apart mostly span the same block range:
@@ -296,10 +347,9 @@ impl Tsdf {
         let mut ranges: HashSet<[i32; 6], BuildHasherDefault<BlockHasher>> = HashSet::default();
         for v in (0..h).step_by(stride) {
             for u in (0..w).step_by(stride) {
-                let d = depth[v * w + u];
-                if d <= 0.0 {
+                let Some(d) = fused_depth_m(frame.raw[v * w + u], frame.scale_m, trunc) else {
                     continue;
-                }
+                };
                 let z = f64::from(d);
                 let pc = nalgebra::Vector4::new(
                     (u as f64 - cam.cx) * z / cam.fx,
@@ -337,19 +387,59 @@ impl Tsdf {
                 return Err(TsdfError::TooLarge { blocks: budget });
             }
         }
-        let mut flags = vec![false; self.blocks.len() + touched.len()];
-        for key in touched {
-            let i = self.open_block(key);
-            flags[i] = true;
+        Ok(touched.into_iter().collect())
+    }
+
+    /// Integrate a prepared depth map into `blocks` (opened as needed):
+    /// each block whole (`None`), or only its `(x, y)` voxel columns marked
+    /// in the mask (`res²` entries, index `x·res + y`). A voxel's result
+    /// depends only on the depth map and the order of the maps it was
+    /// integrated with, not on which other blocks or columns exist.
+    pub fn integrate_prepared(
+        &mut self,
+        frame: &PreparedFrame,
+        blocks: &[([i32; 3], Option<Vec<bool>>)],
+        threads: usize,
+    ) -> Result<(), TsdfError> {
+        let r = self.params.block_resolution;
+        if blocks
+            .iter()
+            .any(|(_, m)| m.as_ref().is_some_and(|m| m.len() != r * r))
+        {
+            return Err(TsdfError::Params(format!(
+                "a column mask must have {} entries",
+                r * r
+            )));
         }
+        let new = blocks
+            .iter()
+            .filter(|(k, _)| !self.map.contains_key(k))
+            .count();
+        if self.blocks.len() + new > self.max_blocks {
+            return Err(TsdfError::TooLarge {
+                blocks: self.max_blocks,
+            });
+        }
+        let mut masks: Vec<Option<&[bool]>> = Vec::new();
+        let mut flags: Vec<Option<usize>> = Vec::new();
+        for (key, mask) in blocks {
+            let i = self.open_block(*key);
+            if flags.len() <= i {
+                flags.resize(i + 1, None);
+            }
+            flags[i] = Some(masks.len());
+            masks.push(mask.as_deref());
+        }
+        let cam = &frame.camera;
+        let (w, h) = (cam.width as usize, cam.height as usize);
         let kernel = Kernel {
-            depth_mult: &depth_mult,
+            depth_mult: &frame.depth_mult,
             w,
             h,
-            fx,
-            fy,
-            cx,
-            cy,
+            fx: cam.fx as f32,
+            fy: cam.fy as f32,
+            cx: cam.cx as f32,
+            cy: cam.cy as f32,
             ext: frame.camera_from_base.cast::<f32>(),
             camera: *cam,
             voxel: self.params.voxel_m as f32,
@@ -357,13 +447,12 @@ impl Tsdf {
             res: self.params.block_resolution,
             unit_m: self.unit_m,
         };
-        let mut work: Vec<(&mut Block, [i32; 3])> = self
+        let mut work: Vec<Work<'_, '_>> = self
             .blocks
             .iter_mut()
             .zip(self.keys.iter().copied())
             .enumerate()
-            .filter(|(i, _)| flags[*i])
-            .map(|(_, b)| b)
+            .filter_map(|(i, (b, k))| flags.get(i).copied().flatten().map(|m| (b, k, masks[m])))
             .collect();
         let threads = threads.max(1);
         let chunk = work.len().div_ceil(threads).max(1);
@@ -373,14 +462,38 @@ impl Tsdf {
                 std::thread::Builder::new()
                     .name("tsdf-integrate".into())
                     .spawn_scoped(s, move || {
-                        for (block, key) in part.iter_mut() {
-                            kernel.integrate_block(block, *key);
+                        for (block, key, mask) in part.iter_mut() {
+                            kernel.integrate_block(block, *key, *mask);
                         }
                     })
                     .expect("spawning a scoped thread");
             }
         });
         Ok(())
+    }
+
+    /// The most blocks this volume may hold.
+    #[must_use]
+    pub fn max_blocks(&self) -> usize {
+        self.max_blocks
+    }
+
+    /// Whether block `key` is held.
+    #[must_use]
+    pub fn has_block(&self, key: &[i32; 3]) -> bool {
+        self.map.contains_key(key)
+    }
+
+    /// The block holding a base-frame point.
+    #[must_use]
+    pub fn block_of(&self, p: &Point3<f64>) -> [i32; 3] {
+        self.locate(p)
+    }
+
+    /// A block's edge (m).
+    #[must_use]
+    pub fn block_m(&self) -> f64 {
+        self.unit_m
     }
 
     fn voxel(&self, block: usize, x: usize, y: usize, z: usize) -> (f32, f32) {
@@ -434,6 +547,18 @@ impl Tsdf {
             }
         });
         parts.concat()
+    }
+
+    /// The zero-crossing points of one block (what [`Tsdf::extract_points`]
+    /// gives for it; they depend on it and the blocks after it along x,
+    /// y and z). Empty for a block not held.
+    #[must_use]
+    pub fn extract_block_points(&self, key: &[i32; 3]) -> Vec<Point3<f64>> {
+        let mut out = Vec::new();
+        if let Some(&b) = self.map.get(key) {
+            self.extract_block(b, &mut out);
+        }
+        out
     }
 
     fn extract_block(&self, b: usize, out: &mut Vec<Point3<f64>>) {
@@ -567,7 +692,7 @@ struct Kernel<'a> {
 }
 
 impl Kernel<'_> {
-    fn integrate_block(&self, block: &mut Block, key: [i32; 3]) {
+    fn integrate_block(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
         let r = self.res;
         let half = self.voxel * 0.5;
         let origin = [
@@ -588,6 +713,9 @@ impl Kernel<'_> {
         let mut near = false;
         for x in 0..r {
             for y in 0..r {
+                if columns.is_some_and(|c| !c[x * r + y]) {
+                    continue;
+                }
                 let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
                 let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
                 let pz = (f64::from(half) + origin[2]) as f32;

@@ -285,7 +285,15 @@ pub fn prepare_timed(
     for (k, v) in &surface.stats.timing_ms {
         timing.insert(k.clone(), *v);
     }
-    if surface.points.is_empty() {
+    // Patches: the keypoints' cylinders first (what their depth updates
+    // read), so that the emptiness check does not fuse the whole region.
+    let at: Vec<[f64; 2]> = keypoints
+        .values()
+        .filter_map(|k| point(k.triangulated_in_base))
+        .map(|p| [p.x, p.y])
+        .collect();
+    surface.cover(&at)?;
+    if surface.is_empty()? {
         return Err(LocalizeError::EmptySurface);
     }
     let t_seg = watch.mark();
@@ -296,6 +304,13 @@ pub fn prepare_timed(
     // 3. Depth-correct the keypoints (planar NN).
     for kp in keypoints.values_mut() {
         update_keypoint(kp, &surface, opts);
+    }
+    if let Some((p, bytes)) = surface.patch_stats() {
+        surface.stats.blocks = p.blocks;
+        surface.stats.tsdf_memory_bytes = bytes;
+        surface.stats.raw_points = p.raw_points;
+        surface.stats.points = p.points;
+        surface.stats.patches = Some(p);
     }
     watch.record(&mut timing, "prepare", t_start);
     let laterality = assess(&keypoints, scene, &viewpoints, opts.gates.min_confidence);
@@ -359,7 +374,18 @@ pub fn finish_timed(
         keypoints: prepared.keypoints.clone(),
         targets,
         laterality: prepared.laterality.clone(),
-        surface: prepared.surface.stats.clone(),
+        surface: {
+            // Patches: what they hold once the targets were queried too.
+            let mut s = prepared.surface.stats.clone();
+            if let Some((p, bytes)) = prepared.surface.patch_stats() {
+                s.blocks = p.blocks;
+                s.tsdf_memory_bytes = bytes;
+                s.raw_points = p.raw_points;
+                s.points = p.points;
+                s.patches = Some(p);
+            }
+            s
+        },
         warnings: prepared.warnings.clone(),
         timing_ms: timing,
     }

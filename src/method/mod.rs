@@ -11,6 +11,7 @@ pub mod laterality;
 pub mod localize;
 pub mod on_patient;
 pub mod options;
+pub mod patches;
 pub mod refusal;
 pub mod surface;
 pub mod targets;

@@ -119,6 +119,10 @@ pub struct SurfaceOptions {
     /// The region's ceiling above the highest reliable keypoint, metres
     /// (default 0.35: room for a deep chest or abdomen).
     pub roi_above_m: f64,
+    /// Default mode: fuse the region only where it is queried, growing
+    /// each patch until the answer is provably the whole region's
+    /// (`method::patches`). Off: the region is fused whole.
+    pub patches: bool,
 }
 
 impl Default for SurfaceOptions {
@@ -132,6 +136,7 @@ impl Default for SurfaceOptions {
             roi_margin_m: 0.15,
             roi_below_m: 0.10,
             roi_above_m: 0.35,
+            patches: true,
         }
     }
 }

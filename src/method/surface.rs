@@ -5,7 +5,10 @@
 use nalgebra::{Matrix4, Point3, Vector3};
 use serde::Serialize;
 
+use std::sync::Mutex;
+
 use super::options::{Mode, SurfaceOptions};
+use super::patches::{PatchStats, Patches};
 use crate::clock::Stopwatch;
 use crate::geometry::cloud::{
     estimate_normals, neighbourhood, orient_towards_nearest, point_tree, voxel_down_sample,
@@ -18,8 +21,12 @@ use crate::scene::Scene;
 
 /// The surface the targets are placed on.
 pub struct Surface {
+    /// The cloud (empty when `patches` holds it).
     pub points: Vec<Point3<f64>>,
     pub normals: Vec<Vector3<f64>>,
+    /// Default mode with `surface.patches`: fused where it is queried
+    /// ([`super::patches`]), behind a lock because queries grow it.
+    patches: Option<Mutex<Patches>>,
     xy: KdTree<2>,
     xyz: KdTree<3>,
     opts: SurfaceOptions,
@@ -41,6 +48,10 @@ pub struct SurfaceStats {
     pub timing_ms: Vec<(String, f64)>,
     /// What each view's depth gave.
     pub views: Vec<super::coverage::ViewDepth>,
+    /// Fused by patches: what they hold after the keypoints' queries
+    /// (`blocks`, `raw_points`, `points` above are the same numbers).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub patches: Option<PatchStats>,
 }
 
 /// Result of a planar nearest-neighbour lookup.
@@ -102,6 +113,9 @@ pub fn build_surface(
             timing.push((name.to_owned(), ms));
         }
     };
+    if let (Mode::Default, Some(b), true) = (mode, roi, opts.patches) {
+        return build_patches(scene, base_from_depth, opts, &b, threads, watch);
+    }
     let t0 = watch.mark();
     let mut tsdf = Tsdf::new(opts.tsdf)?;
     let mut viewpoints = Vec::new();
@@ -179,10 +193,12 @@ pub fn build_surface(
         roi: roi.map(|b| [b.min[0], b.min[1], b.min[2], b.max[0], b.max[1], b.max[2]]),
         timing_ms: timing,
         views: Vec::new(),
+        patches: None,
     };
     Ok(Surface {
         points,
         normals,
+        patches: None,
         xy,
         xyz,
         opts: *opts,
@@ -191,10 +207,121 @@ pub fn build_surface(
     })
 }
 
+/// Default mode's surface by patches: the region's block rule, nothing
+/// fused until queried.
+fn build_patches(
+    scene: &Scene,
+    base_from_depth: &[Matrix4<f64>],
+    opts: &SurfaceOptions,
+    roi: &RoiBox,
+    threads: usize,
+    watch: Stopwatch<'_>,
+) -> Result<Surface, TsdfError> {
+    let t0 = watch.mark();
+    let tsdf = Tsdf::new(opts.tsdf)?;
+    let mut frames = Vec::new();
+    let mut touched = Vec::new();
+    let mut viewpoints = Vec::new();
+    let mut union = std::collections::HashSet::new();
+    for (view, pose) in scene.views.iter().zip(base_from_depth) {
+        let camera_from_base = pose.try_inverse().ok_or(TsdfError::SingularExtrinsic)?;
+        viewpoints.push(origin(pose));
+        let frame = DepthFrame {
+            camera: view.depth_camera,
+            camera_from_base,
+            raw: &view.depth_raw,
+            scale_m: view.depth_scale_m,
+        };
+        frames.push(tsdf.prepare_frame(&frame)?);
+        let keys = tsdf.touched_blocks(&frame, Some(roi))?;
+        union.extend(keys.iter().copied());
+        // The region fused whole would hold them all: the same budget.
+        if union.len() > tsdf.max_blocks() {
+            return Err(TsdfError::TooLarge {
+                blocks: tsdf.max_blocks(),
+            });
+        }
+        touched.push(keys);
+    }
+    let patches = Patches::new(tsdf, frames, touched, roi, viewpoints, *opts, threads);
+    let mut timing = Vec::new();
+    if let Some(ms) = watch.since_ms(t0) {
+        timing.push(("tsdf_prepare".to_owned(), ms));
+    }
+    Ok(Surface {
+        points: Vec::new(),
+        normals: Vec::new(),
+        patches: Some(Mutex::new(patches)),
+        xy: KdTree::new(Vec::new()),
+        xyz: KdTree::new(Vec::new()),
+        opts: *opts,
+        interpolate: true,
+        stats: SurfaceStats {
+            blocks: 0,
+            tsdf_memory_bytes: 0,
+            raw_points: 0,
+            points: 0,
+            roi: Some([
+                roi.min[0], roi.min[1], roi.min[2], roi.max[0], roi.max[1], roi.max[2],
+            ]),
+            timing_ms: timing,
+            views: Vec::new(),
+            patches: Some(PatchStats::default()),
+        },
+    })
+}
+
 impl Surface {
+    /// Fuse first cylinders around these planar positions (the keypoints,
+    /// before the emptiness check); a no-op without patches.
+    pub fn cover(&self, at: &[[f64; 2]]) -> Result<(), TsdfError> {
+        if let Some(p) = &self.patches {
+            let mut p = p.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            for q in at {
+                p.cover(*q, super::patches::FIRST_RADIUS_M)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether the surface has no point (patches: the region's surface).
+    pub fn is_empty(&self) -> Result<bool, TsdfError> {
+        match &self.patches {
+            Some(p) => p
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .is_empty(),
+            None => Ok(self.points.is_empty()),
+        }
+    }
+
+    /// What the patches hold now (`None` without patches).
+    #[must_use]
+    pub fn patch_stats(&self) -> Option<(PatchStats, usize)> {
+        self.patches.as_ref().map(|p| {
+            let p = p.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            (p.stats(), p.tsdf_memory_bytes())
+        })
+    }
+
     /// The surface point nearest to `p` in base XY (METHOD.md step 6).
     #[must_use]
     pub fn nearest_xy(&self, p: &Point3<f64>) -> Option<NnHit> {
+        if let Some(patches) = &self.patches {
+            let mut g = patches
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            return match g.nearest_xy(p) {
+                Ok(hit) => hit,
+                Err(e) => {
+                    // Cannot happen within the region's budget (checked
+                    // when the patches were set up); no answer rather than
+                    // a wrong one.
+                    tracing::warn!("surface patch fusion failed: {e}");
+                    None
+                }
+            };
+        }
         let n = self.xy.nearest(&[p.x, p.y])?;
         let point = self.points[n.index];
         let normal = self.normals[n.index];
