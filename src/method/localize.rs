@@ -292,7 +292,13 @@ pub fn prepare_timed(
         .filter_map(|k| point(k.triangulated_in_base))
         .map(|p| [p.x, p.y])
         .collect();
+    let t_cover = watch.mark();
     surface.cover(&at)?;
+    if surface.patch_stats().is_some() {
+        // Patches: fusing the keypoints' cylinders (integration,
+        // extraction, down-sampling); the targets' fusion is in `targets`.
+        watch.record(&mut timing, "tsdf_integrate", t_cover);
+    }
     if surface.is_empty()? {
         return Err(LocalizeError::EmptySurface);
     }

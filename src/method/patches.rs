@@ -37,7 +37,7 @@ use crate::geometry::tsdf::{PreparedFrame, RoiBox, Tsdf, TsdfError};
 
 /// The first cylinder's radius around a query (m): the nearest point a
 /// few millimetres away and its 30 neighbours within ~3 cm at 1 cm spacing.
-pub const FIRST_RADIUS_M: f64 = 0.06;
+pub const FIRST_RADIUS_M: f64 = 0.05;
 /// Each growth multiplies the radius by this.
 const GROWTH: f64 = 1.6;
 

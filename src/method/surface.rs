@@ -16,7 +16,7 @@ use crate::geometry::cloud::{
 };
 use crate::geometry::kdtree::KdTree;
 use crate::geometry::transform::origin;
-use crate::geometry::tsdf::{DepthFrame, RoiBox, Tsdf, TsdfError};
+use crate::geometry::tsdf::{DepthFrame, PreparedFrame, RoiBox, Tsdf, TsdfError};
 use crate::scene::Scene;
 
 /// The surface the targets are placed on.
@@ -207,6 +207,9 @@ pub fn build_surface(
     })
 }
 
+/// A view's depth ready for the kernel and the blocks it touches.
+type ViewFusion = (PreparedFrame, Vec<[i32; 3]>);
+
 /// Default mode's surface by patches: the region's block rule, nothing
 /// fused until queried.
 fn build_patches(
@@ -223,17 +226,37 @@ fn build_patches(
     let mut touched = Vec::new();
     let mut viewpoints = Vec::new();
     let mut union = std::collections::HashSet::new();
-    for (view, pose) in scene.views.iter().zip(base_from_depth) {
-        let camera_from_base = pose.try_inverse().ok_or(TsdfError::SingularExtrinsic)?;
+    // Each view's depth prepared and its blocks found, views in parallel.
+    let per_view: Vec<Result<ViewFusion, TsdfError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = scene
+            .views
+            .iter()
+            .zip(base_from_depth)
+            .map(|(view, pose)| {
+                let tsdf = &tsdf;
+                s.spawn(move || {
+                    let frame = DepthFrame {
+                        camera: view.depth_camera,
+                        camera_from_base: pose.try_inverse().ok_or(TsdfError::SingularExtrinsic)?,
+                        raw: &view.depth_raw,
+                        scale_m: view.depth_scale_m,
+                    };
+                    Ok((
+                        tsdf.prepare_frame(&frame)?,
+                        tsdf.touched_blocks(&frame, Some(roi))?,
+                    ))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    for (r, pose) in per_view.into_iter().zip(base_from_depth) {
+        let (frame, keys) = r?;
         viewpoints.push(origin(pose));
-        let frame = DepthFrame {
-            camera: view.depth_camera,
-            camera_from_base,
-            raw: &view.depth_raw,
-            scale_m: view.depth_scale_m,
-        };
-        frames.push(tsdf.prepare_frame(&frame)?);
-        let keys = tsdf.touched_blocks(&frame, Some(roi))?;
+        frames.push(frame);
         union.extend(keys.iter().copied());
         // The region fused whole would hold them all: the same budget.
         if union.len() > tsdf.max_blocks() {

@@ -113,6 +113,17 @@ pub fn read_depth(
 
 /// Read and validate a capture folder. Optional files (`keypoints.json`,
 /// `truth.json`) are `None` when absent and an error when malformed.
+/// One camera's images, decoded.
+type Decoded = (
+    Result<ColorImage, CaptureError>,
+    Result<DepthImage, CaptureError>,
+);
+
+/// A scoped thread's result, its panic carried on.
+fn join_scoped<T>(h: std::thread::ScopedJoinHandle<'_, T>) -> T {
+    h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))
+}
+
 pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
     if !dir.is_dir() {
         return Err(CaptureError::new(
@@ -123,23 +134,42 @@ pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
     }
     let meta_path = dir.join("capture.json");
     let meta = parse_capture_meta(&read_text(&meta_path)?, &meta_path)?;
+    // Every image decoded on its own thread (decoding is most of reading a
+    // capture); errors reported in the cameras' order, colour first.
+    let decoded: Vec<Decoded> = std::thread::scope(|s| {
+        let handles: Vec<_> = meta
+            .cameras
+            .iter()
+            .map(|cam| {
+                let c = s.spawn(|| {
+                    read_color(
+                        &dir.join(&cam.color),
+                        cam.color_intrinsics.width,
+                        cam.color_intrinsics.height,
+                    )
+                });
+                let d = s.spawn(|| {
+                    read_depth(
+                        &dir.join(&cam.depth),
+                        cam.depth_intrinsics.width,
+                        cam.depth_intrinsics.height,
+                        cam.depth_scale_m,
+                    )
+                });
+                (c, d)
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|(c, d)| (join_scoped(c), join_scoped(d)))
+            .collect()
+    });
     let mut views = Vec::with_capacity(meta.cameras.len());
-    for cam in &meta.cameras {
-        let color = read_color(
-            &dir.join(&cam.color),
-            cam.color_intrinsics.width,
-            cam.color_intrinsics.height,
-        )?;
-        let depth = read_depth(
-            &dir.join(&cam.depth),
-            cam.depth_intrinsics.width,
-            cam.depth_intrinsics.height,
-            cam.depth_scale_m,
-        )?;
+    for (cam, (color, depth)) in meta.cameras.iter().zip(decoded) {
         views.push(View {
             meta: cam.clone(),
-            color,
-            depth,
+            color: color?,
+            depth: depth?,
         });
     }
     let names: Vec<String> = meta.cameras.iter().map(|c| c.name.clone()).collect();
