@@ -292,8 +292,17 @@ fn fault_matches(inj: Injected, f: &MotionFault) -> bool {
     }
 }
 
+/// The two soaks one at a time: the simulator's soak keeps a core busy,
+/// and beside it on a 2-core CI machine the host loop kicking the fake
+/// controller's watchdog was starved for 50 ms (the program stopped
+/// mid-transit, as the watchdog must on a host that stops kicking).
+static ONE_SOAK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn soak_on_the_simulator() {
+    let _one = ONE_SOAK
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let mut rng = Rng::new(&[0x50a6, 1]);
     let (mut completed, mut stopped, mut faulted, mut refused) = (0, 0, 0, 0);
     for case in 0..400 {
@@ -439,6 +448,9 @@ fn soak_through_ur_rtde_and_the_fake_controller() {
     use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
     use pleura_robot::ur_rtde::{UrRtdeConfig, UrRtdeRobot};
     use std::net::{IpAddr, Ipv4Addr};
+    let _one = ONE_SOAK
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let mut rng = Rng::new(&[0x50a6, 2]);
     let injections = [
         Injected::None,
@@ -466,10 +478,13 @@ fn soak_through_ur_rtde_and_the_fake_controller() {
         let mut robot = UrRtdeRobot::new(
             UrRtdeConfig {
                 host: host.to_string(),
+                // The shipped watchdog (10 Hz); 20 Hz, tighter than what
+                // ships, tripped on a loaded 2-core machine (a 52 ms gap
+                // in the host's reads); 2 Hz for the hung host's case.
                 watchdog_hz: if matches!(inj, Injected::Stop(StopFault::Hang, _)) {
                     2.0
                 } else {
-                    20.0
+                    UrRtdeConfig::default().watchdog_hz
                 },
                 ..UrRtdeConfig::default()
             },

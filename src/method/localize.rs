@@ -353,6 +353,15 @@ pub fn finish_timed(
     let t4 = watch.mark();
     let mut timing = prepared.timing_ms.clone();
     let mut targets = BTreeMap::new();
+    // Patches: the targets' first cylinders fused in one pass where their
+    // models put them (only a head start: each query still proves its
+    // answer and grows its cylinder if it must).
+    if prepared.surface.patch_stats().is_some() {
+        let at = predicted_targets(prepared, opts);
+        if let Err(e) = prepared.surface.cover(&at) {
+            tracing::warn!("surface patches for the targets: {e}");
+        }
+    }
     for name in target_names(prepared.mode, prepared.posture) {
         let t = compute_target(name, prepared, scene, opts).sealed(
             name,
@@ -395,6 +404,38 @@ pub fn finish_timed(
         warnings: prepared.warnings.clone(),
         timing_ms: timing,
     }
+}
+
+/// Where each target's model puts it (planar), from the depth-corrected
+/// keypoints that passed the gates — what [`compute_target`] will query,
+/// for fusing ahead of it.
+fn predicted_targets(prepared: &Prepared, opts: &LocalizeOptions) -> Vec<[f64; 2]> {
+    let good = |j: Joint| {
+        prepared
+            .keypoints
+            .get(j.name())
+            .filter(|k| k.ok)
+            .and_then(|k| point(k.after_nn_in_base))
+    };
+    let mut out = Vec::new();
+    for name in target_names(prepared.mode, prepared.posture) {
+        let (a, b) = target_inputs(name);
+        let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
+            continue;
+        };
+        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, &prepared.viewpoints) else {
+            continue;
+        };
+        let m = if is_side_model(name) {
+            side_target(&pa, &pb, r, rule)
+        } else {
+            front_target(&pa, &pb, r, rule)
+        };
+        if let Some(m) = m {
+            out.push([m.target.x, m.target.y]);
+        }
+    }
+    out
 }
 
 /// Region of interest (default mode): in XY, the box around the reliable

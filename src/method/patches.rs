@@ -142,25 +142,33 @@ impl Patches {
 
     /// Fuse a cylinder of radius `r` around `q` (columns not yet fused).
     pub fn cover(&mut self, q: [f64; 2], r: f64) -> Result<(), TsdfError> {
-        if self.full {
+        self.cover_many(&[(q, r)])
+    }
+
+    /// Fuse several cylinders (centre, radius) at once: one integration
+    /// pass per view and one rebuild of the cloud for all of them.
+    pub fn cover_many(&mut self, disks: &[([f64; 2], f64)]) -> Result<(), TsdfError> {
+        if self.full || disks.is_empty() {
             return Ok(());
         }
-        if r >= self.full_radius_m {
+        if disks.iter().any(|(_, r)| *r >= self.full_radius_m) {
             return self.fuse_all();
         }
         let p = self.tsdf.params();
         let (res, vl) = (p.block_resolution, p.voxel_m);
         let block = self.tsdf.block_m();
-        // Columns whose centre lies within this of q: the cylinder, three
-        // voxels beyond it (a raw point's voxels are within one of it, a
-        // column's centre within a half-diagonal of its voxels).
-        let reach = r + 3.0 * vl;
+        // Columns whose centre lies within `reach` of a centre: the
+        // cylinder, three voxels beyond it (a raw point's voxels are within
+        // one of it, a column's centre within a half-diagonal of its voxels).
+        let reach: Vec<([f64; 2], f64)> = disks.iter().map(|(q, r)| (*q, r + 3.0 * vl)).collect();
         let near_block = |k: &[i32; 3]| {
-            // Distance from q to the block's footprint.
+            // Distance from a centre to the block's footprint.
             let lo = [f64::from(k[0]) * block, f64::from(k[1]) * block];
-            let dx = (lo[0] - q[0]).max(q[0] - (lo[0] + block)).max(0.0);
-            let dy = (lo[1] - q[1]).max(q[1] - (lo[1] + block)).max(0.0);
-            dx.hypot(dy) <= reach
+            reach.iter().any(|(q, r)| {
+                let dx = (lo[0] - q[0]).max(q[0] - (lo[0] + block)).max(0.0);
+                let dy = (lo[1] - q[1]).max(q[1] - (lo[1] + block)).max(0.0);
+                dx.hypot(dy) <= *r
+            })
         };
         let mut wanted: HashMap<[i32; 3], Vec<bool>> = HashMap::new();
         for keys in &self.touched {
@@ -177,7 +185,10 @@ impl Patches {
                     for y in 0..res {
                         let c = [ox + vl * x as f64, oy + vl * y as f64];
                         let i = x * res + y;
-                        if (c[0] - q[0]).hypot(c[1] - q[1]) <= reach && !done.is_some_and(|d| d[i])
+                        if !done.is_some_and(|d| d[i])
+                            && reach
+                                .iter()
+                                .any(|(q, r)| (c[0] - q[0]).hypot(c[1] - q[1]) <= *r)
                         {
                             mask[i] = true;
                             any = true;
@@ -204,7 +215,7 @@ impl Patches {
                 *a |= b;
             }
         }
-        self.disks.push((q, r));
+        self.disks.extend_from_slice(disks);
         self.refresh(&changed);
         self.rebuild();
         Ok(())

@@ -300,9 +300,11 @@ impl Surface {
     pub fn cover(&self, at: &[[f64; 2]]) -> Result<(), TsdfError> {
         if let Some(p) = &self.patches {
             let mut p = p.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-            for q in at {
-                p.cover(*q, super::patches::FIRST_RADIUS_M)?;
-            }
+            let disks: Vec<([f64; 2], f64)> = at
+                .iter()
+                .map(|q| (*q, super::patches::FIRST_RADIUS_M))
+                .collect();
+            p.cover_many(&disks)?;
         }
         Ok(())
     }
