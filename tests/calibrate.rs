@@ -294,6 +294,13 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
                 .env("PLEURA__MOTION__ENVELOPE__MAX_SPEED_MPS", "0.25")
                 .env("PLEURA__MOTION__APPROACH__TRANSIT_ACCEL_MPS2", "0.5")
                 .env("PLEURA__ROBOT__DRIVER", driver)
+                // The controller's watchdog at its slowest (2 Hz): this is
+                // the calibration end to end, beside five CPU-bound tests
+                // and the other camera's run on 2 cores, where a 10 Hz
+                // watchdog saw the host pause its reads for 100 ms and
+                // stopped the program; the watchdog itself is tested in
+                // motion_ur, motion_soak and calibrate_live.
+                .env("PLEURA__ROBOT__UR_RTDE__WATCHDOG_HZ", "2.0")
                 .args(["calibrate", "run", "--camera", cam, "--out"])
                 .arg(&out)
                 .arg("--render-truth")

@@ -13,6 +13,9 @@ mod recordings;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// The live calibration test runs alone (write); the others share (read).
+static ALONE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
 fn pleura(args: &[&std::ffi::OsStr]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_pleura"))
         .args(args)
@@ -95,6 +98,9 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 #[test]
 fn playback_capture_command_reproduces_the_fixture_and_its_targets() {
+    let _shared = ALONE
+        .read()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let torso = recordings::torso();
     let Some(rec) = recordings::make("capture", &torso, &["--frames", "20"]) else {
         return;
@@ -177,6 +183,9 @@ fn playback_capture_command_reproduces_the_fixture_and_its_targets() {
 
 #[test]
 fn realsense_capture_refuses_a_missing_device_and_an_empty_config() {
+    let _shared = ALONE
+        .read()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let dir = tmp("missing");
     let cfg = dir.join("c.toml");
     std::fs::write(
@@ -276,6 +285,11 @@ mod calibrate_live {
 
     #[test]
     fn live_check_and_run_read_the_camera_through_librealsense() {
+        // Alone in this binary: its run holds the fake controller's 10 Hz
+        // watchdog through 300 ms settles, which a starved host would trip.
+        let _alone = super::ALONE
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         let torso = recordings::torso();
         if recordings::python().is_none() {
             return; // (it said why)
