@@ -417,13 +417,30 @@ fn predicted_targets(prepared: &Prepared, opts: &LocalizeOptions) -> Vec<[f64; 2
             .filter(|k| k.ok)
             .and_then(|k| point(k.after_nn_in_base))
     };
+    model_targets(
+        &target_names(prepared.mode, prepared.posture),
+        good,
+        opts,
+        &prepared.viewpoints,
+    )
+}
+
+/// Where the ratio model puts each of `names` (planar) from the keypoints
+/// `good` gives, with the anatomical direction the target will use; a
+/// target whose inputs or direction are missing is left out.
+fn model_targets(
+    names: &[&str],
+    good: impl Fn(Joint) -> Option<Point3<f64>>,
+    opts: &LocalizeOptions,
+    viewpoints: &[Point3<f64>],
+) -> Vec<[f64; 2]> {
     let mut out = Vec::new();
-    for name in target_names(prepared.mode, prepared.posture) {
+    for name in names {
         let (a, b) = target_inputs(name);
         let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
             continue;
         };
-        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, &prepared.viewpoints) else {
+        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, viewpoints) else {
             continue;
         };
         let m = if is_side_model(name) {
@@ -466,25 +483,9 @@ fn region_of_interest(
     let z_hi =
         joints.iter().map(|p| p.z).fold(f64::NEG_INFINITY, f64::max) + opts.surface.roi_above_m;
     let mut xy: Vec<[f64; 2]> = joints.iter().map(|p| [p.x, p.y]).collect();
-    for name in names {
-        let (a, b) = target_inputs(name);
-        let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
-            continue;
-        };
-        // The same anatomical direction the target will use (hips are not
-        // yet depth-corrected, so their consistency check waits for later).
-        let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, viewpoints) else {
-            continue;
-        };
-        let m = if is_side_model(name) {
-            side_target(&pa, &pb, r, rule)
-        } else {
-            front_target(&pa, &pb, r, rule)
-        };
-        if let Some(m) = m {
-            xy.push([m.target.x, m.target.y]);
-        }
-    }
+    // The same anatomical direction the targets will use (hips are not
+    // yet depth-corrected, so their consistency check waits for later).
+    xy.extend(model_targets(names, good, opts, viewpoints));
     let m = opts.surface.roi_margin_m;
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for p in &xy {
