@@ -158,6 +158,9 @@ pub struct Tsdf {
 pub enum TsdfError {
     #[error("depth buffer has {got} pixels, the camera is {w}x{h}")]
     SizeMismatch { got: usize, w: u32, h: u32 },
+    /// The kernel indexes pixels in 32 bits.
+    #[error("a {w}x{h} depth image has 2³¹ pixels or more")]
+    ImageTooLarge { w: u32, h: u32 },
     #[error("extrinsic is singular")]
     SingularExtrinsic,
     #[error("invalid parameters: {0}")]
@@ -281,6 +284,12 @@ impl Tsdf {
         if frame.raw.len() != w * h {
             return Err(TsdfError::SizeMismatch {
                 got: frame.raw.len(),
+                w: frame.camera.width,
+                h: frame.camera.height,
+            });
+        }
+        if w * h > i32::MAX as usize {
+            return Err(TsdfError::ImageTooLarge {
                 w: frame.camera.width,
                 h: frame.camera.height,
             });
@@ -692,7 +701,150 @@ struct Kernel<'a> {
 }
 
 impl Kernel<'_> {
+    /// One block's voxel update. Eight columns (consecutive `y`) at a time
+    /// in SIMD lanes where the depth stream is undistorted: each lane does
+    /// the scalar path's f32 operations in the same order (IEEE arithmetic
+    /// is lane-wise; Rust never contracts to FMA), so the result is the
+    /// same to the bit (`simd_kernel_equals_scalar`).
     fn integrate_block(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
+        if self.camera.distortion == Distortion::None {
+            self.integrate_block_lanes(block, key, columns);
+        } else {
+            self.integrate_block_scalar(block, key, columns);
+        }
+    }
+
+    #[allow(clippy::too_many_lines)]
+    fn integrate_block_lanes(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
+        use wide::{f32x8, CmpEq, CmpGe, CmpGt, CmpLt};
+        const L: usize = 8;
+        let r = self.res;
+        let half = self.voxel * 0.5;
+        let origin = [
+            f64::from(key[0]) * self.unit_m,
+            f64::from(key[1]) * self.unit_m,
+            f64::from(key[2]) * self.unit_m,
+        ];
+        let e = &self.ext;
+        let step = [
+            f32x8::splat(e[(0, 2)] * self.voxel),
+            f32x8::splat(e[(1, 2)] * self.voxel),
+            f32x8::splat(e[(2, 2)] * self.voxel),
+        ];
+        let (fx, fy) = (f32x8::splat(self.fx), f32x8::splat(self.fy));
+        let (cx, cy) = (f32x8::splat(self.cx), f32x8::splat(self.cy));
+        let halfpx = f32x8::splat(0.5);
+        let lo = f32x8::splat(0.0001);
+        let safe_w = f32x8::splat(self.w as f32 - 0.0001);
+        let safe_h = f32x8::splat(self.h as f32 - 0.0001);
+        let zero = f32x8::splat(0.0);
+        let one = f32x8::splat(1.0);
+        // Pixel indices fit i32: `prepare_frame` refuses images of 2³¹ pixels.
+        let width = wide::i32x8::splat(self.w as i32);
+        let neg_trunc = f32x8::splat(-self.trunc);
+        let inv_trunc = f32x8::splat(1.0 / self.trunc);
+        let (near_lo, near_hi) = (f32x8::splat(-0.98), f32x8::splat(0.98));
+        let mut near = false;
+        for x in 0..r {
+            let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
+            let pz = (f64::from(half) + origin[2]) as f32;
+            for y0 in (0..r).step_by(L) {
+                // Lanes: columns y0.. (inactive past the block or off the mask).
+                let mut active = [false; L];
+                let mut c = [[0f32; L]; 3];
+                for (l, a) in active.iter_mut().enumerate() {
+                    let y = y0 + l;
+                    if y >= r || columns.is_some_and(|m| !m[x * r + y]) {
+                        continue;
+                    }
+                    *a = true;
+                    let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
+                    for (i, ci) in c.iter_mut().enumerate() {
+                        ci[l] = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
+                    }
+                }
+                if !active.contains(&true) {
+                    continue;
+                }
+                let active_bits = active
+                    .iter()
+                    .enumerate()
+                    .fold(0i32, |b, (l, &a)| b | (i32::from(a) << l));
+                let mut c = [f32x8::new(c[0]), f32x8::new(c[1]), f32x8::new(c[2])];
+                for z in 0..r {
+                    let p = c;
+                    c[0] += step[0];
+                    c[1] += step[1];
+                    c[2] += step[2];
+                    let u = p[0] * fx / p[2] + cx + halfpx;
+                    let v = p[1] * fy / p[2] + cy + halfpx;
+                    let inside = p[2].cmp_gt(zero)
+                        & u.cmp_ge(lo)
+                        & u.cmp_lt(safe_w)
+                        & v.cmp_ge(lo)
+                        & v.cmp_lt(safe_h);
+                    let mut bits = inside.move_mask() & active_bits;
+                    if bits == 0 {
+                        continue;
+                    }
+                    // In range where the mask is set (checked above), so the
+                    // plain truncation is the scalar path's `as i32`.
+                    let pixel = (v.fast_trunc_int() * width + u.fast_trunc_int()).to_array();
+                    let (mut d, mut m) = ([0f32; L], [0f32; L]);
+                    let mut b = bits;
+                    while b != 0 {
+                        let l = b.trailing_zeros() as usize;
+                        b &= b - 1;
+                        let [dl, ml] = self.depth_mult[pixel[l] as usize];
+                        if dl <= 0.0 {
+                            bits &= !(1 << l);
+                        }
+                        d[l] = dl;
+                        m[l] = ml;
+                    }
+                    if bits == 0 {
+                        continue;
+                    }
+                    let sdf = (f32x8::new(d) - p[2]) * f32x8::new(m);
+                    bits &= sdf.cmp_gt(neg_trunc).move_mask();
+                    if bits == 0 {
+                        continue;
+                    }
+                    let tsdf = (sdf * inv_trunc).min(one);
+                    let (mut t0, mut w0) = ([0f32; L], [0f32; L]);
+                    let mut b = bits;
+                    while b != 0 {
+                        let l = b.trailing_zeros() as usize;
+                        b &= b - 1;
+                        let i = (x * r + y0 + l) * r + z;
+                        t0[l] = block.tsdf[i];
+                        w0[l] = block.weight[i];
+                    }
+                    let (t0, w0) = (f32x8::new(t0), f32x8::new(w0));
+                    // First observation: (t·0 + tsdf)/1 is tsdf exactly; the
+                    // scalar path skips the division, the lanes select.
+                    let f = w0.cmp_eq(zero).blend(tsdf, (t0 * w0 + tsdf) / (w0 + one));
+                    let w1 = w0 + one;
+                    near |= (f.cmp_ge(near_lo) & f.cmp_lt(near_hi)).move_mask() & bits != 0;
+                    let (fa, wa) = (f.to_array(), w1.to_array());
+                    let mut b = bits;
+                    while b != 0 {
+                        let l = b.trailing_zeros() as usize;
+                        b &= b - 1;
+                        let i = (x * r + y0 + l) * r + z;
+                        block.tsdf[i] = fa[l];
+                        block.weight[i] = wa[l];
+                    }
+                }
+            }
+        }
+        // Conservative: once near, a block stays a candidate for extraction.
+        block.near_surface |= near;
+    }
+
+    /// The voxel update one voxel at a time (the definition the lanes
+    /// reproduce; also the path for distorted depth streams).
+    fn integrate_block_scalar(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
         let r = self.res;
         let half = self.voxel * 0.5;
         let origin = [
@@ -782,5 +934,131 @@ impl Kernel<'_> {
         }
         // Conservative: once near, a block stays a candidate for extraction.
         block.near_surface |= near;
+    }
+}
+
+#[cfg(test)]
+mod kernel_tests {
+    use super::*;
+
+    type Scene = (
+        Vec<[f32; 2]>,
+        PinholeCamera,
+        Matrix4<f32>,
+        f32,
+        Vec<[i32; 3]>,
+    );
+
+    /// A small camera looking down −z of the base from 0.6 m (base z up),
+    /// a depth map with a ramp, holes and a step, and blocks inside,
+    /// straddling and outside the frustum.
+    fn setup() -> Scene {
+        let (w, h) = (64u32, 48u32);
+        let cam = PinholeCamera {
+            width: w,
+            height: h,
+            fx: 50.0,
+            fy: 51.0,
+            cx: 31.7,
+            cy: 23.2,
+            distortion: Distortion::None,
+        };
+        let mut depth = Vec::new();
+        for v in 0..h {
+            for u in 0..w {
+                let hole = (u * 7 + v * 3) % 11 == 0;
+                let step = if u > 40 { 0.03 } else { 0.0 };
+                let d = 0.55 + 0.002 * f64::from(v) + step;
+                depth.push(if hole {
+                    [0.0, 0.0]
+                } else {
+                    [d as f32, 1.0 + 0.01 * (f64::from(u) / 64.0) as f32]
+                });
+            }
+        }
+        // camera_from_base: camera at z = 0.6 looking down (x → x, y → −y, z → −z),
+        // a little rotated so that no lane sees a round number.
+        let (ca, sa) = (0.07f64.cos(), 0.07f64.sin());
+        let ext = Matrix4::new(
+            ca, sa, 0.0, 0.01, //
+            sa, -ca, 0.0, 0.02, //
+            0.0, 0.0, -1.0, 0.6, //
+            0.0, 0.0, 0.0, 1.0,
+        )
+        .cast::<f32>();
+        let voxel = 1.0 / 256.0f32;
+        let mut keys = Vec::new();
+        for bx in -6..6 {
+            for by in -5..5 {
+                for bz in -1..3 {
+                    keys.push([bx, by, bz]);
+                }
+            }
+        }
+        (depth, cam, ext, voxel, keys)
+    }
+
+    fn run(res: usize, lanes: bool, columns: Option<&[bool]>) -> Vec<(Vec<u32>, Vec<u32>, bool)> {
+        let (depth, cam, ext, voxel, keys) = setup();
+        let kernel = Kernel {
+            depth_mult: &depth,
+            w: cam.width as usize,
+            h: cam.height as usize,
+            fx: cam.fx as f32,
+            fy: cam.fy as f32,
+            cx: cam.cx as f32,
+            cy: cam.cy as f32,
+            ext,
+            camera: cam,
+            voxel,
+            trunc: 0.02,
+            res,
+            unit_m: f64::from(voxel) * res as f64,
+        };
+        keys.iter()
+            .map(|&key| {
+                let mut b = Block {
+                    tsdf: vec![0.0; res * res * res],
+                    weight: vec![0.0; res * res * res],
+                    near_surface: false,
+                };
+                // Three frames: the first observation and two averages.
+                for _ in 0..3 {
+                    if lanes {
+                        kernel.integrate_block_lanes(&mut b, key, columns);
+                    } else {
+                        kernel.integrate_block_scalar(&mut b, key, columns);
+                    }
+                }
+                (
+                    b.tsdf.iter().map(|f| f.to_bits()).collect(),
+                    b.weight.iter().map(|f| f.to_bits()).collect(),
+                    b.near_surface,
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn simd_kernel_equals_scalar() {
+        for res in [16, 8, 12, 5] {
+            let scalar = run(res, false, None);
+            let touched: usize = scalar
+                .iter()
+                .map(|(_, w, _)| w.iter().filter(|&&w| w != 0).count())
+                .sum();
+            let near = scalar.iter().filter(|b| b.2).count();
+            // The scene reaches the kernel's every branch.
+            assert!(
+                touched > 1000 && near > 0,
+                "res {res}: {touched} voxels, {near} near"
+            );
+            assert!(scalar.iter().any(|(_, w, _)| w.contains(&0)));
+            assert_eq!(run(res, true, None), scalar, "res {res}");
+            let mask: Vec<bool> = (0..res * res).map(|i| i % 3 != 1).collect();
+            let masked = run(res, false, Some(&mask));
+            assert_ne!(masked, scalar);
+            assert_eq!(run(res, true, Some(&mask)), masked, "res {res}, masked");
+        }
     }
 }
