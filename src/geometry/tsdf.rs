@@ -681,6 +681,15 @@ impl Tsdf {
     }
 }
 
+/// SIMD lanes of the voxel update.
+const LANES: usize = 8;
+
+/// Eight consecutive values from `i`.
+fn lanes_at(v: &[f32], i: usize) -> [f32; LANES] {
+    // One bounds check and one copy (a vector load), not eight.
+    v[i..i + LANES].try_into().expect("eight lanes")
+}
+
 /// Per-frame constants of the voxel update.
 struct Kernel<'a> {
     /// Per pixel: depth (m) and the ray-length multiplier, side by side so
@@ -701,13 +710,15 @@ struct Kernel<'a> {
 }
 
 impl Kernel<'_> {
-    /// One block's voxel update. Eight columns (consecutive `y`) at a time
-    /// in SIMD lanes where the depth stream is undistorted: each lane does
-    /// the scalar path's f32 operations in the same order (IEEE arithmetic
-    /// is lane-wise; Rust never contracts to FMA), so the result is the
-    /// same to the bit (`simd_kernel_equals_scalar`).
+    /// One block's voxel update: eight voxels of a column (consecutive `z`,
+    /// contiguous in memory) at a time in SIMD lanes where the depth stream
+    /// is undistorted and the block's side a multiple of eight. Each lane
+    /// does the scalar path's f32 operations in the same order (IEEE
+    /// arithmetic is lane-wise; Rust never contracts to FMA) and the voxel
+    /// centres are the scalar path's step-by-step sums, so the result is
+    /// the same to the bit (`simd_kernel_equals_scalar`).
     fn integrate_block(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
-        if self.camera.distortion == Distortion::None {
+        if self.camera.distortion == Distortion::None && self.res % LANES == 0 {
             self.integrate_block_lanes(block, key, columns);
         } else {
             self.integrate_block_scalar(block, key, columns);
@@ -716,8 +727,7 @@ impl Kernel<'_> {
 
     #[allow(clippy::too_many_lines)]
     fn integrate_block_lanes(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
-        use wide::{f32x8, CmpEq, CmpGe, CmpGt, CmpLt};
-        const L: usize = 8;
+        use wide::{f32x8, i32x8, CmpEq, CmpGe, CmpGt, CmpLt};
         let r = self.res;
         let half = self.voxel * 0.5;
         let origin = [
@@ -727,9 +737,9 @@ impl Kernel<'_> {
         ];
         let e = &self.ext;
         let step = [
-            f32x8::splat(e[(0, 2)] * self.voxel),
-            f32x8::splat(e[(1, 2)] * self.voxel),
-            f32x8::splat(e[(2, 2)] * self.voxel),
+            e[(0, 2)] * self.voxel,
+            e[(1, 2)] * self.voxel,
+            e[(2, 2)] * self.voxel,
         ];
         let (fx, fy) = (f32x8::splat(self.fx), f32x8::splat(self.fy));
         let (cx, cy) = (f32x8::splat(self.cx), f32x8::splat(self.cy));
@@ -739,107 +749,83 @@ impl Kernel<'_> {
         let safe_h = f32x8::splat(self.h as f32 - 0.0001);
         let zero = f32x8::splat(0.0);
         let one = f32x8::splat(1.0);
-        // Pixel indices fit i32: `prepare_frame` refuses images of 2³¹ pixels.
-        let width = wide::i32x8::splat(self.w as i32);
         let neg_trunc = f32x8::splat(-self.trunc);
         let inv_trunc = f32x8::splat(1.0 / self.trunc);
         let (near_lo, near_hi) = (f32x8::splat(-0.98), f32x8::splat(0.98));
-        let mut near = false;
+        // Pixel indices fit i32: `prepare_frame` refuses images of 2³¹ pixels.
+        let width = i32x8::splat(self.w as i32);
+        let dm = self.depth_mult;
+        let mut near = f32x8::splat(0.0);
+        // The column's voxel centres in the camera frame, z after z.
+        let mut col = [vec![0f32; r], vec![0f32; r], vec![0f32; r]];
         for x in 0..r {
-            let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
-            let pz = (f64::from(half) + origin[2]) as f32;
-            for y0 in (0..r).step_by(L) {
-                // Lanes: columns y0.. (inactive past the block or off the mask).
-                let mut active = [false; L];
-                let mut c = [[0f32; L]; 3];
-                for (l, a) in active.iter_mut().enumerate() {
-                    let y = y0 + l;
-                    if y >= r || columns.is_some_and(|m| !m[x * r + y]) {
-                        continue;
-                    }
-                    *a = true;
-                    let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
-                    for (i, ci) in c.iter_mut().enumerate() {
-                        ci[l] = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
-                    }
-                }
-                if !active.contains(&true) {
+            for y in 0..r {
+                if columns.is_some_and(|c| !c[x * r + y]) {
                     continue;
                 }
-                let active_bits = active
-                    .iter()
-                    .enumerate()
-                    .fold(0i32, |b, (l, &a)| b | (i32::from(a) << l));
-                let mut c = [f32x8::new(c[0]), f32x8::new(c[1]), f32x8::new(c[2])];
+                let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
+                let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
+                let pz = (f64::from(half) + origin[2]) as f32;
+                let mut c = [0f32; 3];
+                for (i, ci) in c.iter_mut().enumerate() {
+                    *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
+                }
+                // Accumulated step by step in f32, as Open3D does.
                 for z in 0..r {
-                    let p = c;
-                    c[0] += step[0];
-                    c[1] += step[1];
-                    c[2] += step[2];
-                    let u = p[0] * fx / p[2] + cx + halfpx;
-                    let v = p[1] * fy / p[2] + cy + halfpx;
-                    let inside = p[2].cmp_gt(zero)
+                    for k in 0..3 {
+                        col[k][z] = c[k];
+                        c[k] += step[k];
+                    }
+                }
+                let base = (x * r + y) * r;
+                for z0 in (0..r).step_by(LANES) {
+                    let lane = |k: usize| f32x8::new(lanes_at(&col[k], z0));
+                    let (p0, p1, p2) = (lane(0), lane(1), lane(2));
+                    let u = p0 * fx / p2 + cx + halfpx;
+                    let v = p1 * fy / p2 + cy + halfpx;
+                    let inside = p2.cmp_gt(zero)
                         & u.cmp_ge(lo)
                         & u.cmp_lt(safe_w)
                         & v.cmp_ge(lo)
                         & v.cmp_lt(safe_h);
-                    let mut bits = inside.move_mask() & active_bits;
+                    let bits = inside.move_mask();
                     if bits == 0 {
                         continue;
                     }
-                    // In range where the mask is set (checked above), so the
-                    // plain truncation is the scalar path's `as i32`.
+                    // In range where the mask is set, so the plain truncation
+                    // is the scalar path's `as i32`; pixel 0 elsewhere (read,
+                    // never used).
                     let pixel = (v.fast_trunc_int() * width + u.fast_trunc_int()).to_array();
-                    let (mut d, mut m) = ([0f32; L], [0f32; L]);
-                    let mut b = bits;
-                    while b != 0 {
-                        let l = b.trailing_zeros() as usize;
-                        b &= b - 1;
-                        let [dl, ml] = self.depth_mult[pixel[l] as usize];
-                        if dl <= 0.0 {
-                            bits &= !(1 << l);
+                    let pixel: [usize; LANES] = std::array::from_fn(|l| {
+                        if bits & (1 << l) != 0 {
+                            pixel[l] as usize
+                        } else {
+                            0
                         }
-                        d[l] = dl;
-                        m[l] = ml;
-                    }
-                    if bits == 0 {
-                        continue;
-                    }
-                    let sdf = (f32x8::new(d) - p[2]) * f32x8::new(m);
-                    bits &= sdf.cmp_gt(neg_trunc).move_mask();
-                    if bits == 0 {
+                    });
+                    let d = f32x8::new(std::array::from_fn(|l| dm[pixel[l]][0]));
+                    let m = f32x8::new(std::array::from_fn(|l| dm[pixel[l]][1]));
+                    let sdf = (d - p2) * m;
+                    let valid = inside & d.cmp_gt(zero) & sdf.cmp_gt(neg_trunc);
+                    if valid.none() {
                         continue;
                     }
                     let tsdf = (sdf * inv_trunc).min(one);
-                    let (mut t0, mut w0) = ([0f32; L], [0f32; L]);
-                    let mut b = bits;
-                    while b != 0 {
-                        let l = b.trailing_zeros() as usize;
-                        b &= b - 1;
-                        let i = (x * r + y0 + l) * r + z;
-                        t0[l] = block.tsdf[i];
-                        w0[l] = block.weight[i];
-                    }
-                    let (t0, w0) = (f32x8::new(t0), f32x8::new(w0));
+                    let i = base + z0;
+                    let t0 = f32x8::new(lanes_at(&block.tsdf, i));
+                    let w0 = f32x8::new(lanes_at(&block.weight, i));
                     // First observation: (t·0 + tsdf)/1 is tsdf exactly; the
                     // scalar path skips the division, the lanes select.
                     let f = w0.cmp_eq(zero).blend(tsdf, (t0 * w0 + tsdf) / (w0 + one));
-                    let w1 = w0 + one;
-                    near |= (f.cmp_ge(near_lo) & f.cmp_lt(near_hi)).move_mask() & bits != 0;
-                    let (fa, wa) = (f.to_array(), w1.to_array());
-                    let mut b = bits;
-                    while b != 0 {
-                        let l = b.trailing_zeros() as usize;
-                        b &= b - 1;
-                        let i = (x * r + y0 + l) * r + z;
-                        block.tsdf[i] = fa[l];
-                        block.weight[i] = wa[l];
-                    }
+                    near |= valid & f.cmp_ge(near_lo) & f.cmp_lt(near_hi);
+                    block.tsdf[i..i + LANES].copy_from_slice(&valid.blend(f, t0).to_array());
+                    block.weight[i..i + LANES]
+                        .copy_from_slice(&valid.blend(w0 + one, w0).to_array());
                 }
             }
         }
         // Conservative: once near, a block stays a candidate for extraction.
-        block.near_surface |= near;
+        block.near_surface |= near.any();
     }
 
     /// The voxel update one voxel at a time (the definition the lanes
@@ -1025,7 +1011,7 @@ mod kernel_tests {
                 // Three frames: the first observation and two averages.
                 for _ in 0..3 {
                     if lanes {
-                        kernel.integrate_block_lanes(&mut b, key, columns);
+                        kernel.integrate_block(&mut b, key, columns);
                     } else {
                         kernel.integrate_block_scalar(&mut b, key, columns);
                     }
@@ -1041,7 +1027,8 @@ mod kernel_tests {
 
     #[test]
     fn simd_kernel_equals_scalar() {
-        for res in [16, 8, 12, 5] {
+        // 12: not a multiple of the lanes (the scalar path through the dispatch).
+        for res in [16, 8, 24, 12] {
             let scalar = run(res, false, None);
             let touched: usize = scalar
                 .iter()
