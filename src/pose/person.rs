@@ -84,13 +84,19 @@ fn ransac(
     // Hypotheses are scored on an even subsample (≤ 2000 points), the
     // winner counted on all: the same planes at a fraction of the cost.
     let step = idx.len().div_ceil(2000).max(1);
-    let sub: Vec<usize> = idx.iter().step_by(step).copied().collect();
-    let inliers = |n: &Vector3<f64>, d: f64, among: &[usize]| {
+    // Copied side by side: 300 hypotheses read them, and gathering them
+    // from the whole cloud cost a cache miss each.
+    let sub: Vec<Point3<f64>> = idx.iter().step_by(step).map(|&i| points[i]).collect();
+    fn inliers<'a>(
+        n: &Vector3<f64>,
+        d: f64,
+        among: impl Iterator<Item = &'a Point3<f64>>,
+        inlier_m: f64,
+    ) -> usize {
         among
-            .iter()
-            .filter(|&&i| (n.dot(&points[i].coords) + d).abs() < opts.inlier_m)
+            .filter(|p| (n.dot(&p.coords) + d).abs() < inlier_m)
             .count()
-    };
+    }
     let mut best: Option<(Plane, usize)> = None;
     for _ in 0..opts.iterations {
         let pick = |r: &mut Rng| idx[(r.next_u64() % idx.len() as u64) as usize];
@@ -109,12 +115,15 @@ fn ransac(
             n = -n;
         }
         let d = -n.dot(&a.coords);
-        let count = inliers(&n, d, &sub);
+        let count = inliers(&n, d, sub.iter(), opts.inlier_m);
         if best.is_none_or(|(_, k)| count > k) {
             best = Some((Plane { n, d }, count));
         }
     }
-    best.map(|(p, _)| (p, inliers(&p.n, p.d, &idx)))
+    best.map(|(p, _)| {
+        let all = inliers(&p.n, p.d, idx.iter().map(|&i| &points[i]), opts.inlier_m);
+        (p, all)
+    })
 }
 
 /// The subject's box `[x, y, w, h]` in pixels of the image `depth` is
