@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 bin=${PLEURA_BIN:-./target/release/pleura}
 mkdir -p target/replay
 out=target/replay/daemon.out
-"$bin" --config config/replay.toml daemon --listen 127.0.0.1:0 >"$out" 2>target/replay/daemon.log &
+"$bin" --config config/replay.toml daemon --listen 127.0.0.1:0 --http-listen 127.0.0.1:0 >"$out" 2>target/replay/daemon.log &
 pid=$!
 trap 'kill "$pid" 2>/dev/null || true' EXIT
 for _ in $(seq 100); do
@@ -16,7 +16,8 @@ for _ in $(seq 100); do
   sleep 0.1
 done
 addr=$(sed -n 's/^pleura daemon: listening on //p' "$out")
-echo "replay cycle: daemon on $addr (config/replay.toml, journal target/replay/journal.sqlite3)"
+page=$(sed -n 's/^pleura daemon: page on //p' "$out")
+echo "replay cycle: daemon on $addr, the operator's page on $page (config/replay.toml, journal target/replay/journal.sqlite3)"
 "$bin" ctl --connect "$addr" localize posture=front
 "$bin" ctl --connect "$addr" move target=T1 localization_id=last
 "$bin" ctl --connect "$addr" shutdown

@@ -18,6 +18,10 @@ python3 -c 'import ensurepip, venv' >/dev/null 2>&1 || need_apt+=(python3-venv)
 command -v npm >/dev/null 2>&1 || need_apt+=(npm)
 # The tests check the systemd unit with systemd-analyze.
 command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
+# The operator's page is tested in a real browser: Debian's chromium,
+# driven through chromedriver (tests/daemon.rs).
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || need_apt+=(chromium-driver)
 # The ur_rtde driver embeds CPython (pyo3): it links the interpreter's
 # shared library (Debian: python3-dev).
 python3 - <<'PY' >/dev/null 2>&1 || need_apt+=(python3-dev)

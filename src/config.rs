@@ -272,6 +272,11 @@ pub struct ServerConfig {
     pub max_line_bytes: usize,
     /// Requests per second per client (STOP is never limited).
     pub max_requests_per_s: f64,
+    /// The operator's page (HTTP, docs/page.md); empty: no page. The same
+    /// token rule as `listen`: a non-loopback address needs `token`.
+    pub http_listen: String,
+    /// Pages streaming events at once; more are refused (503).
+    pub max_pages: usize,
 }
 
 impl Default for ServerConfig {
@@ -282,6 +287,8 @@ impl Default for ServerConfig {
             max_clients: 8,
             max_line_bytes: 65_536,
             max_requests_per_s: 20.0,
+            http_listen: "127.0.0.1:7879".into(),
+            max_pages: 32,
         }
     }
 }
@@ -294,6 +301,19 @@ impl ServerConfig {
             .map_err(|e| format!("listen = {:?}: {e} (an IP address and a port)", self.listen))
     }
 
+    /// The page's address, checked; `None` when the page is off.
+    pub fn http_addr(&self) -> Result<Option<std::net::SocketAddr>, String> {
+        if self.http_listen.is_empty() {
+            return Ok(None);
+        }
+        self.http_listen.parse().map(Some).map_err(|e| {
+            format!(
+                "http_listen = {:?}: {e} (an IP address and a port, or empty)",
+                self.http_listen
+            )
+        })
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         let addr = self.listen_addr()?;
         if !addr.ip().is_loopback() && self.token.len() < 16 {
@@ -301,6 +321,17 @@ impl ServerConfig {
                 "listen = {:?} is not a loopback address: token must be set (16 characters or more)",
                 self.listen
             ));
+        }
+        if let Some(h) = self.http_addr()? {
+            if !h.ip().is_loopback() && self.token.len() < 16 {
+                return Err(format!(
+                    "http_listen = {:?} is not a loopback address: token must be set (16 characters or more)",
+                    self.http_listen
+                ));
+            }
+        }
+        if !(1..=256).contains(&self.max_pages) {
+            return Err(format!("max_pages = {} not in [1, 256]", self.max_pages));
         }
         if !self.token.is_empty() && self.token.len() < 16 {
             return Err("token must be 16 characters or more".into());

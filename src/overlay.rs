@@ -98,3 +98,26 @@ pub fn depth_tint(img: &mut ColorImage, depth_m: &[f32]) {
         }
     }
 }
+
+/// The depth-on-colour check picture of one view: its depth registered
+/// onto the colour image and tinted over it (shows how well the two line
+/// up). `None` when `color` is not the view's colour image size.
+#[must_use]
+pub fn depth_on_color(view: &crate::scene::SceneView, color: &ColorImage) -> Option<ColorImage> {
+    if (color.width, color.height) != (view.color_camera.width, view.color_camera.height) {
+        return None;
+    }
+    let c_from_d = view
+        .color_from_depth
+        .unwrap_or_else(nalgebra::Matrix4::identity);
+    let reg = crate::geometry::registration::register_depth_to_color(
+        &view.depth_raw,
+        view.depth_scale_m,
+        &view.depth_camera,
+        &view.color_camera,
+        &c_from_d,
+    );
+    let mut img = color.clone();
+    depth_tint(&mut img, &reg);
+    Some(img)
+}

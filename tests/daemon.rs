@@ -8,6 +8,8 @@ mod common;
 #[allow(dead_code)]
 #[path = "../drivers/camera/tests/common/recordings.rs"]
 mod recordings;
+#[path = "common/webdriver.rs"]
+mod webdriver;
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::TcpStream;
@@ -20,6 +22,8 @@ use serde_json::{json, Value};
 struct Daemon {
     child: Child,
     addr: String,
+    /// The operator's page (`http://…/`).
+    page: String,
     dir: PathBuf,
 }
 
@@ -48,7 +52,10 @@ impl Daemon {
         copy_dir(&common::sim_fixture("torso-01"), &replay);
         let cfg = dir.join("cell.toml");
         let mut sections: Vec<(String, String)> = vec![
-            ("server".into(), "listen = \"127.0.0.1:0\"\n".into()),
+            (
+                "server".into(),
+                "listen = \"127.0.0.1:0\"\nhttp_listen = \"127.0.0.1:0\"\n".into(),
+            ),
             (
                 "daemon".into(),
                 format!("replay_front = {:?}\n", replay.to_string_lossy()),
@@ -106,7 +113,19 @@ impl Daemon {
             .strip_prefix("pleura daemon: listening on ")
             .unwrap_or_else(|| panic!("{line:?}"))
             .to_owned();
-        Self { child, addr, dir }
+        line.clear();
+        out.read_line(&mut line).expect("the page's line");
+        let page = line
+            .trim()
+            .strip_prefix("pleura daemon: page on ")
+            .unwrap_or_else(|| panic!("{line:?}"))
+            .to_owned();
+        Self {
+            child,
+            addr,
+            page,
+            dir,
+        }
     }
 
     fn client(&self) -> Client {
@@ -1223,4 +1242,146 @@ mod playback {
             "{text}"
         );
     }
+}
+
+/// The operator's page in a real browser (headless chromium through
+/// chromedriver) against the daemon: Localize shows both views drawn and
+/// the targets table, a refusal is shown inline, Move T1 reaches `InContact`
+/// with the force plot moving, STOP stops the arm (the protocol's events
+/// say so: the arm was told `stop`, the approach finished `stopped`) and the
+/// page shows Stopped. Screenshots of each step go to
+/// `target/test-artefacts/page/`.
+#[test]
+fn the_operators_page_localizes_moves_and_stops_in_a_real_browser() {
+    let Some((driver, chromium)) = webdriver::find() else {
+        return;
+    };
+    #[cfg(feature = "ur-rtde")]
+    let robot: &[(&str, &str)] = &[FAKE_UR, ("robot.ur_rtde", "host = \"127.0.0.151\"")];
+    #[cfg(not(feature = "ur-rtde"))]
+    let robot: &[(&str, &str)] = &[];
+    let d = Daemon::start("page", robot);
+    let mut watch = d.client();
+    let shots = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-artefacts/page");
+    std::fs::create_dir_all(&shots).expect("artefact folder");
+    let b = webdriver::Browser::start(&driver, &chromium, 1280, 1700);
+    let shot = |name: &str| {
+        let png = b.screenshot();
+        assert!(png.starts_with(b"\x89PNG"), "a PNG screenshot");
+        std::fs::write(shots.join(format!("{name}.png")), png).expect("screenshot");
+    };
+    let explain = "return [document.getElementById('state').textContent, \
+                   document.getElementById('message').textContent, \
+                   document.getElementById('link').textContent].join(' | ')";
+    let text = |id: &str| format!("document.getElementById('{id}').textContent");
+    b.open(&d.page);
+    b.wait(
+        20.0,
+        &format!(
+            "return {} === 'live' && {} === 'Idle'",
+            text("link"),
+            text("state")
+        ),
+        explain,
+    );
+    shot("01-idle");
+
+    // Localize: both views drawn with this localization, every target in
+    // the table, the depth-on-colour pictures loaded.
+    b.click("#localize-front");
+    b.wait(
+        30.0,
+        &format!("return {} === 'Localized'", text("state")),
+        explain,
+    );
+    let id = watch.until(10.0, |e| e["event"] == "localized")["localization_id"]
+        .as_str()
+        .expect("id")
+        .to_owned();
+    b.wait(
+        20.0,
+        &format!(
+            "const c = [...document.querySelectorAll('canvas.view')]; \
+             return c.length === 2 && c.every(x => x.dataset.drawn === '{id}')"
+        ),
+        explain,
+    );
+    b.wait(
+        10.0,
+        "return [...document.querySelectorAll('#check-images img')].filter(i => i.complete && i.naturalWidth > 0).length === 2",
+        "return document.getElementById('check-images').innerHTML",
+    );
+    let rows = b.eval(
+        "return [...document.querySelectorAll('#targets tbody tr')].map(r => [r.dataset.target, r.dataset.usable])",
+    );
+    let rows: Vec<(String, String)> = serde_json::from_value(rows).expect("rows");
+    let names: Vec<&str> = rows.iter().map(|r| r.0.as_str()).collect();
+    for t in ["T1", "T2", "T4", "T1L", "T2L", "T4L"] {
+        assert!(names.contains(&t), "{t} in the table: {rows:?}");
+    }
+    assert!(
+        rows.iter().any(|r| r.0 == "T1" && r.1 == "true"),
+        "{rows:?}"
+    );
+    // The canvas really holds a drawing: a target's green somewhere.
+    let green = b.eval(
+        "const c = document.querySelector('canvas.view'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
+         let n = 0; for (let i = 0; i < d.length; i += 4) { if (d[i] === 40 && d[i+1] === 220 && d[i+2] === 60) n++; } return n",
+    );
+    assert!(
+        green.as_u64().unwrap_or(0) > 20,
+        "target marks drawn: {green}"
+    );
+    shot("02-localized");
+
+    // A refusal from the daemon, shown where the operator looks.
+    b.click("#resume");
+    b.wait(
+        10.0,
+        &format!(
+            "return {}.includes('resume refused') && {}.includes('invalid_state')",
+            text("message"),
+            text("message")
+        ),
+        explain,
+    );
+
+    // Move to T1: the approach reaches contact, the force plot moves.
+    b.eval("document.getElementById('move-target').value = 'T1'; return true");
+    b.click("#move");
+    b.wait(
+        60.0,
+        &format!(
+            "return {} === 'InContact' || {} === 'Holding'",
+            text("state"),
+            text("state")
+        ),
+        explain,
+    );
+    b.wait(
+        20.0,
+        "return Number(document.getElementById('force-plot').dataset.samples) >= 3",
+        "return document.getElementById('force-plot').dataset.samples",
+    );
+    shot("03-in-contact");
+
+    // STOP from the page: the arm is told to stop, the approach ends
+    // stopped, the page says Stopped.
+    let from = watch.log.len();
+    b.click("#stop");
+    b.wait(
+        10.0,
+        &format!("return {} === 'Stopped'", text("state")),
+        explain,
+    );
+    let fin = watch.until(10.0, |e| e["event"] == "finished");
+    assert_eq!(fin["outcome"], "stopped", "{fin}");
+    assert!(
+        watch.log[from..]
+            .iter()
+            .any(|e| e["event"] == "command" && e["command"] == "stop"),
+        "the arm was sent its stop: {:?}",
+        &watch.log[from..]
+    );
+    shot("04-stopped");
 }

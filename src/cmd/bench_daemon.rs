@@ -90,6 +90,8 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     std::fs::create_dir_all(&dir).map_err(Failure::other)?;
     let mut dcfg = cfg.clone();
     dcfg.server.listen = "127.0.0.1:0".into();
+    // No page: the benchmark times the protocol (and must not need port 7879).
+    dcfg.server.http_listen = String::new();
     dcfg.daemon.replay_front = capture.to_string_lossy().into_owned();
     dcfg.daemon.keypoints = if model {
         KeypointSourceConfig::Model

@@ -5,7 +5,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use pleura::config::PleuraConfig;
-use pleura::geometry::registration::register_depth_to_color;
 use pleura::method::refusal::joined;
 use pleura::method::{Localization, Mode};
 use pleura::overlay;
@@ -255,21 +254,12 @@ fn write_overlays(
     }
     // Depth registered onto colour: shows how well the two line up.
     for v in &scene.views {
-        let c_from_d = v
-            .color_from_depth
-            .unwrap_or_else(nalgebra::Matrix4::identity);
-        let reg = register_depth_to_color(
-            &v.depth_raw,
-            v.depth_scale_m,
-            &v.depth_camera,
-            &v.color_camera,
-            &c_from_d,
-        );
         let Some(view) = capture.views.iter().find(|c| c.meta.name == v.name) else {
             continue;
         };
-        let mut img = view.color.clone();
-        overlay::depth_tint(&mut img, &reg);
+        let Some(img) = overlay::depth_on_color(v, &view.color) else {
+            continue;
+        };
         let path = dir.join(format!("{}_depth_on_color.png", v.name));
         let bytes = pleura_camera::replay::encode_png_rgb(&img)?;
         std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;

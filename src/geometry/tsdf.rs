@@ -771,11 +771,12 @@ impl Kernel<'_> {
                     *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
                 }
                 // Accumulated step by step in f32, as Open3D does.
-                for z in 0..r {
-                    for k in 0..3 {
-                        col[k][z] = c[k];
-                        c[k] += step[k];
-                    }
+                let [col_x, col_y, col_z] = &mut col;
+                for ((x, y), z) in col_x.iter_mut().zip(col_y.iter_mut()).zip(col_z.iter_mut()) {
+                    (*x, *y, *z) = (c[0], c[1], c[2]);
+                    c[0] += step[0];
+                    c[1] += step[1];
+                    c[2] += step[2];
                 }
                 let base = (x * r + y) * r;
                 for z0 in (0..r).step_by(LANES) {

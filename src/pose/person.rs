@@ -70,6 +70,18 @@ struct Plane {
     d: f64,
 }
 
+/// Points within `inlier_m` of the plane `n·p + d = 0`.
+fn inliers<'a>(
+    n: &Vector3<f64>,
+    d: f64,
+    among: impl Iterator<Item = &'a Point3<f64>>,
+    inlier_m: f64,
+) -> usize {
+    among
+        .filter(|p| (n.dot(&p.coords) + d).abs() < inlier_m)
+        .count()
+}
+
 fn ransac(
     points: &[Point3<f64>],
     active: &[bool],
@@ -87,16 +99,6 @@ fn ransac(
     // Copied side by side: 300 hypotheses read them, and gathering them
     // from the whole cloud cost a cache miss each.
     let sub: Vec<Point3<f64>> = idx.iter().step_by(step).map(|&i| points[i]).collect();
-    fn inliers<'a>(
-        n: &Vector3<f64>,
-        d: f64,
-        among: impl Iterator<Item = &'a Point3<f64>>,
-        inlier_m: f64,
-    ) -> usize {
-        among
-            .filter(|p| (n.dot(&p.coords) + d).abs() < inlier_m)
-            .count()
-    }
     let mut best: Option<(Plane, usize)> = None;
     for _ in 0..opts.iterations {
         let pick = |r: &mut Rng| idx[(r.next_u64() % idx.len() as u64) as usize];

@@ -220,12 +220,20 @@ fn png_encoder<W: std::io::Write>(w: W, c: PngCompression) -> image::codecs::png
 
 /// Encode an RGB image as PNG bytes.
 pub fn encode_png_rgb(img: &ColorImage) -> Result<Vec<u8>, image::ImageError> {
+    encode_png_rgb_with(img, PngCompression::Default)
+}
+
+/// Encode an RGB image as PNG bytes, compressed as `c` says.
+pub fn encode_png_rgb_with(
+    img: &ColorImage,
+    c: PngCompression,
+) -> Result<Vec<u8>, image::ImageError> {
     encode_png(
         &img.rgb,
         img.width,
         img.height,
         image::ExtendedColorType::Rgb8,
-        PngCompression::Default,
+        c,
     )
 }
 

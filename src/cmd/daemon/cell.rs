@@ -37,6 +37,43 @@ pub struct Done {
     pub capture_dir: Option<String>,
     /// The spread of the cameras' frame times (ms).
     pub camera_skew_ms: f64,
+    /// Each view's colour image and its file in `capture_dir` (the page
+    /// draws on it; the check pictures are made from it).
+    pub colors: Vec<ViewColor>,
+}
+
+/// One view's colour image as captured.
+pub struct ViewColor {
+    pub name: String,
+    /// Its file name in the capture folder.
+    pub file: String,
+    pub image: pleura_camera::ColorImage,
+}
+
+/// The depth-on-colour check picture of each view, written into the
+/// localization's capture folder (`<view>_depth_on_color.png`): the
+/// files' names.
+pub fn write_check_images(
+    scene: &Scene,
+    colors: &[(String, pleura_camera::ColorImage)],
+    dir: &std::path::Path,
+) -> Result<Vec<String>, String> {
+    let mut files = Vec::new();
+    for v in &scene.views {
+        let Some((_, image)) = colors.iter().find(|c| c.0 == v.name) else {
+            continue;
+        };
+        let Some(img) = pleura::overlay::depth_on_color(v, image) else {
+            continue;
+        };
+        let name = format!("{}_depth_on_color.png", v.name);
+        let bytes =
+            pleura_camera::replay::encode_png_rgb_with(&img, pleura_camera::PngCompression::Fast)
+                .map_err(|e| format!("encoding {name}: {e}"))?;
+        std::fs::write(dir.join(&name), bytes).map_err(|e| format!("writing {name}: {e}"))?;
+        files.push(name);
+    }
+    Ok(files)
 }
 
 /// The neighbourhood of a target the patient check compares (m).
@@ -145,6 +182,16 @@ impl Cell {
             localized,
             capture_dir,
             camera_skew_ms: taken.skew_ms,
+            colors: taken
+                .capture
+                .views
+                .iter()
+                .map(|v| ViewColor {
+                    name: v.meta.name.clone(),
+                    file: v.meta.color.clone(),
+                    image: v.color.clone(),
+                })
+                .collect(),
         })
     }
 

@@ -31,6 +31,11 @@ pub enum Msg {
         purpose: Purpose,
     },
     LocalizeDone(Result<Box<Done>, String>),
+    /// The depth-on-colour pictures of a localization, written (or not).
+    CheckImages {
+        localization_id: String,
+        result: Result<Vec<String>, String>,
+    },
     PatientChecked {
         target: String,
         result: Result<f64, String>,
@@ -134,6 +139,52 @@ impl Hub {
         self.journal.record(now_s(), kind, v);
         // No subscriber is fine; a lagging one is told by its own reader.
         let _ = self.events.send(v.to_string());
+    }
+
+    /// A new localization for every client (the page draws it): sent, not
+    /// journaled again (its `localization` record was just written). Its
+    /// depth-on-colour pictures follow as `check_images` once written
+    /// (after the reply: they are not on the trigger → targets path).
+    fn localized_event(&self, done: &Done) {
+        let loc = &done.localized.localization;
+        let views: Vec<Value> = done
+            .colors
+            .iter()
+            .map(|c| json!({"name": c.name, "color": c.file, "width": c.image.width, "height": c.image.height}))
+            .collect();
+        let v = json!({
+            "event": "localized",
+            "localization_id": done.record.id,
+            "posture": done.record.posture,
+            "captured_at_s": done.record.captured_at_s,
+            "capture": done.capture_dir,
+            "views": views,
+            "keypoints": loc.keypoints,
+            "targets": loc.targets,
+            "warnings": loc.warnings,
+        });
+        let _ = self.events.send(v.to_string());
+        if let Some(dir) = &done.capture_dir {
+            let dir = std::path::PathBuf::from(dir);
+            let id = done.record.id.clone();
+            let job = CheckJob {
+                scene: done.scene.clone(),
+                colors: done
+                    .colors
+                    .iter()
+                    .map(|c| (c.name.clone(), c.image.clone()))
+                    .collect(),
+            };
+            self.spawn_job(
+                self.cell.cfg.daemon.localize_timeout_s,
+                "the check pictures",
+                move || job.write(&dir),
+                move |r| Msg::CheckImages {
+                    localization_id: id,
+                    result: r.and_then(|x| x),
+                },
+            );
+        }
     }
 
     /// Answer a request once its record (request and reply) is on disk.
@@ -446,6 +497,7 @@ impl Hub {
                             "warnings": loc.warnings,
                             "timing_ms": loc.timing_ms,
                         });
+                        self.localized_event(&done);
                         self.done = Some(done);
                         v
                     }
@@ -455,6 +507,20 @@ impl Hub {
                 if let Some(slot) = slot {
                     self.answer(slot, v);
                 }
+            }
+            Msg::CheckImages {
+                localization_id,
+                result,
+            } => {
+                let v = match result {
+                    Ok(files) => {
+                        json!({"event": "check_images", "localization_id": localization_id, "files": files})
+                    }
+                    Err(e) => {
+                        json!({"event": "warning", "message": format!("the check pictures of {localization_id}: {e}")})
+                    }
+                };
+                self.emit(&v);
             }
             Msg::PatientChecked { target, result } => {
                 if let Err(e) = self.feed(Input::PatientChecked { target, result }) {
@@ -503,6 +569,9 @@ impl Hub {
             } => self.motion_refused(&target, kind, &message),
             MotionMsg::Force { force_n, at_s } => {
                 self.emit(&json!({"event": "force", "force_n": force_n, "controller_s": at_s}));
+            }
+            MotionMsg::Tcp { pose, at_s } => {
+                self.emit(&json!({"event": "tcp", "pose": pose, "controller_s": at_s}));
             }
             MotionMsg::Fault(why) => {
                 self.emit(&json!({"event": "fault", "reason": why}));
@@ -614,5 +683,18 @@ fn outcome_name(o: &Outcome) -> &'static str {
         Outcome::Aborted { .. } => "aborted",
         Outcome::NoContact { .. } => "no_contact",
         Outcome::Faulted(_) => "faulted",
+    }
+}
+
+/// What the check pictures are made from (a copy: the job outlives the
+/// localization it belongs to, which STOP may drop).
+struct CheckJob {
+    scene: pleura::scene::Scene,
+    colors: Vec<(String, pleura_camera::ColorImage)>,
+}
+
+impl CheckJob {
+    fn write(&self, dir: &std::path::Path) -> Result<Vec<String>, String> {
+        super::cell::write_check_images(&self.scene, &self.colors, dir)
     }
 }

@@ -20,6 +20,7 @@ mod notify;
 #[cfg_attr(not(feature = "onnx"), allow(dead_code))]
 mod pose;
 mod server;
+mod web;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -37,6 +38,10 @@ pub struct Args {
     /// address is printed on stdout).
     #[arg(long)]
     pub listen: Option<String>,
+    /// Serve the operator's page here instead of `[server] http_listen`
+    /// (port 0: any free port, printed on stdout; empty: no page).
+    #[arg(long)]
+    pub http_listen: Option<String>,
 }
 
 /// Session-task queue: requests and job results (a full queue makes the
@@ -61,6 +66,12 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         cfg.server
             .validate()
             .map_err(|e| Failure::config(anyhow::anyhow!("--listen: {e}")))?;
+    }
+    if let Some(l) = &args.http_listen {
+        cfg.server.http_listen.clone_from(l);
+        cfg.server
+            .validate()
+            .map_err(|e| Failure::config(anyhow::anyhow!("--http-listen: {e}")))?;
     }
     let opts = super::options(&cfg, None, None)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -111,6 +122,17 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     let local = listener
         .local_addr()
         .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+    let http =
+        match cfg
+            .server
+            .http_addr()
+            .map_err(|e| Failure::config(anyhow::anyhow!(e)))?
+        {
+            None => None,
+            Some(a) => Some(tokio::net::TcpListener::bind(a).await.map_err(|e| {
+                Failure::config(anyhow::anyhow!("cannot serve the page on {a}: {e}"))
+            })?),
+        };
     let (events, _) = broadcast::channel(EVENT_QUEUE);
     let (hub_tx, mut hub_rx) = mpsc::channel(HUB_QUEUE);
     let limits = SessionLimits {
@@ -156,6 +178,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     })
     .await
     .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+    let journal_captures = journal.captures.clone();
     let cell = Arc::new(cell::Cell {
         cfg: cfg.clone(),
         opts,
@@ -182,8 +205,30 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         stop: Arc::new(move || stop_flag.store(true, std::sync::atomic::Ordering::SeqCst)),
         clients: Arc::new(Semaphore::new(cfg.server.max_clients)),
     };
+    let page = match http {
+        None => None,
+        Some(l) => {
+            let at = l
+                .local_addr()
+                .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+            let info = serde_json::json!({
+                "contact_force_n": cfg.motion.approach.contact_force_n,
+                "max_contact_force_n": cfg.motion.envelope.max_contact_force_n,
+            });
+            let web = web::Web::new(
+                shared.clone(),
+                cfg.journal.write_captures.then(|| journal_captures.clone()),
+                info,
+            );
+            Some((at, tokio::spawn(web::serve(l, web))))
+        }
+    };
     let server = tokio::spawn(server::serve(listener, shared));
     println!("pleura daemon: listening on {local}");
+    if let Some((at, _)) = &page {
+        println!("pleura daemon: page on http://{at}/");
+        tracing::info!(%at, "the operator's page is served");
+    }
     tracing::info!(%local, "pleura daemon ready");
     notifier.send(&format!(
         "READY=1\nSTATUS={}",
@@ -250,6 +295,9 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     // Let the writers send the last events.
     tokio::time::sleep(Duration::from_millis(50)).await;
     server.abort();
+    if let Some((_, p)) = page {
+        p.abort();
+    }
     let (motion, journal) = hub.into_parts();
     cell.cameras.shutdown();
     journal.close(cell::now_s());

@@ -57,6 +57,11 @@ pub enum MotionMsg {
         force_n: f64,
         at_s: f64,
     },
+    /// Where the tool is while the arm works (10 Hz, any phase but idle).
+    Tcp {
+        pose: [f64; 6],
+        at_s: f64,
+    },
     /// The arm cannot be seen (reads failing) or is not ready.
     Fault(String),
     /// A command sent to the arm: every commanded pose is journaled.
@@ -429,14 +434,20 @@ fn run(
             Ok(s) => {
                 failures = 0;
                 let phase = l.exec.phase();
-                if matches!(phase, Phase::ContactSearch | Phase::Hold)
+                if !matches!(phase, Phase::Idle | Phase::Faulted)
                     && last_force.elapsed() >= Duration::from_millis(100)
                 {
                     last_force = Instant::now();
-                    l.emit(MotionMsg::Force {
-                        force_n: s.force_n(),
+                    l.emit(MotionMsg::Tcp {
+                        pose: s.tcp_pose,
                         at_s: s.timestamp_s,
                     });
+                    if matches!(phase, Phase::ContactSearch | Phase::Hold) {
+                        l.emit(MotionMsg::Force {
+                            force_n: s.force_n(),
+                            at_s: s.timestamp_s,
+                        });
+                    }
                 }
                 Observation::State(s)
             }

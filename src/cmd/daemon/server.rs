@@ -12,18 +12,18 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use pleura::config::ServerConfig;
-use pleura::protocol::{parse_line, Command};
+use pleura::protocol::{parse_line, Command, Line};
 use serde_json::{json, Value};
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{broadcast, mpsc, oneshot, Semaphore};
+use tokio::sync::{broadcast, mpsc, oneshot, OwnedSemaphorePermit, Semaphore};
 
 use super::hub::{error, Msg};
 
 /// Lines waiting for a client's socket (replies and events together).
 const CLIENT_QUEUE: usize = 256;
 /// Requests one client may have awaiting their replies.
-const IN_FLIGHT: usize = 8;
+pub const IN_FLIGHT: usize = 8;
 
 /// What every connection shares.
 #[derive(Clone)]
@@ -64,14 +64,14 @@ pub async fn serve(listener: TcpListener, shared: Shared) {
 }
 
 /// A token bucket of `rate` per second, `rate` deep.
-struct Bucket {
+pub struct Bucket {
     rate: f64,
     tokens: f64,
     at: Instant,
 }
 
 impl Bucket {
-    fn new(rate: f64) -> Self {
+    pub fn new(rate: f64) -> Self {
         Self {
             rate,
             tokens: rate,
@@ -79,7 +79,7 @@ impl Bucket {
         }
     }
 
-    fn take(&mut self) -> bool {
+    pub fn take(&mut self) -> bool {
         let now = Instant::now();
         self.tokens =
             (self.tokens + now.duration_since(self.at).as_secs_f64() * self.rate).min(self.rate);
@@ -93,7 +93,7 @@ impl Bucket {
     }
 }
 
-fn with_id(mut v: Value, id: Option<&Value>) -> Value {
+pub fn with_id(mut v: Value, id: Option<&Value>) -> Value {
     if let Some(id) = id {
         v["id"] = id.clone();
     }
@@ -238,32 +238,60 @@ async fn handle_line(
         Err((e, id)) => return Some(with_id(error(e.kind, &e.message), id.as_ref())),
     };
     let id = line.id.clone();
+    match submit(line, shared, &mut || bucket.take(), inflight, IN_FLIGHT).await {
+        Submitted::Now(v) => Some(with_id(v, id.as_ref())),
+        Submitted::Later(rx, permit) => {
+            let out = out.clone();
+            tokio::spawn(async move {
+                let v = rx
+                    .await
+                    .unwrap_or_else(|_| error("unavailable", "the session has ended"));
+                let _ = out.send(with_id(v, id.as_ref()).to_string()).await;
+                drop(permit);
+            });
+            None
+        }
+    }
+}
+
+/// What became of a request.
+pub enum Submitted {
+    /// Answered at once (a refusal before the session saw it).
+    Now(Value),
+    /// Queued for the session: its reply comes on the channel; the permit
+    /// (none for STOP) counts it among the requests awaiting replies.
+    Later(oneshot::Receiver<Value>, Option<OwnedSemaphorePermit>),
+}
+
+/// Pass one parsed request to the session, as every front end does (the
+/// TCP protocol, the page): STOP first to the motion thread, then the
+/// token, the rate (`rate_ok` takes from the caller's bucket) and the
+/// in-flight limits for everything else.
+pub async fn submit(
+    line: Line,
+    shared: &Shared,
+    rate_ok: &mut (dyn FnMut() -> bool + Send),
+    inflight: &Arc<Semaphore>,
+    inflight_max: usize,
+) -> Submitted {
     let is_stop = line.command == (Command::Stop {});
     if is_stop {
         // Before anything else: the arm stops at its next cycle.
         (shared.stop)();
     } else {
-        if !shared.cfg.token.is_empty()
-            && !line
-                .token
-                .as_deref()
-                .is_some_and(|t| same(t, &shared.cfg.token))
-        {
-            return Some(with_id(
-                error("unauthorized", "this request needs the configured token"),
-                id.as_ref(),
+        if !token_ok(&shared.cfg, line.token.as_deref()) {
+            return Submitted::Now(error(
+                "unauthorized",
+                "this request needs the configured token",
             ));
         }
-        if !bucket.take() {
-            return Some(with_id(
-                error(
-                    "rate_limited",
-                    &format!(
-                        "at most {} requests per second",
-                        shared.cfg.max_requests_per_s
-                    ),
+        if !rate_ok() {
+            return Submitted::Now(error(
+                "rate_limited",
+                &format!(
+                    "at most {} requests per second",
+                    shared.cfg.max_requests_per_s
                 ),
-                id.as_ref(),
             ));
         }
     }
@@ -273,12 +301,9 @@ async fn handle_line(
         match inflight.clone().try_acquire_owned() {
             Ok(p) => Some(p),
             Err(_) => {
-                return Some(with_id(
-                    error(
-                        "too_many_requests",
-                        &format!("at most {IN_FLIGHT} requests may await their replies"),
-                    ),
-                    id.as_ref(),
+                return Submitted::Now(error(
+                    "too_many_requests",
+                    &format!("at most {inflight_max} requests may await their replies"),
                 ))
             }
         }
@@ -295,22 +320,16 @@ async fn handle_line(
         shared.hub.send(msg).await.map_err(|_| ())
     };
     if queued.is_err() {
-        return Some(with_id(
-            if is_stop {
-                json!({"ok": true, "note": "the arm was stopped; the session is busy"})
-            } else {
-                error("unavailable", "the session has ended")
-            },
-            id.as_ref(),
-        ));
+        return Submitted::Now(if is_stop {
+            json!({"ok": true, "note": "the arm was stopped; the session is busy"})
+        } else {
+            error("unavailable", "the session has ended")
+        });
     }
-    let out = out.clone();
-    tokio::spawn(async move {
-        let v = rx
-            .await
-            .unwrap_or_else(|_| error("unavailable", "the session has ended"));
-        let _ = out.send(with_id(v, id.as_ref()).to_string()).await;
-        drop(permit);
-    });
-    None
+    Submitted::Later(rx, permit)
+}
+
+/// Whether a request's token is the configured one (any, when none is set).
+pub fn token_ok(cfg: &ServerConfig, token: Option<&str>) -> bool {
+    cfg.token.is_empty() || token.is_some_and(|t| same(t, &cfg.token))
 }
