@@ -70,6 +70,40 @@ pub fn line(img: &mut ColorImage, a: [f64; 2], b: [f64; 2], c: [u8; 3]) {
     }
 }
 
+/// A label in the public-domain 8×8 font at `scale` (pixels per font
+/// pixel), its top-left corner at `(x, y)`, on a black outline so that it
+/// reads on skin and on sheets alike. Characters the font lacks are blank.
+pub fn label(img: &mut ColorImage, x: f64, y: f64, text: &str, scale: i64, c: [u8; 3]) {
+    use font8x8::legacy::BASIC_LEGACY;
+    if !drawable(x, y, 0.0) {
+        return;
+    }
+    let (x0, y0) = (x.round() as i64, y.round() as i64);
+    let s = scale.clamp(1, 8);
+    let mut ink = Vec::new();
+    for (k, ch) in text.chars().take(200).enumerate() {
+        let Some(rows) = BASIC_LEGACY.get(ch as usize) else {
+            continue;
+        };
+        for (r, bits) in rows.iter().enumerate() {
+            for b in 0..8 {
+                if bits & (1 << b) != 0 {
+                    ink.push((x0 + (k as i64 * 8 + b) * s, y0 + r as i64 * s));
+                }
+            }
+        }
+    }
+    for (colour, grow) in [([0u8, 0, 0], 1), (c, 0)] {
+        for &(px, py) in &ink {
+            for dy in -grow..s + grow {
+                for dx in -grow..s + grow {
+                    img.put(px + dx, py + dy, colour);
+                }
+            }
+        }
+    }
+}
+
 /// Blend a registered depth map (metres on the colour grid, 0 = none) over
 /// the colour image: near is red, far is blue, no depth is darkened. An
 /// operator sees at once whether depth and colour line up.
@@ -120,4 +154,50 @@ pub fn depth_on_color(view: &crate::scene::SceneView, color: &ColorImage) -> Opt
     let mut img = color.clone();
     depth_tint(&mut img, &reg);
     Some(img)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grey(w: u32, h: u32) -> ColorImage {
+        ColorImage {
+            width: w,
+            height: h,
+            rgb: vec![128; (w * h * 3) as usize],
+        }
+    }
+
+    #[test]
+    fn a_label_is_its_glyphs_in_colour_on_a_black_outline_within_its_box() {
+        let mut img = grey(64, 32);
+        label(&mut img, 4.0, 4.0, "T1", 1, OK);
+        let px = |x: usize, y: usize| {
+            let i = (y * 64 + x) * 3;
+            [img.rgb[i], img.rgb[i + 1], img.rgb[i + 2]]
+        };
+        let (mut ink, mut outline) = (0, 0);
+        for y in 0..32 {
+            for x in 0..64 {
+                match px(x, y) {
+                    c if c == OK => {
+                        ink += 1;
+                        // Inside the two 8×8 cells from (4, 4).
+                        assert!((4..20).contains(&x) && (4..12).contains(&y), "({x}, {y})");
+                    }
+                    [0, 0, 0] => outline += 1,
+                    _ => {}
+                }
+            }
+        }
+        // The font's 'T' (rows 3F 2D 0C 0C 0C 0C 1E) has 22 pixels, its
+        // '1' (0C 0E 0C 0C 0C 0C 3F) 19.
+        assert_eq!(ink, 41);
+        assert!(outline > ink, "{outline}");
+        // Off the image or absurdly far: nothing drawn, nothing wraps.
+        let mut img = grey(16, 16);
+        label(&mut img, 1e9, 3.0, "T4L: refused", 2, BAD);
+        label(&mut img, 14.0, 14.0, "T4L", 1, BAD);
+        assert!(img.rgb.chunks(3).filter(|c| *c == BAD).count() <= 4);
+    }
 }

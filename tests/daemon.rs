@@ -1073,9 +1073,11 @@ fn a_journal_that_cannot_be_written_stops_the_arm_and_refuses_all_but_stop() {
         c.until(5.0, |e| e["event"] == "state" && e["state"] == "Localized");
     }
     assert!(failed, "the journal never filled");
-    // The failure is seen within the health monitor's second: a fault, the
-    // arm brought to rest.
-    c.until(5.0, is_fault);
+    // The failure is seen within the health monitor's second: a fault (seen
+    // already when the journal filled mid-move), the arm brought to rest.
+    if !c.log.iter().any(is_fault) {
+        c.until(5.0, is_fault);
+    }
     let t = Instant::now();
     loop {
         let s = c.ask(json!({"cmd": "status"}));
@@ -1097,7 +1099,13 @@ fn a_journal_that_cannot_be_written_stops_the_arm_and_refuses_all_but_stop() {
     }
     // STOP is always accepted.
     let r = c.ask(json!({"cmd": "stop"}));
-    assert_ne!(r["error"]["kind"], "journal_unavailable", "{r}");
+    assert_eq!(r["ok"], true, "{r}");
+    assert!(
+        r["note"]
+            .as_str()
+            .is_some_and(|n| n.contains("not recorded")),
+        "{r}"
+    );
 }
 
 /// The daemon's cameras as RealSense playback devices through the real
@@ -1130,7 +1138,7 @@ mod playback {
         std::fs::create_dir_all(&dir).expect("dir");
         let fixture = pleura_camera::read_capture(&recordings::torso()).expect("fixture");
         let mut text = format!(
-            "[server]\nlisten = \"127.0.0.1:0\"\n[daemon]\nkeypoints = \"file\"\nmax_camera_skew_ms = 200.0\nrestart_backoff_s = 0.2\nrestart_backoff_max_s = 1.0\ncapture_timeout_s = 5.0\n[journal]\npath = {:?}\n[motion.approach]\nhold_s = 0.3\n",
+            "[server]\nlisten = \"127.0.0.1:0\"\nhttp_listen = \"127.0.0.1:0\"\n[daemon]\nkeypoints = \"file\"\nmax_camera_skew_ms = 200.0\nrestart_backoff_s = 0.2\nrestart_backoff_max_s = 1.0\ncapture_timeout_s = 5.0\n[journal]\npath = {:?}\n[motion.approach]\nhold_s = 0.3\n",
             dir.join("journal.sqlite3").to_string_lossy()
         );
         for v in &fixture.views {
@@ -1384,4 +1392,120 @@ fn the_operators_page_localizes_moves_and_stops_in_a_real_browser() {
         &watch.log[from..]
     );
     shot("04-stopped");
+}
+
+/// The page's HTTP rules: with a token configured every request but STOP
+/// and the page's own assets needs it (as over TCP), at most
+/// `max_pages` event streams at once, capture files only by plain names.
+#[test]
+fn the_pages_routes_keep_the_protocols_rules() {
+    let token = "0123456789abcdef0123";
+    let d = Daemon::start(
+        "page-rules",
+        &[("server", &format!("token = \"{token}\"\nmax_pages = 2"))],
+    );
+    let port: u16 = d
+        .page
+        .trim_end_matches('/')
+        .rsplit(':')
+        .next()
+        .and_then(|p| p.parse().ok())
+        .expect("the page's port");
+    let http = |method: &str, path: &str, body: &str| {
+        webdriver::exchange(port, method, path, body).expect("an HTTP exchange")
+    };
+    let json = |s: &str| serde_json::from_str::<Value>(s).unwrap_or_else(|e| panic!("{s}: {e}"));
+    // The page itself and /api/info need no token (they hold no data).
+    let (code, page) = http("GET", "/", "");
+    assert_eq!(code, 200);
+    assert!(page.contains("id=\"stop\""), "{page:.200}");
+    assert_eq!(
+        json(&http("GET", "/api/info", "").1)["token_required"],
+        true
+    );
+    // A command without the token, with a wrong one, with the right one.
+    let r = json(&http("POST", "/api/command", r#"{"cmd": "status"}"#).1);
+    assert_eq!(r["error"]["kind"], "unauthorized", "{r}");
+    let r = json(
+        &http(
+            "POST",
+            "/api/command",
+            r#"{"cmd": "status", "token": "0123456789abcdef0124"}"#,
+        )
+        .1,
+    );
+    assert_eq!(r["error"]["kind"], "unauthorized", "{r}");
+    let r = json(
+        &http(
+            "POST",
+            "/api/command",
+            &format!(r#"{{"cmd": "status", "token": "{token}", "id": 7}}"#),
+        )
+        .1,
+    );
+    assert_eq!(
+        (r["ok"].clone(), r["id"].clone()),
+        (json!(true), json!(7)),
+        "{r}"
+    );
+    // The protocol's parser: unknown fields and commands are errors.
+    let r = json(
+        &http(
+            "POST",
+            "/api/command",
+            &format!(r#"{{"cmd": "status", "token": "{token}", "x": 1}}"#),
+        )
+        .1,
+    );
+    assert_eq!(r["error"]["kind"], "bad_request", "{r}");
+    let r = json(&http("POST", "/api/command", "not json").1);
+    assert_eq!(r["error"]["kind"], "bad_request", "{r}");
+    // STOP needs no token.
+    let r = json(&http("POST", "/api/stop", "").1);
+    assert_eq!(r["ok"], true, "{r}");
+    // Events: the token, then at most two streams.
+    assert_eq!(http("GET", "/api/events", "").0, 401);
+    let open = |n: usize| {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
+        s.set_read_timeout(Some(Duration::from_secs(10)))
+            .expect("timeout");
+        write!(
+            s,
+            "GET /api/events?token={token} HTTP/1.1\r\nHost: x\r\n\r\n"
+        )
+        .expect("send");
+        let mut r = BufReader::new(s);
+        let mut head = String::new();
+        r.read_line(&mut head).expect("status line");
+        assert!(head.contains(" 200 "), "stream {n}: {head}");
+        // Its first event is the status snapshot.
+        let mut l = String::new();
+        while !l.starts_with("data:") {
+            l.clear();
+            r.read_line(&mut l).expect("a line");
+        }
+        assert_eq!(
+            json(l.trim_start_matches("data:").trim())["event"],
+            "status",
+            "{l}"
+        );
+        r
+    };
+    let streams = [open(1), open(2)];
+    let (code, body) = http("GET", &format!("/api/events?token={token}"), "");
+    assert_eq!(code, 503, "{body}");
+    assert_eq!(json(&body)["error"]["kind"], "too_many_clients");
+    drop(streams);
+    // Capture files: the token, and nothing outside the capture folders.
+    assert_eq!(http("GET", "/captures/L1-1/capture.json", "").0, 401);
+    for bad in [
+        "/captures/../cell.toml",
+        "/captures/L1/..%2F..%2Fcell.png",
+        "/captures/.x/a.png",
+        "/captures/L1/a.toml",
+        "/captures/L1/missing.png",
+    ] {
+        let (code, _) = http("GET", &format!("{bad}?token={token}"), "");
+        assert_eq!(code, 404, "{bad}");
+    }
 }

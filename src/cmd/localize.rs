@@ -241,11 +241,17 @@ fn write_overlays(
                 overlay::cross(&mut img, px[0], px[1], 7.0, c);
             }
         }
-        for t in loc.targets.values() {
+        for (tname, t) in &loc.targets {
             if let Some(px) = t.pixels.get(name) {
                 let c = if t.usable { overlay::OK } else { overlay::BAD };
                 overlay::disc(&mut img, px[0], px[1], 5.0, c);
                 overlay::ring(&mut img, px[0], px[1], 10.0, c);
+                // Its name, and for a refused one why (as the page draws it).
+                let text = match t.refusals.first() {
+                    Some(r) if !t.usable => format!("{tname}: {}", r.kind()),
+                    _ => tname.clone(),
+                };
+                overlay::label(&mut img, px[0] + 13.0, px[1] - 16.0, &text, 1, c);
             }
         }
         let path = dir.join(format!("{name}_overlay.png"));

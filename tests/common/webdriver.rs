@@ -64,9 +64,17 @@ fn free_port() -> u16 {
 
 /// One `WebDriver` request; the reply's JSON.
 fn request(port: u16, method: &str, path: &str, body: Option<&Value>) -> std::io::Result<Value> {
+    let body = body.map(Value::to_string).unwrap_or_default();
+    let (_, text) = exchange(port, method, path, &body)?;
+    serde_json::from_str(&text)
+        .map_err(|e| std::io::Error::other(format!("{method} {path}: {e}: {text:.200}")))
+}
+
+/// One HTTP/1.1 exchange with a server on loopback: the status and the
+/// body (as long as the head says; chunked or unsized: to the end).
+pub fn exchange(port: u16, method: &str, path: &str, body: &str) -> std::io::Result<(u16, String)> {
     let mut s = TcpStream::connect(("127.0.0.1", port))?;
     s.set_read_timeout(Some(Duration::from_secs(60)))?;
-    let body = body.map(Value::to_string).unwrap_or_default();
     write!(
         s,
         "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
@@ -87,6 +95,11 @@ fn request(port: u16, method: &str, path: &str, body: Option<&Value>) -> std::io
         }
     };
     let head = String::from_utf8_lossy(&raw[..head_end]).to_ascii_lowercase();
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse::<u16>().ok())
+        .unwrap_or(0);
     let length = head
         .lines()
         .find_map(|l| l.strip_prefix("content-length:"))
@@ -107,8 +120,7 @@ fn request(port: u16, method: &str, path: &str, body: Option<&Value>) -> std::io
         raw.extend_from_slice(&rest);
         dechunk(&String::from_utf8_lossy(&raw[head_end..]))
     };
-    serde_json::from_str(&body)
-        .map_err(|e| std::io::Error::other(format!("{method} {path}: {e}: {body:.200}")))
+    Ok((status, body))
 }
 
 fn dechunk(mut s: &str) -> String {

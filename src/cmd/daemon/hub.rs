@@ -402,6 +402,14 @@ impl Hub {
                     let v = self.status();
                     self.answer(slot, v);
                 }
+                _ if stop && self.journal.failed().is_some() => {
+                    // The arm was stopped (the server set the flag first and
+                    // the session has just been told): say so, not that the
+                    // record failed, which it would.
+                    let mut v = self.status();
+                    v["note"] = json!("the journal cannot be written: this STOP is not recorded");
+                    let _ = slot.0.send(v);
+                }
                 _ => {
                     let v = self.status();
                     self.answer(slot, v);
