@@ -1340,6 +1340,14 @@ fn the_operators_page_localizes_moves_and_stops_in_a_real_browser() {
         green.as_u64().unwrap_or(0) > 20,
         "target marks drawn: {green}"
     );
+    // The journal panel links this localization's frames.
+    b.wait(
+        10.0,
+        &format!(
+            "return [...document.querySelectorAll('#sessions a')].some(a => a.href.includes('/captures/{id}/capture.json'))"
+        ),
+        "return document.getElementById('sessions').innerHTML",
+    );
     shot("02-localized");
 
     // A refusal from the daemon, shown where the operator looks.
@@ -1349,6 +1357,18 @@ fn the_operators_page_localizes_moves_and_stops_in_a_real_browser() {
         &format!(
             "return {}.includes('resume refused') && {}.includes('invalid_state')",
             text("message"),
+            text("message")
+        ),
+        explain,
+    );
+
+    // A refused move shows the daemon's reason (a localization that is not
+    // the current one, sent through the page's own request path).
+    b.eval("post({cmd: 'move', target: 'T1', localization_id: 'L0-0'}); return true");
+    b.wait(
+        10.0,
+        &format!(
+            "return {}.includes('move refused — unknown_localization')",
             text("message")
         ),
         explain,
@@ -1370,6 +1390,16 @@ fn the_operators_page_localizes_moves_and_stops_in_a_real_browser() {
         20.0,
         "return Number(document.getElementById('force-plot').dataset.samples) >= 3",
         "return document.getElementById('force-plot').dataset.samples",
+    );
+    // The patient check's outcome in T1's row (the replayed patient lies still).
+    let check = b.eval(
+        "return document.querySelector('#targets tr[data-target=\"T1\"]').children[4].textContent",
+    );
+    assert!(
+        check
+            .as_str()
+            .is_some_and(|t| t.starts_with("ok, ") && t.contains("mm")),
+        "{check}"
     );
     shot("03-in-contact");
 
@@ -1496,6 +1526,11 @@ fn the_pages_routes_keep_the_protocols_rules() {
     assert_eq!(code, 503, "{body}");
     assert_eq!(json(&body)["error"]["kind"], "too_many_clients");
     drop(streams);
+    // The journal's sessions: the token, then this daemon's session.
+    assert_eq!(http("GET", "/api/journal", "").0, 401);
+    let j = json(&http("GET", &format!("/api/journal?token={token}"), "").1);
+    assert_eq!(j["ok"], true, "{j}");
+    assert_eq!(j["sessions"][0]["status"], "open", "{j}");
     // Capture files: the token, and nothing outside the capture folders.
     assert_eq!(http("GET", "/captures/L1-1/capture.json", "").0, 401);
     for bad in [

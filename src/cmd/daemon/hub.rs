@@ -531,6 +531,13 @@ impl Hub {
                 self.emit(&v);
             }
             Msg::PatientChecked { target, result } => {
+                // The check's outcome for every client (the page's table).
+                let limit = self.cell.cfg.daemon.max_displacement_m;
+                self.emit(&match &result {
+                    Ok(d) => json!({"event": "patient_check", "target": target,
+                        "displacement_m": d, "max_displacement_m": limit, "moved": *d > limit}),
+                    Err(e) => json!({"event": "patient_check", "target": target, "error": e}),
+                });
                 if let Err(e) = self.feed(Input::PatientChecked { target, result }) {
                     self.done = None;
                     if let Some(slot) = self.pending.motion.take() {

@@ -375,6 +375,62 @@ fn session_row(c: &Connection, id: i64) -> rusqlite::Result<Option<Value>> {
     rows.next().transpose()
 }
 
+/// The last `sessions` sessions (newest first), each with its last
+/// localizations (id, time, capture folder, the targets placed and usable)
+/// and the files of each capture folder under `captures`: the operator's
+/// page's journal panel. Read-only: the writer is never waited for.
+pub fn recent(path: &Path, captures: &Path, sessions: usize) -> Result<Vec<Value>, String> {
+    let c = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let db = |e: rusqlite::Error| format!("{}: {e}", path.display());
+    let ids: Vec<i64> = c
+        .prepare("SELECT id FROM sessions ORDER BY id DESC LIMIT ?1")
+        .and_then(|mut q| {
+            q.query_map(params![sessions as i64], |r| r.get(0))?
+                .collect()
+        })
+        .map_err(db)?;
+    let mut out = Vec::new();
+    for id in ids {
+        let Some(mut s) = session_row(&c, id).map_err(db)? else {
+            continue;
+        };
+        let locs: Vec<(f64, String)> = c
+            .prepare(
+                "SELECT at_s, body FROM records WHERE session = ?1 AND kind = 'localization' ORDER BY id DESC LIMIT 20",
+            )
+            .and_then(|mut q| q.query_map(params![id], |r| Ok((r.get(0)?, r.get(1)?)))?.collect())
+            .map_err(db)?;
+        let locs: Vec<Value> = locs
+            .into_iter()
+            .filter_map(|(at_s, body)| {
+                let b: Value = serde_json::from_str(&body).ok()?;
+                let lid = b["localization_id"].as_str()?.to_owned();
+                let targets = b["targets"].as_object().map_or(0, serde_json::Map::len);
+                let usable = b["targets"]
+                    .as_object()
+                    .map_or(0, |t| t.values().filter(|t| t["usable"] == true).count());
+                let mut files: Vec<String> = std::fs::read_dir(captures.join(&lid))
+                    .map(|d| {
+                        d.filter_map(Result::ok)
+                            .filter_map(|e| e.file_name().into_string().ok())
+                            .take(64)
+                            .collect()
+                    })
+                    .unwrap_or_default();
+                files.sort();
+                Some(serde_json::json!({
+                    "localization_id": lid, "at_s": at_s, "targets": targets,
+                    "usable": usable, "files": files,
+                }))
+            })
+            .collect();
+        s["localizations"] = Value::Array(locs);
+        out.push(s);
+    }
+    Ok(out)
+}
+
 pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, crate::cmd::Failure> {
     use crate::cmd::Failure;
     let path = args

@@ -217,6 +217,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
             });
             let web = web::Web::new(
                 shared.clone(),
+                std::path::PathBuf::from(&cfg.journal.path),
                 cfg.journal.write_captures.then(|| journal_captures.clone()),
                 info,
             );

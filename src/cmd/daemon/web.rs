@@ -56,6 +56,8 @@ pub struct Web {
     latest: Arc<Mutex<Latest>>,
     /// Contact force limits, for the plot.
     info: Value,
+    /// The journal's database, for its recent sessions.
+    journal: PathBuf,
 }
 
 #[derive(Default)]
@@ -65,7 +67,12 @@ struct Latest {
 }
 
 impl Web {
-    pub fn new(shared: Shared, captures: Option<PathBuf>, info: Value) -> Arc<Self> {
+    pub fn new(
+        shared: Shared,
+        journal: PathBuf,
+        captures: Option<PathBuf>,
+        info: Value,
+    ) -> Arc<Self> {
         let latest = Arc::new(Mutex::new(Latest::default()));
         // Keep the latest localization (one subscriber, ends with the bus).
         let mut rx = shared.events.subscribe();
@@ -87,6 +94,7 @@ impl Web {
             captures,
             latest,
             info,
+            journal,
         })
     }
 }
@@ -128,6 +136,7 @@ pub fn router(web: Arc<Web>) -> Router {
         .route("/api/events", get(events))
         .route("/api/command", post(command))
         .route("/api/stop", post(stop))
+        .route("/api/journal", get(journal))
         .route("/captures/{id}/{file}", get(capture_file))
         .layer(DefaultBodyLimit::max(max_body))
         .with_state(web)
@@ -297,6 +306,20 @@ async fn events(State(w): State<Arc<Web>>, Query(q): Query<TokenQuery>) -> Respo
     Sse::new(stream)
         .keep_alive(KeepAlive::default())
         .into_response()
+}
+
+/// `GET /api/journal`: the recent sessions and their localizations, with
+/// the files of each capture folder (read on the blocking pool, read-only).
+async fn journal(State(w): State<Arc<Web>>, Query(q): Query<TokenQuery>) -> Response {
+    if !token_ok(&w.shared.cfg, q.token.as_deref()) {
+        return unauthorized();
+    }
+    let (db, captures) = (w.journal.clone(), w.captures.clone().unwrap_or_default());
+    match tokio::task::spawn_blocking(move || super::journal::recent(&db, &captures, 10)).await {
+        Ok(Ok(sessions)) => Json(json!({"ok": true, "sessions": sessions})).into_response(),
+        Ok(Err(e)) => Json(error("journal_unavailable", &e)).into_response(),
+        Err(e) => Json(error("journal_unavailable", &e.to_string())).into_response(),
+    }
 }
 
 /// A name the capture routes accept: letters, digits, `-`, `_`, `.`, not

@@ -302,14 +302,18 @@ function handle(v) {
     case "localized":
       showLocalization(v);
       log("localized " + v.localization_id);
+      loadJournal();
       break;
     case "check_images":
       showCheckImages(v);
       break;
     case "notice":
       if (v.notice === "refused") say("refused — " + v.kind + ": " + v.message, "refused");
-      if (v.notice === "target_done" || v.notice === "target_skipped") patientCheck(v.target, v.outcome || v.why || "");
       log("notice " + v.notice + (v.target ? " " + v.target : "") + (v.message ? ": " + v.message : ""));
+      break;
+    case "patient_check":
+      patientCheck(v.target, v.error ? "not verified: " + v.error
+        : (v.moved ? "MOVED " : "ok, ") + (v.displacement_m * 1000).toFixed(1) + " mm (limit " + (v.max_displacement_m * 1000).toFixed(0) + " mm)");
       break;
     case "fault":
       say("FAULT: " + v.reason, "refused");
@@ -326,6 +330,46 @@ function handle(v) {
       break;
     default:
       log(v.event + " " + JSON.stringify(v));
+  }
+}
+
+// The journal's recent sessions, each localization with links to its
+// frames and pictures (served from the journal's capture folders).
+async function loadJournal() {
+  let r;
+  try {
+    r = await (await fetch("/api/journal" + tokenQuery())).json();
+  } catch (e) {
+    log("journal: " + e);
+    return;
+  }
+  const ol = $("sessions");
+  ol.textContent = "";
+  if (!r.ok) {
+    ol.textContent = "the journal cannot be read: " + ((r.error || {}).message || "");
+    return;
+  }
+  for (const s of r.sessions) {
+    const li = document.createElement("li");
+    li.dataset.session = s.session;
+    const when = new Date(s.started_at * 1000).toLocaleString();
+    li.textContent = `session ${s.session} — ${when} — ${s.status}, ${s.records} records`;
+    const inner = document.createElement("ul");
+    for (const l of s.localizations || []) {
+      const item = document.createElement("li");
+      item.append(`${l.localization_id}: ${l.usable}/${l.targets} targets usable — `);
+      for (const f of l.files || []) {
+        if (!/\.(png|jpg|jpeg|json)$/.test(f)) continue;
+        const a = document.createElement("a");
+        a.href = "/captures/" + encodeURIComponent(l.localization_id) + "/" + encodeURIComponent(f) + tokenQuery();
+        a.textContent = f;
+        a.target = "_blank";
+        item.append(a, " ");
+      }
+      inner.append(item);
+    }
+    li.append(inner);
+    ol.append(li);
   }
 }
 
@@ -378,8 +422,10 @@ async function start() {
   } catch (e) {
     log("no /api/info: " + e);
   }
+  $("journal-refresh").addEventListener("click", loadJournal);
   drawForce();
   connect();
+  loadJournal();
   setInterval(tick, 1000);
 }
 
