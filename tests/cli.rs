@@ -345,6 +345,9 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
     ] {
         let img = image::open(e.join(png)).expect("png decodes");
         assert!(img.width() > 100 && img.height() > 100);
+        // The same figure as SVG, its text as text.
+        let svg = std::fs::read_to_string(e.join(png).with_extension("svg")).expect("svg");
+        assert!(svg.starts_with("<svg") && svg.contains("<text"), "{png}");
     }
     // Fit writes a ratios file that localize reads.
     let r = d.join("ratios.json");

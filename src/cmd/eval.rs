@@ -128,7 +128,8 @@ pub fn print_report(r: &EvalReport, skipped: usize) {
     }
 }
 
-fn write_png(path: &Path, c: &plot::Canvas) -> Result<(), Failure> {
+/// A figure as `<path>` (PNG) and beside it as SVG.
+fn write_png(path: &Path, c: &plot::Figure) -> Result<(), Failure> {
     let img = pleura_camera::ColorImage {
         width: c.width,
         height: c.height,
@@ -136,7 +137,10 @@ fn write_png(path: &Path, c: &plot::Canvas) -> Result<(), Failure> {
     };
     let bytes = pleura_camera::replay::encode_png_rgb(&img).map_err(Failure::other)?;
     std::fs::write(path, bytes)
-        .map_err(|e| Failure::other(anyhow::anyhow!("writing {}: {e}", path.display())))
+        .map_err(|e| Failure::other(anyhow::anyhow!("writing {}: {e}", path.display())))?;
+    let svg = path.with_extension("svg");
+    std::fs::write(&svg, &c.svg)
+        .map_err(|e| Failure::other(anyhow::anyhow!("writing {}: {e}", svg.display())))
 }
 
 /// Write `eval.json` and the figures into `out`.

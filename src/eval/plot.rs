@@ -1,74 +1,70 @@
-//! Small raster charts for the evaluation report (the paper's figures):
-//! a success-rate heat map and box plots with the points over them. Text
-//! uses the public-domain 8×8 font of `font8x8`. Returns RGB buffers; the
-//! binary encodes them as PNG.
+//! The evaluation's figures (the paper's): a success-rate heat map and box
+//! plots with the points over them, drawn with `plotters` into memory —
+//! an RGB raster for PNG and an SVG document from the same drawing code —
+//! with real text (`DejaVu` Sans, embedded: no system fonts). Pure: the
+//! binary writes the files.
 
-use font8x8::legacy::BASIC_LEGACY;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::{register_font, FontStyle};
 
-/// An RGB image.
-pub struct Canvas {
+/// A figure: its raster (RGB, row-major) and the same drawing as SVG.
+pub struct Figure {
     pub width: u32,
     pub height: u32,
     pub rgb: Vec<u8>,
+    pub svg: String,
 }
 
 type Rgb = [u8; 3];
-const INK: Rgb = [30, 30, 30];
-const GRID: Rgb = [215, 215, 215];
+const INK: RGBColor = RGBColor(30, 30, 30);
+const GRID: RGBColor = RGBColor(215, 215, 215);
+const FONT: &str = "sans-serif";
 
-impl Canvas {
-    #[must_use]
-    pub fn new(width: u32, height: u32) -> Self {
-        Self {
-            width,
-            height,
-            rgb: vec![255; (width * height * 3) as usize],
+/// The embedded font, registered once for every figure.
+fn fonts() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // The bytes are DejaVu's own TTF files: they parse.
+        let _ = register_font(FONT, FontStyle::Normal, dejavu::sans::regular());
+        let _ = register_font(FONT, FontStyle::Bold, dejavu::sans::bold());
+    });
+}
+
+type Drawn = Result<(), String>;
+
+/// Draw `f` on a raster and on an SVG of the same size.
+fn figure(
+    width: u32,
+    height: u32,
+    f: &dyn Fn(&DrawingArea<BitMapBackend<'_>, Shift>) -> Drawn,
+    g: &dyn Fn(&DrawingArea<SVGBackend<'_>, Shift>) -> Drawn,
+) -> Figure {
+    fonts();
+    let mut rgb = vec![255u8; (width * height * 3) as usize];
+    let mut svg = String::new();
+    {
+        let area = BitMapBackend::with_buffer(&mut rgb, (width, height)).into_drawing_area();
+        let _ = area.fill(&WHITE);
+        if let Err(e) = f(&area).and_then(|()| area.present().map_err(|e| e.to_string())) {
+            let _ = area.draw(&Text::new(
+                format!("figure failed: {e}"),
+                (10, 10),
+                (FONT, 14),
+            ));
         }
     }
-
-    pub fn put(&mut self, x: i64, y: i64, c: Rgb) {
-        if x >= 0 && y >= 0 && x < i64::from(self.width) && y < i64::from(self.height) {
-            let i = ((y as u32 * self.width + x as u32) * 3) as usize;
-            self.rgb[i..i + 3].copy_from_slice(&c);
-        }
+    {
+        let area = SVGBackend::with_string(&mut svg, (width, height)).into_drawing_area();
+        let _ = area.fill(&WHITE);
+        let _ = g(&area).and_then(|()| area.present().map_err(|e| e.to_string()));
     }
-
-    pub fn rect(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, c: Rgb) {
-        for y in y0.min(y1)..=y0.max(y1) {
-            for x in x0.min(x1)..=x0.max(x1) {
-                self.put(x, y, c);
-            }
-        }
-    }
-
-    pub fn hline(&mut self, x0: i64, x1: i64, y: i64, c: Rgb) {
-        self.rect(x0, y, x1, y, c);
-    }
-
-    pub fn vline(&mut self, x: i64, y0: i64, y1: i64, c: Rgb) {
-        self.rect(x, y0, x, y1, c);
-    }
-
-    /// Text at (x, y) (top-left), `scale` pixels per font pixel.
-    pub fn text(&mut self, x: i64, y: i64, s: &str, scale: i64, c: Rgb) {
-        for (k, ch) in s.chars().enumerate() {
-            let g = BASIC_LEGACY[(ch as usize).min(127)];
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..8 {
-                    if bits & (1 << col) != 0 {
-                        let px = x + (k as i64 * 8 + col) * scale;
-                        let py = y + row as i64 * scale;
-                        self.rect(px, py, px + scale - 1, py + scale - 1, c);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Width of `s` in pixels at `scale`.
-    #[must_use]
-    pub fn text_width(s: &str, scale: i64) -> i64 {
-        s.chars().count() as i64 * 8 * scale
+    Figure {
+        width,
+        height,
+        rgb,
+        svg,
     }
 }
 
@@ -79,50 +75,99 @@ fn ramp(v: f64) -> Rgb {
     [lerp(247.0, 8.0), lerp(251.0, 48.0), lerp(255.0, 107.0)]
 }
 
+fn rgb(c: Rgb) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+fn err<E: std::fmt::Display>(e: E) -> String {
+    e.to_string()
+}
+
 /// Success-rate heat map: one row per label, one column per threshold;
 /// each cell shows its percentage.
 #[must_use]
-pub fn heat_map(title: &str, rows: &[(String, Vec<f64>)], thresholds: &[f64]) -> Canvas {
-    let (cell_w, cell_h, left, top) = (62i64, 40i64, 130i64, 70i64);
-    let w = left + cell_w * thresholds.len() as i64 + 30;
-    let h = top + cell_h * rows.len() as i64 + 60;
-    let mut c = Canvas::new(w as u32, h as u32);
-    c.text(10, 12, title, 2, INK);
-    for (j, t) in thresholds.iter().enumerate() {
-        let s = format!("{t:.0}");
-        let x = left + j as i64 * cell_w + (cell_w - Canvas::text_width(&s, 2)) / 2;
-        c.text(x, top + cell_h * rows.len() as i64 + 10, &s, 2, INK);
+pub fn heat_map(title: &str, rows: &[(String, Vec<f64>)], thresholds: &[f64]) -> Figure {
+    let (cell_w, cell_h) = (62u32, 40u32);
+    let w = 150 + cell_w * thresholds.len().max(1) as u32 + 30;
+    let h = 90 + cell_h * rows.len().max(1) as u32 + 70;
+    figure(w, h, &|a| draw_heat(a, title, rows, thresholds), &|a| {
+        draw_heat(a, title, rows, thresholds)
+    })
+}
+
+fn draw_heat<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    rows: &[(String, Vec<f64>)],
+    thresholds: &[f64],
+) -> Drawn {
+    let (nx, ny) = (thresholds.len().max(1), rows.len().max(1));
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, (FONT, 20))
+        .margin(12)
+        .x_label_area_size(46)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..nx as f64, 0.0..ny as f64)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_labels(0)
+        .y_labels(0)
+        .x_desc("error threshold (mm)")
+        .axis_desc_style((FONT, 15))
+        .draw()
+        .map_err(err)?;
+    // Row and column labels at the cells' centres (the mesh would put them
+    // on the cells' edges).
+    let label = |h, v| TextStyle::from((FONT, 15).into_font()).pos(Pos::new(h, v));
+    for (i, (name, _)) in rows.iter().enumerate() {
+        let (x, y) = chart.backend_coord(&(0.0, (ny - 1 - i) as f64 + 0.5));
+        area.draw(&Text::new(
+            name.clone(),
+            (x - 8, y),
+            label(HPos::Right, VPos::Center),
+        ))
+        .map_err(err)?;
     }
-    c.text(
-        left,
-        top + cell_h * rows.len() as i64 + 34,
-        "error threshold (mm)",
-        2,
-        INK,
-    );
-    for (i, (label, vals)) in rows.iter().enumerate() {
-        let y = top + i as i64 * cell_h;
-        c.text(10, y + (cell_h - 16) / 2, label, 2, INK);
-        for (j, v) in vals.iter().enumerate() {
-            let x = left + j as i64 * cell_w;
-            let col = if v.is_nan() { GRID } else { ramp(*v) };
-            c.rect(x + 1, y + 1, x + cell_w - 1, y + cell_h - 1, col);
+    for (j, t) in thresholds.iter().enumerate() {
+        let (x, y) = chart.backend_coord(&(j as f64 + 0.5, 0.0));
+        area.draw(&Text::new(
+            format!("{t:.0}"),
+            (x, y + 6),
+            label(HPos::Center, VPos::Top),
+        ))
+        .map_err(err)?;
+    }
+    for (i, (_, vals)) in rows.iter().enumerate() {
+        let y0 = (ny - 1 - i) as f64;
+        for (j, v) in vals.iter().enumerate().take(nx) {
+            let x0 = j as f64;
+            let fill = if v.is_nan() { GRID } else { rgb(ramp(*v)) };
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x0 + 0.02, y0 + 0.04), (x0 + 0.98, y0 + 0.96)],
+                    fill.filled(),
+                )))
+                .map_err(err)?;
             let s = if v.is_nan() {
                 "-".to_owned()
             } else {
                 format!("{:.0}", v * 100.0)
             };
-            let ink = if *v > 0.55 { [255, 255, 255] } else { INK };
-            c.text(
-                x + (cell_w - Canvas::text_width(&s, 2)) / 2,
-                y + (cell_h - 16) / 2,
-                &s,
-                2,
-                ink,
+            let ink = if *v > 0.55 { WHITE } else { INK };
+            let style = TextStyle::from((FONT, 16).into_font()).color(&ink).pos(
+                plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Center,
+                    plotters::style::text_anchor::VPos::Center,
+                ),
             );
+            chart
+                .draw_series(std::iter::once(Text::new(s, (x0 + 0.5, y0 + 0.5), style)))
+                .map_err(err)?;
         }
     }
-    c
+    Ok(())
 }
 
 /// Quartiles and 1.5-IQR whisker ends of sorted values.
@@ -152,12 +197,10 @@ fn box_stats(v: &[f64]) -> [f64; 5] {
 /// drawn as a dot beside its box. The axis ends above the highest whisker;
 /// values beyond it are drawn on the top line and counted ("+n").
 #[must_use]
-pub fn box_plot(title: &str, unit: &str, groups: &[(String, Vec<f64>)]) -> Canvas {
-    let (left, top, plot_h, slot) = (90i64, 70i64, 360i64, 110i64);
-    let w = (left + slot * groups.len().max(1) as i64 + 30).max(Canvas::text_width(title, 2) + 20);
-    let h = top + plot_h + 60;
-    let mut c = Canvas::new(w as u32, h as u32);
-    c.text(10, 12, title, 2, INK);
+pub fn box_plot(title: &str, unit: &str, groups: &[(String, Vec<f64>)]) -> Figure {
+    let w =
+        (110 + 110 * groups.len().max(1) as u32 + 30).max(12 * title.chars().count() as u32 + 40);
+    let h = 500;
     let sorted: Vec<Vec<f64>> = groups
         .iter()
         .map(|(_, v)| {
@@ -166,55 +209,114 @@ pub fn box_plot(title: &str, unit: &str, groups: &[(String, Vec<f64>)]) -> Canva
             v
         })
         .collect();
+    let names: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
+    figure(
+        w,
+        h,
+        &|a| draw_boxes(a, title, unit, &names, &sorted),
+        &|a| draw_boxes(a, title, unit, &names, &sorted),
+    )
+}
+
+fn draw_boxes<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    unit: &str,
+    names: &[String],
+    sorted: &[Vec<f64>],
+) -> Drawn {
     let max = sorted
         .iter()
         .filter(|v| !v.is_empty())
         .map(|v| box_stats(v)[4])
         .fold(0.0f64, f64::max);
     let top_v = nice_ceiling((max * 1.25).max(1e-9));
-    let y_of = |v: f64| top + plot_h - ((v.min(top_v) / top_v) * plot_h as f64).round() as i64;
-    for k in 0..=5 {
-        let v = top_v * f64::from(k) / 5.0;
-        let y = y_of(v);
-        c.hline(left, w - 20, y, GRID);
-        let s = format!("{v:.0}");
-        c.text(left - 10 - Canvas::text_width(&s, 1), y - 4, &s, 1, INK);
-    }
-    c.text(10, top - 20, unit, 1, INK);
-    for (i, ((label, _), v)) in groups.iter().zip(&sorted).enumerate() {
-        let x0 = left + i as i64 * slot + 20;
-        c.text(x0, top + plot_h + 12, label, 2, INK);
-        let n = format!("n={}", v.len());
-        c.text(x0, top + plot_h + 34, &n, 1, INK);
+    let n = names.len().max(1);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, (FONT, 20))
+        .margin(12)
+        .x_label_area_size(50)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..n as f64, 0.0..top_v)
+        .map_err(err)?;
+    let counts: Vec<String> = sorted
+        .iter()
+        .zip(names)
+        .map(|(v, name)| format!("{name} (n={})", v.len()))
+        .collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(GRID)
+        .x_labels(n * 2 + 1)
+        .x_label_formatter(&|x| {
+            // A label at each slot's middle only.
+            let j = x.floor() as usize;
+            if (x - j as f64 - 0.5).abs() < 1e-6 {
+                counts.get(j).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc(unit)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .draw()
+        .map_err(err)?;
+    let y = |v: f64| v.min(top_v);
+    for (i, v) in sorted.iter().enumerate() {
         if v.is_empty() {
             continue;
         }
         let [lo, q1, q2, q3, hi] = box_stats(v);
-        let (bx0, bx1) = (x0, x0 + 44);
-        c.rect(bx0, y_of(q3), bx1, y_of(q1), [198, 219, 239]);
-        for y in [y_of(q3), y_of(q1)] {
-            c.hline(bx0, bx1, y, INK);
-        }
-        c.vline(bx0, y_of(q3), y_of(q1), INK);
-        c.vline(bx1, y_of(q3), y_of(q1), INK);
-        c.rect(bx0, y_of(q2) - 1, bx1, y_of(q2) + 1, [200, 40, 40]);
-        let mid = (bx0 + bx1) / 2;
-        c.vline(mid, y_of(hi), y_of(q3), INK);
-        c.vline(mid, y_of(q1), y_of(lo), INK);
-        c.hline(mid - 10, mid + 10, y_of(hi), INK);
-        c.hline(mid - 10, mid + 10, y_of(lo), INK);
-        for (k, x) in v.iter().enumerate() {
-            let jitter = ((k * 7919) % 23) as i64;
-            let px = bx1 + 8 + jitter;
-            let py = y_of(*x);
-            c.rect(px - 1, py - 1, px + 1, py + 1, [60, 60, 160]);
-        }
+        let (x0, x1) = (i as f64 + 0.15, i as f64 + 0.5);
+        let mid = f64::midpoint(x0, x1);
+        chart
+            .draw_series([
+                Rectangle::new([(x0, y(q1)), (x1, y(q3))], RGBColor(198, 219, 239).filled()),
+                Rectangle::new([(x0, y(q1)), (x1, y(q3))], INK.stroke_width(1)),
+            ])
+            .map_err(err)?;
+        chart
+            .draw_series([
+                PathElement::new(
+                    vec![(x0, y(q2)), (x1, y(q2))],
+                    RGBColor(200, 40, 40).stroke_width(3),
+                ),
+                PathElement::new(vec![(mid, y(q3)), (mid, y(hi))], INK.stroke_width(1)),
+                PathElement::new(vec![(mid, y(q1)), (mid, y(lo))], INK.stroke_width(1)),
+                PathElement::new(
+                    vec![(mid - 0.08, y(hi)), (mid + 0.08, y(hi))],
+                    INK.stroke_width(1),
+                ),
+                PathElement::new(
+                    vec![(mid - 0.08, y(lo)), (mid + 0.08, y(lo))],
+                    INK.stroke_width(1),
+                ),
+            ])
+            .map_err(err)?;
+        chart
+            .draw_series(v.iter().enumerate().map(|(k, x)| {
+                let jitter = ((k * 7919) % 23) as f64 / 23.0 * 0.3;
+                Circle::new(
+                    (x1 + 0.05 + jitter, y(*x)),
+                    2,
+                    RGBColor(60, 60, 160).filled(),
+                )
+            }))
+            .map_err(err)?;
         let above = v.iter().filter(|x| **x > top_v).count();
         if above > 0 {
-            c.text(bx1 + 6, top - 12, &format!("+{above}"), 1, [200, 40, 40]);
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("+{above}"),
+                    (x1 + 0.05, top_v),
+                    (FONT, 13).into_font().color(&RGBColor(200, 40, 40)),
+                )))
+                .map_err(err)?;
         }
     }
-    c
+    Ok(())
 }
 
 /// 1, 2, 5 × 10^k at or above `v`.
@@ -232,16 +334,55 @@ fn nice_ceiling(v: f64) -> f64 {
 mod tests {
     use super::*;
 
+    fn count(f: &Figure, c: Rgb) -> usize {
+        f.rgb.chunks(3).filter(|p| *p == c).count()
+    }
+
     #[test]
-    fn heat_map_cells_follow_the_ramp() {
-        let c = heat_map("t", &[("T1".into(), vec![0.0, 1.0])], &[5.0, 10.0]);
-        let px = |x: u32, y: u32| {
-            let i = ((y * c.width + x) * 3) as usize;
-            [c.rgb[i], c.rgb[i + 1], c.rgb[i + 2]]
-        };
-        // Corners of the two cells (away from the text).
-        assert_eq!(px(130 + 3, 70 + 3), ramp(0.0));
-        assert_eq!(px(130 + 62 + 3, 70 + 3), ramp(1.0));
+    fn heat_map_cells_follow_the_ramp_and_its_text_is_text() {
+        let f = heat_map("success", &[("T1".into(), vec![0.0, 1.0])], &[5.0, 10.0]);
+        assert_eq!(f.rgb.len(), (f.width * f.height * 3) as usize);
+        // Each cell is a block of its ramp colour (a cell is over 40 × 30 px).
+        assert!(count(&f, ramp(0.0)) > 1000, "{}", count(&f, ramp(0.0)));
+        assert!(count(&f, ramp(1.0)) > 1000, "{}", count(&f, ramp(1.0)));
+        // The SVG holds the same drawing with real text.
+        for s in ["success", "T1", "100", "error threshold (mm)"] {
+            assert!(f.svg.contains(s), "{s} in the SVG");
+        }
+        assert!(f.svg.contains("<text"), "SVG text elements");
+        // Antialiased glyphs in the raster: greys that no fill uses.
+        let greys = f
+            .rgb
+            .chunks(3)
+            .filter(|p| p[0] == p[1] && p[1] == p[2] && (60..200).contains(&p[0]))
+            .count();
+        assert!(greys > 20, "{greys}");
+    }
+
+    #[test]
+    fn box_plot_labels_each_group_with_its_count() {
+        let v: Vec<f64> = (1..=20).map(f64::from).collect();
+        let f = box_plot(
+            "position error",
+            "mm",
+            &[("T1".into(), v), ("T2".into(), vec![])],
+        );
+        for s in ["position error", "mm", "T1 (n=20)", "T2 (n=0)"] {
+            assert!(f.svg.contains(s), "{s} in the SVG: {:.300}", f.svg);
+        }
+        // The box's fill and the median's red are in the raster.
+        assert!(count(&f, [198, 219, 239]) > 200);
+        assert!(count(&f, [200, 40, 40]) > 20);
+    }
+
+    #[test]
+    fn box_stats_are_tukeys() {
+        let v: Vec<f64> = (0..=100).map(f64::from).chain([1000.0]).collect();
+        let [lo, q1, q2, q3, hi] = box_stats(&v);
+        // 102 values: quartiles by linear interpolation at 0.25·101 etc.
+        assert!((q1 - 25.25).abs() < 1e-9 && (q2 - 50.5).abs() < 1e-9 && (q3 - 75.75).abs() < 1e-9);
+        // Whiskers at the last values within 1.5 IQR: 0 and 100 (1000 is out).
+        assert_eq!((lo, hi), (0.0, 100.0));
     }
 
     #[test]
