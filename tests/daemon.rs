@@ -1454,41 +1454,25 @@ fn the_pages_routes_keep_the_protocols_rules() {
         true
     );
     // A command without the token, with a wrong one, with the right one.
-    let r = json(&http("POST", "/api/command", r#"{"cmd": "status"}"#).1);
+    let command = |body: &str| json(&http("POST", "/api/command", body).1);
+    let r = command(r#"{"cmd": "status"}"#);
     assert_eq!(r["error"]["kind"], "unauthorized", "{r}");
-    let r = json(
-        &http(
-            "POST",
-            "/api/command",
-            r#"{"cmd": "status", "token": "0123456789abcdef0124"}"#,
-        )
-        .1,
-    );
+    let r = command(r#"{"cmd": "status", "token": "0123456789abcdef0124"}"#);
     assert_eq!(r["error"]["kind"], "unauthorized", "{r}");
-    let r = json(
-        &http(
-            "POST",
-            "/api/command",
-            &format!(r#"{{"cmd": "status", "token": "{token}", "id": 7}}"#),
-        )
-        .1,
-    );
+    let r = command(&format!(
+        r#"{{"cmd": "status", "token": "{token}", "id": 7}}"#
+    ));
     assert_eq!(
         (r["ok"].clone(), r["id"].clone()),
         (json!(true), json!(7)),
         "{r}"
     );
     // The protocol's parser: unknown fields and commands are errors.
-    let r = json(
-        &http(
-            "POST",
-            "/api/command",
-            &format!(r#"{{"cmd": "status", "token": "{token}", "x": 1}}"#),
-        )
-        .1,
-    );
+    let r = command(&format!(
+        r#"{{"cmd": "status", "token": "{token}", "x": 1}}"#
+    ));
     assert_eq!(r["error"]["kind"], "bad_request", "{r}");
-    let r = json(&http("POST", "/api/command", "not json").1);
+    let r = command("not json");
     assert_eq!(r["error"]["kind"], "bad_request", "{r}");
     // STOP needs no token.
     let r = json(&http("POST", "/api/stop", "").1);

@@ -710,6 +710,38 @@ struct Kernel<'a> {
 }
 
 impl Kernel<'_> {
+    /// A block's origin (m, base frame) and the camera-frame step from one
+    /// voxel of a column to the next (`z`), in the kernel's f32.
+    fn block_frame(&self, key: [i32; 3]) -> ([f64; 3], [f32; 3]) {
+        let origin = [
+            f64::from(key[0]) * self.unit_m,
+            f64::from(key[1]) * self.unit_m,
+            f64::from(key[2]) * self.unit_m,
+        ];
+        let e = &self.ext;
+        let step = [
+            e[(0, 2)] * self.voxel,
+            e[(1, 2)] * self.voxel,
+            e[(2, 2)] * self.voxel,
+        ];
+        (origin, step)
+    }
+
+    /// The camera-frame centre of column `(x, y)`'s first voxel (`z` = 0),
+    /// in f32 as `Open3D` computes it.
+    fn column_start(&self, origin: &[f64; 3], x: usize, y: usize) -> [f32; 3] {
+        let half = self.voxel * 0.5;
+        let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
+        let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
+        let pz = (f64::from(half) + origin[2]) as f32;
+        let e = &self.ext;
+        let mut c = [0f32; 3];
+        for (i, ci) in c.iter_mut().enumerate() {
+            *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
+        }
+        c
+    }
+
     /// One block's voxel update: eight voxels of a column (consecutive `z`,
     /// contiguous in memory) at a time in SIMD lanes where the depth stream
     /// is undistorted and the block's side a multiple of eight. Each lane
@@ -729,18 +761,7 @@ impl Kernel<'_> {
     fn integrate_block_lanes(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
         use wide::{f32x8, i32x8, CmpEq, CmpGe, CmpGt, CmpLt};
         let r = self.res;
-        let half = self.voxel * 0.5;
-        let origin = [
-            f64::from(key[0]) * self.unit_m,
-            f64::from(key[1]) * self.unit_m,
-            f64::from(key[2]) * self.unit_m,
-        ];
-        let e = &self.ext;
-        let step = [
-            e[(0, 2)] * self.voxel,
-            e[(1, 2)] * self.voxel,
-            e[(2, 2)] * self.voxel,
-        ];
+        let (origin, step) = self.block_frame(key);
         let (fx, fy) = (f32x8::splat(self.fx), f32x8::splat(self.fy));
         let (cx, cy) = (f32x8::splat(self.cx), f32x8::splat(self.cy));
         let halfpx = f32x8::splat(0.5);
@@ -763,13 +784,7 @@ impl Kernel<'_> {
                 if columns.is_some_and(|c| !c[x * r + y]) {
                     continue;
                 }
-                let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
-                let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
-                let pz = (f64::from(half) + origin[2]) as f32;
-                let mut c = [0f32; 3];
-                for (i, ci) in c.iter_mut().enumerate() {
-                    *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
-                }
+                let mut c = self.column_start(&origin, x, y);
                 // Accumulated step by step in f32, as Open3D does.
                 let [col_x, col_y, col_z] = &mut col;
                 for ((x, y), z) in col_x.iter_mut().zip(col_y.iter_mut()).zip(col_z.iter_mut()) {
@@ -833,18 +848,7 @@ impl Kernel<'_> {
     /// reproduce; also the path for distorted depth streams).
     fn integrate_block_scalar(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
         let r = self.res;
-        let half = self.voxel * 0.5;
-        let origin = [
-            f64::from(key[0]) * self.unit_m,
-            f64::from(key[1]) * self.unit_m,
-            f64::from(key[2]) * self.unit_m,
-        ];
-        let e = &self.ext;
-        let step = [
-            e[(0, 2)] * self.voxel,
-            e[(1, 2)] * self.voxel,
-            e[(2, 2)] * self.voxel,
-        ];
+        let (origin, step) = self.block_frame(key);
         let inv_trunc = 1.0 / self.trunc;
         let safe_w = self.w as f32 - 0.0001;
         let safe_h = self.h as f32 - 0.0001;
@@ -855,13 +859,7 @@ impl Kernel<'_> {
                 if columns.is_some_and(|c| !c[x * r + y]) {
                     continue;
                 }
-                let px = (f64::from(half + self.voxel * x as f32) + origin[0]) as f32;
-                let py = (f64::from(half + self.voxel * y as f32) + origin[1]) as f32;
-                let pz = (f64::from(half) + origin[2]) as f32;
-                let mut c = [0f32; 3];
-                for (i, ci) in c.iter_mut().enumerate() {
-                    *ci = e[(i, 0)] * px + e[(i, 1)] * py + e[(i, 2)] * pz + e[(i, 3)];
-                }
+                let mut c = self.column_start(&origin, x, y);
                 let base = (x * r + y) * r;
                 // `c` is accumulated step by step in f32, as Open3D does; the
                 // step is taken first so that `continue` cannot skip it.
