@@ -106,20 +106,17 @@ impl Daemon {
             .spawn()
             .expect("daemon starts");
         let mut out = BufReader::new(child.stdout.take().expect("stdout"));
-        let mut line = String::new();
-        out.read_line(&mut line).expect("the address line");
-        let addr = line
-            .trim()
-            .strip_prefix("pleura daemon: listening on ")
-            .unwrap_or_else(|| panic!("{line:?}"))
-            .to_owned();
-        line.clear();
-        out.read_line(&mut line).expect("the page's line");
-        let page = line
-            .trim()
-            .strip_prefix("pleura daemon: page on ")
-            .unwrap_or_else(|| panic!("{line:?}"))
-            .to_owned();
+        // The daemon's first two lines: where it listens, where its page is.
+        let mut after = |prefix: &str| {
+            let mut line = String::new();
+            out.read_line(&mut line).expect("a start-up line");
+            line.trim()
+                .strip_prefix(prefix)
+                .unwrap_or_else(|| panic!("{prefix:?}: {line:?}"))
+                .to_owned()
+        };
+        let addr = after("pleura daemon: listening on ");
+        let page = after("pleura daemon: page on ");
         Self {
             child,
             addr,
