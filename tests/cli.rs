@@ -622,6 +622,54 @@ fn bench_daemon_times_the_daemon_against_the_in_process_pipeline() {
     }
 }
 
+/// STOP through the whole daemon with pages streaming: every trial stopped
+/// the arm (the fake controller executed the stopL: the command fails
+/// otherwise), both paths and both page counts are reported, and the pages
+/// really streamed.
+#[cfg(feature = "ur-rtde")]
+#[test]
+fn bench_stop_through_the_daemon_with_pages_streaming() {
+    let cfg = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/replay.toml");
+    let out = pleura([
+        OsStr::new("--config"),
+        cfg.as_os_str(),
+        OsStr::new("bench-stop"),
+        OsStr::new("--daemon"),
+        OsStr::new("--runs"),
+        OsStr::new("4"),
+        OsStr::new("--pages"),
+        OsStr::new("3"),
+        OsStr::new("--host"),
+        OsStr::new("127.0.0.170"),
+        OsStr::new("--capture"),
+        sim().as_os_str(),
+    ]);
+    assert_exit(&out, 0);
+    let s = String::from_utf8_lossy(&out.stdout);
+    for via in ["TCP {\"cmd\":\"stop\"}", "page POST /api/stop"] {
+        for pages in [" 0 pages", " 3 pages"] {
+            let row = s
+                .lines()
+                .find(|l| l.contains(via) && l.contains(pages) && l.contains("to the arm"))
+                .unwrap_or_else(|| panic!("no row for {via},{pages}: {s}"));
+            assert!(row.contains("(n = 2)"), "{row}");
+        }
+        assert!(
+            s.contains(&format!("ratio 3 pages / 0 pages, {via}")),
+            "{s}"
+        );
+    }
+    let least: u64 = s
+        .lines()
+        .find_map(|l| l.split("saw ≥ ").nth(1))
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no streaming line: {s}"));
+    // Each loaded block saw at least its status snapshot and the motion's
+    // state, phase and tcp events.
+    assert!(least >= 5, "{s}");
+}
+
 #[test]
 fn the_log_speaks_journalds_stream_under_systemd_and_has_no_colour_on_a_file() {
     use std::os::unix::fs::MetadataExt;

@@ -33,6 +33,65 @@ pub struct Args {
     pub keypoints: super::localize::KeypointSource,
 }
 
+/// A daemon started by [`spawn`].
+pub(super) struct Spawned {
+    pub child: std::process::Child,
+    /// The protocol's address.
+    pub addr: String,
+    /// The page's `host:port`, when `[server] http_listen` is set.
+    pub page: Option<String>,
+    /// Held open: the daemon's stdout must not become a broken pipe.
+    _stdout: BufReader<std::process::ChildStdout>,
+}
+
+/// Start `pleura daemon` on `dcfg` (written to `dir`), its stderr
+/// dropped; the addresses come from the daemon's start-up lines.
+pub(super) fn spawn(dcfg: &PleuraConfig, dir: &std::path::Path) -> Result<Spawned, Failure> {
+    let cfg_path = dir.join("bench.toml");
+    std::fs::write(&cfg_path, toml::to_string(dcfg).map_err(Failure::other)?)
+        .map_err(Failure::other)?;
+    let exe = std::env::current_exe().map_err(Failure::other)?;
+    let mut child = Command::new(exe)
+        .arg("--config")
+        .arg(&cfg_path)
+        .arg("daemon")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .map_err(Failure::other)?;
+    let mut out = BufReader::new(child.stdout.take().expect("piped"));
+    let mut next = |prefix: &str| -> Result<String, Failure> {
+        let mut line = String::new();
+        out.read_line(&mut line).map_err(Failure::other)?;
+        line.trim()
+            .strip_prefix(prefix)
+            .map(|a| a.trim_end_matches('/').to_owned())
+            .ok_or_else(|| Failure::other(anyhow::anyhow!("the daemon did not start: {line:?}")))
+    };
+    let started = (|| {
+        let addr = next("pleura daemon: listening on ")?;
+        let page = if dcfg.server.http_listen.is_empty() {
+            None
+        } else {
+            Some(next("pleura daemon: page on http://")?)
+        };
+        Ok((addr, page))
+    })();
+    match started {
+        Ok((addr, page)) => Ok(Spawned {
+            child,
+            addr,
+            page,
+            _stdout: out,
+        }),
+        Err(e) => {
+            let _ = child.kill();
+            let _ = child.wait();
+            Err(e)
+        }
+    }
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -100,28 +159,9 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     };
     dcfg.journal.path = dir.join("journal.sqlite3").to_string_lossy().into_owned();
     dcfg.server.max_requests_per_s = 1000.0;
-    let cfg_path = dir.join("bench.toml");
-    std::fs::write(&cfg_path, toml::to_string(&dcfg).map_err(Failure::other)?)
-        .map_err(Failure::other)?;
-    let exe = std::env::current_exe().map_err(Failure::other)?;
-    let mut child = Command::new(exe)
-        .arg("--config")
-        .arg(&cfg_path)
-        .arg("daemon")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .map_err(Failure::other)?;
+    let mut d = spawn(&dcfg, &dir)?;
     let result = (|| -> Result<(Vec<f64>, Vec<Value>), Failure> {
-        let mut out = BufReader::new(child.stdout.take().expect("piped"));
-        let mut line = String::new();
-        out.read_line(&mut line).map_err(Failure::other)?;
-        let addr = line
-            .trim()
-            .strip_prefix("pleura daemon: listening on ")
-            .ok_or_else(|| Failure::other(anyhow::anyhow!("the daemon did not start: {line:?}")))?
-            .to_owned();
-        let s = TcpStream::connect(&addr).map_err(Failure::other)?;
+        let s = TcpStream::connect(&d.addr).map_err(Failure::other)?;
         s.set_nodelay(true).map_err(Failure::other)?;
         let mut w = s.try_clone().map_err(Failure::other)?;
         let mut r = BufReader::new(s);
@@ -156,7 +196,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         let _ = writeln!(w, "{}", json!({"cmd": "shutdown", "id": "end"}));
         Ok((times, replies))
     })();
-    let _ = child.wait();
+    let _ = d.child.wait();
     let _ = std::fs::remove_dir_all(&dir);
     let (times, replies) = result?;
     let (base, times) = (sorted(base), sorted(times));

@@ -31,6 +31,18 @@ pub struct Args {
     /// The venv holding ur_rtde (default: the set-up's).
     #[arg(long)]
     pub ur_venv: Option<std::path::PathBuf>,
+    /// Through the whole daemon (`pleura daemon` on the replay capture, its
+    /// arm ur_rtde → this fake): STOP over TCP and the page's `/api/stop`,
+    /// with 0 and `--pages` operator's pages streaming, in the same run.
+    /// `--runs` trials per page count.
+    #[arg(long)]
+    pub daemon: bool,
+    /// Pages streaming `/api/events` in the daemon run's loaded blocks.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=200))]
+    pub pages: u32,
+    /// The capture the daemon replays (default: `[daemon] replay_front`).
+    #[arg(long)]
+    pub capture: Option<std::path::PathBuf>,
 }
 
 /// Sleeps to the next cycle boundary (the loop owner's pacing).
@@ -59,6 +71,9 @@ impl Pacer {
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
+    if args.daemon {
+        return super::bench_stop_daemon::run(args, cfg);
+    }
     let fake = FakeUr::start(&FakeUrConfig {
         host: IpAddr::V4(args.host),
         faults: FaultPlan::default(),

@@ -10,6 +10,8 @@ pub mod bench_eval;
 pub mod bench_pose;
 #[cfg(feature = "ur-rtde")]
 pub mod bench_stop;
+#[cfg(feature = "ur-rtde")]
+pub mod bench_stop_daemon;
 pub mod calibrate;
 pub mod cameras;
 pub mod ctl;

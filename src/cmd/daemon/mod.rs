@@ -196,13 +196,14 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
         registry.clone(),
     );
     // The server's STOP fast path: the flag the motion loop reads first
-    // every cycle, set directly (no queue, no hop through the session).
-    let stop_flag = hub.motion().stopper();
+    // every cycle, set directly and the loop woken (no queue, no hop
+    // through the session).
+    let stopper = hub.motion().stopper();
     let shared = server::Shared {
         cfg: cfg.server.clone(),
         hub: hub_tx.clone(),
         events: events.clone(),
-        stop: Arc::new(move || stop_flag.store(true, std::sync::atomic::Ordering::SeqCst)),
+        stop: Arc::new(move || stopper.stop()),
         clients: Arc::new(Semaphore::new(cfg.server.max_clients)),
     };
     let page = match http {

@@ -86,9 +86,26 @@ pub enum MotionMsg {
 /// Handle to the motion thread.
 pub struct MotionHandle {
     tx: SyncSender<MotionCmd>,
-    stop: Arc<AtomicBool>,
+    stop: Stopper,
     cycles: Arc<AtomicU64>,
     join: Option<JoinHandle<()>>,
+}
+
+/// STOP for the motion thread from anywhere: sets the flag the loop reads
+/// first and wakes the loop from its wait for the next cycle, so a STOP is
+/// acted on at once rather than at the next cycle boundary.
+#[derive(Clone)]
+pub struct Stopper {
+    flag: Arc<AtomicBool>,
+    /// The motion thread.
+    thread: std::thread::Thread,
+}
+
+impl Stopper {
+    pub fn stop(&self) {
+        self.flag.store(true, Ordering::SeqCst);
+        self.thread.unpark();
+    }
 }
 
 /// Commands waiting for the loop (STOP never waits here).
@@ -97,9 +114,10 @@ const QUEUE: usize = 4;
 const IDLE_READ_FAILURES: u32 = 50;
 
 impl MotionHandle {
-    /// STOP: seen by the loop at its next cycle, whatever else is queued.
+    /// STOP: seen by the loop at once (it is woken), whatever else is
+    /// queued.
     pub fn stop(&self) {
-        self.stop.store(true, Ordering::SeqCst);
+        self.stop.stop();
     }
 
     /// Queue a command; a full queue is refused at once (the caller tells
@@ -113,8 +131,8 @@ impl MotionHandle {
         })
     }
 
-    /// The STOP flag itself, for a fast path that must not wait on anyone.
-    pub fn stopper(&self) -> Arc<AtomicBool> {
+    /// STOP itself, for a fast path that must not wait on anyone.
+    pub fn stopper(&self) -> Stopper {
         self.stop.clone()
     }
 
@@ -294,7 +312,10 @@ pub fn spawn(
         .map_err(|e| format!("cannot start the motion thread: {e}"))?;
     Ok(MotionHandle {
         tx,
-        stop,
+        stop: Stopper {
+            flag: stop,
+            thread: join.thread().clone(),
+        },
         cycles,
         join: Some(join),
     })
@@ -421,10 +442,14 @@ fn run(
             l.driver.robot().shutdown();
             return;
         }
-        // Pace to the control cycle.
+        // Pace to the control cycle. A STOP wakes the wait (the stopper
+        // unparks this thread) and is acted on at once, at the top; the
+        // cycle boundary stays where it was.
         let now = Instant::now();
-        if let Some(w) = next.checked_duration_since(now) {
-            std::thread::sleep(w);
+        if next > now {
+            if !sleep_until_or_stop(next, stop) {
+                continue;
+            }
             next += period;
         } else {
             next = now + period;
@@ -471,6 +496,18 @@ fn run(
     }
 }
 
+/// Sleep until `at` unless STOP comes first (the [`Stopper`] unparks this
+/// thread); `false` when STOP ended the wait.
+fn sleep_until_or_stop(at: Instant, stop: &AtomicBool) -> bool {
+    while !stop.load(Ordering::SeqCst) {
+        match at.checked_duration_since(Instant::now()) {
+            Some(w) if !w.is_zero() => std::thread::park_timeout(w),
+            _ => return true,
+        }
+    }
+    false
+}
+
 /// Drive the arm to the park pose, leg by leg (each validated by the
 /// envelope), watching every cycle: a STOP, a read that fails, a safety or
 /// program state that forbids motion, an unexpected status or an overrun
@@ -498,7 +535,7 @@ fn park_arm(l: &mut Loop<'_>, stop: &AtomicBool, park: &ParkConfig) -> Result<()
         let budget = leg.length_m() / leg.speed_mps() + leg.speed_mps() / leg.accel_mps2() + margin;
         let deadline = Instant::now() + Duration::from_secs_f64(budget);
         loop {
-            std::thread::sleep(period);
+            sleep_until_or_stop(Instant::now() + period, stop);
             let robot = l.driver.robot();
             let halt = |robot: &mut dyn Robot, why: String| {
                 let _ = robot.stop();
@@ -567,5 +604,42 @@ fn begin(l: &mut Loop<'_>, fix: &TargetFix, now_s: f64) {
             };
             refuse(l, kind, e.to_string());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The loop's wait for the next cycle ends at STOP, not at the cycle
+    /// boundary (before, a STOP waited out the rest of the cycle). A 60 s
+    /// "cycle" stands in so the check has no timing margin to speak of.
+    #[test]
+    fn stop_wakes_the_wait_for_the_next_cycle() {
+        let flag = Arc::new(AtomicBool::new(false));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let f = flag.clone();
+        let t = std::thread::spawn(move || {
+            let r = sleep_until_or_stop(Instant::now() + Duration::from_secs(60), &f);
+            let _ = tx.send(r);
+        });
+        let stopper = Stopper {
+            flag,
+            thread: t.thread().clone(),
+        };
+        // Not woken by anything else.
+        assert!(rx.recv_timeout(Duration::from_millis(200)).is_err());
+        stopper.stop();
+        let woke = rx
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the wait did not end at STOP");
+        assert!(!woke, "the wait reported the deadline, not the STOP");
+        t.join().expect("join");
+        // Without STOP the wait ends at its deadline and says so.
+        let f = AtomicBool::new(false);
+        assert!(sleep_until_or_stop(
+            Instant::now() + Duration::from_millis(5),
+            &f
+        ));
     }
 }
