@@ -323,6 +323,39 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
             .all(|s| s["skin_distance_mm"].as_f64().is_some_and(|d| d <= 10.0)),
         "{scores:?}"
     );
+    // The orientation error decomposed: angles on the sphere obey the
+    // triangle inequality, so the error (estimate vs truth) lies between
+    // the difference and the sum of its two parts (estimate vs the true
+    // skin at the placement, the true skin's change from truth to
+    // placement) — a check that the parts are measured in one frame.
+    for s in scores.iter().filter(|s| s["ok"] == true) {
+        let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k}: {s}"));
+        let (e, a, b) = (
+            f("orientation_error_deg"),
+            f("normal_at_placement_deg"),
+            f("normal_shift_deg"),
+        );
+        assert!(e <= a + b + 1e-6 && e >= (a - b).abs() - 1e-6, "{s}");
+        assert!(f("normal_at_truth_deg") < 90.0, "{s}");
+    }
+    // The floor: the oracle's scores on the same targets, every one placed.
+    let floor = &rep["report"]["floor"];
+    assert_eq!(
+        floor["overall"]["cases"], rep["report"]["overall"]["cases"],
+        "{floor}"
+    );
+    assert_eq!(floor["overall"]["placed"], floor["overall"]["cases"]);
+    // The oracle misses along the body by at most half a space (~25–30
+    // mm), more in 3D where the skin slopes (T4 on the flank): never a
+    // whole space (50–60 mm).
+    assert!(
+        floor["overall"]["position_mm"]["max"]
+            .as_f64()
+            .is_some_and(|m| m > 0.0 && m < 60.0),
+        "{floor}"
+    );
+    assert!(stdout.contains("the generator's floor"), "{stdout}");
+    assert!(stdout.contains("orientation decomposed"), "{stdout}");
     // Given ratios, no fit: one subject is enough.
     let one = pleura([
         OsStr::new("eval"),
@@ -342,6 +375,8 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
         "position_error.png",
         "orientation_error.png",
         "gt_pixel_error.png",
+        "orientation_decomposed.png",
+        "position_vs_floor.png",
     ] {
         let img = image::open(e.join(png)).expect("png decodes");
         assert!(img.width() > 100 && img.height() > 100);

@@ -363,3 +363,32 @@ fn the_person_hint_points_to_the_head_and_scales_like_the_body() {
         assert!(plain.head_direction.is_none());
     }
 }
+
+/// Paper mode fuses the whole scene at the reference's 1/512 m voxels; a
+/// rendered cell (stretcher, floor within 4 m) holds ~1.1 GiB of them.
+/// Regression: the volume's budget was 1 GiB, so `pleura eval --mode
+/// paper` skipped every synthetic capture ("more than 32768 blocks").
+#[test]
+fn paper_mode_fuses_a_whole_rendered_cell_within_the_voxel_budget() {
+    use pleura::method::{localize, LocalizeOptions, Mode};
+    let cfg = SynthConfig {
+        render_color: false,
+        ..small_config()
+    };
+    let mut sc = render_subject(&cfg, 1, 0, SynthPosture::Front);
+    sc.capture.keypoints = sc
+        .keypoint_sets
+        .iter()
+        .find(|(k, _)| k == "exact")
+        .map(|(_, f)| f.clone());
+    let scene = pleura::ingest::scene_from_capture(&sc.capture);
+    let loc = localize(&scene, &LocalizeOptions::new(Mode::Paper)).expect("paper mode fuses");
+    assert!(
+        loc.surface.tsdf_memory_bytes > 1 << 30,
+        "the cell no longer needs more than the old budget: {} bytes",
+        loc.surface.tsdf_memory_bytes
+    );
+    for t in ["T1", "T2"] {
+        assert!(loc.targets[t].position_in_base.is_some(), "{t}");
+    }
+}

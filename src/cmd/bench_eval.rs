@@ -27,12 +27,18 @@ pub struct Args {
     /// Also render the colour images (nothing in the evaluation reads them).
     #[arg(long)]
     pub with_color: bool,
+    /// `general` or `paper` (default: the configuration's population).
+    #[arg(long)]
+    pub population: Option<pleura::synth::anatomy::PopulationPreset>,
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let opts = super::options(cfg, args.mode, None)?;
     let t_all = Instant::now();
     let mut synth = cfg.synth.resolved();
+    if let Some(p) = args.population {
+        synth.population = p.population();
+    }
     synth.threads = 1;
     synth.render_color = args.with_color;
     let mut single = opts;

@@ -83,6 +83,39 @@ pub fn print_report(r: &EvalReport, skipped: usize) {
     }
     println!("{}", fmt_stats("T1,T2,T4", &r.paper_targets));
     println!("{}", fmt_stats("all", &r.overall));
+    if let Some(f) = &r.floor {
+        println!(
+            "the generator's floor (an oracle that knows every measurement but not the intercostal draws), same targets:"
+        );
+        for (n, s) in &f.per_target {
+            println!("{}", fmt_stats(n, s));
+        }
+        println!("{}", fmt_stats("T1,T2,T4", &f.paper_targets));
+        println!("{}", fmt_stats("all", &f.overall));
+    }
+    println!(
+        "orientation decomposed (°, mean ± sd over placed targets): estimation at the truth | estimation at the placement | true normal's change truth → placement"
+    );
+    let dec = |n: &str, s: &pleura::eval::Stats| {
+        let m = |x: &pleura::eval::Summary| {
+            if x.n == 0 {
+                "       —      ".to_owned()
+            } else {
+                format!("{:6.2} ± {:5.2}", x.mean, x.sd)
+            }
+        };
+        println!(
+            "  {n:<8} {} | {} | {}",
+            m(&s.normal_at_truth_deg),
+            m(&s.normal_at_placement_deg),
+            m(&s.normal_shift_deg)
+        );
+    };
+    for (n, s) in &r.per_target {
+        dec(n, s);
+    }
+    dec("T1,T2,T4", &r.paper_targets);
+    dec("all", &r.overall);
     let bad: Vec<&pleura::eval::TargetScore> = r
         .scores
         .iter()
@@ -204,6 +237,43 @@ pub fn write_outputs(
             &group(&|s| s.orientation_error_deg),
         ),
     )?;
+    // The orientation error and its parts, pooled over the placed targets.
+    let pooled = |f: &dyn Fn(&pleura::eval::TargetScore) -> Option<f64>| -> Vec<f64> {
+        r.scores.iter().filter(|s| s.ok).filter_map(f).collect()
+    };
+    write_png(
+        &out.join("orientation_decomposed.png"),
+        &plot::box_plot(
+            "orientation error decomposed",
+            "degrees",
+            &[
+                ("error".to_owned(), pooled(&|s| s.orientation_error_deg)),
+                ("est@truth".to_owned(), pooled(&|s| s.normal_at_truth_deg)),
+                (
+                    "est@placed".to_owned(),
+                    pooled(&|s| s.normal_at_placement_deg),
+                ),
+                ("shift".to_owned(), pooled(&|s| s.normal_shift_deg)),
+            ],
+        ),
+    )?;
+    // Each target's position error beside the generator's floor.
+    if let Some(floor) = &r.floor_scores {
+        let mut groups = Vec::new();
+        for (n, g) in group(&|s| s.position_error_mm) {
+            let f: Vec<f64> = floor
+                .iter()
+                .filter(|s| s.target == n)
+                .filter_map(|s| s.position_error_mm)
+                .collect();
+            groups.push((n.clone(), g));
+            groups.push((format!("{n} fl"), f));
+        }
+        write_png(
+            &out.join("position_vs_floor.png"),
+            &plot::box_plot("position error and the floor (fl)", "mm", &groups),
+        )?;
+    }
     // The paper's figure: ground truth from one camera vs from both, each
     // back-projected into a camera's image.
     let mut gt_groups = Vec::new();

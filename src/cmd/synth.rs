@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use pleura::config::PleuraConfig;
-use pleura::synth::anatomy::SynthPosture;
+use pleura::synth::anatomy::{PopulationPreset, SynthPosture};
 use pleura::synth::{render_subject, SynthConfig};
 
 use super::progress::Progress;
@@ -21,6 +21,11 @@ pub struct Args {
     /// Output folder (one capture folder per subject and posture).
     #[arg(long)]
     pub out: PathBuf,
+    /// The population: `general` (both sexes, 1.55–1.95 m) or `paper`
+    /// (the paper's: men, 168–187 cm, 50–130 kg). Default: the
+    /// configuration's `[synth.population]` (general unless changed).
+    #[arg(long)]
+    pub population: Option<PopulationPreset>,
     /// First subject index (to extend a set), at most 1 000 000.
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     pub first: u64,
@@ -59,19 +64,24 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))
         .map_err(Failure::other)?;
+    let mut synth = cfg.synth.clone();
+    if let Some(p) = args.population {
+        synth.population = p.population();
+    }
     let manifest = serde_json::json!({
         "generator": "pleura synth",
         "version": env!("CARGO_PKG_VERSION"),
         "seed": args.seed,
         "subjects": [args.first, args.first + args.subjects],
-        "config": cfg.synth,
+        "population": args.population,
+        "config": synth,
     });
     std::fs::write(
         args.out.join("synth.json"),
         serde_json::to_string_pretty(&manifest).map_err(Failure::other)? + "\n",
     )
     .map_err(Failure::other)?;
-    let synth_cfg = cfg.synth.resolved();
+    let synth_cfg = synth.resolved();
     let t0 = std::time::Instant::now();
     let mut bar = Progress::new("synth", (args.subjects * 2) as usize);
     for i in args.first..args.first + args.subjects {

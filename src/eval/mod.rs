@@ -437,6 +437,16 @@ pub struct TargetScore {
     pub position_error_mm: Option<f64>,
     pub planar_error_mm: Option<f64>,
     pub orientation_error_deg: Option<f64>,
+    /// The orientation error decomposed. Pure normal estimation at the
+    /// truth: the surface's normal queried at the truth's XY against the
+    /// true normal there.
+    pub normal_at_truth_deg: Option<f64>,
+    /// Pure normal estimation at the placement: the estimated normal
+    /// against the true skin's normal at the placement (synthetic bodies).
+    pub normal_at_placement_deg: Option<f64>,
+    /// What the position error costs: the true skin's normal at the
+    /// placement against the true normal at the truth (synthetic bodies).
+    pub normal_shift_deg: Option<f64>,
     /// Distance from the placement to the true skin (synthetic bodies).
     pub skin_distance_mm: Option<f64>,
     /// Placed (ok) farther than [`OFF_BODY_MM`] from the true skin.
@@ -458,6 +468,12 @@ pub struct Stats {
     pub wrong_side: usize,
     pub position_mm: Summary,
     pub orientation_deg: Summary,
+    /// The orientation error decomposed (placed targets; see
+    /// [`TargetScore`]): estimation at the truth, estimation at the
+    /// placement, and the true normal's change from truth to placement.
+    pub normal_at_truth_deg: Summary,
+    pub normal_at_placement_deg: Summary,
+    pub normal_shift_deg: Summary,
     /// Share of *all* cases placed within each threshold (refusals fail).
     pub success: Vec<(f64, f64)>,
 }
@@ -525,6 +541,9 @@ pub fn stats(scores: &[&TargetScore]) -> Stats {
         .iter()
         .filter_map(|s| s.orientation_error_deg)
         .collect();
+    let of = |f: fn(&TargetScore) -> Option<f64>| {
+        Summary::of(&placed.iter().filter_map(|s| f(s)).collect::<Vec<_>>())
+    };
     let success = thresholds_mm()
         .into_iter()
         .map(|t| {
@@ -547,6 +566,9 @@ pub fn stats(scores: &[&TargetScore]) -> Stats {
         wrong_side: placed.iter().filter(|s| s.wrong_side).count(),
         position_mm: Summary::of(&pos),
         orientation_deg: Summary::of(&ori),
+        normal_at_truth_deg: of(|s| s.normal_at_truth_deg),
+        normal_at_placement_deg: of(|s| s.normal_at_placement_deg),
+        normal_shift_deg: of(|s| s.normal_shift_deg),
         success,
     }
 }
@@ -569,10 +591,22 @@ pub fn score_case(case: &Case, opts: &LocalizeOptions) -> Vec<TargetScore> {
                     Some(((p.x - tp.x).powi(2) + (p.y - tp.y).powi(2)).sqrt() * 1e3),
                 )
             });
-            let orientation_error_deg = t.normal_in_base.map(|n| {
-                let n = nalgebra::Vector3::from(n).normalize();
-                n.dot(&tn).clamp(-1.0, 1.0).acos().to_degrees()
-            });
+            let est = t
+                .normal_in_base
+                .map(|n| nalgebra::Vector3::from(n).normalize());
+            let orientation_error_deg = est.map(|n| angle_deg(&n, &tn));
+            // The decomposition: the surface queried at the truth, and the
+            // true skin's normal at the placement.
+            let normal_at_truth_deg = case
+                .prepared
+                .surface
+                .nearest_xy(&tp)
+                .map(|h| angle_deg(&h.query_normal.normalize(), &tn));
+            let skin_normal = pos
+                .zip(case.body.as_ref())
+                .and_then(|(p, b)| b.skin_normal_in_base(&p));
+            let normal_at_placement_deg = est.zip(skin_normal).map(|(n, s)| angle_deg(&n, &s));
+            let normal_shift_deg = skin_normal.map(|s| angle_deg(&s, &tn));
             let ok = t.usable && pos.is_some();
             let skin_distance_mm = pos
                 .zip(case.body.as_ref())
@@ -595,10 +629,95 @@ pub fn score_case(case: &Case, opts: &LocalizeOptions) -> Vec<TargetScore> {
                 position_error_mm,
                 planar_error_mm,
                 orientation_error_deg,
+                normal_at_truth_deg,
+                normal_at_placement_deg,
+                normal_shift_deg,
                 ratios: t.ratios,
             }
         })
         .collect()
+}
+
+/// Angle between two unit vectors (°).
+fn angle_deg(a: &nalgebra::Vector3<f64>, b: &nalgebra::Vector3<f64>) -> f64 {
+    a.dot(b).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// The generator's floor: an oracle's scores on the same targets
+/// ([`TruthBody::oracle_targets`]: every measurement known, the per-side
+/// intercostal draws not). Only cases with a synthetic body have one.
+#[must_use]
+pub fn oracle_scores(case: &Case, targets: &[&str]) -> Vec<TargetScore> {
+    let Some(body) = &case.body else {
+        return Vec::new();
+    };
+    let oracle = body.oracle_targets();
+    targets
+        .iter()
+        .filter_map(|name| {
+            let (p, n) = oracle.get(*name)?;
+            let truth = case.truth.targets.get(*name)?;
+            let tp = Point3::from(truth.position_in_base);
+            let tn = nalgebra::Vector3::from(truth.normal_in_base).normalize();
+            let d = p - tp;
+            Some(TargetScore {
+                case: case.id.clone(),
+                subject: case.subject.clone(),
+                target: (*name).to_owned(),
+                ok: true,
+                error: None,
+                position_error_mm: Some(d.norm() * 1e3),
+                planar_error_mm: Some(d.xy().norm() * 1e3),
+                orientation_error_deg: Some(angle_deg(n, &tn)),
+                normal_at_truth_deg: Some(0.0),
+                normal_at_placement_deg: Some(0.0),
+                normal_shift_deg: Some(angle_deg(n, &tn)),
+                skin_distance_mm: Some(0.0),
+                off_body: false,
+                wrong_side: on_the_other_side(
+                    p,
+                    &tp,
+                    &mirror_of(name)
+                        .and_then(|m| case.truth.targets.get(&m))
+                        .map_or(Point3::new(f64::INFINITY, 0.0, 0.0), |m| {
+                            Point3::from(m.position_in_base)
+                        }),
+                ),
+                ratios: [f64::NAN; 2],
+            })
+        })
+        .collect()
+}
+
+/// Statistics of one set of scores: per target, all, and the paper's
+/// targets (T1, T2, T4).
+#[derive(Debug, Clone, Serialize)]
+pub struct Grouped {
+    pub per_target: BTreeMap<String, Stats>,
+    pub overall: Stats,
+    pub paper_targets: Stats,
+}
+
+impl Grouped {
+    #[must_use]
+    pub fn of(scores: &[TargetScore]) -> Self {
+        let mut per_target = BTreeMap::new();
+        let names: BTreeSet<&str> = scores.iter().map(|s| s.target.as_str()).collect();
+        for n in names {
+            let v: Vec<&TargetScore> = scores.iter().filter(|s| s.target == n).collect();
+            per_target.insert(n.to_owned(), stats(&v));
+        }
+        let all: Vec<&TargetScore> = scores.iter().collect();
+        let paper: Vec<&TargetScore> = scores
+            .iter()
+            .filter(|s| matches!(s.target.as_str(), "T1" | "T2" | "T4"))
+            .collect();
+        Self {
+            per_target,
+            overall: stats(&all),
+            paper_targets: stats(&paper),
+        }
+    }
 }
 
 /// The target on the patient's other side: T1 ↔ T1L, T4 ↔ T4L, ….
@@ -677,6 +796,11 @@ pub struct EvalReport {
     pub overall: Stats,
     /// T1, T2, T4 only (the paper's targets).
     pub paper_targets: Stats,
+    /// The generator's floor on the same targets ([`oracle_scores`]);
+    /// `None` without synthetic bodies.
+    pub floor: Option<Grouped>,
+    /// The oracle's scores behind `floor`.
+    pub floor_scores: Option<Vec<TargetScore>>,
     pub folds: Vec<Fold>,
     /// Single-view vs two-view ground truth: per setup, pixel error in its
     /// own camera(s) and 3D error.
@@ -752,17 +876,19 @@ pub fn evaluate_with(
         }
         scores.extend(score_case(c, &o));
     }
-    let mut per_target = BTreeMap::new();
-    let names: BTreeSet<&str> = scores.iter().map(|s| s.target.as_str()).collect();
-    for n in names {
-        let v: Vec<&TargetScore> = scores.iter().filter(|s| s.target == n).collect();
-        per_target.insert(n.to_owned(), stats(&v));
+    let grouped = Grouped::of(&scores);
+    // The floor on exactly the targets scored.
+    let mut oracle = Vec::new();
+    for c in cases {
+        let names: Vec<&str> = scores
+            .iter()
+            .filter(|s| s.case == c.id)
+            .map(|s| s.target.as_str())
+            .collect();
+        oracle.extend(oracle_scores(c, &names));
     }
-    let all: Vec<&TargetScore> = scores.iter().collect();
-    let paper: Vec<&TargetScore> = scores
-        .iter()
-        .filter(|s| matches!(s.target.as_str(), "T1" | "T2" | "T4"))
-        .collect();
+    let floor = (!oracle.is_empty()).then(|| Grouped::of(&oracle));
+    let floor_scores = (!oracle.is_empty()).then_some(oracle);
     let mut gt: BTreeMap<String, Pooled> = BTreeMap::new();
     for c in cases {
         for (_, ests) in &c.gt {
@@ -797,9 +923,11 @@ pub fn evaluate_with(
         ratioing,
         subjects,
         captures: cases.len(),
-        per_target,
-        overall: stats(&all),
-        paper_targets: stats(&paper),
+        per_target: grouped.per_target,
+        overall: grouped.overall,
+        paper_targets: grouped.paper_targets,
+        floor,
+        floor_scores,
         folds: fits.into_iter().map(|(f, _)| f).collect(),
         ground_truth_setups,
         scores,
@@ -862,6 +990,9 @@ mod tests {
             position_error_mm: e,
             planar_error_mm: e,
             orientation_error_deg: e.map(|_| 1.0),
+            normal_at_truth_deg: e.map(|_| 0.5),
+            normal_at_placement_deg: e.map(|_| 0.25),
+            normal_shift_deg: e.map(|_| 0.75),
             skin_distance_mm: e,
             off_body: ok && e.is_some_and(|e| e > OFF_BODY_MM),
             wrong_side: false,

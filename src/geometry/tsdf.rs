@@ -172,8 +172,10 @@ pub enum TsdfError {
 /// The voxel data a volume may hold (bytes): fusion that would allocate
 /// more fails with [`TsdfError::TooLarge`] instead of exhausting memory.
 /// Two D415 views of a torso at the reference's 1/512 m voxels hold about
-/// 60 MiB.
-pub const MAX_VOXEL_BYTES: usize = 1 << 30;
+/// 60 MiB (default mode's region); paper mode's whole scene 0.45 GiB on
+/// atp-vitpose-01 and ~1.1 GiB on a rendered cell (its floor within
+/// the 4 m depth cut-off), hence 4 GiB.
+pub const MAX_VOXEL_BYTES: usize = 1 << 32;
 
 impl TsdfParams {
     /// Ranges: a voxel of 0.5 mm to 5 cm, a truncation above one voxel and

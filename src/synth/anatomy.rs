@@ -73,7 +73,60 @@ impl Default for Population {
     }
 }
 
+/// The named populations of `pleura synth --population`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PopulationPreset {
+    /// Both sexes, 1.55–1.95 m, 45–130 kg, BMI 24.5 ± 4 ([`Population::default`]).
+    General,
+    /// The paper's: men only, 168–187 cm, 50–130 kg, with a BMI
+    /// distribution of young East Asian men ([`Population::paper`]).
+    Paper,
+}
+
+impl std::str::FromStr for PopulationPreset {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "general" => Ok(Self::General),
+            "paper" => Ok(Self::Paper),
+            _ => Err(format!("population {s:?}: expected general or paper")),
+        }
+    }
+}
+
+impl PopulationPreset {
+    #[must_use]
+    pub fn population(self) -> Population {
+        match self {
+            Self::General => Population::default(),
+            Self::Paper => Population::paper(),
+        }
+    }
+}
+
 impl Population {
+    /// The paper's subjects, restricted as the paper's were: 30 East Asian
+    /// men aged 20–27, 168–187 cm, 50–130 kg (Long et al., the
+    /// participants). Stature uniform over the paper's range (as the
+    /// general population's, to cover it evenly); BMI ~ N(23.0, 3.5)
+    /// truncated to [17, 40], about the national surveys' figures for men
+    /// in their twenties in China, Japan and Korea (means 22.5–24, sd
+    /// 3–4). The proportions stay the generator's (stature-scaled, sexed,
+    /// not ethnic: docs/synthetic.md); age is not modelled.
+    #[must_use]
+    pub fn paper() -> Self {
+        Self {
+            height_m: [1.68, 1.87],
+            mass_kg: [50.0, 130.0],
+            bmi_mean: 23.0,
+            bmi_sd: 3.5,
+            bmi_range: [17.0, 40.0],
+            female_fraction: 0.0,
+            shape_cv: 0.04,
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         let ok_range = |r: [f64; 2], lo: f64, hi: f64| r[0] >= lo && r[1] <= hi && r[0] <= r[1];
         if !ok_range(self.height_m, 1.0, 2.3) {
@@ -142,6 +195,34 @@ pub struct Subject {
     pub placement: [f64; 3],
 }
 
+/// The intercostal space each scan target is drawn in, per subject and
+/// side, uniformly (continuous index: 2.0–3.0 is the 2nd space).
+pub const ICS_RANGES: [(&str, f64, f64); 6] = [
+    ("T1", 2.0, 3.0),
+    ("T1L", 2.0, 3.0),
+    ("T2", 4.0, 5.0),
+    ("T2L", 4.0, 5.0),
+    ("T4", 4.0, 5.0),
+    ("T4L", 4.0, 5.0),
+];
+
+/// `s` as an oracle predictor knows it: every measurement, but each
+/// per-side intercostal draw replaced by the middle of its range (the
+/// median of the uniform draw, which minimises the expected distance along
+/// the body). Placing `build_body(&oracle_subject(s), posture)`'s targets
+/// on the true skin gives the error no model of the measurements can
+/// remove: the generator's floor.
+#[must_use]
+pub fn oracle_subject(s: &Subject) -> Subject {
+    let mut o = s.clone();
+    for (name, lo, hi) in ICS_RANGES {
+        if let Some(u) = o.ics.get_mut(name) {
+            *u = 0.5 * (lo + hi);
+        }
+    }
+    o
+}
+
 fn girth(bmi: f64, e: f64) -> f64 {
     (bmi / 22.5).powf(e)
 }
@@ -186,14 +267,7 @@ pub fn sample_subject(pop: &Population, seed: u64, index: u64) -> Subject {
     let clavicle = pick(0.087, 0.082) * h * jit(&mut r);
     let notch_to_4th = 0.098 * h * (1.0 + 1.5 * cv * r.normal().clamp(-2.5, 2.5));
     let mut ics = BTreeMap::new();
-    for (name, lo, hi) in [
-        ("T1", 2.0, 3.0),
-        ("T1L", 2.0, 3.0),
-        ("T2", 4.0, 5.0),
-        ("T2L", 4.0, 5.0),
-        ("T4", 4.0, 5.0),
-        ("T4L", 4.0, 5.0),
-    ] {
+    for (name, lo, hi) in ICS_RANGES {
         ics.insert(name.to_owned(), r.uniform(lo, hi));
     }
     let tone = r.uniform(0.0, 1.0);
@@ -492,6 +566,34 @@ mod tests {
         // Subject i does not depend on how many are drawn.
         assert_eq!(sample_subject(&pop, 11, 5), sample_subject(&pop, 11, 5));
         assert_ne!(sample_subject(&pop, 11, 5), sample_subject(&pop, 12, 5));
+    }
+
+    #[test]
+    fn the_paper_population_is_restricted_as_the_papers_was() {
+        let pop: Population = "paper"
+            .parse::<PopulationPreset>()
+            .expect("preset")
+            .population();
+        pop.validate().expect("valid");
+        let (mut lo, mut hi) = (f64::INFINITY, 0.0f64);
+        for i in 0..300 {
+            let s = sample_subject(&pop, 7, i);
+            assert_eq!(s.sex, Sex::Male, "subject {i}");
+            assert!((1.68..=1.87).contains(&s.height_m), "{}", s.height_m);
+            assert!((50.0..=130.0).contains(&s.mass_kg), "{}", s.mass_kg);
+            assert!(s.breast == 0.0);
+            lo = lo.min(s.height_m);
+            hi = hi.max(s.height_m);
+        }
+        // The range is covered, not a corner of it.
+        assert!(lo < 1.70 && hi > 1.85, "{lo}..{hi}");
+        assert_eq!(
+            "general"
+                .parse::<PopulationPreset>()
+                .map(PopulationPreset::population),
+            Ok(Population::default())
+        );
+        assert!("census".parse::<PopulationPreset>().is_err());
     }
 
     #[test]

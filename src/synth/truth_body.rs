@@ -3,15 +3,19 @@
 //! `truth.json`'s `subject`; the same (deterministic) body gives the
 //! distance from any placement to the true skin.
 
-use nalgebra::{Matrix4, Point3};
+use std::collections::BTreeMap;
+
+use nalgebra::{Matrix4, Point3, Vector3};
 use serde::Deserialize;
 
-use super::anatomy::{build_body, Body, Subject, SynthPosture};
-use crate::geometry::transform::{inverse, transform_point};
+use super::anatomy::{build_body, oracle_subject, Body, Subject, SynthPosture};
+use crate::geometry::transform::{inverse, transform_point, transform_vector};
 
 /// A rebuilt synthetic body in the base frame.
 pub struct TruthBody {
     body: Body,
+    subject: Subject,
+    base_from_body: Matrix4<f64>,
     body_from_base: Matrix4<f64>,
 }
 
@@ -39,8 +43,63 @@ impl TruthBody {
             .ok_or("truth.json subject: base_from_body is not invertible")?;
         Ok(Some(Self {
             body: build_body(&r.subject, r.posture),
+            subject: r.subject,
+            base_from_body,
             body_from_base,
         }))
+    }
+
+    /// `p` (base frame) walked onto the zero level set along the field's
+    /// gradient, in the body frame; `None` where the walk does not converge.
+    fn onto_skin(&self, p: &Point3<f64>) -> Option<Point3<f64>> {
+        let mut q = transform_point(&self.body_from_base, p);
+        for _ in 0..50 {
+            let d = self.body.surface.distance(&q);
+            if d.abs() < 1e-6 {
+                break;
+            }
+            q -= self.body.surface.normal(&q) * d;
+        }
+        (self.body.surface.distance(&q).abs() <= 1e-4).then_some(q)
+    }
+
+    /// The true skin's outward normal (base frame) at the skin point
+    /// nearest `p`: what a perfect normal estimate would give at a
+    /// placement.
+    #[must_use]
+    pub fn skin_normal_in_base(&self, p: &Point3<f64>) -> Option<Vector3<f64>> {
+        let q = self.onto_skin(p)?;
+        Some(transform_vector(&self.base_from_body, &self.body.surface.normal(&q)).normalize())
+    }
+
+    /// Where an oracle predictor places each target of this posture (base
+    /// frame, point and outward normal): it knows every measurement of the
+    /// subject and the body's pose but not the per-side intercostal draws
+    /// (`anatomy::oracle_subject`), and puts the target on the true skin
+    /// above its planar position exactly as the generator puts the truth.
+    #[must_use]
+    pub fn oracle_targets(&self) -> BTreeMap<String, (Point3<f64>, Vector3<f64>)> {
+        self.targets_of(&oracle_subject(&self.subject))
+    }
+
+    /// `subject`'s targets (its planar positions) on this body's skin.
+    fn targets_of(&self, subject: &Subject) -> BTreeMap<String, (Point3<f64>, Vector3<f64>)> {
+        let oracle = build_body(subject, self.body.posture);
+        let mut out = BTreeMap::new();
+        for name in oracle.target_names() {
+            let [x, y] = oracle.target_xy[name];
+            // The oracle's planar position on the true body's skin.
+            if let Some((pt, n)) = self.body.skin_above(x, y) {
+                out.insert(
+                    name.to_owned(),
+                    (
+                        transform_point(&self.base_from_body, &pt),
+                        transform_vector(&self.base_from_body, &n).normalize(),
+                    ),
+                );
+            }
+        }
+        out
     }
 
     /// Distance (m) from `p` (base frame) to the skin: the point is walked
@@ -50,19 +109,11 @@ impl TruthBody {
     #[must_use]
     pub fn skin_distance_m(&self, p: &Point3<f64>) -> f64 {
         let start = transform_point(&self.body_from_base, p);
-        let mut q = start;
-        for _ in 0..50 {
-            let d = self.body.surface.distance(&q);
-            if d.abs() < 1e-6 {
-                break;
-            }
-            q -= self.body.surface.normal(&q) * d;
-        }
-        if self.body.surface.distance(&q).abs() > 1e-4 {
+        match self.onto_skin(p) {
+            Some(q) => (q - start).norm(),
             // Did not converge (a saddle of the union): the field's bound.
-            return self.body.surface.distance(&start).abs();
+            None => self.body.surface.distance(&start).abs(),
         }
-        (q - start).norm()
     }
 }
 
@@ -99,6 +150,65 @@ mod tests {
                         d * 1e3
                     );
                 }
+            }
+        }
+    }
+
+    /// The oracle differs from the truth only by the intercostal draw: with
+    /// the draws at their middles it places every target exactly on the
+    /// truth; otherwise its error runs along the body (x) by the draw's
+    /// distance from the middle times the space's height, and its normals
+    /// are the true skin's.
+    #[test]
+    fn the_oracle_misses_the_truth_by_the_intercostal_draw_alone() {
+        let cfg = SynthConfig {
+            render_color: false,
+            ..SynthConfig::default()
+        };
+        for posture in [SynthPosture::Front, SynthPosture::Side] {
+            let sc = render_subject(&cfg, 9, 2, posture);
+            let truth = sc.capture.truth.expect("truth");
+            let body = TruthBody::from_truth(&truth.subject)
+                .expect("rebuilds")
+                .expect("synthetic");
+            let oracle = body.oracle_targets();
+            assert_eq!(
+                oracle.keys().collect::<Vec<_>>(),
+                truth.targets.keys().collect::<Vec<_>>()
+            );
+            let s = body.subject.clone();
+            let space = s.notch_to_4th_ics_m / 3.2;
+            for (name, (p, n)) in &oracle {
+                let t = &truth.targets[name];
+                let tp = Point3::from(t.position_in_base);
+                let (lo, hi) = crate::synth::anatomy::ICS_RANGES
+                    .iter()
+                    .find(|r| r.0 == name)
+                    .map(|r| (r.1, r.2))
+                    .expect("range");
+                let along = (s.ics[name] - 0.5 * (lo + hi)).abs() * space;
+                let err = (p - tp).norm();
+                // Along the body by the draw (plus the skin's slope in z;
+                // T4's axillary line follows the breadth at its level).
+                assert!(err >= 0.9 * along - 1e-4, "{name}: {err} < {along}");
+                assert!(err <= 1.6 * along + 2e-3, "{name}: {err} ≫ {along}");
+                let tn = body.skin_normal_in_base(p).expect("on the skin");
+                assert!(
+                    tn.dot(n) > 1.0 - 1e-6,
+                    "{name}: oracle normal is not the skin's"
+                );
+            }
+            // The same placement with the subject's own draws is the
+            // generator's truth, to the bit of its arithmetic: only the
+            // draws separate the oracle from the truth.
+            for (name, (p, n)) in body.targets_of(&s) {
+                let t = &truth.targets[&name];
+                assert!(
+                    (p - Point3::from(t.position_in_base)).norm() < 1e-12,
+                    "{name}"
+                );
+                let tn = Vector3::from(t.normal_in_base).normalize();
+                assert!((n - tn).norm() < 1e-12, "{name}");
             }
         }
     }
