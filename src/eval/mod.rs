@@ -674,15 +674,9 @@ pub fn oracle_scores(case: &Case, targets: &[&str]) -> Vec<TargetScore> {
                 normal_shift_deg: Some(angle_deg(n, &tn)),
                 skin_distance_mm: Some(0.0),
                 off_body: false,
-                wrong_side: on_the_other_side(
-                    p,
-                    &tp,
-                    &mirror_of(name)
-                        .and_then(|m| case.truth.targets.get(&m))
-                        .map_or(Point3::new(f64::INFINITY, 0.0, 0.0), |m| {
-                            Point3::from(m.position_in_base)
-                        }),
-                ),
+                wrong_side: mirror_of(name)
+                    .and_then(|m| case.truth.targets.get(&m))
+                    .is_some_and(|m| on_the_other_side(p, &tp, &Point3::from(m.position_in_base))),
                 ratios: [f64::NAN; 2],
             })
         })
