@@ -21,6 +21,9 @@ pub struct LocalizeConfig {
     pub mode: Mode,
     /// Ratios file (JSON or TOML: `T1 = [r1, r2]` …); empty = the reference's defaults.
     pub ratios_file: String,
+    /// Default mode: a target-model file (`pleura fit --model linear`);
+    /// empty = the ratios. Paper mode does not read it.
+    pub target_model_file: String,
     /// Worker threads; 0 = one per core.
     pub threads: usize,
     pub gates: Gates,
@@ -32,6 +35,7 @@ impl Default for LocalizeConfig {
         Self {
             mode: Mode::Default,
             ratios_file: String::new(),
+            target_model_file: String::new(),
             threads: 0,
             gates: Gates::default(),
             surface: SurfaceOptions::default(),
@@ -658,7 +662,7 @@ impl PleuraConfig {
     /// Parse TOML text and validate it.
     pub fn from_toml(text: &str) -> Result<Self, String> {
         let cfg: Self = parse_toml(text)?;
-        cfg.options(RatioSet::REFERENCE_DEFAULT)?;
+        cfg.options(RatioSet::REFERENCE_DEFAULT, None)?;
         cfg.synth.validate().map_err(|e| format!("[synth]: {e}"))?;
         cfg.pose.validate().map_err(|e| format!("[pose]: {e}"))?;
         cfg.cell.validate().map_err(|e| format!("[cell]: {e}"))?;
@@ -694,10 +698,16 @@ impl PleuraConfig {
         Ok(cfg)
     }
 
-    /// Localization options from this config and the given ratios.
-    pub fn options(&self, ratios: RatioSet) -> Result<LocalizeOptions, String> {
+    /// Localization options from this config, the given ratios and the
+    /// target model (if any).
+    pub fn options(
+        &self,
+        ratios: RatioSet,
+        linear: Option<crate::method::LinearModel>,
+    ) -> Result<LocalizeOptions, String> {
         let mut o = LocalizeOptions::new(self.localize.mode);
         o.ratios = ratios;
+        o.linear = linear;
         o.gates = self.localize.gates;
         o.surface = self.localize.surface;
         if self.localize.threads > 0 {

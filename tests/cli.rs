@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::ffi::OsStr;
+use std::ffi::{OsStr, OsString};
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -469,6 +469,150 @@ fn synth_fit_eval_round_trip_with_bad_captures_skipped() {
         t.elapsed() < std::time::Duration::from_secs(5),
         "checked before the work"
     );
+}
+
+#[test]
+fn the_target_model_is_fitted_scored_and_read_by_localize() {
+    let d = tmp("target-model");
+    let set = d.join("set");
+    let out = pleura(
+        ["synth", "--subjects", "3", "--seed", "8", "--out"]
+            .map(OsStr::new)
+            .into_iter()
+            .chain([set.as_os_str()]),
+    );
+    assert_exit(&out, 0);
+    // Fit: a model file that parses, and a report naming every candidate.
+    let m = d.join("model.json");
+    let fit = pleura([
+        OsStr::new("fit"),
+        set.as_os_str(),
+        OsStr::new("--model"),
+        OsStr::new("linear"),
+        OsStr::new("--out"),
+        m.as_os_str(),
+    ]);
+    assert_exit(&fit, 0);
+    let stdout = String::from_utf8_lossy(&fit.stdout);
+    assert!(stdout.contains("target model: linear"), "{stdout}");
+    let text = std::fs::read_to_string(&m).expect("model");
+    let model = pleura::method::LinearModel::parse(&text).expect("parses");
+    let rep: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(m.with_extension("report.json")).expect("report"),
+    )
+    .expect("json");
+    for g in ["T1", "T2", "T4"] {
+        // No feature, each alone, both: four feature sets scored.
+        let c = rep["fit"]["groups"][g]["candidates"]
+            .as_array()
+            .expect("candidates");
+        let sets: std::collections::BTreeSet<String> =
+            c.iter().map(|x| x["features"].to_string()).collect();
+        assert_eq!(sets.len(), 4, "{g}: {sets:?}");
+    }
+    // Localize reads it: every placed target's ratios are the model's on
+    // its reported features.
+    let loc = pleura([
+        OsStr::new("localize"),
+        set.join("s001-front").as_os_str(),
+        OsStr::new("--json"),
+        OsStr::new("--target-model"),
+        m.as_os_str(),
+    ]);
+    assert!(
+        matches!(loc.status.code(), Some(0 | 3)),
+        "{}",
+        String::from_utf8_lossy(&loc.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&loc.stdout).expect("json");
+    let mut seen = 0;
+    for (name, t) in j["targets"].as_object().expect("targets") {
+        let Some(f) = t["intermediate"]["features"].as_array() else {
+            continue;
+        };
+        let f = [f[0].as_f64().expect("f0"), f[1].as_f64().expect("f1")];
+        let g = model.for_target(name).expect("group");
+        let e = g.ratios(name.starts_with("T4"), &Ok(f)).expect("defined");
+        let r = [
+            t["ratios"][0].as_f64().expect("r1"),
+            t["ratios"][1].as_f64().expect("r2"),
+        ];
+        assert!(
+            (r[0] - e.ratios.r1).abs() < 1e-12 && (r[1] - e.ratios.r2).abs() < 1e-12,
+            "{name}: {r:?} vs {:?}",
+            e.ratios
+        );
+        seen += 1;
+    }
+    assert!(seen > 0, "no target reported its features: {j}");
+    // Eval by leave-one-out: every fold carries its own model.
+    let ev = pleura([
+        OsStr::new("eval"),
+        set.as_os_str(),
+        OsStr::new("--model"),
+        OsStr::new("linear"),
+    ]);
+    assert_exit(&ev, 0);
+    assert!(String::from_utf8_lossy(&ev.stdout).contains("target model past two ratios"));
+    let e: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(set.join("eval-default-linear-keypoints/eval.json"))
+            .expect("eval.json"),
+    )
+    .expect("json");
+    let folds = e["report"]["folds"].as_array().expect("folds");
+    assert_eq!(folds.len(), 3);
+    assert!(
+        folds.iter().all(|f| f["linear"]["T1"]["x1"].is_array()),
+        "{folds:?}"
+    );
+    // And the fitted file scored as given.
+    let nf = pleura([
+        OsStr::new("eval"),
+        set.as_os_str(),
+        OsStr::new("--no-fit"),
+        OsStr::new("--target-model"),
+        m.as_os_str(),
+        OsStr::new("--out"),
+        d.join("given").as_os_str(),
+    ]);
+    assert_exit(&nf, 0);
+    // Refused: paper mode with the model, a model without --no-fit, a
+    // corrupt file (named).
+    for args in [
+        vec!["fit", "SET", "--model", "linear", "--mode", "paper"],
+        vec!["eval", "SET", "--model", "linear", "--mode", "paper"],
+        vec!["eval", "SET", "--target-model", "MODEL"],
+        vec![
+            "localize",
+            "CASE",
+            "--mode",
+            "paper",
+            "--target-model",
+            "MODEL",
+        ],
+    ] {
+        let args: Vec<OsString> = args
+            .iter()
+            .map(|a| match *a {
+                "SET" => set.clone().into_os_string(),
+                "CASE" => set.join("s001-front").into_os_string(),
+                "MODEL" => m.clone().into_os_string(),
+                x => OsString::from(x),
+            })
+            .collect();
+        let o = pleura(&args);
+        assert_exit(&o, 64);
+    }
+    let bad = d.join("bad-model.json");
+    std::fs::write(&bad, text.replace("\"linear\"", "\"quadratic\"")).expect("write");
+    let o = pleura([
+        OsStr::new("localize"),
+        set.join("s001-front").as_os_str(),
+        OsStr::new("--target-model"),
+        bad.as_os_str(),
+    ]);
+    assert_exit(&o, 64);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad-model.json"));
 }
 
 #[test]

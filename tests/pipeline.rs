@@ -61,7 +61,7 @@ fn capture() -> pleura_camera::Capture {
 
 fn opts() -> LocalizeOptions {
     PleuraConfig::default()
-        .options(pleura::method::RatioSet::REFERENCE_DEFAULT)
+        .options(pleura::method::RatioSet::REFERENCE_DEFAULT, None)
         .expect("default options")
 }
 

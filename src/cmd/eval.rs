@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 
 use pleura::config::PleuraConfig;
-use pleura::eval::{evaluate_with, plot, thresholds_mm, EvalReport, Ratioing, SideSolver};
+use pleura::eval::{
+    evaluate_with, plot, thresholds_mm, EvalReport, ModelKind, Ratioing, SideSolver,
+};
 
 use super::Failure;
 
@@ -27,6 +29,9 @@ pub struct Args {
     /// ratios scored.
     #[arg(long)]
     pub ratios: Option<PathBuf>,
+    /// With `--no-fit`: a target-model file to score (`fit --model linear`).
+    #[arg(long)]
+    pub target_model: Option<PathBuf>,
 }
 
 pub fn print_skipped(skipped: &[(String, String)]) {
@@ -67,6 +72,7 @@ pub fn print_report(r: &EvalReport, skipped: usize) {
         "{} over {} subjects ({} captures, {} skipped), mode {}, side solver {:?}",
         match r.ratioing {
             Ratioing::LeaveOneOut => "leave-one-out",
+            Ratioing::LinearLeaveOneOut => "leave-one-out, target model past two ratios",
             Ratioing::Given => "the given ratios (no fit)",
         },
         r.subjects,
@@ -299,21 +305,39 @@ pub fn write_outputs(
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
-    let opts = super::options(cfg, args.set.mode, args.ratios.as_deref())?;
-    let ratioing = if args.no_fit {
-        Ratioing::Given
-    } else {
-        Ratioing::LeaveOneOut
+    let opts = super::options_with(
+        cfg,
+        args.set.mode,
+        args.ratios.as_deref(),
+        args.target_model.as_deref(),
+    )?;
+    args.set.check_model(opts.mode)?;
+    let ratioing = match (args.no_fit, args.set.model) {
+        (true, _) => Ratioing::Given,
+        (false, ModelKind::Ratios) => Ratioing::LeaveOneOut,
+        (false, ModelKind::Linear) => Ratioing::LinearLeaveOneOut,
     };
+    if args.target_model.is_some() && !args.no_fit {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--target-model names a fitted model to score: it needs --no-fit (leave-one-out fits its own)"
+        )));
+    }
     let label = args
         .set
         .keypoints
         .clone()
         .unwrap_or_else(|| "keypoints".to_owned());
     let out = args.out.clone().unwrap_or_else(|| {
-        args.set
-            .dir
-            .join(format!("eval-{}-{}", opts.mode.name(), label))
+        args.set.dir.join(format!(
+            "eval-{}{}-{}",
+            opts.mode.name(),
+            if ratioing == Ratioing::LinearLeaveOneOut || opts.linear.is_some() {
+                "-linear"
+            } else {
+                ""
+            },
+            label
+        ))
     });
     // The output folder before the work, not after it.
     if out.exists() && !out.is_dir() {
@@ -344,7 +368,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     }
     let subjects: std::collections::BTreeSet<&str> =
         loaded.cases.iter().map(|c| c.subject.as_str()).collect();
-    if subjects.len() < 2 && ratioing == Ratioing::LeaveOneOut {
+    if subjects.len() < 2 && ratioing != Ratioing::Given {
         // Leave-one-out of one subject trains on nothing.
         return Err(Failure::data(anyhow::anyhow!(
             "leave-one-out needs captures of at least two subjects; {} has {} (--no-fit scores the given ratios)",

@@ -3,7 +3,8 @@
 use std::path::{Path, PathBuf};
 
 use pleura::config::PleuraConfig;
-use pleura::eval::{case_samples, fit_ratios, FitReport, SideSolver};
+use pleura::eval::linear::{fit_linear, LinearFit};
+use pleura::eval::{case_samples, fit_ratios, FitReport, ModelKind, SideSolver};
 use pleura::method::RatioSet;
 
 use super::Failure;
@@ -12,7 +13,9 @@ use super::Failure;
 pub struct Args {
     #[command(flatten)]
     pub set: super::dataset::SetArgs,
-    /// Ratios file to write (JSON, read by `localize --ratios` and the config).
+    /// File to write: the ratios (JSON, read by `localize --ratios` and
+    /// the config's `ratios_file`) or with `--model linear` the target
+    /// model (read by `localize --target-model` and `target_model_file`).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -49,15 +52,54 @@ pub fn print_fit(rep: &FitReport) {
     }
 }
 
+pub fn print_linear(fit: &LinearFit) {
+    println!("fit (target model: linear, features chosen by leave-one-subject-out):");
+    for (g, f) in &fit.groups {
+        let chosen = if f.chosen.is_empty() {
+            "none (the two ratios)".to_owned()
+        } else {
+            format!("{} (λ {})", f.chosen.join(" + "), f.lambda)
+        };
+        println!(
+            "  {g}: {} samples of {} subjects ({} without features) → {chosen}",
+            f.samples, f.subjects, f.without_features
+        );
+        let mut seen = std::collections::BTreeSet::new();
+        for c in &f.candidates {
+            // Each feature set once, at its best penalty.
+            if !seen.insert(c.features.clone()) {
+                continue;
+            }
+            let name = if c.features.is_empty() {
+                "(none)".to_owned()
+            } else {
+                c.features.join(" + ")
+            };
+            println!(
+                "      {name:<42} λ {:<6} {:6.2} mm  (best + {:.2} ± {:.2} mm)",
+                c.lambda, c.loo_mean_mm, c.over_best_mm, c.over_best_se_mm
+            );
+        }
+    }
+    for w in &fit.warnings {
+        println!("  warning: {w}");
+    }
+}
+
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let opts = super::options(cfg, args.set.mode, None)?;
+    args.set.check_model(opts.mode)?;
     let solver = args
         .set
         .side_solver
         .unwrap_or_else(|| SideSolver::for_mode(opts.mode));
     let out = args.out.clone().unwrap_or_else(|| {
         args.set.dir.join(format!(
-            "ratios-{}-{}.json",
+            "{}-{}-{}.json",
+            match args.set.model {
+                ModelKind::Ratios => "ratios",
+                ModelKind::Linear => "target-model",
+            },
             opts.mode.name(),
             args.set.keypoints.as_deref().unwrap_or("keypoints")
         ))
@@ -87,7 +129,11 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let samples: Vec<_> = loaded
         .cases
         .iter()
-        .flat_map(|c| case_samples(c, &opts))
+        .flat_map(|c| {
+            case_samples(c, &opts)
+                .into_iter()
+                .map(|(n, s)| (c.subject.clone(), n, s))
+        })
         .collect();
     if samples.is_empty() {
         return Err(Failure::data(anyhow::anyhow!(
@@ -95,16 +141,33 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             args.set.dir.display()
         )));
     }
-    let rep = fit_ratios(&samples, &opts.ratios, solver);
-    print_fit(&rep);
-    write(&out, &ratios_json(&rep.ratios))?;
+    let (text, fit) = match args.set.model {
+        ModelKind::Ratios => {
+            let plain: Vec<_> = samples.into_iter().map(|(_, n, s)| (n, s)).collect();
+            let rep = fit_ratios(&plain, &opts.ratios, solver);
+            print_fit(&rep);
+            (
+                ratios_json(&rep.ratios),
+                serde_json::to_value(&rep).map_err(Failure::other)?,
+            )
+        }
+        ModelKind::Linear => {
+            let fit = fit_linear(&samples, &opts.ratios);
+            print_linear(&fit);
+            (
+                fit.model.to_json(),
+                serde_json::to_value(&fit).map_err(Failure::other)?,
+            )
+        }
+    };
+    write(&out, &text)?;
     let report = out.with_extension("report.json");
     write(
         &report,
         &(serde_json::to_string_pretty(&serde_json::json!({
             "captures": loaded.cases.len(),
             "skipped": loaded.skipped,
-            "fit": rep,
+            "fit": fit,
         }))
         .map_err(Failure::other)?
             + "\n"),

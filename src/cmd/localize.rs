@@ -22,6 +22,10 @@ pub struct Args {
     /// Ratios file (JSON or TOML) with T1, T2, T4 = [r1, r2].
     #[arg(long)]
     pub ratios: Option<PathBuf>,
+    /// Default mode: a target-model file (`pleura fit --model linear`),
+    /// overriding the config's `target_model_file`.
+    #[arg(long)]
+    pub target_model: Option<PathBuf>,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -86,7 +90,12 @@ impl pleura_pose::PoseService for NoModel {
 }
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
-    let opts = super::options(cfg, args.mode, args.ratios.as_deref())?;
+    let opts = super::options_with(
+        cfg,
+        args.mode,
+        args.ratios.as_deref(),
+        args.target_model.as_deref(),
+    )?;
     let t_load = std::time::Instant::now();
     let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;

@@ -119,6 +119,36 @@ pub fn options(
     mode: Option<Mode>,
     ratios: Option<&Path>,
 ) -> Result<LocalizeOptions, Failure> {
+    options_with(cfg, mode, ratios, None)
+}
+
+/// [`options`], with a target-model file from the command line. The
+/// configured `target_model_file` belongs to default mode: paper mode
+/// leaves it alone (a file named on the command line with paper mode is
+/// refused by the options' validation).
+pub fn options_with(
+    cfg: &PleuraConfig,
+    mode: Option<Mode>,
+    ratios: Option<&Path>,
+    target_model: Option<&Path>,
+) -> Result<LocalizeOptions, Failure> {
+    let effective = mode.unwrap_or(cfg.localize.mode);
+    let model_path = target_model.map(Path::to_path_buf).or_else(|| {
+        (effective == Mode::Default && !cfg.localize.target_model_file.is_empty())
+            .then(|| std::path::PathBuf::from(&cfg.localize.target_model_file))
+    });
+    let linear = match model_path {
+        None => None,
+        Some(p) => {
+            let text = read_text_file(&p, "target-model file").map_err(Failure::config)?;
+            Some(
+                pleura::method::LinearModel::parse(&text)
+                    .map_err(anyhow::Error::msg)
+                    .with_context(|| format!("target-model file {}", p.display()))
+                    .map_err(Failure::config)?,
+            )
+        }
+    };
     let ratio_path = ratios.map(Path::to_path_buf).or_else(|| {
         (!cfg.localize.ratios_file.is_empty())
             .then(|| std::path::PathBuf::from(&cfg.localize.ratios_file))
@@ -137,6 +167,6 @@ pub fn options(
     if let Some(m) = mode {
         cfg.localize.mode = m;
     }
-    cfg.options(ratios)
+    cfg.options(ratios, linear)
         .map_err(|e| Failure::config(anyhow::anyhow!(e)))
 }

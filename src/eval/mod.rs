@@ -4,6 +4,7 @@
 //! reads folders and writes JSON and PNG.
 
 pub mod fit;
+pub mod linear;
 pub mod plot;
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -40,6 +41,27 @@ impl std::str::FromStr for SideSolver {
             "sgd" => Ok(Self::Sgd),
             "lm" => Ok(Self::Lm),
             _ => Err(format!("side solver {s:?}: expected sgd or lm")),
+        }
+    }
+}
+
+/// Which target model `fit` fits and `eval` scores by leave-one-out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelKind {
+    /// The paper's two ratios per target.
+    Ratios,
+    /// The model past two ratios ([`linear`]; default mode only).
+    Linear,
+}
+
+impl std::str::FromStr for ModelKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "ratios" => Ok(Self::Ratios),
+            "linear" => Ok(Self::Linear),
+            _ => Err(format!("target model {s:?}: expected ratios or linear")),
         }
     }
 }
@@ -308,6 +330,7 @@ pub fn case_samples(case: &Case, opts: &LocalizeOptions) -> Vec<(String, Sample)
                 len,
                 t2: [im.t2[0], im.t2[1]],
                 truth: [truth[0], truth[1]],
+                features: im.features,
             },
         ));
     }
@@ -739,6 +762,10 @@ pub struct Fold {
     /// Subjects whose samples the fit used (never `held_out`).
     pub trained_on: usize,
     pub ratios: RatioSet,
+    /// The target model fitted on the same subjects (with
+    /// [`Ratioing::LinearLeaveOneOut`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub linear: Option<crate::method::LinearModel>,
 }
 
 /// The leave-one-out fits: for every subject, the ratios fitted on every
@@ -770,6 +797,7 @@ pub fn loo_fits(
                     held_out: (*held).to_owned(),
                     trained_on,
                     ratios: rep.ratios,
+                    linear: None,
                 },
                 rep,
             )
@@ -828,6 +856,9 @@ pub fn evaluate(cases: &[Case], opts: &LocalizeOptions, solver: SideSolver) -> E
 pub enum Ratioing {
     /// Fitted on every other subject (the paper's protocol).
     LeaveOneOut,
+    /// The target model past two ratios ([`linear::fit_linear`]), fitted
+    /// on every other subject the same way.
+    LinearLeaveOneOut,
     /// The options' ratios as given (the configured or a ratios file):
     /// what a deployment without fitting places.
     Given,
@@ -842,7 +873,7 @@ pub fn evaluate_with(
     ratioing: Ratioing,
 ) -> EvalReport {
     let samples: Vec<(String, String, Sample)> = match ratioing {
-        Ratioing::LeaveOneOut => cases
+        Ratioing::LeaveOneOut | Ratioing::LinearLeaveOneOut => cases
             .iter()
             .flat_map(|c| {
                 case_samples(c, opts)
@@ -852,21 +883,32 @@ pub fn evaluate_with(
             .collect(),
         Ratioing::Given => Vec::new(),
     };
-    let fits = loo_fits(&samples, &opts.ratios, solver);
+    let mut fits = loo_fits(&samples, &opts.ratios, solver);
+    if ratioing == Ratioing::LinearLeaveOneOut {
+        for (fold, _) in &mut fits {
+            let train: Vec<(String, String, Sample)> = samples
+                .iter()
+                .filter(|(s, _, _)| *s != fold.held_out)
+                .cloned()
+                .collect();
+            fold.linear = Some(linear::fit_linear(&train, &opts.ratios).model);
+        }
+    }
     let subjects = cases
         .iter()
         .map(|c| c.subject.as_str())
         .collect::<BTreeSet<_>>()
         .len();
-    let by_subject: BTreeMap<&str, &RatioSet> = fits
-        .iter()
-        .map(|(f, _)| (f.held_out.as_str(), &f.ratios))
-        .collect();
+    let by_subject: BTreeMap<&str, &Fold> =
+        fits.iter().map(|(f, _)| (f.held_out.as_str(), f)).collect();
     let mut scores = Vec::new();
     for c in cases {
         let mut o = *opts;
-        if let Some(r) = by_subject.get(c.subject.as_str()) {
-            o.ratios = **r;
+        if let Some(f) = by_subject.get(c.subject.as_str()) {
+            o.ratios = f.ratios;
+            if f.linear.is_some() {
+                o.linear = f.linear;
+            }
         }
         scores.extend(score_case(c, &o));
     }
@@ -940,6 +982,7 @@ mod tests {
             len: 0.4,
             t2: [0.0, 1.0],
             truth: [truth_x, 0.05],
+            features: None,
         }
     }
 

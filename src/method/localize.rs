@@ -9,11 +9,12 @@ use serde::Serialize;
 use super::coverage::{depth_warnings, view_depth, views_seeing};
 use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
 use super::laterality::{assess, LabelVerdict, Laterality, SideVerdict};
+use super::model::{body_features, FEATURES};
 use super::on_patient::{PatientViews, ViewEvidence};
 use super::options::{LocalizeOptions, Mode};
 use super::refusal::TargetRefusal;
 use super::surface::{build_surface, depth_poses, Surface, SurfaceStats};
-use super::targets::{front_target, side_target, ModelTrace, SignRule};
+use super::targets::{front_target, side_target, ModelTrace, Ratios, SignRule};
 use crate::clock::{Clock, Stopwatch};
 use crate::geometry::rotation::{
     frame_from_z_and_x_hint, matrix_from_rotvec, rotvec_from_matrix, smallest_rotation,
@@ -54,6 +55,11 @@ pub struct Intermediate {
     pub f3: [f64; 3],
     pub t1: [f64; 3],
     pub t2: [f64; 3],
+    /// The body features ([`super::model::FEATURE_NAMES`]) of the
+    /// target's keypoints, what the target model reads (absent where a
+    /// joint is not usable).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub features: Option<[f64; FEATURES]>,
 }
 
 /// One scan target.
@@ -437,9 +443,11 @@ fn model_targets(
     let mut out = Vec::new();
     for name in names {
         let (a, b) = target_inputs(name);
-        let (Some(pa), Some(pb), Some(r)) = (good(a), good(b), opts.ratios.for_target(name)) else {
+        let (Some(pa), Some(pb), Ok(r)) = (good(a), good(b), target_ratios(name, opts, &good))
+        else {
             continue;
         };
+        let r = r.ratios;
         let Ok((rule, _)) = anatomical_rule(name, &pa, &pb, viewpoints) else {
             continue;
         };
@@ -453,6 +461,44 @@ fn model_targets(
         }
     }
     out
+}
+
+/// One target's ratios: the options' two ratios, or the target model's
+/// on the body features of the keypoints `good` gives.
+struct ModelRatios {
+    ratios: Ratios,
+    features: Option<[f64; FEATURES]>,
+    warnings: Vec<String>,
+}
+
+fn target_ratios(
+    name: &str,
+    opts: &LocalizeOptions,
+    good: impl Fn(Joint) -> Option<Point3<f64>>,
+) -> Result<ModelRatios, TargetRefusal> {
+    let features = body_features(good);
+    // Paper mode keeps the paper's two ratios whatever the options hold.
+    let linear = opts.linear.filter(|_| opts.mode == Mode::Default);
+    let Some(m) = &linear else {
+        let ratios = opts.ratios.for_target(name).unwrap_or(opts.ratios.t1);
+        return Ok(ModelRatios {
+            ratios,
+            features: features.ok(),
+            warnings: Vec::new(),
+        });
+    };
+    let undefined = |why: String| TargetRefusal::ModelUndefined { why };
+    let g = m
+        .for_target(name)
+        .ok_or_else(|| undefined(format!("no model for {name}")))?;
+    let e = g.ratios(is_side_model(name), &features).ok_or_else(|| {
+        undefined("its fraction along the shoulder→hip segment is not positive".to_owned())
+    })?;
+    Ok(ModelRatios {
+        ratios: e.ratios,
+        features: features.ok(),
+        warnings: e.warnings,
+    })
 }
 
 /// Region of interest (default mode): in XY, the box around the reliable
@@ -608,9 +654,19 @@ fn compute_target(
     let paper = opts.mode == Mode::Paper;
     let (ja, jb) = target_inputs(name);
     let inputs = [ja.name(), jb.name()];
-    let r = opts.ratios.for_target(name).unwrap_or(opts.ratios.t1);
+    let good = |j: Joint| {
+        keypoints
+            .get(j.name())
+            .filter(|k| k.ok)
+            .and_then(|k| point(k.after_nn_in_base))
+    };
+    let chosen = match target_ratios(name, opts, good) {
+        Ok(m) => m,
+        Err(why) => return TargetResult::refused([f64::NAN; 2], inputs, why),
+    };
+    let r = chosen.ratios;
     let ratios = [r.r1, r.r2];
-    let mut warnings = Vec::new();
+    let mut warnings = chosen.warnings;
     // Inputs: depth-corrected keypoints that passed the gates.
     let mut pts = Vec::new();
     for j in [ja, jb] {
@@ -694,7 +750,11 @@ fn compute_target(
             },
         );
     };
-    place_on_surface(&m, ratios, inputs, prepared, scene, opts, cranial, warnings)
+    let mut t = place_on_surface(&m, ratios, inputs, prepared, scene, opts, cranial, warnings);
+    if let Some(im) = &mut t.intermediate {
+        im.features = chosen.features;
+    }
+    t
 }
 
 /// What the laterality assessment says against target `name`'s inputs.
@@ -796,6 +856,7 @@ fn place_on_surface(
         f3: arr(&m.p3),
         t1: varr(&m.t1),
         t2: varr(&m.t2),
+        features: None,
     });
     let Some(hit) = surface.nearest_xy(&m.target) else {
         t.refusals.push(TargetRefusal::NoSurface);

@@ -9,6 +9,7 @@ pub mod displacement;
 pub mod keypoints;
 pub mod laterality;
 pub mod localize;
+pub mod model;
 pub mod on_patient;
 pub mod options;
 pub mod patches;
@@ -20,6 +21,7 @@ pub use localize::{
     finish, finish_timed, localize, localize_timed, prepare, prepare_timed, Localization,
     LocalizeError, Prepared, TargetResult,
 };
+pub use model::LinearModel;
 pub use options::{Gates, LocalizeOptions, Mode, SurfaceOptions};
 pub use refusal::TargetRefusal;
 pub use targets::{RatioSet, Ratios};

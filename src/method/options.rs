@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::model::LinearModel;
 use super::targets::RatioSet;
 use crate::geometry::tsdf::TsdfParams;
 
@@ -146,6 +147,10 @@ impl Default for SurfaceOptions {
 pub struct LocalizeOptions {
     pub mode: Mode,
     pub ratios: RatioSet,
+    /// Default mode: the target model past two ratios
+    /// ([`super::model`]); when set, each target's ratios come from it and
+    /// `ratios` is not used. Paper mode keeps the paper's ratios.
+    pub linear: Option<LinearModel>,
     pub surface: SurfaceOptions,
     pub gates: Gates,
     /// Worker threads for fusion and normals (≥ 1).
@@ -162,6 +167,7 @@ impl LocalizeOptions {
         Self {
             mode,
             ratios: RatioSet::REFERENCE_DEFAULT,
+            linear: None,
             surface: SurfaceOptions::default(),
             gates: Gates::default(),
             threads: std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
@@ -239,6 +245,15 @@ impl LocalizeOptions {
         ];
         if let Some((_, why)) = checks.iter().find(|(ok, _)| !ok) {
             return Err((*why).to_owned());
+        }
+        if let Some(m) = &self.linear {
+            if self.mode == Mode::Paper {
+                return Err(
+                    "paper mode places targets with the paper's two ratios: a target model is default mode's"
+                        .to_owned(),
+                );
+            }
+            m.validate().map_err(|e| format!("target model: {e}"))?;
         }
         s.tsdf.validate().map_err(|e| e.to_string())
     }

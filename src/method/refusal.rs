@@ -21,6 +21,8 @@ pub enum TargetRefusal {
     LateralityUnverified,
     #[error("{a} and {b} coincide or are vertically aligned")]
     DegenerateInputs { a: &'static str, b: &'static str },
+    #[error("the target model places nothing here: {why}")]
+    ModelUndefined { why: String },
     #[error("no surface")]
     NoSurface,
     #[error("nearest surface point is {:.0} mm away in XY (limit {:.0} mm): the target is outside the observed surface", distance_m * 1e3, limit_m * 1e3)]
@@ -62,6 +64,7 @@ impl TargetRefusal {
             Self::InconsistentLaterality { .. } => "inconsistent_laterality",
             Self::LateralityUnverified => "laterality_unverified",
             Self::DegenerateInputs { .. } => "degenerate_inputs",
+            Self::ModelUndefined { .. } => "model_undefined",
             Self::NoSurface => "no_surface",
             Self::OutsideSurface { .. } => "outside_surface",
             Self::OffBody { .. } => "off_body",

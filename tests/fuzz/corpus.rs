@@ -17,6 +17,8 @@ pub struct Corpus {
     pub synth: PathBuf,
     pub config: String,
     pub ratios: String,
+    /// A target-model file whose every group reads both features.
+    pub target_model: String,
     pub fault_plan: String,
     /// A real capture (JPEG colour) where `../shared` has it.
     pub real: Option<PathBuf>,
@@ -97,6 +99,7 @@ fn build() -> Corpus {
     Corpus {
         config: std::fs::read_to_string(manifest.join("config/pleura.toml")).expect("config"),
         ratios: std::fs::read_to_string(&ratios_path).expect("ratios"),
+        target_model: target_model(),
         fault_plan: FAULT_PLAN.to_owned(),
         capture,
         synth,
@@ -109,4 +112,26 @@ fn build() -> Corpus {
 pub fn corpus() -> &'static Corpus {
     static C: OnceLock<Corpus> = OnceLock::new();
     C.get_or_init(build)
+}
+
+/// A target model whose every group uses both features (so that every
+/// field of the file is read).
+fn target_model() -> String {
+    use pleura::method::model::LinearTarget;
+    let g = |x1: f64, x2: f64| LinearTarget {
+        used: [true, true],
+        mean: [0.85, 0.65],
+        scale: [0.08, 0.06],
+        min: [0.6, 0.45],
+        max: [1.1, 0.9],
+        x1: [x1, 0.01, -0.01],
+        x2: [x2, 0.02, 0.01],
+        lambda: 0.1,
+    };
+    pleura::method::LinearModel {
+        t1: g(0.3, 0.1),
+        t2: g(0.3, 0.55),
+        t4: g(0.35, 0.035),
+    }
+    .to_json()
 }

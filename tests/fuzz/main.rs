@@ -523,8 +523,9 @@ fn every_key_of_the_configuration() {
 }
 
 /// The ratios file (every field and bytes) through `localize --ratios` and
-/// `eval --no-fit --ratios`; the fault plan (every key and bytes) through
-/// `sim-ur --fault-plan`.
+/// `eval --no-fit --ratios`; the target-model file (every field and
+/// bytes) through `localize --target-model`; the fault plan (every key and
+/// bytes) through `sim-ur --fault-plan`.
 #[test]
 fn every_field_of_the_ratios_and_the_fault_plan() {
     let c = corpus();
@@ -533,6 +534,7 @@ fn every_field_of_the_ratios_and_the_fault_plan() {
     let synth = c.synth.to_string_lossy().into_owned();
     let ratios: serde_json::Value = serde_json::from_str(&c.ratios).expect("ratios json");
     let plan: toml::Table = c.fault_plan.parse().expect("fault plan");
+    let model: serde_json::Value = serde_json::from_str(&c.target_model).expect("model json");
     for seed in seeds() {
         let fields = json_fields(&ratios);
         let n = fields.len() * 3 + BYTE_CASES as usize;
@@ -565,6 +567,31 @@ fn every_field_of_the_ratios_and_the_fault_plan() {
                     Ok(())
                 }
             });
+        }
+        // The target-model file through `localize --target-model`.
+        let fields = json_fields(&model);
+        for i in 0..fields.len() * 2 + BYTE_CASES as usize {
+            let id = 3000 + i;
+            let mut r = Rng::new(seed, id as u64);
+            let (text, what) = if i < fields.len() * 2 {
+                mutate_json_at(&mut r, &model, &fields[i % fields.len()])
+            } else {
+                mutate_bytes(&mut r, c.target_model.as_bytes())
+                    .map_or((String::new(), "emptied".into()), |(b, w)| {
+                        (String::from_utf8_lossy(&b).into_owned(), w)
+                    })
+            };
+            let dir = sw.case_dir(seed, id);
+            std::fs::write(dir.join("m.json"), &text).expect("write");
+            let argv = args(&["localize", &capture, "--target-model", "m.json", "--json"]);
+            sw.run(
+                (seed, id),
+                &what,
+                &dir,
+                &argv,
+                &[0, 3, 64, 65],
+                consistent_localize,
+            );
         }
         let fields = toml_fields(&plan);
         for i in 0..fields.len() + BYTE_CASES as usize {
@@ -616,6 +643,7 @@ fn special_files_in_place_of_every_input() {
         "cam1_depth.png",
         "c.toml",
         "r.json",
+        "m.json",
         "f.toml",
     ];
     let mut i = 0;
@@ -646,6 +674,7 @@ fn special_files_in_place_of_every_input() {
                 }
                 "c.toml" => (args(&["--config", "c.toml", "localize", "."]), &[64]),
                 "r.json" => (args(&["localize", ".", "--ratios", "r.json"]), &[64]),
+                "m.json" => (args(&["localize", ".", "--target-model", "m.json"]), &[64]),
                 "f.toml" if kind == "empty" => (
                     args(&[
                         "sim-ur",

@@ -81,14 +81,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         .enable_all()
         .build()
         .map_err(|e| Failure::other(anyhow::anyhow!("cannot start the runtime: {e}")))?;
-    let r = rt.block_on(main(cfg, opts));
+    let r = rt.block_on(main(cfg, &opts));
     // A capture or localization still on the blocking pool (shutdown came
     // mid-way) is not waited for beyond this.
     rt.shutdown_timeout(Duration::from_secs(2));
     r
 }
 
-async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Result<u8, Failure> {
+async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Result<u8, Failure> {
     let addr = cfg
         .server
         .listen_addr()
@@ -181,7 +181,7 @@ async fn main(cfg: PleuraConfig, opts: pleura::method::LocalizeOptions) -> Resul
     let journal_captures = journal.captures.clone();
     let cell = Arc::new(cell::Cell {
         cfg: cfg.clone(),
-        opts,
+        opts: *opts,
         pose: pose.clone().map(|p| p as Arc<dyn pleura_pose::PoseService>),
         cameras,
         captures: cfg.journal.write_captures.then(|| journal.captures.clone()),
