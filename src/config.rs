@@ -21,7 +21,7 @@ pub struct LocalizeConfig {
     pub mode: Mode,
     /// Ratios file (JSON or TOML: `T1 = [r1, r2]` …); empty = the reference's defaults.
     pub ratios_file: String,
-    /// Default mode: a target-model file (`pleura fit --model linear`);
+    /// Default mode: a target-model file (`pleura fit --model-kind linear`);
     /// empty = the ratios. Paper mode does not read it.
     pub target_model_file: String,
     /// Worker threads; 0 = one per core.

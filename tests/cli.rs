@@ -487,7 +487,7 @@ fn the_target_model_is_fitted_scored_and_read_by_localize() {
     let fit = pleura([
         OsStr::new("fit"),
         set.as_os_str(),
-        OsStr::new("--model"),
+        OsStr::new("--model-kind"),
         OsStr::new("linear"),
         OsStr::new("--out"),
         m.as_os_str(),
@@ -549,7 +549,7 @@ fn the_target_model_is_fitted_scored_and_read_by_localize() {
     let ev = pleura([
         OsStr::new("eval"),
         set.as_os_str(),
-        OsStr::new("--model"),
+        OsStr::new("--model-kind"),
         OsStr::new("linear"),
     ]);
     assert_exit(&ev, 0);
@@ -579,8 +579,8 @@ fn the_target_model_is_fitted_scored_and_read_by_localize() {
     // Refused: paper mode with the model, a model without --no-fit, a
     // corrupt file (named).
     for args in [
-        vec!["fit", "SET", "--model", "linear", "--mode", "paper"],
-        vec!["eval", "SET", "--model", "linear", "--mode", "paper"],
+        vec!["fit", "SET", "--model-kind", "linear", "--mode", "paper"],
+        vec!["eval", "SET", "--model-kind", "linear", "--mode", "paper"],
         vec!["eval", "SET", "--target-model", "MODEL"],
         vec![
             "localize",

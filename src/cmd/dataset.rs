@@ -27,15 +27,16 @@ pub struct SetArgs {
     /// Target model: `ratios` (the paper's two per target) or `linear`
     /// (default mode: past two ratios, docs/evaluation.md).
     #[arg(long, default_value = "ratios")]
-    pub model: pleura::eval::ModelKind,
+    pub model_kind: pleura::eval::ModelKind,
 }
 
 impl SetArgs {
     /// Refuse the linear model in paper mode (paper mode is the paper's method).
     pub fn check_model(&self, mode: pleura::method::Mode) -> Result<(), Failure> {
-        if self.model == pleura::eval::ModelKind::Linear && mode == pleura::method::Mode::Paper {
+        if self.model_kind == pleura::eval::ModelKind::Linear && mode == pleura::method::Mode::Paper
+        {
             return Err(Failure::config(anyhow::anyhow!(
-                "--model linear is default mode's: paper mode places targets with the paper's two ratios"
+                "--model-kind linear is default mode's: paper mode places targets with the paper's two ratios"
             )));
         }
         Ok(())

@@ -29,7 +29,7 @@ pub struct Args {
     /// ratios scored.
     #[arg(long)]
     pub ratios: Option<PathBuf>,
-    /// With `--no-fit`: a target-model file to score (`fit --model linear`).
+    /// With `--no-fit`: a target-model file to score (`fit --model-kind linear`).
     #[arg(long)]
     pub target_model: Option<PathBuf>,
 }
@@ -312,7 +312,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         args.target_model.as_deref(),
     )?;
     args.set.check_model(opts.mode)?;
-    let ratioing = match (args.no_fit, args.set.model) {
+    let ratioing = match (args.no_fit, args.set.model_kind) {
         (true, _) => Ratioing::Given,
         (false, ModelKind::Ratios) => Ratioing::LeaveOneOut,
         (false, ModelKind::Linear) => Ratioing::LinearLeaveOneOut,

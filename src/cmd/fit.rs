@@ -14,7 +14,7 @@ pub struct Args {
     #[command(flatten)]
     pub set: super::dataset::SetArgs,
     /// File to write: the ratios (JSON, read by `localize --ratios` and
-    /// the config's `ratios_file`) or with `--model linear` the target
+    /// the config's `ratios_file`) or with `--model-kind linear` the target
     /// model (read by `localize --target-model` and `target_model_file`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -96,7 +96,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let out = args.out.clone().unwrap_or_else(|| {
         args.set.dir.join(format!(
             "{}-{}-{}.json",
-            match args.set.model {
+            match args.set.model_kind {
                 ModelKind::Ratios => "ratios",
                 ModelKind::Linear => "target-model",
             },
@@ -141,7 +141,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             args.set.dir.display()
         )));
     }
-    let (text, fit) = match args.set.model {
+    let (text, fit) = match args.set.model_kind {
         ModelKind::Ratios => {
             let plain: Vec<_> = samples.into_iter().map(|(_, n, s)| (n, s)).collect();
             let rep = fit_ratios(&plain, &opts.ratios, solver);

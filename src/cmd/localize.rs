@@ -22,7 +22,7 @@ pub struct Args {
     /// Ratios file (JSON or TOML) with T1, T2, T4 = [r1, r2].
     #[arg(long)]
     pub ratios: Option<PathBuf>,
-    /// Default mode: a target-model file (`pleura fit --model linear`),
+    /// Default mode: a target-model file (`pleura fit --model-kind linear`),
     /// overriding the config's `target_model_file`.
     #[arg(long)]
     pub target_model: Option<PathBuf>,
