@@ -244,7 +244,8 @@ fn fusion_is_bounded_by_its_voxel_budget_and_its_parameters_by_range() {
         assert!(Tsdf::new(bad).is_err(), "{bad:?}");
     }
     // Within range, a volume that would outgrow its budget stops with an
-    // error instead of allocating: 8 MiB holds 256 blocks of 16³.
+    // error instead of allocating: 5 MiB holds 256 blocks of 16³ voxels
+    // at 5 bytes each (an f32 value and a byte of weight).
     let plane = Plane {
         n: Vector3::z(),
         c: -0.1,
@@ -261,7 +262,7 @@ fn fusion_is_bounded_by_its_voxel_budget_and_its_parameters_by_range() {
     full.integrate(&frame, None, 2)
         .expect("fits the default budget");
     assert!(full.block_count() > 256, "{} blocks", full.block_count());
-    let mut small = Tsdf::with_voxel_budget(TsdfParams::default(), 8 << 20).expect("params");
+    let mut small = Tsdf::with_voxel_budget(TsdfParams::default(), 5 << 20).expect("params");
     let e = small.integrate(&frame, None, 2).expect_err("over budget");
     assert!(e.to_string().contains("256 blocks"), "{e}");
     assert_eq!(small.block_count(), 0, "nothing allocated past the check");

@@ -365,8 +365,9 @@ fn the_person_hint_points_to_the_head_and_scales_like_the_body() {
 }
 
 /// Paper mode fuses the whole scene at the reference's 1/512 m voxels; a
-/// rendered cell (stretcher, floor within 4 m) holds ~1.1 GiB of them.
-/// Regression: the volume's budget was 1 GiB, so `pleura eval --mode
+/// rendered cell (stretcher, floor within 4 m) holds ~35 000 blocks of
+/// them (1.1 GiB at 8 bytes a voxel, 0.7 GiB at 5). Regression: the
+/// volume's budget was 1 GiB of 8-byte voxels, so `pleura eval --mode
 /// paper` skipped every synthetic capture ("more than 32768 blocks").
 #[test]
 fn paper_mode_fuses_a_whole_rendered_cell_within_the_voxel_budget() {
@@ -384,9 +385,9 @@ fn paper_mode_fuses_a_whole_rendered_cell_within_the_voxel_budget() {
     let scene = pleura::ingest::scene_from_capture(&sc.capture);
     let loc = localize(&scene, &LocalizeOptions::new(Mode::Paper)).expect("paper mode fuses");
     assert!(
-        loc.surface.tsdf_memory_bytes > 1 << 30,
-        "the cell no longer needs more than the old budget: {} bytes",
-        loc.surface.tsdf_memory_bytes
+        loc.surface.blocks > 32_768,
+        "the cell no longer needs more than the old budget's blocks: {}",
+        loc.surface.blocks
     );
     for t in ["T1", "T2"] {
         assert!(loc.targets[t].position_in_base.is_some(), "{t}");

@@ -136,7 +136,15 @@ impl RoiBox {
 #[derive(Debug, Clone)]
 struct Block {
     tsdf: Vec<f32>,
-    weight: Vec<f32>,
+    /// Observations per voxel. `Open3D`'s weights are floats, but every one
+    /// is a whole count of frames, which a byte holds exactly (and
+    /// converts to the same float): 5 bytes a voxel instead of 8. A voxel
+    /// column refuses a 256th integration
+    /// ([`TsdfError::TooManyObservations`]).
+    weight: Vec<u8>,
+    /// Integrations of each `(x, y)` voxel column so far (index `x·res +
+    /// y`): an upper bound on its voxels' weights.
+    column_integrations: Vec<u8>,
     /// Some voxel has |tsdf| < 0.98: the block can hold surface points.
     near_surface: bool,
 }
@@ -167,13 +175,21 @@ pub enum TsdfError {
     Params(String),
     #[error("fusion would hold more than {blocks} blocks of voxels (the memory budget)")]
     TooLarge { blocks: usize },
+    #[error("a voxel column has been integrated {MAX_OBSERVATIONS} times: the volume counts at most that many observations per voxel")]
+    TooManyObservations,
 }
+
+/// The most frames a voxel may observe (its weight is a byte).
+pub const MAX_OBSERVATIONS: u8 = u8::MAX;
+
+/// Bytes of one voxel: its f32 TSDF and its byte of weight.
+const VOXEL_BYTES: usize = 5;
 
 /// The voxel data a volume may hold (bytes): fusion that would allocate
 /// more fails with [`TsdfError::TooLarge`] instead of exhausting memory.
 /// Two D415 views of a torso at the reference's 1/512 m voxels hold about
-/// 60 MiB (default mode's region); paper mode's whole scene 0.45 GiB on
-/// atp-vitpose-01 and ~1.1 GiB on a rendered cell (its floor within
+/// 40 MiB (default mode's region); paper mode's whole scene 0.29 GiB on
+/// atp-vitpose-01 and ~0.7 GiB on a rendered cell (its floor within
 /// the 4 m depth cut-off), hence 4 GiB.
 pub const MAX_VOXEL_BYTES: usize = 1 << 32;
 
@@ -214,7 +230,7 @@ impl Tsdf {
         params.validate()?;
         Ok(Self {
             params,
-            max_blocks: bytes.min(MAX_VOXEL_BYTES) / (params.block_resolution.pow(3) * 8),
+            max_blocks: bytes.min(MAX_VOXEL_BYTES) / (params.block_resolution.pow(3) * VOXEL_BYTES),
             unit_m: params.voxel_m * params.block_resolution as f64,
             map: BlockMap::default(),
             keys: Vec::new(),
@@ -237,7 +253,7 @@ impl Tsdf {
     #[must_use]
     pub fn memory_bytes(&self) -> usize {
         let r = self.params.block_resolution;
-        self.blocks.len() * r * r * r * 8
+        self.blocks.len() * r * r * r * VOXEL_BYTES
     }
 
     fn locate(&self, p: &Point3<f64>) -> [i32; 3] {
@@ -256,7 +272,8 @@ impl Tsdf {
         let i = self.blocks.len();
         self.blocks.push(Block {
             tsdf: vec![0.0; n],
-            weight: vec![0.0; n],
+            weight: vec![0; n],
+            column_integrations: vec![0; self.params.block_resolution.pow(2)],
             near_surface: false,
         });
         self.keys.push(key);
@@ -431,6 +448,18 @@ impl Tsdf {
                 blocks: self.max_blocks,
             });
         }
+        // Before any voxel changes: a refused frame leaves the volume as it was.
+        if blocks.iter().any(|(k, mask)| {
+            self.map.get(k).is_some_and(|&i| {
+                self.blocks[i]
+                    .column_integrations
+                    .iter()
+                    .enumerate()
+                    .any(|(c, n)| *n == MAX_OBSERVATIONS && mask.as_ref().is_none_or(|m| m[c]))
+            })
+        }) {
+            return Err(TsdfError::TooManyObservations);
+        }
         let mut masks: Vec<Option<&[bool]>> = Vec::new();
         let mut flags: Vec<Option<usize>> = Vec::new();
         for (key, mask) in blocks {
@@ -510,7 +539,10 @@ impl Tsdf {
     fn voxel(&self, block: usize, x: usize, y: usize, z: usize) -> (f32, f32) {
         let r = self.params.block_resolution;
         let i = (x * r + y) * r + z;
-        (self.blocks[block].tsdf[i], self.blocks[block].weight[i])
+        (
+            self.blocks[block].tsdf[i],
+            f32::from(self.blocks[block].weight[i]),
+        )
     }
 
     /// Value and weight at integer voxel (x, y, z) of `key`, with x, y, z in
@@ -599,7 +631,7 @@ impl Tsdf {
                 for z in 0..r {
                     let i = base + z;
                     let (f0, w0) = (tsdf[i], weight[i]);
-                    if !(w0 != 0.0 && near(f0)) {
+                    if !(w0 != 0 && near(f0)) {
                         continue;
                     }
                     let p0 = Vector3::new(
@@ -615,9 +647,9 @@ impl Tsdf {
                         } else {
                             // Index 0 along `axis` in the next block.
                             let j = i - (r - 1) * stride[axis];
-                            next[axis].map_or((0.0, 0.0), |nb| (nb.tsdf[j], nb.weight[j]))
+                            next[axis].map_or((0.0, 0), |nb| (nb.tsdf[j], nb.weight[j]))
                         };
-                        if w1 != 0.0 && near(f1) && f0 * f1 < 0.0 {
+                        if w1 != 0 && near(f1) && f0 * f1 < 0.0 {
                             let (r0, r1) = (f0.abs(), f1.abs());
                             let mut p = p0;
                             let p1 = p0[axis] + vl;
@@ -752,6 +784,12 @@ impl Kernel<'_> {
     /// centres are the scalar path's step-by-step sums, so the result is
     /// the same to the bit (`simd_kernel_equals_scalar`).
     fn integrate_block(&self, block: &mut Block, key: [i32; 3], columns: Option<&[bool]>) {
+        for (c, n) in block.column_integrations.iter_mut().enumerate() {
+            if columns.is_none_or(|m| m[c]) {
+                // Checked below the limit before the frame (`integrate_prepared`).
+                *n = n.saturating_add(1);
+            }
+        }
         if self.camera.distortion == Distortion::None && self.res % LANES == 0 {
             self.integrate_block_lanes(block, key, columns);
         } else {
@@ -831,14 +869,17 @@ impl Kernel<'_> {
                     let tsdf = (sdf * inv_trunc).min(one);
                     let i = base + z0;
                     let t0 = f32x8::new(lanes_at(&block.tsdf, i));
-                    let w0 = f32x8::new(lanes_at(&block.weight, i));
+                    let w0 = f32x8::new(std::array::from_fn(|l| f32::from(block.weight[i + l])));
                     // First observation: (t·0 + tsdf)/1 is tsdf exactly; the
                     // scalar path skips the division, the lanes select.
                     let f = w0.cmp_eq(zero).blend(tsdf, (t0 * w0 + tsdf) / (w0 + one));
                     near |= valid & f.cmp_ge(near_lo) & f.cmp_lt(near_hi);
                     block.tsdf[i..i + LANES].copy_from_slice(&valid.blend(f, t0).to_array());
-                    block.weight[i..i + LANES]
-                        .copy_from_slice(&valid.blend(w0 + one, w0).to_array());
+                    // Whole counts below 256: the cast is exact.
+                    let w1 = valid.blend(w0 + one, w0).to_array();
+                    for (dst, w) in block.weight[i..i + LANES].iter_mut().zip(w1) {
+                        *dst = w as u8;
+                    }
                 }
             }
         }
@@ -906,7 +947,7 @@ impl Kernel<'_> {
                     }
                     let tsdf = (sdf * inv_trunc).min(1.0);
                     let i = base + z;
-                    let wt = block.weight[i];
+                    let wt = f32::from(block.weight[i]);
                     // First observation: (t·0 + tsdf)/1 is tsdf exactly; skip the division.
                     let f = if wt == 0.0 {
                         tsdf
@@ -914,7 +955,7 @@ impl Kernel<'_> {
                         (block.tsdf[i] * wt + tsdf) / (wt + 1.0)
                     };
                     block.tsdf[i] = f;
-                    block.weight[i] = wt + 1.0;
+                    block.weight[i] += 1;
                     near |= (-0.98..0.98).contains(&f);
                 }
             }
@@ -1006,7 +1047,8 @@ mod kernel_tests {
             .map(|&key| {
                 let mut b = Block {
                     tsdf: vec![0.0; res * res * res],
-                    weight: vec![0.0; res * res * res],
+                    weight: vec![0; res * res * res],
+                    column_integrations: vec![0; res * res],
                     near_surface: false,
                 };
                 // Three frames: the first observation and two averages.
@@ -1019,7 +1061,7 @@ mod kernel_tests {
                 }
                 (
                     b.tsdf.iter().map(|f| f.to_bits()).collect(),
-                    b.weight.iter().map(|f| f.to_bits()).collect(),
+                    b.weight.iter().map(|w| u32::from(*w)).collect(),
                     b.near_surface,
                 )
             })
@@ -1048,5 +1090,66 @@ mod kernel_tests {
             assert_ne!(masked, scalar);
             assert_eq!(run(res, true, Some(&mask)), masked, "res {res}, masked");
         }
+    }
+
+    /// Weights are bytes: a voxel column integrated 255 times refuses the
+    /// 256th frame, before anything changes (a wrapped weight would turn
+    /// the average silently wrong).
+    #[test]
+    fn the_256th_observation_is_refused_not_wrapped() {
+        let cam = PinholeCamera {
+            width: 8,
+            height: 8,
+            fx: 8.0,
+            fy: 8.0,
+            cx: 3.5,
+            cy: 3.5,
+            distortion: Distortion::None,
+        };
+        let params = TsdfParams {
+            voxel_m: 0.01,
+            sdf_trunc_m: 0.03,
+            depth_trunc_m: 4.0,
+            block_resolution: 8,
+            depth_sampling_stride: 1,
+        };
+        let raw = vec![500u16; 64];
+        let frame = DepthFrame {
+            camera: cam,
+            camera_from_base: Matrix4::identity(),
+            raw: &raw,
+            scale_m: 0.001,
+        };
+        let mut t = Tsdf::new(params).expect("params");
+        for _ in 0..255 {
+            t.integrate(&frame, None, 1).expect("within 255");
+        }
+        let max_weight = |t: &Tsdf| {
+            t.blocks
+                .iter()
+                .flat_map(|b| b.weight.iter().copied())
+                .max()
+                .unwrap_or(0)
+        };
+        assert_eq!(max_weight(&t), 255);
+        let before: Vec<Vec<u32>> = t
+            .blocks
+            .iter()
+            .map(|b| b.tsdf.iter().map(|f| f.to_bits()).collect())
+            .collect();
+        let points = t.extract_points(1).len();
+        assert!(points > 0);
+        assert_eq!(
+            t.integrate(&frame, None, 1),
+            Err(TsdfError::TooManyObservations)
+        );
+        assert_eq!(max_weight(&t), 255);
+        let after: Vec<Vec<u32>> = t
+            .blocks
+            .iter()
+            .map(|b| b.tsdf.iter().map(|f| f.to_bits()).collect())
+            .collect();
+        assert_eq!(before, after, "a refused frame changes nothing");
+        assert_eq!(t.extract_points(1).len(), points);
     }
 }
