@@ -603,6 +603,39 @@ fn the_target_model_is_fitted_scored_and_read_by_localize() {
         let o = pleura(&args);
         assert_exit(&o, 64);
     }
+    // The configured file is default mode's: paper mode does not read it
+    // (a missing one is no error there), default mode does (and names it).
+    let cfg = d.join("c.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[localize]\ntarget_model_file = {:?}\n",
+            d.join("no-such-model.json").to_string_lossy()
+        ),
+    )
+    .expect("write");
+    let case = set.join("s001-front");
+    let paper = pleura([
+        OsStr::new("--config"),
+        cfg.as_os_str(),
+        OsStr::new("localize"),
+        case.as_os_str(),
+        OsStr::new("--mode"),
+        OsStr::new("paper"),
+    ]);
+    assert!(
+        matches!(paper.status.code(), Some(0 | 3)),
+        "{}",
+        String::from_utf8_lossy(&paper.stderr)
+    );
+    let default = pleura([
+        OsStr::new("--config"),
+        cfg.as_os_str(),
+        OsStr::new("localize"),
+        case.as_os_str(),
+    ]);
+    assert_exit(&default, 64);
+    assert!(String::from_utf8_lossy(&default.stderr).contains("no-such-model.json"));
     let bad = d.join("bad-model.json");
     std::fs::write(&bad, text.replace("\"linear\"", "\"quadratic\"")).expect("write");
     let o = pleura([

@@ -44,6 +44,19 @@ pub fn print_skipped(skipped: &[(String, String)]) {
     }
 }
 
+/// One row per target, then T1, T2, T4 pooled, then all.
+fn print_rows(
+    per_target: &std::collections::BTreeMap<String, pleura::eval::Stats>,
+    paper_targets: &pleura::eval::Stats,
+    overall: &pleura::eval::Stats,
+) {
+    for (n, s) in per_target {
+        println!("{}", fmt_stats(n, s));
+    }
+    println!("{}", fmt_stats("T1,T2,T4", paper_targets));
+    println!("{}", fmt_stats("all", overall));
+}
+
 fn fmt_stats(label: &str, s: &pleura::eval::Stats) -> String {
     let at = |t: f64| {
         s.success
@@ -84,20 +97,12 @@ pub fn print_report(r: &EvalReport, skipped: usize) {
     println!(
         "target   cases placed refused off-body wrong-side  position (mm)   orientation (°)  ≤10 mm ≤25 mm"
     );
-    for (n, s) in &r.per_target {
-        println!("{}", fmt_stats(n, s));
-    }
-    println!("{}", fmt_stats("T1,T2,T4", &r.paper_targets));
-    println!("{}", fmt_stats("all", &r.overall));
+    print_rows(&r.per_target, &r.paper_targets, &r.overall);
     if let Some(f) = &r.floor {
         println!(
             "the generator's floor (an oracle that knows every measurement but not the intercostal draws), same targets:"
         );
-        for (n, s) in &f.per_target {
-            println!("{}", fmt_stats(n, s));
-        }
-        println!("{}", fmt_stats("T1,T2,T4", &f.paper_targets));
-        println!("{}", fmt_stats("all", &f.overall));
+        print_rows(&f.per_target, &f.paper_targets, &f.overall);
     }
     println!(
         "orientation decomposed (°, mean ± sd over placed targets): estimation at the truth | estimation at the placement | true normal's change truth → placement"

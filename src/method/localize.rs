@@ -492,7 +492,11 @@ fn target_ratios(
         .for_target(name)
         .ok_or_else(|| undefined(format!("no model for {name}")))?;
     let e = g.ratios(is_side_model(name), &features).ok_or_else(|| {
-        undefined("its fraction along the shoulder→hip segment is not positive".to_owned())
+        undefined(if is_side_model(name) {
+            "its fraction along the shoulder→hip segment is not positive".to_owned()
+        } else {
+            "its ratios are not finite".to_owned()
+        })
     })?;
     Ok(ModelRatios {
         ratios: e.ratios,

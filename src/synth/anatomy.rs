@@ -123,7 +123,7 @@ impl Population {
             bmi_sd: 3.5,
             bmi_range: [17.0, 40.0],
             female_fraction: 0.0,
-            shape_cv: 0.04,
+            ..Self::default()
         }
     }
 
