@@ -38,7 +38,9 @@ pub(super) struct Spawned {
     pub child: std::process::Child,
     /// The protocol's address.
     pub addr: String,
-    /// The page's `host:port`, when `[server] http_listen` is set.
+    /// The page's `host:port`, when `[server] http_listen` is set (read by
+    /// `bench-stop --daemon`, built with `ur-rtde`).
+    #[cfg_attr(not(feature = "ur-rtde"), allow(dead_code))]
     pub page: Option<String>,
     /// Held open: the daemon's stdout must not become a broken pipe.
     _stdout: BufReader<std::process::ChildStdout>,

@@ -48,8 +48,9 @@ impl Hasher for BlockHasher {
     }
 }
 
-type BlockMap<V> = HashMap<[i32; 3], V, BuildHasherDefault<BlockHasher>>;
-type BlockSet = HashSet<[i32; 3], BuildHasherDefault<BlockHasher>>;
+/// Maps and sets keyed by block (or other small integer) coordinates.
+pub type BlockMap<V> = HashMap<[i32; 3], V, BuildHasherDefault<BlockHasher>>;
+pub type BlockSet = HashSet<[i32; 3], BuildHasherDefault<BlockHasher>>;
 
 /// Largest voxels-per-block edge accepted.
 const MAX_RES: usize = 64;
@@ -605,6 +606,17 @@ impl Tsdf {
     }
 
     fn extract_block(&self, b: usize, out: &mut Vec<Point3<f64>>) {
+        self.extract_block_with(b, out, self.params.block_resolution % LANES == 0);
+    }
+
+    /// A block's points in voxel order (x, then y, then z; per voxel the
+    /// axes in order). With `lanes`, eight voxels of a column are first
+    /// tested at once for a crossing any axis could give (a necessary
+    /// condition of the voxel rule), and only the voxels that pass run the
+    /// rule itself, in the same order: the same points in the same order
+    /// as without (`lane_extraction_equals_voxel_by_voxel`).
+    fn extract_block_with(&self, b: usize, out: &mut Vec<Point3<f64>>, lanes: bool) {
+        use wide::{f32x8, CmpGe, CmpLt};
         let r = self.params.block_resolution;
         let vl = self.params.voxel_m;
         let half = vl * 0.5;
@@ -625,38 +637,95 @@ impl Tsdf {
         // Linear index strides of x, y, z (index = (x·r + y)·r + z).
         let stride = [r * r, r, 1];
         let near = |f: f32| (-0.98..0.98).contains(&f);
+        // The voxel rule: a point on each axis where this voxel and the next
+        // are both observed, both near and of opposite signs.
+        let voxel = |x: usize, y: usize, z: usize, out: &mut Vec<Point3<f64>>| {
+            let i = (x * r + y) * r + z;
+            let (f0, w0) = (tsdf[i], weight[i]);
+            if !(w0 != 0 && near(f0)) {
+                return;
+            }
+            let p0 = Vector3::new(
+                half + vl * x as f64,
+                half + vl * y as f64,
+                half + vl * z as f64,
+            ) + origin;
+            let at = [x, y, z];
+            for axis in 0..3 {
+                let (f1, w1) = if at[axis] + 1 < r {
+                    let j = i + stride[axis];
+                    (tsdf[j], weight[j])
+                } else {
+                    // Index 0 along `axis` in the next block.
+                    let j = i - (r - 1) * stride[axis];
+                    next[axis].map_or((0.0, 0), |nb| (nb.tsdf[j], nb.weight[j]))
+                };
+                if w1 != 0 && near(f1) && f0 * f1 < 0.0 {
+                    let (r0, r1) = (f0.abs(), f1.abs());
+                    let mut p = p0;
+                    let p1 = p0[axis] + vl;
+                    p[axis] = (p0[axis] * f64::from(r1) + p1 * f64::from(r0)) / f64::from(r0 + r1);
+                    out.push(Point3::from(p));
+                }
+            }
+        };
+        if !lanes {
+            for x in 0..r {
+                for y in 0..r {
+                    for z in 0..r {
+                        voxel(x, y, z, out);
+                    }
+                }
+            }
+            return;
+        }
+        let (near_lo, near_hi) = (f32x8::splat(-0.98), f32x8::splat(0.98));
+        let zero = f32x8::splat(0.0);
+        let near8 = |f: f32x8| f.cmp_ge(near_lo) & f.cmp_lt(near_hi);
+        // An unobserved voxel's value is 0 (set only with its weight), so
+        // the sign test alone excludes it: no weight is read here.
+        let crossing = |f0: f32x8, f1: [f32; LANES]| {
+            let f1 = f32x8::new(f1);
+            near8(f1) & (f0 * f1).cmp_lt(zero)
+        };
         for x in 0..r {
             for y in 0..r {
                 let base = (x * r + y) * r;
-                for z in 0..r {
-                    let i = base + z;
-                    let (f0, w0) = (tsdf[i], weight[i]);
-                    if !(w0 != 0 && near(f0)) {
+                for z0 in (0..r).step_by(LANES) {
+                    let i = base + z0;
+                    let f0 = f32x8::new(lanes_at(tsdf, i));
+                    let c0 = near8(f0);
+                    if c0.none() {
                         continue;
                     }
-                    let p0 = Vector3::new(
-                        half + vl * x as f64,
-                        half + vl * y as f64,
-                        half + vl * z as f64,
-                    ) + origin;
-                    let at = [x, y, z];
-                    for axis in 0..3 {
-                        let (f1, w1) = if at[axis] + 1 < r {
-                            let j = i + stride[axis];
-                            (tsdf[j], weight[j])
+                    // The neighbours' lanes along x and y: in this block, or
+                    // index 0 along the axis in the next one (0 where absent).
+                    let side = |axis: usize, coord: usize| {
+                        if coord + 1 < r {
+                            lanes_at(tsdf, i + stride[axis])
                         } else {
-                            // Index 0 along `axis` in the next block.
-                            let j = i - (r - 1) * stride[axis];
-                            next[axis].map_or((0.0, 0), |nb| (nb.tsdf[j], nb.weight[j]))
-                        };
-                        if w1 != 0 && near(f1) && f0 * f1 < 0.0 {
-                            let (r0, r1) = (f0.abs(), f1.abs());
-                            let mut p = p0;
-                            let p1 = p0[axis] + vl;
-                            p[axis] = (p0[axis] * f64::from(r1) + p1 * f64::from(r0))
-                                / f64::from(r0 + r1);
-                            out.push(Point3::from(p));
+                            next[axis].map_or([0.0; LANES], |nb| {
+                                lanes_at(&nb.tsdf, i - (r - 1) * stride[axis])
+                            })
                         }
+                    };
+                    let along_z = if z0 + LANES < r {
+                        lanes_at(tsdf, i + 1)
+                    } else {
+                        let mut a = [0.0; LANES];
+                        a[..LANES - 1].copy_from_slice(&tsdf[i + 1..i + LANES]);
+                        a[LANES - 1] = next[2].map_or(0.0, |nb| nb.tsdf[base]);
+                        a
+                    };
+                    let hit = c0
+                        & (crossing(f0, side(0, x))
+                            | crossing(f0, side(1, y))
+                            | crossing(f0, along_z));
+                    let mut bits = hit.move_mask();
+                    while bits != 0 {
+                        let l = bits.trailing_zeros() as usize;
+                        bits &= bits - 1;
+                        voxel(x, y, z0 + l, out);
                     }
                 }
             }
@@ -683,11 +752,18 @@ impl Tsdf {
             idx0[a] = i as usize;
             frac[a] = g[a] - i as f64;
         }
+        // The eight corners in this block (the usual case): one lookup,
+        // the values `voxel_across` gives.
+        let here = idx0
+            .iter()
+            .all(|&i| i + 1 < r)
+            .then(|| &self.blocks[self.map[&key]].tsdf);
         let f = |dx: usize, dy: usize, dz: usize| {
-            f64::from(
-                self.voxel_across(key, [idx0[0] + dx, idx0[1] + dy, idx0[2] + dz])
-                    .0,
-            )
+            let at = [idx0[0] + dx, idx0[1] + dy, idx0[2] + dz];
+            f64::from(match here {
+                Some(t) => t[(at[0] * r + at[1]) * r + at[2]],
+                None => self.voxel_across(key, at).0,
+            })
         };
         let [rx, ry, rz] = frac;
         (1.0 - rx)
@@ -1151,5 +1227,95 @@ mod kernel_tests {
             .collect();
         assert_eq!(before, after, "a refused frame changes nothing");
         assert_eq!(t.extract_points(1).len(), points);
+    }
+
+    /// The lanes' pre-test drops no point and reorders none: every block's
+    /// points, bit for bit and in order, as the voxel-by-voxel rule gives
+    /// them, on a scene whose surface crosses block faces along every axis,
+    /// with blocks whose next neighbour is absent.
+    #[test]
+    fn lane_extraction_equals_voxel_by_voxel() {
+        for res in [8usize, 16, 32] {
+            let cam = PinholeCamera {
+                width: 64,
+                height: 48,
+                fx: 50.0,
+                fy: 51.0,
+                cx: 31.7,
+                cy: 23.2,
+                distortion: Distortion::None,
+            };
+            let params = TsdfParams {
+                voxel_m: 1.0 / 256.0,
+                sdf_trunc_m: 0.02,
+                depth_trunc_m: 4.0,
+                block_resolution: res,
+                depth_sampling_stride: 1,
+            };
+            // A slanted ramp with a step and holes: the surface crosses x,
+            // y and z faces; two frames from different poses.
+            let raw: Vec<u16> = (0..48u16)
+                .flat_map(|v| {
+                    (0..64u16).map(move |u| {
+                        if (u * 7 + v * 3) % 11 == 0 {
+                            0
+                        } else {
+                            500 + 3 * v + u + if u > 40 { 30 } else { 0 }
+                        }
+                    })
+                })
+                .collect();
+            let mut t = Tsdf::new(params).expect("params");
+            for (a, dx) in [(0.07f64, 0.01), (-0.05, -0.015)] {
+                let (ca, sa) = (a.cos(), a.sin());
+                let camera_from_base = Matrix4::new(
+                    ca, sa, 0.0, dx, //
+                    sa, -ca, 0.0, 0.02, //
+                    0.0, 0.0, -1.0, 0.6, //
+                    0.0, 0.0, 0.0, 1.0,
+                );
+                let frame = DepthFrame {
+                    camera: cam,
+                    camera_from_base,
+                    raw: &raw,
+                    scale_m: 0.001,
+                };
+                t.integrate(&frame, None, 2).expect("integrates");
+            }
+            let mut total = 0;
+            let mut at_open_edge = 0;
+            for b in 0..t.blocks.len() {
+                let (mut lanes, mut voxels) = (Vec::new(), Vec::new());
+                t.extract_block_with(b, &mut lanes, true);
+                t.extract_block_with(b, &mut voxels, false);
+                let bits = |v: &[Point3<f64>]| -> Vec<[u64; 3]> {
+                    v.iter()
+                        .map(|p| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()])
+                        .collect()
+                };
+                assert_eq!(
+                    bits(&lanes),
+                    bits(&voxels),
+                    "res {res}, block {:?}",
+                    t.keys[b]
+                );
+                total += voxels.len();
+                let k = t.keys[b];
+                let open = (0..3).any(|a| {
+                    let mut n = k;
+                    n[a] += 1;
+                    !t.map.contains_key(&n)
+                });
+                if open {
+                    at_open_edge += voxels.len();
+                }
+            }
+            assert!(total > 1000, "res {res}: {total} points");
+            assert!(
+                at_open_edge > 0,
+                "res {res}: no block with an absent neighbour has points"
+            );
+            assert_eq!(t.extract_points(2).len(), total);
+        }
     }
 }

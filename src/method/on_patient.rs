@@ -19,7 +19,7 @@ use serde::Serialize;
 use super::refusal::TargetRefusal;
 use crate::geometry::transform::transform_point;
 use crate::pose::person::{segment_person, DepthBoxOptions, PersonSegmentation};
-use crate::scene::Scene;
+use crate::scene::{Scene, SceneView};
 
 /// Each view's segmentation, made once per scene.
 #[derive(Debug, Clone)]
@@ -56,27 +56,47 @@ impl PatientViews {
     #[must_use]
     pub fn segment(scene: &Scene, base_from_depth: &[Matrix4<f64>]) -> Self {
         let opts = DepthBoxOptions::for_patient();
-        let views = scene
-            .views
-            .iter()
-            .zip(base_from_depth)
-            .map(|(v, pose)| {
-                let n = (v.depth_camera.width as usize) * (v.depth_camera.height as usize);
-                let depth_from_base = pose.try_inverse().unwrap_or_else(Matrix4::identity);
-                let seg = if v.depth_raw.len() == n {
-                    let metres: Vec<f32> = v
-                        .depth_raw
-                        .iter()
-                        .map(|&r| (f64::from(r) * v.depth_scale_m) as f32)
-                        .collect();
-                    segment_person(&metres, &v.depth_camera, &opts).map_err(|e| e.to_string())
-                } else {
-                    Err("no depth image".to_owned())
-                };
-                (v.name.clone(), seg, depth_from_base)
-            })
-            .collect();
+        // Each view on its own thread (they share nothing).
+        let views = std::thread::scope(|s| {
+            let handles: Vec<_> = scene
+                .views
+                .iter()
+                .zip(base_from_depth)
+                .map(|(v, pose)| {
+                    std::thread::Builder::new()
+                        .name("segment".into())
+                        .spawn_scoped(s, move || Self::segment_view(v, pose, &opts))
+                        .expect("spawning a scoped thread")
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("a segmentation thread panicked"))
+                .collect()
+        });
         Self { views, opts }
+    }
+
+    /// One view's segmentation (or why there is none) and its depth
+    /// camera's pose inverse.
+    fn segment_view(
+        v: &SceneView,
+        pose: &Matrix4<f64>,
+        opts: &DepthBoxOptions,
+    ) -> (String, Result<PersonSegmentation, String>, Matrix4<f64>) {
+        let n = (v.depth_camera.width as usize) * (v.depth_camera.height as usize);
+        let depth_from_base = pose.try_inverse().unwrap_or_else(Matrix4::identity);
+        let seg = if v.depth_raw.len() == n {
+            let metres: Vec<f32> = v
+                .depth_raw
+                .iter()
+                .map(|&r| (f64::from(r) * v.depth_scale_m) as f32)
+                .collect();
+            segment_person(&metres, &v.depth_camera, opts).map_err(|e| e.to_string())
+        } else {
+            Err("no depth image".to_owned())
+        };
+        (v.name.clone(), seg, depth_from_base)
     }
 
     /// Why a view has no segmentation, for the report.

@@ -26,6 +26,7 @@
 //!   definition.
 
 use std::collections::HashMap;
+use std::hash::BuildHasherDefault;
 
 use nalgebra::{Point3, Vector3};
 
@@ -33,7 +34,9 @@ use super::options::SurfaceOptions;
 use super::surface::NnHit;
 use crate::geometry::cloud::{neighbourhood, orient_towards_nearest, quadric_normal, LocalQuadric};
 use crate::geometry::kdtree::KdTree;
-use crate::geometry::tsdf::{PreparedFrame, RoiBox, Tsdf, TsdfError};
+use crate::geometry::tsdf::{
+    BlockHasher, BlockMap, BlockSet, PreparedFrame, RoiBox, Tsdf, TsdfError,
+};
 
 /// The first cylinder's radius around a query (m): the nearest point a
 /// few millimetres away and its 30 neighbours within ~3 cm at 1 cm spacing.
@@ -49,7 +52,7 @@ pub struct Patches {
     touched: Vec<Vec<[i32; 3]>>,
     /// Per block, the `(x, y)` columns integrated (with every view that
     /// touches the block).
-    done: HashMap<[i32; 3], Vec<bool>>,
+    done: BlockMap<Vec<bool>>,
     /// The cylinders fused: centre (x, y) and radius.
     disks: Vec<([f64; 2], f64)>,
     /// The whole region is fused.
@@ -65,7 +68,7 @@ pub struct Patches {
     raw_points: usize,
     /// Each block's zero-crossing points, re-extracted when it or a block
     /// after it changes.
-    raw: HashMap<[i32; 3], Vec<Point3<f64>>>,
+    raw: BlockMap<Vec<Point3<f64>>>,
 }
 
 /// What the patches fused, for the report.
@@ -96,7 +99,7 @@ impl Patches {
             tsdf,
             frames,
             touched,
-            done: HashMap::new(),
+            done: BlockMap::default(),
             disks: Vec::new(),
             full: false,
             full_radius_m: if span.is_finite() {
@@ -111,7 +114,7 @@ impl Patches {
             xy: KdTree::new(Vec::new()),
             xyz: KdTree::new(Vec::new()),
             raw_points: 0,
-            raw: HashMap::new(),
+            raw: BlockMap::default(),
         }
     }
 
@@ -167,10 +170,10 @@ impl Patches {
             reach.iter().any(|(q, r)| {
                 let dx = (lo[0] - q[0]).max(q[0] - (lo[0] + block)).max(0.0);
                 let dy = (lo[1] - q[1]).max(q[1] - (lo[1] + block)).max(0.0);
-                dx.hypot(dy) <= *r
+                within(dx, dy, *r)
             })
         };
-        let mut wanted: HashMap<[i32; 3], Vec<bool>> = HashMap::new();
+        let mut wanted: BlockMap<Vec<bool>> = BlockMap::default();
         for keys in &self.touched {
             for k in keys.iter().filter(|k| near_block(k)) {
                 if wanted.contains_key(k) {
@@ -188,7 +191,7 @@ impl Patches {
                         if !done.is_some_and(|d| d[i])
                             && reach
                                 .iter()
-                                .any(|(q, r)| (c[0] - q[0]).hypot(c[1] - q[1]) <= *r)
+                                .any(|(q, r)| within(c[0] - q[0], c[1] - q[1], *r))
                         {
                             mask[i] = true;
                             any = true;
@@ -250,7 +253,7 @@ impl Patches {
     /// Re-extract the blocks whose points `changed` blocks affect: each
     /// of them and the blocks before it along x, y and z.
     fn refresh(&mut self, changed: &[[i32; 3]]) {
-        let mut again: std::collections::HashSet<[i32; 3]> = std::collections::HashSet::new();
+        let mut again = BlockSet::default();
         for k in changed {
             again.insert(*k);
             for a in 0..3 {
@@ -259,8 +262,31 @@ impl Patches {
                 again.insert(b);
             }
         }
-        for k in again {
-            let pts = self.tsdf.extract_block_points(&k);
+        // Blocks extract independently: split over the threads (the map is
+        // keyed, so the order they come back in does not matter).
+        let again: Vec<[i32; 3]> = again.into_iter().collect();
+        let chunk = again.len().div_ceil(self.threads).max(1);
+        let tsdf = &self.tsdf;
+        let parts: Vec<Vec<BlockPoints>> = std::thread::scope(|s| {
+            let handles: Vec<_> = again
+                .chunks(chunk)
+                .map(|part| {
+                    std::thread::Builder::new()
+                        .name("tsdf-extract".into())
+                        .spawn_scoped(s, move || {
+                            part.iter()
+                                .map(|k| (*k, tsdf.extract_block_points(k)))
+                                .collect()
+                        })
+                        .expect("spawning a scoped thread")
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("an extraction thread panicked"))
+                .collect()
+        });
+        for (k, pts) in parts.into_iter().flatten() {
             if pts.is_empty() {
                 self.raw.remove(&k);
             } else {
@@ -277,7 +303,8 @@ impl Patches {
         keys.sort_unstable();
         self.raw_points = self.raw.values().map(Vec::len).sum();
         let s = self.opts.downsample_m;
-        let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32)> = HashMap::new();
+        let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32), BuildHasherDefault<BlockHasher>> =
+            HashMap::default();
         for p in keys.into_iter().flat_map(|k| &self.raw[k]) {
             // As `voxel_down_sample` with `GridAnchor::Lattice`.
             let r = (p.coords - Vector3::zeros()) / s;
@@ -291,7 +318,7 @@ impl Patches {
             self.disks.iter().any(|(c, r)| {
                 [(x0, y0), (x0 + s, y0), (x0, y0 + s), (x0 + s, y0 + s)]
                     .iter()
-                    .all(|(x, y)| (x - c[0]).hypot(y - c[1]) <= *r)
+                    .all(|(x, y)| within(x - c[0], y - c[1], *r))
             })
         };
         let mut cells: Vec<([i64; 3], Vector3<f64>, u32)> = acc
@@ -392,5 +419,60 @@ impl Patches {
             }
         }
         Some(hit)
+    }
+}
+
+/// A block's key and its zero-crossing points.
+type BlockPoints = ([i32; 3], Vec<Point3<f64>>);
+
+/// `dx.hypot(dy) <= r`, decided by the squares where they are far enough
+/// from the boundary that rounding cannot flip it (both are within a few
+/// ulps of the exact distance), by `hypot` itself within 1e-12 of it.
+fn within(dx: f64, dy: f64, r: f64) -> bool {
+    let (d2, r2) = (dx * dx + dy * dy, r * r);
+    if r >= 0.0 && d2 < r2 * (1.0 - 1e-12) {
+        true
+    } else if r >= 0.0 && d2 > r2 * (1.0 + 1e-12) {
+        false
+    } else {
+        dx.hypot(dy) <= r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::within;
+
+    /// The squares' shortcut decides as `hypot` does, at the boundary too.
+    #[test]
+    fn within_is_hypot_at_and_away_from_the_boundary() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut on_boundary = 0;
+        for _ in 0..200_000 {
+            let (dx, dy) = (next() * 0.4, next() * 0.4);
+            let h = dx.hypot(dy);
+            // Far from, near and exactly at the radius.
+            for r in [
+                next().abs() * 0.3,
+                h,
+                h * (1.0 + 1e-15),
+                h * (1.0 - 1e-15),
+                f64::from_bits(h.to_bits() + 1),
+                f64::from_bits(h.to_bits() - 1),
+                -h,
+            ] {
+                assert_eq!(within(dx, dy, r), h <= r, "dx {dx:e}, dy {dy:e}, r {r:e}");
+                on_boundary += usize::from(r.to_bits() == h.to_bits());
+            }
+        }
+        assert!(on_boundary > 0);
+        assert!(!within(f64::NAN, 0.0, 1.0) && !within(0.0, 0.0, f64::NAN));
+        assert!(within(0.0, 0.0, 0.0) && within(1.0, 1.0, f64::INFINITY));
     }
 }

@@ -159,30 +159,51 @@ pub fn build_surface(
         fit,
         threads,
     );
-    let normals: Vec<Vector3<f64>> = points
-        .iter()
-        .zip(pca)
-        .map(|(p, n)| match mode {
-            // Open3D leaves PCA normals unoriented but flips each to agree
-            // with the TSDF-gradient normal it inherited; we evaluate that
-            // gradient at the down-sampled point.
-            Mode::Paper => {
-                let g = tsdf.gradient_normal_at(p);
-                match (n, g) {
-                    (Some(n), Some(g)) if n.dot(&g) < 0.0 => -n,
-                    (Some(n), _) => n,
-                    (None, Some(g)) => g,
-                    (None, None) => Vector3::z(),
-                }
+    // Each point's orientation reads the volume only: split over the
+    // threads, in order.
+    let orient = |(p, n): (&Point3<f64>, Option<Vector3<f64>>)| match mode {
+        // Open3D leaves PCA normals unoriented but flips each to agree
+        // with the TSDF-gradient normal it inherited; we evaluate that
+        // gradient at the down-sampled point.
+        Mode::Paper => {
+            let g = tsdf.gradient_normal_at(p);
+            match (n, g) {
+                (Some(n), Some(g)) if n.dot(&g) < 0.0 => -n,
+                (Some(n), _) => n,
+                (None, Some(g)) => g,
+                (None, None) => Vector3::z(),
             }
-            Mode::Default => {
-                let n = n
-                    .or_else(|| tsdf.gradient_normal_at(p))
-                    .unwrap_or_else(Vector3::z);
-                orient_towards_nearest(p, &n, &viewpoints)
-            }
-        })
-        .collect();
+        }
+        Mode::Default => {
+            let n = n
+                .or_else(|| tsdf.gradient_normal_at(p))
+                .unwrap_or_else(Vector3::z);
+            orient_towards_nearest(p, &n, &viewpoints)
+        }
+    };
+    let chunk = points.len().div_ceil(threads.max(1)).max(1);
+    let normals: Vec<Vector3<f64>> = std::thread::scope(|s| {
+        let handles: Vec<_> = points
+            .chunks(chunk)
+            .zip(pca.chunks(chunk))
+            .map(|(ps, ns)| {
+                let orient = &orient;
+                std::thread::Builder::new()
+                    .name("normals".into())
+                    .spawn_scoped(s, move || {
+                        ps.iter()
+                            .zip(ns.iter().copied())
+                            .map(orient)
+                            .collect::<Vec<_>>()
+                    })
+                    .expect("spawning a scoped thread")
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("a normals thread panicked"))
+            .collect()
+    });
     lap(&mut timing, "normals", t3);
     let xy = KdTree::new(points.iter().map(|p| [p.x, p.y]).collect());
     let stats = SurfaceStats {
