@@ -22,10 +22,29 @@ fn one_view_is_too_few() {
     assert_eq!(run(&s).err(), Some(LocalizeError::TooFewViews(1)));
 }
 
+/// Default mode without single-view placement (the paper's rule: a joint
+/// needs two views).
+fn two_views_only() -> LocalizeOptions {
+    let mut o = LocalizeOptions::new(Mode::Default);
+    o.gates.single_view = false;
+    o
+}
+
 #[test]
 fn no_keypoints_is_an_error() {
     let mut s = scene();
     s.views[1].keypoints = None;
+    // One view's keypoints are too few where a joint needs two views...
+    assert_eq!(
+        localize(&s, &two_views_only()).err(),
+        Some(LocalizeError::NoKeypoints)
+    );
+    assert_eq!(
+        localize(&s, &LocalizeOptions::new(Mode::Paper)).err(),
+        Some(LocalizeError::NoKeypoints)
+    );
+    // ...and none at all are too few for anything.
+    s.views[0].keypoints = None;
     assert_eq!(run(&s).err(), Some(LocalizeError::NoKeypoints));
 }
 
@@ -70,7 +89,7 @@ fn a_missing_keypoint_refuses_only_the_targets_that_need_it() {
         y: 0.0,
         confidence: 0.0,
     };
-    let loc = run(&s).expect("localizes");
+    let loc = localize(&s, &two_views_only()).expect("localizes");
     let hip = &loc.keypoints["left_hip"];
     assert!(
         !hip.ok
@@ -100,7 +119,27 @@ fn a_missing_keypoint_refuses_only_the_targets_that_need_it() {
             "{name}: {:?}",
             loc.targets[name].refusals
         );
+        assert!(loc.targets[name].single_view_inputs.is_empty());
     }
+    // With single-view placement (the default) the hip seen by cam1 alone
+    // is placed from cam1's depth, and T4L says it rests on it.
+    let loc = run(&s).expect("localizes");
+    let hip = &loc.keypoints["left_hip"];
+    assert!(hip.ok, "{:?}", hip.problems);
+    assert_eq!(
+        hip.single_view.as_ref().map(|v| v.view.as_str()),
+        Some("cam1")
+    );
+    let t4l = &loc.targets["T4L"];
+    assert!(t4l.usable, "{:?}", t4l.refusals);
+    assert_eq!(t4l.single_view_inputs, ["left_hip"]);
+    assert!(
+        t4l.warnings
+            .iter()
+            .any(|w| w.contains("left_hip is single-view")),
+        "{:?}",
+        t4l.warnings
+    );
 }
 
 #[test]

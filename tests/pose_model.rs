@@ -174,18 +174,41 @@ fn a_view_the_model_fails_on_is_named_when_localization_fails() {
     let Some(dir) = common::shared_fixture("atp-openpose-02") else {
         return;
     };
+    // Since single-view placement (issue 17) the shoulders cam0 sees are
+    // placed from its depth and localization goes on (exit 3: targets
+    // refused), still naming cam1's failure.
     let out = pleura(&[
         "localize",
         dir.to_str().expect("utf-8"),
         "--keypoints",
         "model",
+        "--json",
     ]);
-    assert_eq!(out.status.code(), Some(65), "{}", text(&out));
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("cam1: pose model") && err.contains("shoulder"),
         "{err}"
     );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert!(v["warnings"]
+        .as_array()
+        .expect("warnings")
+        .iter()
+        .any(|w| w.as_str().is_some_and(|w| w.contains("cam1: pose model"))));
+    for j in ["left_shoulder", "right_shoulder"] {
+        assert_eq!(v["keypoints"][j]["single_view"]["view"], "cam0", "{j}");
+    }
+    // Nothing independent of the labels says where the head is in one
+    // oblique view: the front targets are refused for that, by kind.
+    for t in ["T1", "T2", "T1L", "T2L"] {
+        assert_eq!(v["targets"][t]["usable"], false, "{t}");
+        assert_eq!(
+            v["targets"][t]["refusals"][0]["kind"], "laterality_unverified",
+            "{t}: {}",
+            v["targets"][t]["refusals"]
+        );
+    }
 }
 
 #[test]

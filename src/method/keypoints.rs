@@ -70,6 +70,10 @@ pub struct KeypointResult {
     pub ok: bool,
     /// Why it is not usable, or (paper mode) what would have refused it.
     pub problems: Vec<String>,
+    /// Default mode: usable in one view only, and placed from that view's
+    /// depth (`method::single_view`); `triangulated_in_base` is then that
+    /// placement, not a triangulation.
+    pub single_view: Option<super::single_view::SingleView>,
 }
 
 /// A view's keypoint ready for triangulation.
@@ -121,6 +125,7 @@ pub fn triangulate_joint(
         depth_correction_m: None,
         ok: false,
         problems: Vec::new(),
+        single_view: None,
     };
     let mut ps = Vec::new();
     let mut pxs = Vec::new();
@@ -156,6 +161,8 @@ pub fn triangulate_joint(
             "usable in {} view(s), triangulation needs 2",
             ps.len()
         ));
+        // The one view that passed (a single-view placement may use it).
+        r.views_used = used.iter().map(|o| o.view.name.clone()).collect();
         return r;
     }
     let x = match triangulate(&ps, &pxs) {

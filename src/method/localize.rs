@@ -31,7 +31,7 @@ pub enum LocalizeError {
     #[error("need at least 2 camera views, the scene has {0}")]
     TooFewViews(usize),
     #[error(
-        "no keypoints: at least 2 views need COCO-17 keypoints (keypoints.json or a pose model)"
+        "no keypoints: too few views have COCO-17 keypoints (keypoints.json or a pose model): 2 in paper mode or with gates.single_view off, else 1"
     )]
     NoKeypoints,
     #[error("view {view}: {why}")]
@@ -98,6 +98,9 @@ pub struct TargetResult {
     pub on_patient: Vec<ViewEvidence>,
     pub intermediate: Option<Intermediate>,
     pub warnings: Vec<String>,
+    /// Inputs placed from one view's depth (default mode; their keypoints'
+    /// `single_view` says how): usable, but less certain than triangulated.
+    pub single_view_inputs: Vec<&'static str>,
 }
 
 /// The full result.
@@ -212,7 +215,10 @@ pub fn prepare_timed(
     if scene.views.len() < 2 {
         return Err(LocalizeError::TooFewViews(scene.views.len()));
     }
-    if scene.views.iter().filter(|v| v.keypoints.is_some()).count() < 2 {
+    // One view's keypoints can be placed from its depth alone (default mode).
+    let single_view = opts.mode == Mode::Default && opts.gates.single_view;
+    let needed = if single_view { 1 } else { 2 };
+    if scene.views.iter().filter(|v| v.keypoints.is_some()).count() < needed {
         return Err(LocalizeError::NoKeypoints);
     }
     let mut warnings = Vec::new();
@@ -256,6 +262,11 @@ pub fn prepare_timed(
     }
     let (poses, pose_warnings) = depth_poses(scene, opts.mode);
     warnings.extend(pose_warnings);
+    // Keypoints usable in one view only: placed at the population's depth
+    // under the skin for now, so that the region of interest covers them.
+    if single_view {
+        place_single_views(&mut keypoints, scene, &poses, &opts.gates, false);
+    }
     let viewpoints: Vec<Point3<f64>> = poses.iter().map(origin).collect();
     let roi = if paper || !opts.surface.use_roi {
         None
@@ -313,9 +324,16 @@ pub fn prepare_timed(
     watch.record(&mut timing, "segment", t_seg);
     warnings.extend(patient.failures());
 
-    // 3. Depth-correct the keypoints (planar NN).
-    for kp in keypoints.values_mut() {
+    // 3. Depth-correct the keypoints (planar NN): the triangulated ones,
+    // then the single-view ones at their mirror's measured depth.
+    for kp in keypoints.values_mut().filter(|k| k.single_view.is_none()) {
         update_keypoint(kp, &surface, opts);
+    }
+    if single_view {
+        place_single_views(&mut keypoints, scene, &poses, &opts.gates, true);
+        for kp in keypoints.values_mut().filter(|k| k.single_view.is_some()) {
+            update_keypoint(kp, &surface, opts);
+        }
     }
     if let Some((p, bytes)) = surface.patch_stats() {
         surface.stats.blocks = p.blocks;
@@ -550,6 +568,76 @@ fn region_of_interest(
     })
 }
 
+/// Place every keypoint usable in one view only (or re-place one placed
+/// so) from that view's depth (`method::single_view`): at the population's
+/// depth under the skin, or with `mirrors` at the mirror joint's measured
+/// one. A keypoint the single-view gates refuse keeps its problems, and
+/// says why.
+fn place_single_views(
+    keypoints: &mut BTreeMap<&'static str, KeypointResult>,
+    scene: &Scene,
+    base_from_depth: &[nalgebra::Matrix4<f64>],
+    gates: &super::options::Gates,
+    mirrors: bool,
+) {
+    use super::single_view::{depth_below, mirror, place, ray_hit};
+    for j in Joint::ALL {
+        let Some(kp) = keypoints.get(j.name()) else {
+            continue;
+        };
+        // First pass: the joints usable in one view; second: those placed.
+        let view = match &kp.single_view {
+            Some(sv) if mirrors => sv.view.clone(),
+            None if !mirrors
+                && !kp.ok
+                && kp.triangulated_in_base.is_none()
+                && kp.views_used.len() == 1 =>
+            {
+                kp.views_used[0].clone()
+            }
+            _ => continue,
+        };
+        let depth = if mirrors {
+            depth_below(j, keypoints.get(mirror(j).name()), gates)
+        } else {
+            depth_below(j, None, gates)
+        };
+        let Some(kp) = keypoints.get_mut(j.name()) else {
+            continue;
+        };
+        let Some(vi) = scene.views.iter().position(|v| v.name == view) else {
+            continue;
+        };
+        let Some(&[x, y]) = kp.pixels.get(&view) else {
+            continue;
+        };
+        let placed = ray_hit(
+            &scene.views[vi],
+            &base_from_depth[vi],
+            &Point2::new(x, y),
+            gates.depth_range_m,
+            gates.single_view_max_depth_step_m,
+        )
+        .and_then(|hit| place(kp, &view, &hit, depth, gates));
+        match placed {
+            Ok(()) => {
+                if !mirrors {
+                    kp.problems.retain(|p| !p.contains("triangulation needs 2"));
+                    kp.problems.push(format!(
+                        "usable in {view} only: placed from its depth alone (single view)"
+                    ));
+                }
+            }
+            Err(why) => {
+                kp.ok = false;
+                kp.triangulated_in_base = None;
+                kp.single_view = None;
+                kp.problems.push(format!("single view: {why}"));
+            }
+        }
+    }
+}
+
 fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOptions) {
     let Some(p) = point(kp.triangulated_in_base) else {
         return;
@@ -621,6 +709,7 @@ impl TargetResult {
             seen_by: Vec::new(),
             on_patient: Vec::new(),
             intermediate: None,
+            single_view_inputs: Vec::new(),
             warnings: Vec::new(),
         }
     }
@@ -720,6 +809,24 @@ fn compute_target(
             }
         }
     }
+    // Inputs placed from one view's depth: said on the target.
+    let mut single_view_inputs = Vec::new();
+    for j in [ja, jb] {
+        if let Some(sv) = keypoints.get(j.name()).and_then(|k| k.single_view.as_ref()) {
+            let source = match sv.depth_source {
+                super::single_view::DepthSource::Mirror { joint } => format!("{joint}'s, measured"),
+                super::single_view::DepthSource::Assumed => "the population's median".to_owned(),
+            };
+            warnings.push(format!(
+                "input {} is single-view: placed from {}'s depth alone, {:.0} mm under the skin ({source}), its ray {:.0}° from the vertical",
+                j.name(),
+                sv.view,
+                sv.depth_below_surface_m * 1e3,
+                sv.ray_from_vertical_deg
+            ));
+            single_view_inputs.push(j.name());
+        }
+    }
     let (p1, p2) = (pts[0], pts[1]);
 
     // Laterality: the labels these inputs carry must be the right way round.
@@ -755,6 +862,7 @@ fn compute_target(
         );
     };
     let mut t = place_on_surface(&m, ratios, inputs, prepared, scene, opts, cranial, warnings);
+    t.single_view_inputs = single_view_inputs;
     if let Some(im) = &mut t.intermediate {
         im.features = chosen.features;
     }

@@ -14,6 +14,7 @@ pub mod on_patient;
 pub mod options;
 pub mod patches;
 pub mod refusal;
+pub mod single_view;
 pub mod surface;
 pub mod targets;
 

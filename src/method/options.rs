@@ -80,6 +80,24 @@ pub struct Gates {
     /// the outermost row of segmentation samples, ≈ 3.6 mm inside at the
     /// cell's 1.1 m, is refused, the next, ≈ 11 mm, kept; [0.002, 0.1]).
     pub min_silhouette_margin_m: f64,
+    /// Default mode: a keypoint usable in one view only is placed from
+    /// that view's depth, flagged (`method::single_view`; default true).
+    pub single_view: bool,
+    /// How far under the skin a single-view joint is taken to lie,
+    /// vertically, metres, `[shoulder, hip]`, where its mirror joint was
+    /// not triangulated in the same capture (default `[0.06, 0.12]`: the
+    /// synthetic population's medians, 0.04–0.08 and 0.10–0.15 m p10–p90;
+    /// the real capture's triangulated shoulders lie 0.013–0.025 m under).
+    pub single_view_depth_m: [f64; 2],
+    /// The largest depth step around a single-view keypoint's ray hit,
+    /// metres (default 0.03: more means the ray meets a silhouette, where
+    /// a pixel's error moves the hit onto the stretcher).
+    pub single_view_max_depth_step_m: f64,
+    /// The steepest a single-view ray may meet the base's horizontal, as
+    /// the smallest |z| of its unit direction (default 0.5, 60° from the
+    /// vertical: flatter rays turn depth error into planar error
+    /// one-for-one and more).
+    pub single_view_min_ray_z: f64,
 }
 
 impl Default for Gates {
@@ -93,6 +111,10 @@ impl Default for Gates {
             min_view_depth_fraction: 0.2,
             depth_range_m: [0.16, 10.0],
             min_silhouette_margin_m: 0.005,
+            single_view: true,
+            single_view_depth_m: [0.06, 0.12],
+            single_view_max_depth_step_m: 0.03,
+            single_view_min_ray_z: 0.5,
         }
     }
 }
@@ -179,7 +201,19 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 15] = [
+        let checks: [(bool, &str); 18] = [
+            (
+                g.single_view_depth_m.iter().all(|d| (0.0..=0.3).contains(d)),
+                "gates.single_view_depth_m must be two depths in [0, 0.3] m",
+            ),
+            (
+                g.single_view_max_depth_step_m > 0.0 && g.single_view_max_depth_step_m <= 0.2,
+                "gates.single_view_max_depth_step_m must be in (0, 0.2]",
+            ),
+            (
+                g.single_view_min_ray_z > 0.0 && g.single_view_min_ray_z <= 1.0,
+                "gates.single_view_min_ray_z must be in (0, 1]",
+            ),
             (
                 (0.0..=1.0).contains(&g.min_view_depth_fraction),
                 "gates.min_view_depth_fraction must be in [0, 1]",

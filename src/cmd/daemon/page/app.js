@@ -181,7 +181,11 @@ function showLocalization(loc) {
     const tr = document.createElement("tr");
     tr.dataset.target = name;
     tr.dataset.usable = String(!!t.usable);
-    const cells = [name, t.usable ? "usable" : "refused", fmtMm(t.position_in_base),
+    // A target resting on a joint placed from one view's depth says so.
+    const single = (t.single_view_inputs || []).length > 0;
+    tr.dataset.singleView = String(single);
+    const status = t.usable ? (single ? "usable (single view: " + t.single_view_inputs.join(", ") + ")" : "usable") : "refused";
+    const cells = [name, status, fmtMm(t.position_in_base),
       fmtNormal(t.normal_in_base), "—", whyOf(t) || "—"];
     for (const c of cells) {
       const td = document.createElement("td");
@@ -191,7 +195,7 @@ function showLocalization(loc) {
     body.append(tr);
     const opt = document.createElement("option");
     opt.value = name;
-    opt.textContent = name + (t.usable ? "" : " (refused)");
+    opt.textContent = name + (t.usable ? (single ? " (single view)" : "") : " (refused)");
     sel.append(opt);
   }
   if (keep && loc.targets && loc.targets[keep]) sel.value = keep;
