@@ -1,11 +1,12 @@
 //! Point-cloud operations: voxel down-sampling, PCA normals, orientation.
 
 use std::collections::HashMap;
-use std::hash::{BuildHasherDefault, Hasher};
+use std::hash::BuildHasherDefault;
 
 use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
 
 use super::kdtree::KdTree;
+use super::tsdf::BlockHasher;
 
 /// Where the down-sampling grid is anchored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -18,39 +19,6 @@ pub enum GridAnchor {
     /// frame: the same voxels whatever the extent of the cloud, so a region
     /// of interest down-samples exactly like the full scene.
     Lattice,
-}
-
-/// A multiply-rotate hasher over 8-byte words, for integer cell keys
-/// (`SipHash`'s `DoS` resistance buys nothing for a grid of points).
-#[derive(Default, Clone, Copy)]
-pub struct CellHasher(u64);
-
-impl Hasher for CellHasher {
-    fn finish(&self) -> u64 {
-        // `MurmurHash3`'s finaliser: the table indexes by the low bits,
-        // which the multiply alone leaves to the last word.
-        let mut h = self.0;
-        h ^= h >> 33;
-        h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
-        h ^= h >> 33;
-        h = h.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
-        h ^ (h >> 33)
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        let mut words = bytes.chunks_exact(8);
-        for w in &mut words {
-            self.write_u64(u64::from_le_bytes(w.try_into().expect("8 bytes")));
-        }
-        for &b in words.remainder() {
-            self.write_u64(u64::from(b));
-        }
-    }
-    fn write_u64(&mut self, i: u64) {
-        self.0 = (self.0.rotate_left(5) ^ i).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
-    }
-    fn write_usize(&mut self, i: usize) {
-        self.write_u64(i as u64);
-    }
 }
 
 /// Average the points falling into each voxel. Output order is by voxel
@@ -75,7 +43,7 @@ pub fn voxel_down_sample(
         GridAnchor::Lattice => Vector3::zeros(),
     };
     // Any hash gives the same cells (they are sorted below).
-    let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32), BuildHasherDefault<CellHasher>> =
+    let mut acc: HashMap<[i64; 3], (Vector3<f64>, u32), BuildHasherDefault<BlockHasher>> =
         HashMap::with_capacity_and_hasher(points.len() / 16 + 1, BuildHasherDefault::default());
     for p in points {
         let r = (p.coords - origin) / voxel_m;

@@ -30,10 +30,25 @@ pub struct BlockHasher(u64);
 
 impl Hasher for BlockHasher {
     fn finish(&self) -> u64 {
-        self.0
+        // `MurmurHash3`'s finaliser: the table indexes by the low bits,
+        // which the multiply alone leaves to the last word.
+        let mut h = self.0;
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        h ^ (h >> 33)
     }
     fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
+        // Integer keys arrive as their bytes (`[i32; 3]` hashes as one
+        // 12-byte slice): a word at a time, not a byte.
+        let mut words = bytes.chunks_exact(4);
+        for w in &mut words {
+            self.write_u64(u64::from(u32::from_le_bytes(
+                w.try_into().expect("4 bytes"),
+            )));
+        }
+        for &b in words.remainder() {
             self.write_u64(u64::from(b));
         }
     }
@@ -416,7 +431,11 @@ impl Tsdf {
                 return Err(TsdfError::TooLarge { blocks: budget });
             }
         }
-        Ok(touched.into_iter().collect())
+        // In key order: the blocks' order (hence the extracted points')
+        // does not depend on the hasher.
+        let mut touched: Vec<[i32; 3]> = touched.into_iter().collect();
+        touched.sort_unstable();
+        Ok(touched)
     }
 
     /// Integrate a prepared depth map into `blocks` (opened as needed):
