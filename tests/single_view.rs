@@ -184,20 +184,20 @@ fn paper_mode_and_the_switch_keep_the_two_view_rule() {
     }
 }
 
-/// A single-view keypoint whose ray finds no depth (beyond the subject's
-/// side, at the image's edge) is refused, once, saying why.
+/// A single-view keypoint whose ray meets the stretcher beside the
+/// subject is refused, once, saying so (one view cannot cross-check a
+/// detection, so its ray must meet the patient in that view); one at the
+/// image's edge is refused for that (a pose model's extrapolation).
 #[test]
-fn a_single_view_hip_without_depth_is_refused_not_placed() {
+fn a_single_view_hip_off_the_body_or_at_the_edge_is_refused_not_placed() {
     let mut s = scene();
     s.views[1].keypoints.as_mut().expect("kp")[12] = hidden();
-    // cam0's right hip moved 120 px outwards, beyond the subject's side.
-    let kp = &mut s.views[0].keypoints.as_mut().expect("kp")[12];
-    let hip_x = kp.x;
-    kp.x = if hip_x < 320.0 { 3.0 } else { 636.0 };
+    // cam0's right hip moved beyond the subject's side, onto the stretcher.
+    let hip_x = s.views[0].keypoints.as_ref().expect("kp")[12].x;
+    s.views[0].keypoints.as_mut().expect("kp")[12].x = if hip_x < 320.0 { 15.0 } else { 624.0 };
     let loc = localize(&s, &LocalizeOptions::new(Mode::Default)).expect("localizes");
     let t4 = &loc.targets["T4"];
     assert!(!t4.usable, "T4 placed at {:?}", t4.position_in_base);
-    assert!(!t4.refusals.is_empty());
     let why = pleura::method::refusal::joined(&t4.refusals);
     assert!(
         matches!(
@@ -210,10 +210,20 @@ fn a_single_view_hip_without_depth_is_refused_not_placed() {
         "{why}"
     );
     assert_eq!(
-        why.matches("single view: the ray in cam0 does not meet its depth")
+        why.matches("single view: the ray meets cam0's depth off the patient")
             .count(),
         1,
         "{why}"
     );
+    assert!(!why.contains("placed from its depth alone"), "{why}");
     assert!(loc.keypoints["right_hip"].single_view.is_none());
+    // At the edge: the edge gate, before any depth is read.
+    s.views[0].keypoints.as_mut().expect("kp")[12].x = if hip_x < 320.0 { 3.0 } else { 636.0 };
+    let loc = localize(&s, &LocalizeOptions::new(Mode::Default)).expect("localizes");
+    let why = pleura::method::refusal::joined(&loc.targets["T4"].refusals);
+    assert!(
+        why.contains("single view: the keypoint is 4 px from cam0's image edge")
+            && !why.contains("off the patient"),
+        "{why}"
+    );
 }

@@ -265,7 +265,7 @@ pub fn prepare_timed(
     // Keypoints usable in one view only: placed at the population's depth
     // under the skin for now, so that the region of interest covers them.
     if single_view {
-        place_single_views(&mut keypoints, scene, &poses, &opts.gates, false);
+        place_single_views(&mut keypoints, scene, &poses, &opts.gates, None);
     }
     let viewpoints: Vec<Point3<f64>> = poses.iter().map(origin).collect();
     let roi = if paper || !opts.surface.use_roi {
@@ -330,7 +330,7 @@ pub fn prepare_timed(
         update_keypoint(kp, &surface, opts);
     }
     if single_view {
-        place_single_views(&mut keypoints, scene, &poses, &opts.gates, true);
+        place_single_views(&mut keypoints, scene, &poses, &opts.gates, Some(&patient));
         for kp in keypoints.values_mut().filter(|k| k.single_view.is_some()) {
             update_keypoint(kp, &surface, opts);
         }
@@ -570,17 +570,19 @@ fn region_of_interest(
 
 /// Place every keypoint usable in one view only (or re-place one placed
 /// so) from that view's depth (`method::single_view`): at the population's
-/// depth under the skin, or with `mirrors` at the mirror joint's measured
-/// one. A keypoint the single-view gates refuse keeps its problems, and
-/// says why.
+/// depth under the skin, or, once the patient is segmented (`patient`),
+/// at the mirror joint's measured one, the ray's hit checked to be on the
+/// patient in its view. A keypoint the single-view gates refuse keeps its
+/// problems, and says why.
 fn place_single_views(
     keypoints: &mut BTreeMap<&'static str, KeypointResult>,
     scene: &Scene,
     base_from_depth: &[nalgebra::Matrix4<f64>],
     gates: &super::options::Gates,
-    mirrors: bool,
+    patient: Option<&PatientViews>,
 ) {
-    use super::single_view::{depth_below, mirror, place, ray_hit};
+    use super::single_view::{depth_below, inside_edge, mirror, place, ray_hit};
+    let mirrors = patient.is_some();
     for j in Joint::ALL {
         let Some(kp) = keypoints.get(j.name()) else {
             continue;
@@ -611,14 +613,22 @@ fn place_single_views(
         let Some(&[x, y]) = kp.pixels.get(&view) else {
             continue;
         };
-        let placed = ray_hit(
-            &scene.views[vi],
-            &base_from_depth[vi],
-            &Point2::new(x, y),
-            gates.depth_range_m,
-            gates.single_view_max_depth_step_m,
-        )
-        .and_then(|hit| place(kp, &view, &hit, depth, gates));
+        let px = Point2::new(x, y);
+        let placed = inside_edge(&scene.views[vi], &px, gates)
+            .and_then(|()| {
+                ray_hit(
+                    &scene.views[vi],
+                    &base_from_depth[vi],
+                    &px,
+                    gates.depth_range_m,
+                    gates.single_view_max_depth_step_m,
+                )
+            })
+            .and_then(|hit| match patient {
+                Some(p) => ray_on_patient(p, scene, &view, &hit.hit).map(|()| hit),
+                None => Ok(hit),
+            })
+            .and_then(|hit| place(kp, &view, &hit, depth, gates));
         match placed {
             Ok(()) => {
                 if !mirrors {
@@ -632,9 +642,33 @@ fn place_single_views(
                 kp.ok = false;
                 kp.triangulated_in_base = None;
                 kp.single_view = None;
+                kp.problems
+                    .retain(|p| !p.contains("placed from its depth alone"));
                 kp.problems.push(format!("single view: {why}"));
             }
         }
+    }
+}
+
+/// A single-view ray must meet the patient in its own view: a detection
+/// that one view alone vouches for is refused where it lands on the
+/// stretcher or beyond, or where that view's segmentation cannot say.
+fn ray_on_patient(
+    patient: &PatientViews,
+    scene: &Scene,
+    view: &str,
+    hit: &Point3<f64>,
+) -> Result<(), String> {
+    let e = patient.evidence(hit, scene);
+    match e.iter().find(|e| e.view == view) {
+        Some(e) if e.sees && e.on_patient => Ok(()),
+        Some(e) => Err(format!(
+            "the ray meets {view}'s depth off the patient ({:.0} mm above the support): the stretcher or beyond",
+            e.height_above_support_m * 1e3
+        )),
+        None => Err(format!(
+            "{view} has no segmentation of the patient here to check the ray's hit against"
+        )),
     }
 }
 

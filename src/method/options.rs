@@ -98,6 +98,11 @@ pub struct Gates {
     /// vertical: flatter rays turn depth error into planar error
     /// one-for-one and more).
     pub single_view_min_ray_z: f64,
+    /// The least distance of a single-view keypoint from its image's edge,
+    /// pixels (default 10: a pose model extrapolates joints beyond the
+    /// frame to its border, and one view cannot check them; atp-vitpose-01's
+    /// hips sit 3–7 px from cam0's bottom edge).
+    pub single_view_min_edge_px: f64,
 }
 
 impl Default for Gates {
@@ -115,6 +120,7 @@ impl Default for Gates {
             single_view_depth_m: [0.06, 0.12],
             single_view_max_depth_step_m: 0.03,
             single_view_min_ray_z: 0.5,
+            single_view_min_edge_px: 10.0,
         }
     }
 }
@@ -201,7 +207,11 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 18] = [
+        let checks: [(bool, &str); 19] = [
+            (
+                (0.0..=100.0).contains(&g.single_view_min_edge_px),
+                "gates.single_view_min_edge_px must be in [0, 100]",
+            ),
             (
                 g.single_view_depth_m.iter().all(|d| (0.0..=0.3).contains(d)),
                 "gates.single_view_depth_m must be two depths in [0, 0.3] m",

@@ -13,10 +13,14 @@
 //! the targets use). What this costs is the depth's error times the ray's
 //! slope, measured in docs/evaluation.md.
 //!
-//! Its own gates: the ray must meet the depth map (within the depth range,
+//! Its own gates: the keypoint must lie inside its image by a margin (a
+//! pose model puts joints beyond the frame on its border), the ray must
+//! meet the depth map (within the depth range,
 //! not through a hole), the depth around the hit must be smooth (a hit on
 //! a silhouette jumps to the stretcher with a pixel's error), and the ray
-//! must not be too flat. A target built on such a keypoint says so.
+//! must not be too flat, and (checked in `localize` once the patient is
+//! segmented) the hit must be on the patient in that view. A target built
+//! on such a keypoint says so.
 
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 use serde::Serialize;
@@ -163,6 +167,30 @@ pub fn ray_hit(
         "the ray in {} does not meet its depth within {:.2}–{:.2} m",
         view.name, t0, t1
     ))
+}
+
+/// A single-view keypoint must lie `gates.single_view_min_edge_px` inside
+/// its image: `Err` says how near the edge it is.
+pub fn inside_edge(view: &SceneView, px: &Point2<f64>, gates: &Gates) -> Result<(), String> {
+    let (w, h) = (
+        f64::from(view.color_camera.width),
+        f64::from(view.color_camera.height),
+    );
+    // Pixel centres at integers: the image spans [-0.5, w - 0.5).
+    let margin = (px.x + 0.5)
+        .min(px.y + 0.5)
+        .min(w - 0.5 - px.x)
+        .min(h - 0.5 - px.y);
+    if margin >= gates.single_view_min_edge_px {
+        Ok(())
+    } else {
+        Err(format!(
+            "the keypoint is {:.0} px from {}'s image edge (limit {:.0} px): a pose model extrapolates there, and one view cannot check it",
+            margin.max(0.0),
+            view.name,
+            gates.single_view_min_edge_px
+        ))
+    }
 }
 
 /// The joint whose mirror image `j` is.
@@ -364,6 +392,18 @@ mod tests {
         .expect_err("flat");
         assert!(e.contains("too flat"), "{e}");
         assert!(kp2.triangulated_in_base.is_none() && !kp2.ok);
+    }
+
+    #[test]
+    fn a_keypoint_at_the_image_edge_is_refused() {
+        let v = view();
+        let g = Gates::default();
+        assert!(inside_edge(&v, &Point2::new(160.0, 120.0), &g).is_ok());
+        assert!(inside_edge(&v, &Point2::new(9.5, 120.0), &g).is_ok());
+        let e = inside_edge(&v, &Point2::new(160.0, 236.6), &g).expect_err("3 px from the bottom");
+        assert!(e.contains("3 px from cam0's image edge"), "{e}");
+        assert!(inside_edge(&v, &Point2::new(309.6, 20.0), &g).is_err());
+        assert!(inside_edge(&v, &Point2::new(-3.0, 20.0), &g).is_err());
     }
 
     #[test]
