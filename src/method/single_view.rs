@@ -291,78 +291,48 @@ mod tests {
         }
     }
 
+    /// `ray_hit` through pixel `(u, v)` of `view`, its colour pose as the
+    /// depth pose, the default depth step.
+    fn hit_at(view: &SceneView, u: f64, v: f64, range_m: [f64; 2]) -> Result<RayHit, String> {
+        ray_hit(
+            view,
+            &view.base_from_color,
+            &Point2::new(u, v),
+            range_m,
+            0.03,
+        )
+    }
+
     #[test]
     fn the_ray_meets_the_depth_where_the_skin_is() {
         let v = view();
         // Pixel (100, 60): x = −0.2, y = −0.2 in the camera at 1 m depth,
         // so base (−0.2, 0.2, 0) on the table.
-        let r = ray_hit(
-            &v,
-            &v.base_from_color,
-            &Point2::new(100.0, 60.0),
-            [0.16, 10.0],
-            0.03,
-        )
-        .expect("hits");
+        let r = hit_at(&v, 100.0, 60.0, [0.16, 10.0]).expect("hits");
         let want = Point3::new(-0.2 / 1.0, 0.2, 0.0);
         assert!((r.hit - want).norm() < 1e-3, "{:?}", r.hit);
         assert!((r.direction.norm() - 1.0).abs() < 1e-12 && r.direction.z < 0.0);
         // Beyond the step: the raised part, 0.1 m higher.
-        let r = ray_hit(
-            &v,
-            &v.base_from_color,
-            &Point2::new(260.0, 120.0),
-            [0.16, 10.0],
-            0.03,
-        )
-        .expect("hits");
+        let r = hit_at(&v, 260.0, 120.0, [0.16, 10.0]).expect("hits");
         assert!((r.hit.z - 0.1).abs() < 1e-3, "{:?}", r.hit);
     }
 
     #[test]
     fn a_silhouette_a_hole_or_no_depth_is_refused_with_why() {
         let mut v = view();
-        let e = ray_hit(
-            &v,
-            &v.base_from_color,
-            &Point2::new(199.0, 120.0),
-            [0.16, 10.0],
-            0.03,
-        )
-        .expect_err("at the step");
+        let e = hit_at(&v, 199.0, 120.0, [0.16, 10.0]).expect_err("at the step");
         assert!(e.contains("edge") || e.contains("silhouette"), "{e}");
         v.depth_raw.iter_mut().for_each(|d| *d = 0);
-        let e = ray_hit(
-            &v,
-            &v.base_from_color,
-            &Point2::new(100.0, 60.0),
-            [0.16, 10.0],
-            0.03,
-        )
-        .expect_err("no depth");
+        let e = hit_at(&v, 100.0, 60.0, [0.16, 10.0]).expect_err("no depth");
         assert!(e.contains("does not meet"), "{e}");
-        let e = ray_hit(
-            &view(),
-            &view().base_from_color,
-            &Point2::new(100.0, 60.0),
-            [0.16, 0.5],
-            0.03,
-        )
-        .expect_err("out of range");
+        let e = hit_at(&view(), 100.0, 60.0, [0.16, 0.5]).expect_err("out of range");
         assert!(e.contains("0.16–0.50"), "{e}");
     }
 
     #[test]
     fn the_joint_lies_its_depth_under_the_hit_along_the_ray() {
         let v = view();
-        let r = ray_hit(
-            &v,
-            &v.base_from_color,
-            &Point2::new(100.0, 60.0),
-            [0.16, 10.0],
-            0.03,
-        )
-        .expect("hits");
+        let r = hit_at(&v, 100.0, 60.0, [0.16, 10.0]).expect("hits");
         let mut kp = crate::method::keypoints::triangulate_joint(Joint::LeftHip, &[], None, false);
         let gates = Gates::default();
         place(&mut kp, "cam0", &r, (0.12, DepthSource::Assumed), &gates).expect("places");
