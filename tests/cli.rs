@@ -502,13 +502,13 @@ fn the_target_model_is_fitted_scored_and_read_by_localize() {
     )
     .expect("json");
     for g in ["T1", "T2", "T4"] {
-        // No feature, each alone, both: four feature sets scored.
+        // Every subset of the three features: eight feature sets scored.
         let c = rep["fit"]["groups"][g]["candidates"]
             .as_array()
             .expect("candidates");
         let sets: std::collections::BTreeSet<String> =
             c.iter().map(|x| x["features"].to_string()).collect();
-        assert_eq!(sets.len(), 4, "{g}: {sets:?}");
+        assert_eq!(sets.len(), 8, "{g}: {sets:?}");
     }
     // Localize reads it: every placed target's ratios are the model's on
     // its reported features.
@@ -530,9 +530,10 @@ fn the_target_model_is_fitted_scored_and_read_by_localize() {
         let Some(f) = t["intermediate"]["features"].as_array() else {
             continue;
         };
-        let f = [f[0].as_f64().expect("f0"), f[1].as_f64().expect("f1")];
+        let f: pleura::method::model::Features =
+            std::array::from_fn(|k| f[k].as_f64().ok_or_else(|| "missing".to_owned()));
         let g = model.for_target(name).expect("group");
-        let e = g.ratios(name.starts_with("T4"), &Ok(f)).expect("defined");
+        let e = g.ratios(name.starts_with("T4"), &f).expect("defined");
         let r = [
             t["ratios"][0].as_f64().expect("r1"),
             t["ratios"][1].as_f64().expect("r2"),

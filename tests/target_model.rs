@@ -8,7 +8,7 @@
 mod common;
 
 use nalgebra::{Point3, Vector3};
-use pleura::method::model::{LinearTarget, FEATURES};
+use pleura::method::model::LinearTarget;
 use pleura::method::{localize, LinearModel, Localization, LocalizeOptions, Mode, RatioSet};
 
 fn scene(name: &str) -> pleura::scene::Scene {
@@ -35,8 +35,9 @@ fn p3(a: [f64; 3]) -> Point3<f64> {
     Point3::new(a[0], a[1], a[2])
 }
 
-/// The features by hand from the gated, depth-corrected keypoints.
-fn features_by_hand(loc: &Localization) -> [f64; FEATURES] {
+/// The keypoint features by hand from the gated, depth-corrected
+/// keypoints (the breadth, the third, is checked in `tests/breadth.rs`).
+fn features_by_hand(loc: &Localization) -> [f64; 2] {
     let k = |n: &str| {
         let r = &loc.keypoints[n];
         assert!(r.ok, "{n} not usable");
@@ -84,13 +85,13 @@ fn every_target_is_placed_at_the_models_ratios_for_its_features() {
     // A model leaning on the shoulder feature, centred a little off this
     // body so that the feature moves every ratio.
     let g = |x1: f64, x2: f64| LinearTarget {
-        used: [true, false],
-        mean: [f[0] - 0.05, 0.0],
-        scale: [0.1, 1.0],
-        min: [0.0, 0.0],
-        max: [5.0, 0.0],
-        x1: [x1, 0.04, 0.0],
-        x2: [x2, -0.06, 0.0],
+        used: [true, false, false],
+        mean: [f[0] - 0.05, 0.0, 0.0],
+        scale: [0.1, 1.0, 1.0],
+        min: [0.0, 0.0, 0.0],
+        max: [5.0, 0.0, 0.0],
+        x1: [x1, 0.04, 0.0, 0.0],
+        x2: [x2, -0.06, 0.0, 0.0],
         lambda: 0.1,
     };
     let m = LinearModel {
@@ -103,8 +104,12 @@ fn every_target_is_placed_at_the_models_ratios_for_its_features() {
     let mut checked = 0;
     for (name, t) in &loc.targets {
         let Some(im) = &t.intermediate else { continue };
-        let got = im.features.expect("features reported");
+        let got = im.features.map(|v| v.expect("features reported"));
         assert!((got[0] - f[0]).abs() < 1e-12 && (got[1] - f[1]).abs() < 1e-12);
+        assert!(
+            got[2] > 0.3 && got[2] < 1.5,
+            "a breadth over the torso: {got:?}"
+        );
         let grp = m.for_target(name).expect("a group");
         let (x1, x2) = (grp.x1[0] + 0.04 * z, grp.x2[0] - 0.06 * z);
         let side = name.starts_with("T4");
@@ -142,13 +147,13 @@ fn a_missing_feature_is_the_populations_mean_and_says_so() {
     let s = pleura::ingest::scene_from_capture(&pleura_camera::read_capture(&dir).expect("reads"));
     let mut m = constant(RatioSet::REFERENCE_DEFAULT);
     m.t1 = LinearTarget {
-        used: [true, true],
-        mean: [0.9, 0.7],
-        scale: [0.1, 0.1],
-        min: [0.5, 0.4],
-        max: [1.3, 1.0],
-        x1: [0.3, 0.05, 0.05],
-        x2: [0.1, 0.05, -0.05],
+        used: [true, true, false],
+        mean: [0.9, 0.7, 0.0],
+        scale: [0.1, 0.1, 1.0],
+        min: [0.5, 0.4, 0.0],
+        max: [1.3, 1.0, 0.0],
+        x1: [0.3, 0.05, 0.05, 0.0],
+        x2: [0.1, 0.05, -0.05, 0.0],
         lambda: 0.1,
     };
     let loc = localize(&s, &with(Some(&m))).expect("localizes");
@@ -169,7 +174,7 @@ fn a_missing_feature_is_the_populations_mean_and_says_so() {
     assert!(t1
         .intermediate
         .as_ref()
-        .is_some_and(|i| i.features.is_none()));
+        .is_some_and(|i| i.features.iter().all(Option::is_none)));
     // T2's model reads no feature: nothing to say.
     assert!(loc.targets["T2"]
         .warnings

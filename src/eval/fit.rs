@@ -37,9 +37,9 @@ pub struct Sample {
     pub t2: [f64; 2],
     /// Ground truth (x, y).
     pub truth: [f64; 2],
-    /// The target model's body features where the localization read them
-    /// ([`crate::method::model::body_features`]).
-    pub features: Option<[f64; crate::method::model::FEATURES]>,
+    /// The target model's body features the localization read (`None`
+    /// where missing; [`crate::method::model::body_features`]).
+    pub features: [Option<f64>; crate::method::model::FEATURES],
 }
 
 impl Sample {
@@ -260,7 +260,7 @@ mod tests {
                     len: (l * l + dz * dz).sqrt(),
                     t2,
                     truth: [0.0; 2],
-                    features: None,
+                    features: [None; crate::method::model::FEATURES],
                 };
                 let t = s.predict(r);
                 s.truth = [t.x, t.y];

@@ -5,7 +5,7 @@
 //! standardised body features; the planar residual is linear in every
 //! coefficient, so each fit is one small linear solve. Which features and
 //! which penalty are chosen by measured value: every candidate (no
-//! feature, each feature alone, both; each at every penalty of
+//! feature, every subset of the features; each at every penalty of
 //! [`LAMBDAS`]) is scored by leave-one-*subject*-out mean planar error on
 //! the training samples only, and the best is refitted on all of them.
 //! With no feature the fit is the two-ratio least squares exactly (the
@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use super::fit::{Kind, Sample};
 use super::ratio_group;
-use crate::method::model::{LinearModel, LinearTarget, FEATURES, FEATURE_NAMES};
+use crate::method::model::{measured, LinearModel, LinearTarget, FEATURES, FEATURE_NAMES};
 use crate::method::RatioSet;
 
 /// The ridge penalties tried, relative to the samples' own scale (a
@@ -65,9 +65,19 @@ pub struct LinearFit {
 /// A sample of one subject with its features.
 type Row<'a> = (&'a str, &'a Sample, [f64; FEATURES]);
 
+/// A sample's features when every one was measured (the fit compares
+/// candidates on the same samples).
+fn all_measured(f: &[Option<f64>; FEATURES]) -> Option<[f64; FEATURES]> {
+    let mut out = [0.0; FEATURES];
+    for (o, v) in out.iter_mut().zip(f) {
+        *o = (*v)?;
+    }
+    Some(out)
+}
+
 /// The model's planar prediction for a sample at standardised features.
 fn predict(s: &Sample, m: &LinearTarget, f: &[f64; FEATURES]) -> Vector2<f64> {
-    let (z, _) = m.standardise(&Ok(*f));
+    let (z, _) = m.standardise(&measured(*f));
     let (x1, x2) = m.coefficients(&z);
     let v = |a: [f64; 2]| Vector2::new(a[0], a[1]);
     v(s.p1) + v(s.d) * x1 + v(s.t2) * (x2 * s.len)
@@ -177,7 +187,7 @@ fn paired(a: &[f64], b: &[f64]) -> (f64, f64) {
     (mean, (var / k).sqrt())
 }
 
-/// The candidate feature sets: none, each alone, all.
+/// The candidate feature sets: every subset (none, each alone, …, all).
 fn feature_sets() -> Vec<[bool; FEATURES]> {
     (0..1usize << FEATURES)
         .map(|bits| std::array::from_fn(|i| bits & (1 << i) != 0))
@@ -223,7 +233,7 @@ pub fn fit_linear(samples: &[(String, String, Sample)], start: &RatioSet) -> Lin
             .all(|(_, _, s)| (s.kind == Kind::Side) == (group == "T4")));
         let rows: Vec<Row<'_>> = all
             .iter()
-            .filter_map(|(sub, _, s)| s.features.map(|f| (sub.as_str(), s, f)))
+            .filter_map(|(sub, _, s)| all_measured(&s.features).map(|f| (sub.as_str(), s, f)))
             .collect();
         let subjects = rows.iter().map(|r| r.0).collect::<BTreeSet<_>>().len();
         let without = all.len() - rows.len();
@@ -326,7 +336,11 @@ mod tests {
         let mut out = Vec::new();
         for subj in 0..40 {
             let len = 0.3 + 0.1 * rng.unit();
-            let f = [0.7 + 0.3 * rng.unit(), 0.5 + 0.3 * rng.unit()];
+            let f = [
+                0.7 + 0.3 * rng.unit(),
+                0.5 + 0.3 * rng.unit(),
+                0.9 + 0.2 * rng.unit(),
+            ];
             let (x1, x2) = (0.3 + 0.2 * (f[0] - 0.85), 0.5 - 0.6 * (f[0] - 0.85));
             for _ in 0..2 {
                 let p1 = [rng.unit(), rng.unit()];
@@ -344,7 +358,7 @@ mod tests {
                         len,
                         t2: [0.0, -1.0],
                         truth: t,
-                        features: Some(f),
+                        features: f.map(Some),
                     },
                 ));
             }
@@ -361,7 +375,7 @@ mod tests {
         let m = fit.model.t1;
         // At the features' mean z = 0: x = the model at f0 = mean.
         let at = |f0: f64| {
-            let (z, _) = m.standardise(&Ok([f0, 0.6]));
+            let (z, _) = m.standardise(&measured([f0, 0.6, 1.0]));
             m.coefficients(&z)
         };
         for f0 in [0.75, 0.85, 0.95] {
@@ -408,10 +422,13 @@ mod tests {
         let cf = fit_side_closed_form(&plain).expect("cf");
         let rows: Vec<Row<'_>> = s
             .iter()
-            .map(|(a, _, x)| (a.as_str(), x, x.features.expect("features")))
+            .map(|(a, _, x)| (a.as_str(), x, all_measured(&x.features).expect("features")))
             .collect();
-        let m = solve(&rows, [false, false], 0.0).expect("solved");
-        let r = m.ratios(true, &Ok([0.8, 0.6])).expect("ratios").ratios;
+        let m = solve(&rows, [false; FEATURES], 0.0).expect("solved");
+        let r = m
+            .ratios(true, &measured([0.8, 0.6, 1.0]))
+            .expect("ratios")
+            .ratios;
         assert!((r.r1 - cf.r1).abs() < 1e-12 && (r.r2 - cf.r2).abs() < 1e-12);
     }
 

@@ -982,7 +982,7 @@ mod tests {
             len: 0.4,
             t2: [0.0, 1.0],
             truth: [truth_x, 0.05],
-            features: None,
+            features: [None; crate::method::model::FEATURES],
         }
     }
 

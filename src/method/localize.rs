@@ -6,10 +6,11 @@ use std::collections::BTreeMap;
 use nalgebra::{Matrix3, Point2, Point3, Vector3};
 use serde::Serialize;
 
+use super::breadth::chest_breadth;
 use super::coverage::{depth_warnings, view_depth, views_seeing};
 use super::keypoints::{point, triangulate_joint, Joint, KeypointResult, ViewObservation};
 use super::laterality::{assess, LabelVerdict, Laterality, SideVerdict};
-use super::model::{body_features, FEATURES};
+use super::model::{body_features, values, Features, FEATURES};
 use super::on_patient::{PatientViews, ViewEvidence};
 use super::options::{LocalizeOptions, Mode};
 use super::refusal::TargetRefusal;
@@ -56,10 +57,10 @@ pub struct Intermediate {
     pub t1: [f64; 3],
     pub t2: [f64; 3],
     /// The body features ([`super::model::FEATURE_NAMES`]) of the
-    /// target's keypoints, what the target model reads (absent where a
-    /// joint is not usable).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub features: Option<[f64; FEATURES]>,
+    /// target's keypoints and the patient's outline, what the target model
+    /// reads (null where missing: a joint not usable, a breadth not
+    /// measured).
+    pub features: [Option<f64>; FEATURES],
 }
 
 /// One scan target.
@@ -268,10 +269,16 @@ pub fn prepare_timed(
         place_single_views(&mut keypoints, scene, &poses, &opts.gates, None);
     }
     let viewpoints: Vec<Point3<f64>> = poses.iter().map(origin).collect();
+    // Each view's patient, segmented before the region of interest: the
+    // target model's breadth is measured on it.
+    let t_seg = watch.mark();
+    let patient = PatientViews::segment(scene, &poses);
+    watch.record(&mut timing, "segment", t_seg);
+    warnings.extend(patient.failures());
     let roi = if paper || !opts.surface.use_roi {
         None
     } else {
-        let roi = region_of_interest(&keypoints, &names, opts, &viewpoints);
+        let roi = region_of_interest(&keypoints, &names, opts, &viewpoints, (&patient, scene));
         if roi.is_none() {
             warnings.push(
                 "no reliable keypoint to bound the region of interest: fusing the whole scene"
@@ -319,11 +326,6 @@ pub fn prepare_timed(
     if surface.is_empty()? {
         return Err(LocalizeError::EmptySurface);
     }
-    let t_seg = watch.mark();
-    let patient = PatientViews::segment(scene, &poses);
-    watch.record(&mut timing, "segment", t_seg);
-    warnings.extend(patient.failures());
-
     // 3. Depth-correct the keypoints (planar NN): the triangulated ones,
     // then the single-view ones at their mirror's measured depth.
     for kp in keypoints.values_mut().filter(|k| k.single_view.is_none()) {
@@ -380,14 +382,16 @@ pub fn finish_timed(
     // Patches: the targets' first cylinders fused in one pass where their
     // models put them (only a head start: each query still proves its
     // answer and grows its cylinder if it must).
+    // The target model's features: one measurement for every target.
+    let features = features_of(|j| corrected(prepared, j), &prepared.patient, scene);
     if prepared.surface.patch_stats().is_some() {
-        let at = predicted_targets(prepared, opts);
+        let at = predicted_targets(prepared, &features, opts);
         if let Err(e) = prepared.surface.cover(&at) {
             tracing::warn!("surface patches for the targets: {e}");
         }
     }
     for name in target_names(prepared.mode, prepared.posture) {
-        let t = compute_target(name, prepared, scene, opts).sealed(
+        let t = compute_target(name, prepared, scene, &features, opts).sealed(
             name,
             prepared.mode,
             scene.captured_at_s,
@@ -433,20 +437,27 @@ pub fn finish_timed(
 /// Where each target's model puts it (planar), from the depth-corrected
 /// keypoints that passed the gates — what [`compute_target`] will query,
 /// for fusing ahead of it.
-fn predicted_targets(prepared: &Prepared, opts: &LocalizeOptions) -> Vec<[f64; 2]> {
-    let good = |j: Joint| {
-        prepared
-            .keypoints
-            .get(j.name())
-            .filter(|k| k.ok)
-            .and_then(|k| point(k.after_nn_in_base))
-    };
+fn predicted_targets(
+    prepared: &Prepared,
+    features: &Features,
+    opts: &LocalizeOptions,
+) -> Vec<[f64; 2]> {
     model_targets(
         &target_names(prepared.mode, prepared.posture),
-        good,
+        |j| corrected(prepared, j),
+        features,
         opts,
         &prepared.viewpoints,
     )
+}
+
+/// A keypoint that passed its gates, depth-corrected: what targets use.
+fn corrected(prepared: &Prepared, j: Joint) -> Option<Point3<f64>> {
+    prepared
+        .keypoints
+        .get(j.name())
+        .filter(|k| k.ok)
+        .and_then(|k| point(k.after_nn_in_base))
 }
 
 /// Where the ratio model puts each of `names` (planar) from the keypoints
@@ -455,13 +466,14 @@ fn predicted_targets(prepared: &Prepared, opts: &LocalizeOptions) -> Vec<[f64; 2
 fn model_targets(
     names: &[&str],
     good: impl Fn(Joint) -> Option<Point3<f64>>,
+    features: &Features,
     opts: &LocalizeOptions,
     viewpoints: &[Point3<f64>],
 ) -> Vec<[f64; 2]> {
     let mut out = Vec::new();
     for name in names {
         let (a, b) = target_inputs(name);
-        let (Some(pa), Some(pb), Ok(r)) = (good(a), good(b), target_ratios(name, opts, &good))
+        let (Some(pa), Some(pb), Ok(r)) = (good(a), good(b), target_ratios(name, opts, features))
         else {
             continue;
         };
@@ -485,23 +497,34 @@ fn model_targets(
 /// on the body features of the keypoints `good` gives.
 struct ModelRatios {
     ratios: Ratios,
-    features: Option<[f64; FEATURES]>,
+    features: [Option<f64>; FEATURES],
     warnings: Vec<String>,
+}
+
+/// The target model's features from the keypoints `good` gives and the
+/// patient's segmented depth (the chest's breadth, [`chest_breadth`]).
+fn features_of(
+    good: impl Fn(Joint) -> Option<Point3<f64>>,
+    patient: &PatientViews,
+    scene: &Scene,
+) -> Features {
+    body_features(good, |s, h| {
+        chest_breadth(patient.subject_samples(scene), s, h)
+    })
 }
 
 fn target_ratios(
     name: &str,
     opts: &LocalizeOptions,
-    good: impl Fn(Joint) -> Option<Point3<f64>>,
+    features: &Features,
 ) -> Result<ModelRatios, TargetRefusal> {
-    let features = body_features(good);
     // Paper mode keeps the paper's two ratios whatever the options hold.
     let linear = opts.linear.filter(|_| opts.mode == Mode::Default);
     let Some(m) = &linear else {
         let ratios = opts.ratios.for_target(name).unwrap_or(opts.ratios.t1);
         return Ok(ModelRatios {
             ratios,
-            features: features.ok(),
+            features: values(features),
             warnings: Vec::new(),
         });
     };
@@ -509,7 +532,7 @@ fn target_ratios(
     let g = m
         .for_target(name)
         .ok_or_else(|| undefined(format!("no model for {name}")))?;
-    let e = g.ratios(is_side_model(name), &features).ok_or_else(|| {
+    let e = g.ratios(is_side_model(name), features).ok_or_else(|| {
         undefined(if is_side_model(name) {
             "its fraction along the shoulder→hip segment is not positive".to_owned()
         } else {
@@ -518,7 +541,7 @@ fn target_ratios(
     })?;
     Ok(ModelRatios {
         ratios: e.ratios,
-        features: features.ok(),
+        features: values(features),
         warnings: e.warnings,
     })
 }
@@ -536,12 +559,20 @@ fn region_of_interest(
     names: &[&str],
     opts: &LocalizeOptions,
     viewpoints: &[Point3<f64>],
+    (patient, scene): (&PatientViews, &Scene),
 ) -> Option<RoiBox> {
     let good = |j: Joint| {
         keypoints
             .get(j.name())
             .filter(|k| k.ok)
             .and_then(|k| point(k.triangulated_in_base))
+    };
+    // Measured only for a model that reads them (what targets report is
+    // measured in `finish`).
+    let features = if opts.linear.is_some_and(|m| m.uses_features()) {
+        features_of(good, patient, scene)
+    } else {
+        std::array::from_fn(|_| Err("not read by the ratios".to_owned()))
     };
     let joints: Vec<Point3<f64>> = Joint::ALL.iter().filter_map(|&j| good(j)).collect();
     if joints.is_empty() {
@@ -553,7 +584,7 @@ fn region_of_interest(
     let mut xy: Vec<[f64; 2]> = joints.iter().map(|p| [p.x, p.y]).collect();
     // The same anatomical direction the targets will use (hips are not
     // yet depth-corrected, so their consistency check waits for later).
-    xy.extend(model_targets(names, good, opts, viewpoints));
+    xy.extend(model_targets(names, good, &features, opts, viewpoints));
     let m = opts.surface.roi_margin_m;
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     for p in &xy {
@@ -774,6 +805,7 @@ fn compute_target(
     name: &str,
     prepared: &Prepared,
     scene: &Scene,
+    features: &Features,
     opts: &LocalizeOptions,
 ) -> TargetResult {
     let keypoints = &prepared.keypoints;
@@ -781,13 +813,7 @@ fn compute_target(
     let paper = opts.mode == Mode::Paper;
     let (ja, jb) = target_inputs(name);
     let inputs = [ja.name(), jb.name()];
-    let good = |j: Joint| {
-        keypoints
-            .get(j.name())
-            .filter(|k| k.ok)
-            .and_then(|k| point(k.after_nn_in_base))
-    };
-    let chosen = match target_ratios(name, opts, good) {
+    let chosen = match target_ratios(name, opts, features) {
         Ok(m) => m,
         Err(why) => return TargetResult::refused([f64::NAN; 2], inputs, why),
     };
@@ -1002,7 +1028,7 @@ fn place_on_surface(
         f3: arr(&m.p3),
         t1: varr(&m.t1),
         t2: varr(&m.t2),
-        features: None,
+        features: [None; FEATURES],
     });
     let Some(hit) = surface.nearest_xy(&m.target) else {
         t.refusals.push(TargetRefusal::NoSurface);

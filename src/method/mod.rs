@@ -4,6 +4,7 @@
 //! Pure: takes a [`crate::scene::Scene`] and options, returns a
 //! [`localize::Localization`]. No I/O, no async, no hardware.
 
+pub mod breadth;
 pub mod coverage;
 pub mod displacement;
 pub mod keypoints;

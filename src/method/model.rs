@@ -7,16 +7,17 @@
 //! `T = P1 + x1·d + x2·‖d‖·t2`, side targets `T = S1 + x1·d + x2·‖d‖·t2`
 //! (the side model with `x1 = r1`, `x2 = r1·r2`, so that it is linear
 //! too). What changes is that `x1` and `x2` are not constants but
-//! `c0 + Σ cᵢ·zᵢ` over standardised features `zᵢ`: the shoulder width and
-//! the hip width, each over the torso length (dimensionless, so the
-//! model scales with the body as the ratios do). With no feature selected
-//! a group is exactly the two-ratio model.
+//! `c0 + Σ cᵢ·zᵢ` over standardised features `zᵢ`: the shoulder width,
+//! the hip width and the chest's breadth (measured on the segmented
+//! depth, [`super::breadth`]), each over the torso length (dimensionless,
+//! so the model scales with the body as the ratios do). With no feature
+//! selected a group is exactly the two-ratio model.
 //!
 //! Features are read from the same keypoints the target uses (gated,
-//! depth-corrected); where one is missing the model uses the fitted
-//! population's mean (the intercept), and where one lies outside the
-//! range it was fitted on it is clamped to that range — both with a
-//! warning on the target, never silently.
+//! depth-corrected); where one is missing the model takes that feature at
+//! the fitted population's mean, and where one lies outside the range it
+//! was fitted on it is clamped to that range — both with a warning on the
+//! target, never silently.
 
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
@@ -25,25 +26,57 @@ use super::keypoints::Joint;
 use super::targets::Ratios;
 
 /// Number of candidate features.
-pub const FEATURES: usize = 2;
+pub const FEATURES: usize = 3;
 
 /// The candidate features' names, in order.
-pub const FEATURE_NAMES: [&str; FEATURES] = ["shoulder_width/torso", "hip_width/torso"];
+pub const FEATURE_NAMES: [&str; FEATURES] = [
+    "shoulder_width/torso",
+    "hip_width/torso",
+    "chest_breadth/torso",
+];
 
-/// Body proportions from the four joints: shoulder width and hip width
-/// over the torso length (the mean of the two sides' shoulder→hip
-/// distances), all in 3-D. `Err` names what is missing.
+/// Each feature's value, or why it is missing.
+pub type Features = [Result<f64, String>; FEATURES];
+
+/// Body proportions from the four joints and the chest's breadth:
+/// shoulder width, hip width and `chest_breadth(shoulders' midpoint,
+/// hips' midpoint)`, each over the torso length (the mean of the two
+/// sides' shoulder→hip distances), all in 3-D. A missing joint leaves
+/// every feature missing; a breadth not measured, that one.
 pub fn body_features(
     good: impl Fn(Joint) -> Option<Point3<f64>>,
-) -> Result<[f64; FEATURES], String> {
-    let get = |j: Joint| good(j).ok_or_else(|| format!("{} not usable", j.name()));
-    let (rs, ls) = (get(Joint::RightShoulder)?, get(Joint::LeftShoulder)?);
-    let (rh, lh) = (get(Joint::RightHip)?, get(Joint::LeftHip)?);
-    let torso = 0.5 * ((rs - rh).norm() + (ls - lh).norm());
-    if !(torso.is_finite() && torso > 1e-3) {
-        return Err("the torso length is degenerate".to_owned());
+    chest_breadth: impl FnOnce(&Point3<f64>, &Point3<f64>) -> Result<f64, String>,
+) -> Features {
+    let joints = || -> Result<_, String> {
+        let get = |j: Joint| good(j).ok_or_else(|| format!("{} not usable", j.name()));
+        let (rs, ls) = (get(Joint::RightShoulder)?, get(Joint::LeftShoulder)?);
+        let (rh, lh) = (get(Joint::RightHip)?, get(Joint::LeftHip)?);
+        let torso = 0.5 * ((rs - rh).norm() + (ls - lh).norm());
+        if !(torso.is_finite() && torso > 1e-3) {
+            return Err("the torso length is degenerate".to_owned());
+        }
+        Ok((rs, ls, rh, lh, torso))
+    };
+    match joints() {
+        Err(why) => std::array::from_fn(|_| Err(why.clone())),
+        Ok((rs, ls, rh, lh, torso)) => [
+            Ok((rs - ls).norm() / torso),
+            Ok((rh - lh).norm() / torso),
+            chest_breadth(&nalgebra::center(&rs, &ls), &nalgebra::center(&rh, &lh))
+                .map(|b| b / torso),
+        ],
     }
-    Ok([(rs - ls).norm() / torso, (rh - lh).norm() / torso])
+}
+
+/// The features' values (`None` where missing).
+#[must_use]
+pub fn values(f: &Features) -> [Option<f64>; FEATURES] {
+    std::array::from_fn(|i| f[i].as_ref().ok().copied())
+}
+
+/// Features all measured (as the fit has them).
+pub fn measured(f: [f64; FEATURES]) -> Features {
+    f.map(Ok)
 }
 
 /// One protocol point's linear model.
@@ -83,8 +116,8 @@ impl LinearTarget {
             scale: [1.0; FEATURES],
             min: [0.0; FEATURES],
             max: [0.0; FEATURES],
-            x1: [x1, 0.0, 0.0],
-            x2: [x2, 0.0, 0.0],
+            x1: [x1, 0.0, 0.0, 0.0],
+            x2: [x2, 0.0, 0.0, 0.0],
             lambda: 0.0,
         }
     }
@@ -92,29 +125,24 @@ impl LinearTarget {
     /// Standardised features (0 where unused), with warnings for a
     /// missing or clamped feature.
     #[must_use]
-    pub fn standardise(
-        &self,
-        features: &Result<[f64; FEATURES], String>,
-    ) -> ([f64; FEATURES], Vec<String>) {
+    pub fn standardise(&self, features: &Features) -> ([f64; FEATURES], Vec<String>) {
         let mut z = [0.0; FEATURES];
         let mut warnings = Vec::new();
-        if !self.used.iter().any(|u| *u) {
-            return (z, warnings);
-        }
-        match features {
-            Err(why) => warnings.push(format!(
-                "target model: {why}: its features taken at the fitted population's mean"
-            )),
-            Ok(f) => {
-                for i in 0..FEATURES {
-                    if !self.used[i] {
-                        continue;
-                    }
-                    let v = f[i].clamp(self.min[i], self.max[i]);
-                    if f[i] < self.min[i] || f[i] > self.max[i] {
+        for i in 0..FEATURES {
+            if !self.used[i] {
+                continue;
+            }
+            match &features[i] {
+                Err(why) => warnings.push(format!(
+                    "target model: {why}: {} taken at the fitted population's mean",
+                    FEATURE_NAMES[i]
+                )),
+                Ok(f) => {
+                    let v = f.clamp(self.min[i], self.max[i]);
+                    if *f < self.min[i] || *f > self.max[i] {
                         warnings.push(format!(
-                            "target model: {} {:.3} outside the fitted {:.3}–{:.3}: clamped",
-                            FEATURE_NAMES[i], f[i], self.min[i], self.max[i]
+                            "target model: {} {f:.3} outside the fitted {:.3}–{:.3}: clamped",
+                            FEATURE_NAMES[i], self.min[i], self.max[i]
                         ));
                     }
                     z[i] = (v - self.mean[i]) / self.scale[i];
@@ -140,11 +168,7 @@ impl LinearTarget {
     /// `(x1, x2 / x1)`. `None` for a side model whose `x1` is not positive
     /// (its `r2` would be undefined).
     #[must_use]
-    pub fn ratios(
-        &self,
-        side: bool,
-        features: &Result<[f64; FEATURES], String>,
-    ) -> Option<Evaluated> {
+    pub fn ratios(&self, side: bool, features: &Features) -> Option<Evaluated> {
         let (z, warnings) = self.standardise(features);
         let (x1, x2) = self.coefficients(&z);
         let ratios = if side {
@@ -249,6 +273,20 @@ impl LinearModel {
 
     /// Parse a model file (JSON, as `to_json` writes it).
     pub fn parse(text: &str) -> Result<Self, String> {
+        // The features first: a file of another build's features has
+        // arrays of another length.
+        #[derive(Deserialize)]
+        struct Named {
+            features: Vec<String>,
+        }
+        if let Ok(n) = serde_json::from_str::<Named>(text) {
+            if n.features != FEATURE_NAMES {
+                return Err(format!(
+                    "features {:?}: this build's are {FEATURE_NAMES:?} (fit the model again)",
+                    n.features
+                ));
+            }
+        }
         let f: ModelFile =
             serde_json::from_str(text).map_err(|e| format!("not a target-model file: {e}"))?;
         if f.model != "linear" {
@@ -282,13 +320,13 @@ mod tests {
 
     fn model() -> LinearModel {
         let g = LinearTarget {
-            used: [true, false],
-            mean: [0.8, 0.6],
-            scale: [0.1, 1.0],
-            min: [0.6, 0.0],
-            max: [1.0, 0.0],
-            x1: [0.3, 0.02, 0.0],
-            x2: [0.5, -0.05, 0.0],
+            used: [true, false, false],
+            mean: [0.8, 0.6, 0.0],
+            scale: [0.1, 1.0, 1.0],
+            min: [0.6, 0.0, 0.0],
+            max: [1.0, 0.0, 0.0],
+            x1: [0.3, 0.02, 0.0, 0.0],
+            x2: [0.5, -0.05, 0.0, 0.0],
             lambda: 0.01,
         };
         LinearModel {
@@ -308,37 +346,66 @@ mod tests {
                 Joint::LeftHip => Point3::new(0.35, -0.5, 0.0),
             })
         };
-        let f = body_features(p).expect("all four");
+        // The breadth is measured between the shoulders' and the hips'
+        // midpoints.
+        let breadth = |s: &Point3<f64>, h: &Point3<f64>| {
+            assert!((s - Point3::new(0.2, 0.0, 0.0)).norm() < 1e-12, "{s}");
+            assert!((h - Point3::new(0.2, -0.5, 0.0)).norm() < 1e-12, "{h}");
+            Ok(0.33)
+        };
+        let f = values(&body_features(p, breadth));
         let torso = (0.05f64.powi(2) + 0.25).sqrt();
-        assert!((f[0] - 0.4 / torso).abs() < 1e-12);
-        assert!((f[1] - 0.3 / torso).abs() < 1e-12);
-        let missing = body_features(|j| (j != Joint::LeftHip).then(|| p(j)).flatten());
-        assert_eq!(missing, Err("left_hip not usable".to_owned()));
+        let want = [0.4 / torso, 0.3 / torso, 0.33 / torso];
+        for k in 0..FEATURES {
+            assert!((f[k].expect("measured") - want[k]).abs() < 1e-12, "{k}");
+        }
+        let unmeasured = body_features(p, |_, _| Err("no outline".to_owned()));
+        assert_eq!(unmeasured[2], Err("no outline".to_owned()));
+        assert!(unmeasured[0].is_ok() && unmeasured[1].is_ok());
+        let missing = body_features(
+            |j| (j != Joint::LeftHip).then(|| p(j)).flatten(),
+            |_, _| unreachable!("no axis without the hips"),
+        );
+        for m in missing {
+            assert_eq!(m, Err("left_hip not usable".to_owned()));
+        }
     }
 
     #[test]
     fn evaluation_by_hand_with_missing_and_clamped_features() {
         let m = model();
+        let none = |why: &str| -> Features { std::array::from_fn(|_| Err(why.to_owned())) };
         // z = (0.9 − 0.8)/0.1 = 1: x1 = 0.32, x2 = 0.45.
-        let e = m.t1.ratios(false, &Ok([0.9, 7.0])).expect("ok");
+        let e = m.t1.ratios(false, &measured([0.9, 7.0, 3.0])).expect("ok");
         assert!((e.ratios.r1 - 0.32).abs() < 1e-12 && (e.ratios.r2 - 0.45).abs() < 1e-12);
         assert!(e.warnings.is_empty(), "the unused feature is not read");
         // Beyond the fitted range: clamped to 1.0 (z = 2), said so.
-        let c = m.t1.ratios(false, &Ok([1.4, 0.5])).expect("ok");
+        let c = m.t1.ratios(false, &measured([1.4, 0.5, 0.5])).expect("ok");
         assert!((c.ratios.r1 - 0.34).abs() < 1e-12);
         assert!(c.warnings[0].contains("clamped"), "{:?}", c.warnings);
         // Missing: the intercept, said so.
         let n =
-            m.t1.ratios(false, &Err("left_hip not usable".into()))
+            m.t1.ratios(false, &none("left_hip not usable"))
                 .expect("ok");
         assert_eq!(n.ratios, Ratios { r1: 0.3, r2: 0.5 });
         assert!(n.warnings[0].contains("left_hip not usable"));
+        // One feature missing, the others used: only it at the mean.
+        let mut two = m.t1;
+        two.used = [true, false, true];
+        two.mean[2] = 0.6;
+        two.max[2] = 1.0;
+        two.x1[3] = 0.5;
+        let f = [Ok(0.9), Ok(0.6), Err("no outline".to_owned())];
+        let o = two.ratios(false, &f).expect("ok");
+        assert!((o.ratios.r1 - 0.32).abs() < 1e-12, "{:?}", o.ratios);
+        assert_eq!(o.warnings.len(), 1);
+        assert!(o.warnings[0].contains("no outline") && o.warnings[0].contains("chest_breadth"));
         // Side: r2 = x2 / x1; a constant model warns about nothing.
-        let s = m.t4.ratios(true, &Err("x".into())).expect("ok");
+        let s = m.t4.ratios(true, &none("x")).expect("ok");
         assert!((s.ratios.r1 - 0.35).abs() < 1e-12 && (s.ratios.r2 - 0.1).abs() < 1e-12);
         assert!(s.warnings.is_empty());
         let bad = LinearTarget::constant(0.0, 0.1);
-        assert!(bad.ratios(true, &Ok([0.8, 0.6])).is_none());
+        assert!(bad.ratios(true, &measured([0.8, 0.6, 0.5])).is_none());
     }
 
     #[test]
@@ -347,7 +414,11 @@ mod tests {
         assert_eq!(LinearModel::parse(&m.to_json()), Ok(m));
         let text = m.to_json();
         assert!(LinearModel::parse(&text.replace("\"linear\"", "\"cubic\"")).is_err());
-        assert!(LinearModel::parse(&text.replace("hip_width/torso", "bmi")).is_err());
+        assert!(LinearModel::parse(&text.replace("hip_width/torso", "bmi"))
+            .is_err_and(|e| e.contains("fit the model again")));
+        // The previous build's file: two features, arrays of three.
+        let old = r#"{"model": "linear", "features": ["shoulder_width/torso", "hip_width/torso"]}"#;
+        assert!(LinearModel::parse(old).is_err_and(|e| e.contains("fit the model again")));
         let mut bad = m;
         bad.t2.x1[2] = 0.1; // a coefficient on an unused feature
         assert!(LinearModel::parse(&bad.to_json()).is_err());

@@ -99,6 +99,24 @@ impl PatientViews {
         (v.name.clone(), seg, depth_from_base)
     }
 
+    /// Every segmented view's samples of the subject in the base frame,
+    /// each with its distance to its view's silhouette in cells
+    /// ([`PersonSegmentation::subject_samples`]).
+    #[must_use]
+    pub fn subject_samples(&self, scene: &Scene) -> Vec<(Point3<f64>, f32)> {
+        let mut out = Vec::new();
+        for ((_, seg, depth_from_base), v) in self.views.iter().zip(&scene.views) {
+            let (Ok(seg), Some(base_from_depth)) = (seg, depth_from_base.try_inverse()) else {
+                continue;
+            };
+            out.extend(
+                seg.subject_samples(&v.depth_camera)
+                    .map(|(p, e)| (transform_point(&base_from_depth, &p), e)),
+            );
+        }
+        out
+    }
+
     /// Why a view has no segmentation, for the report.
     #[must_use]
     pub fn failures(&self) -> Vec<String> {

@@ -29,6 +29,10 @@ pub struct DepthBoxOptions {
     /// taken out before the next search.
     pub planes: usize,
     pub plane_removal_m: f64,
+    /// A subject standing taller than this above its support stands on
+    /// something the support search missed (the floor found under a
+    /// covered stretcher): the stretcher's top is looked for inside it.
+    pub max_subject_height_m: f64,
 }
 
 impl Default for DepthBoxOptions {
@@ -42,6 +46,8 @@ impl Default for DepthBoxOptions {
             min_subject_share: 0.02,
             planes: 3,
             plane_removal_m: 0.01,
+            // The pose model's box may include the stretcher.
+            max_subject_height_m: f64::INFINITY,
         }
     }
 }
@@ -58,6 +64,9 @@ impl DepthBoxOptions {
         Self {
             planes: 4,
             plane_removal_m: 0.03,
+            // A supine adult's chest stands at most ~0.4 m above its
+            // support; a stretcher ~0.8 m above the floor.
+            max_subject_height_m: 0.6,
             ..Self::default()
         }
     }
@@ -258,6 +267,28 @@ impl PersonSegmentation {
     pub fn height_above_support_m(&self, p: &Point3<f64>) -> f64 {
         self.support_normal.dot(&p.coords) + self.support_offset
     }
+
+    /// The subject's samples: each one's point in the camera's frame
+    /// (deprojected through `camera`, the depth camera this segmentation
+    /// was made with) and its distance to the silhouette in cells
+    /// (infinite where the subject has no silhouette in view: it runs out
+    /// of the image).
+    pub fn subject_samples<'a>(
+        &'a self,
+        camera: &'a PinholeCamera,
+    ) -> impl Iterator<Item = (Point3<f64>, f32)> + 'a {
+        let (gw, _) = self.grid;
+        let s = self.stride as f64;
+        (0..self.subject.len())
+            .filter(|&i| self.subject[i])
+            .map(move |i| {
+                let px = Point2::new((i % gw) as f64 * s, (i / gw) as f64 * s);
+                (
+                    camera.deproject(&px, f64::from(self.depth_m[i])),
+                    self.edge_cells[i],
+                )
+            })
+    }
 }
 
 /// Chamfer (3-4) distance in cells from every cell to the nearest seed.
@@ -306,6 +337,96 @@ fn chamfer(seed: &[bool], gw: usize, gh: usize) -> Vec<f32> {
         }
     }
     d.iter().map(|v| v / 3.0).collect()
+}
+
+/// The largest 4-connected component of the grid's samples standing
+/// `min_height_m` above `plane`: every cell's label, the component's label
+/// and size.
+fn largest_above(
+    points: &[Point3<f64>],
+    cell: &[usize],
+    plane: &Plane,
+    min_height_m: f64,
+    gw: usize,
+    gh: usize,
+) -> (Vec<usize>, usize, usize) {
+    let mut mask = vec![false; gw * gh];
+    for (p, &c) in points.iter().zip(cell) {
+        if plane.n.dot(&p.coords) + plane.d > min_height_m {
+            mask[c] = true;
+        }
+    }
+    // Largest 4-connected component.
+    let mut label = vec![usize::MAX; gw * gh];
+    let (mut best, mut best_size) = (usize::MAX, 0usize);
+    for start in 0..gw * gh {
+        if !mask[start] || label[start] != usize::MAX {
+            continue;
+        }
+        let (mut stack, mut size) = (vec![start], 0usize);
+        label[start] = start;
+        while let Some(i) = stack.pop() {
+            size += 1;
+            let (x, y) = (i % gw, i / gw);
+            let mut visit = |j: usize| {
+                if mask[j] && label[j] == usize::MAX {
+                    label[j] = start;
+                    stack.push(j);
+                }
+            };
+            if x > 0 {
+                visit(i - 1);
+            }
+            if x + 1 < gw {
+                visit(i + 1);
+            }
+            if y > 0 {
+                visit(i - gw);
+            }
+            if y + 1 < gh {
+                visit(i + gw);
+            }
+        }
+        if size > best_size {
+            (best, best_size) = (start, size);
+        }
+    }
+    (label, best, best_size)
+}
+
+/// The stretcher's top among the samples `inside` a subject standing on
+/// `floor`: of up to three planes found among them, those parallel to the
+/// floor (within 15°), at least 0.2 m above it and holding at least 1 % of
+/// the view's samples, the farthest from the camera (the stretcher's top
+/// is the lowest flat surface the body lies on; a flat patch of chest is
+/// higher).
+fn stretcher_top(
+    points: &[Point3<f64>],
+    mut active: Vec<bool>,
+    floor: &Plane,
+    opts: &DepthBoxOptions,
+) -> Option<Plane> {
+    let band = opts.plane_removal_m.max(opts.inlier_m);
+    let mut best: Option<Plane> = None;
+    for k in 0..3u64 {
+        let (plane, count) = ransac(points, &active, opts, 100 + k)?;
+        for (i, p) in points.iter().enumerate() {
+            if (plane.n.dot(&p.coords) + plane.d).abs() < band {
+                active[i] = false;
+            }
+        }
+        // Its height above the floor, where the camera's axis meets it.
+        let parallel = plane.n.dot(&floor.n) >= 15f64.to_radians().cos();
+        let above_floor = floor.d - plane.d;
+        if parallel
+            && above_floor >= 0.2
+            && count as f64 >= 0.01 * points.len() as f64
+            && best.is_none_or(|b| plane.d > b.d)
+        {
+            best = Some(plane);
+        }
+    }
+    best
 }
 
 /// Segment the subject (see the module): the support plane, the largest
@@ -381,45 +502,41 @@ pub fn segment_person(
             "no support plane (stretcher) in view".into(),
         ));
     };
-    let mut mask = vec![false; gw * gh];
-    for (p, &c) in points.iter().zip(&cell) {
-        if plane.n.dot(&p.coords) + plane.d > opts.min_height_m {
-            mask[c] = true;
-        }
-    }
-    // Largest 4-connected component.
-    let mut label = vec![usize::MAX; gw * gh];
-    let (mut best, mut best_size) = (usize::MAX, 0usize);
-    for start in 0..gw * gh {
-        if !mask[start] || label[start] != usize::MAX {
-            continue;
-        }
-        let (mut stack, mut size) = (vec![start], 0usize);
-        label[start] = start;
-        while let Some(i) = stack.pop() {
-            size += 1;
-            let (x, y) = (i % gw, i / gw);
-            let mut visit = |j: usize| {
-                if mask[j] && label[j] == usize::MAX {
-                    label[j] = start;
-                    stack.push(j);
-                }
-            };
-            if x > 0 {
-                visit(i - 1);
-            }
-            if x + 1 < gw {
-                visit(i + 1);
-            }
-            if y > 0 {
-                visit(i - gw);
-            }
-            if y + 1 < gh {
-                visit(i + gw);
-            }
-        }
-        if size > best_size {
-            (best, best_size) = (start, size);
+    let (mut plane, mut label, mut best, mut best_size) = {
+        let (l, b, n) = largest_above(&points, &cell, &plane, opts.min_height_m, gw, gh);
+        (plane, l, b, n)
+    };
+    // A body lying on its support is not this tall: the support found is
+    // the floor under a stretcher too covered to be found as a plane of
+    // its own (the stretcher is then part of the "subject"). Look for the
+    // stretcher's top inside that subject: the lowest large plane there
+    // parallel to the floor.
+    let tall = |plane: &Plane, label: &[usize], best: usize| {
+        let mut h: Vec<f64> = points
+            .iter()
+            .zip(&cell)
+            .filter(|(_, &c)| label[c] == best)
+            .map(|(p, _)| plane.n.dot(&p.coords) + plane.d)
+            .collect();
+        h.sort_by(f64::total_cmp);
+        h.get(h.len() * 98 / 100).copied().unwrap_or(0.0)
+    };
+    let height = tall(&plane, &label, best);
+    if best_size > 0 && height > opts.max_subject_height_m {
+        let inside: Vec<bool> = cell.iter().map(|&c| label[c] == best).collect();
+        let Some(top) = stretcher_top(&points, inside, &plane, opts) else {
+            return Err(PoseError::NoPerson(format!(
+                "the subject stands {height:.2} m above the support found (the floor?) and no stretcher top is found under it"
+            )));
+        };
+        plane = top;
+        (label, best, best_size) = largest_above(&points, &cell, &plane, opts.min_height_m, gw, gh);
+        let again = tall(&plane, &label, best);
+        if again > opts.max_subject_height_m {
+            return Err(PoseError::NoPerson(format!(
+                "the subject stands {again:.2} m above its support (at most {:.2} m for a body lying on it)",
+                opts.max_subject_height_m
+            )));
         }
     }
     if (best_size as f64) < opts.min_subject_share * points.len() as f64 {

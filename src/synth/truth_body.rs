@@ -102,6 +102,16 @@ impl TruthBody {
         out
     }
 
+    /// Whether `p` (base frame) lies inside the body (its field is
+    /// negative there).
+    #[must_use]
+    pub fn inside(&self, p: &Point3<f64>) -> bool {
+        self.body
+            .surface
+            .distance(&transform_point(&self.body_from_base, p))
+            < 0.0
+    }
+
     /// Distance (m) from `p` (base frame) to the skin: the point is walked
     /// onto the zero level set along the field's gradient and the distance
     /// measured to where it lands (the field itself is only a bound away

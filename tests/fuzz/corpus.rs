@@ -114,18 +114,18 @@ pub fn corpus() -> &'static Corpus {
     C.get_or_init(build)
 }
 
-/// A target model whose every group uses both features (so that every
+/// A target model whose every group uses every feature (so that every
 /// field of the file is read).
 fn target_model() -> String {
     use pleura::method::model::LinearTarget;
     let g = |x1: f64, x2: f64| LinearTarget {
-        used: [true, true],
-        mean: [0.85, 0.65],
-        scale: [0.08, 0.06],
-        min: [0.6, 0.45],
-        max: [1.1, 0.9],
-        x1: [x1, 0.01, -0.01],
-        x2: [x2, 0.02, 0.01],
+        used: [true, true, true],
+        mean: [0.85, 0.65, 0.55],
+        scale: [0.08, 0.06, 0.05],
+        min: [0.6, 0.45, 0.4],
+        max: [1.1, 0.9, 0.7],
+        x1: [x1, 0.01, -0.01, 0.005],
+        x2: [x2, 0.02, 0.01, -0.005],
         lambda: 0.1,
     };
     pleura::method::LinearModel {
