@@ -409,13 +409,18 @@ fn stretcher_top(
     let band = opts.plane_removal_m.max(opts.inlier_m);
     let mut best: Option<Plane> = None;
     for k in 0..3u64 {
-        let (plane, count) = ransac(points, &active, opts, 100 + k)?;
+        // A round that finds nothing ends the search (what was found
+        // stands).
+        let Some((plane, count)) = ransac(points, &active, opts, 100 + k) else {
+            break;
+        };
         for (i, p) in points.iter().enumerate() {
             if (plane.n.dot(&p.coords) + plane.d).abs() < band {
                 active[i] = false;
             }
         }
-        // Its height above the floor, where the camera's axis meets it.
+        // Parallel to the floor, the difference of the offsets is its
+        // height above it.
         let parallel = plane.n.dot(&floor.n) >= 15f64.to_radians().cos();
         let above_floor = floor.d - plane.d;
         if parallel
@@ -586,6 +591,47 @@ pub fn segment_person(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The stretcher's top is found inside a "subject" standing on the
+    /// floor, and kept when a later round of the search finds nothing (the
+    /// search once returned nothing then).
+    #[test]
+    fn the_stretcher_top_is_the_lowest_plane_parallel_to_the_floor() {
+        // Camera frame, looking along +z: the floor at 2.0 m, the
+        // stretcher's top at 1.2 m, a chest patch at 0.95 m; three stray
+        // samples, so that the third round has too few points to fit.
+        let grid = |z: f64, n: usize, x0: f64| {
+            (0..n * n)
+                .map(move |i| Point3::new(x0 + 0.02 * (i % n) as f64, 0.02 * (i / n) as f64, z))
+        };
+        let mut points: Vec<Point3<f64>> = grid(2.0, 20, -1.0).collect();
+        let floor_n = points.len();
+        points.extend(grid(1.2, 10, 0.0));
+        points.extend([
+            Point3::new(0.1, 0.1, 1.05),
+            Point3::new(0.12, 0.3, 1.0),
+            Point3::new(0.3, 0.05, 1.1),
+        ]);
+        let floor = Plane {
+            n: -Vector3::z(),
+            d: 2.0,
+        };
+        let inside: Vec<bool> = (0..points.len()).map(|i| i >= floor_n).collect();
+        let opts = DepthBoxOptions::for_patient();
+        let top = stretcher_top(&points, inside.clone(), &floor, &opts).expect("found");
+        assert!(
+            (top.d - 1.2).abs() < 1e-9 && top.n.dot(&floor.n) > 1.0 - 1e-6,
+            "{top:?}"
+        );
+        // A higher parallel patch with more samples does not win: the
+        // lowest one does.
+        let mut more = points.clone();
+        more.extend(grid(0.95, 12, 0.5));
+        let mut inside_more = inside;
+        inside_more.resize(more.len(), true);
+        let top = stretcher_top(&more, inside_more, &floor, &opts).expect("found");
+        assert!((top.d - 1.2).abs() < 1e-9, "{top:?}");
+    }
 
     /// A camera 1 m above a table plane with a box-shaped "subject".
     fn scene(with_subject: bool) -> (Vec<f32>, PinholeCamera) {
