@@ -9,7 +9,8 @@ use pleura::method::surface::depth_poses;
 use pleura::method::{breadth, localize, LocalizeOptions, Mode};
 use pleura::synth::anatomy::SynthPosture;
 use pleura::synth::truth_body::TruthBody;
-use pleura::synth::{render_subject, SynthConfig};
+
+mod common;
 
 /// A rendered subject with exact keypoints, its body and its truth
 /// targets.
@@ -18,17 +19,7 @@ fn subject(
     index: u64,
     posture: SynthPosture,
 ) -> (pleura::scene::Scene, TruthBody, Vec<Point3<f64>>) {
-    let cfg = SynthConfig {
-        render_color: false,
-        ..SynthConfig::default()
-    };
-    let sc = render_subject(&cfg, seed, index, posture);
-    let mut cap = sc.capture;
-    cap.keypoints = sc
-        .keypoint_sets
-        .iter()
-        .find(|(k, _)| k == "exact")
-        .map(|(_, f)| f.clone());
+    let cap = common::synthetic_capture(seed, index, posture, "exact");
     let truth = cap.truth.as_ref().expect("truth");
     let body = TruthBody::from_truth(&truth.subject)
         .expect("rebuilds")
@@ -50,7 +41,9 @@ fn subject(
 /// covered to be found — so the stretcher counted as the patient there.
 #[test]
 fn the_support_is_the_stretcher_even_when_it_is_hard_to_see() {
-    let stretcher_z = SynthConfig::default().cell.patient_origin_in_base[2];
+    let stretcher_z = pleura::synth::SynthConfig::default()
+        .cell
+        .patient_origin_in_base[2];
     for (index, posture) in [(10, SynthPosture::Side), (7, SynthPosture::Front)] {
         let (scene, _, truth) = subject(1, index, posture);
         let (poses, _) = depth_poses(&scene, Mode::Default);

@@ -167,23 +167,12 @@ fn the_real_capture_never_gets_a_wrong_side_placement() {
 #[test]
 fn synthetic_subjects_in_both_postures_never_get_a_wrong_side_placement() {
     use pleura::synth::anatomy::SynthPosture;
-    use pleura::synth::{render_subject, SynthConfig};
-    let cfg = SynthConfig {
-        render_color: false,
-        ..SynthConfig::default()
-    };
     for (i, posture) in [
         (0, SynthPosture::Front),
         (1, SynthPosture::Side),
         (2, SynthPosture::Side),
     ] {
-        let sc = render_subject(&cfg, 21, i, posture);
-        let mut cap = sc.capture;
-        cap.keypoints = sc
-            .keypoint_sets
-            .iter()
-            .find(|(k, _)| k == "vitpose-l")
-            .map(|(_, f)| f.clone());
+        let cap = common::synthetic_capture(21, i, posture, "vitpose-l");
         let scene = pleura::ingest::scene_from_capture(&cap);
         check(&format!("subject {i} {posture:?}"), &scene, false);
     }

@@ -3,11 +3,12 @@
 //! from its `truth.json` record, and the distance from a placement to its
 //! skin.
 
+mod common;
+
 use nalgebra::Point3;
 use pleura::method::{localize, LocalizeOptions, Mode, RatioSet, Ratios, TargetRefusal};
 use pleura::synth::anatomy::SynthPosture;
 use pleura::synth::truth_body::TruthBody;
-use pleura::synth::{render_subject, SynthConfig};
 
 fn subject(
     seed: u64,
@@ -15,17 +16,7 @@ fn subject(
     posture: SynthPosture,
     keypoints: &str,
 ) -> (pleura::scene::Scene, TruthBody) {
-    let cfg = SynthConfig {
-        render_color: false,
-        ..SynthConfig::default()
-    };
-    let sc = render_subject(&cfg, seed, index, posture);
-    let mut cap = sc.capture;
-    cap.keypoints = sc
-        .keypoint_sets
-        .iter()
-        .find(|(k, _)| k == keypoints)
-        .map(|(_, f)| f.clone());
+    let cap = common::synthetic_capture(seed, index, posture, keypoints);
     let body = TruthBody::from_truth(&cap.truth.as_ref().expect("truth").subject)
         .expect("rebuilds")
         .expect("synthetic");

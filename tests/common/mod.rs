@@ -182,3 +182,26 @@ pub fn pacer() -> impl FnMut() {
         }
     }
 }
+
+/// A synthetic subject rendered (depth only: no test of these reads
+/// colour) with the simulated keypoint set `keypoints` as its keypoints.
+pub fn synthetic_capture(
+    seed: u64,
+    index: u64,
+    posture: pleura::synth::anatomy::SynthPosture,
+    keypoints: &str,
+) -> pleura_camera::Capture {
+    let cfg = pleura::synth::SynthConfig {
+        render_color: false,
+        ..pleura::synth::SynthConfig::default()
+    };
+    let sc = pleura::synth::render_subject(&cfg, seed, index, posture);
+    let mut cap = sc.capture;
+    cap.keypoints = sc
+        .keypoint_sets
+        .iter()
+        .find(|(k, _)| k == keypoints)
+        .map(|(_, f)| f.clone());
+    assert!(cap.keypoints.is_some(), "no keypoint set {keypoints:?}");
+    cap
+}
