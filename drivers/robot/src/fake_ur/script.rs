@@ -31,7 +31,7 @@ pub mod cmd {
 }
 
 /// The variable the script's watchdog watches.
-const WATCHDOG_VARIABLE: &str = "input_int_register_0";
+pub(crate) const WATCHDOG_VARIABLE: &str = "input_int_register_0";
 
 /// A command that finishes later.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,6 +80,13 @@ pub(crate) struct Script {
 }
 
 impl Script {
+    /// Arm the watchdog as `rtde_set_watchdog` does (for the server's
+    /// tests, which run no script).
+    #[cfg(test)]
+    pub(crate) fn set_watchdog_for_test(&mut self, hz: f64) {
+        self.watchdog_hz = Some(hz);
+    }
+
     pub(crate) fn watchdog_hz(&self) -> Option<f64> {
         self.watchdog_hz
     }

@@ -288,14 +288,28 @@ impl Drop for FakeUr {
     }
 }
 
+/// Ticks the simulation may fall behind its schedule before the missed
+/// time is dropped (see [`physics`]).
+const MAX_BACKLOG_TICKS: f64 = 10.0;
+
+/// The simulation's clock: a tick every `tick` seconds of wall time. A real
+/// controller is a real-time system; this one is a thread that a loaded
+/// host can deschedule. Catching up on a long stall in a burst of ticks
+/// would let the watchdog (and every timeout) see a silence the client
+/// never made — its packets wait in the socket while the burst runs — so
+/// past [`MAX_BACKLOG_TICKS`] behind, the schedule restarts from now: a
+/// starved controller does not simulate the time it was not given.
 fn physics(sh: &Shared, tick: f64) {
-    let start = Instant::now();
+    let mut start = Instant::now();
     let mut n: u64 = 0;
     while !sh.quit.load(Ordering::SeqCst) {
         n += 1;
         let due = start + Duration::from_secs_f64(tick * n as f64);
-        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+        let now = Instant::now();
+        if let Some(wait) = due.checked_duration_since(now) {
             std::thread::sleep(wait);
+        } else if now.duration_since(due).as_secs_f64() > MAX_BACKLOG_TICKS * tick {
+            (start, n) = (now, 0);
         }
         let offline = {
             let mut c = sh.lock();
@@ -642,5 +656,61 @@ fn stream(sh: &Shared, w: &Mutex<TcpStream>, on: &AtomicU8, id: u8, recipe: &Rec
         if write_package(&mut *g, wire::DATA_PACKAGE, &payload).is_err() {
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::controller::RUNTIME_PLAYING;
+    use super::super::script::WATCHDOG_VARIABLE;
+    use super::*;
+
+    /// A controller starved of the CPU (no thread of it runs for 250 ms,
+    /// as on a loaded host) while its client kicks the watchdog at 100 Hz
+    /// does not trip the 10 Hz watchdog: before, the physics caught up in
+    /// a burst of 125 ticks before the kicks waiting for it were read.
+    #[test]
+    fn a_starved_controller_does_not_trip_its_watchdog() {
+        let cfg = FakeUrConfig {
+            host: IpAddr::V4(Ipv4Addr::new(127, 0, 0, 250)),
+            ..FakeUrConfig::default()
+        };
+        let fake = FakeUr::start(&cfg).expect("starts");
+        let kick = |sh: &Shared| {
+            let mut c = sh.lock();
+            let t = c.time_s;
+            c.input_updated_s.insert(WATCHDOG_VARIABLE.into(), t);
+        };
+        {
+            let mut c = fake.shared.lock();
+            c.runtime_state = RUNTIME_PLAYING;
+            c.script.set_watchdog_for_test(10.0);
+        }
+        kick(&fake.shared);
+        let stop = Arc::new(AtomicBool::new(false));
+        let kicker = {
+            let (sh, stop) = (fake.shared.clone(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::SeqCst) {
+                    kick(&sh);
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            })
+        };
+        std::thread::sleep(Duration::from_millis(50));
+        {
+            let _starved = fake.shared.lock();
+            std::thread::sleep(Duration::from_millis(250));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        stop.store(true, Ordering::SeqCst);
+        kicker.join().expect("kicker");
+        let c = fake.shared.lock();
+        assert!(
+            c.runtime_state == RUNTIME_PLAYING
+                && !c.commands.iter().any(|m| m.contains("RTDE watchdog:")),
+            "{:?}",
+            c.commands
+        );
     }
 }
