@@ -132,14 +132,7 @@ fn the_chest_breadth_is_the_outline_the_views_see() {
     for index in [0, 3, 10] {
         let (scene, body, _) = subject(21, index, SynthPosture::Side);
         let loc = localize(&scene, &LocalizeOptions::new(Mode::Default)).expect("localizes");
-        let k = |n: &str| Point3::from(loc.keypoints[n].after_nn_in_base.expect("corrected"));
-        let (rs, ls, rh, lh) = (
-            k("right_shoulder"),
-            k("left_shoulder"),
-            k("right_hip"),
-            k("left_hip"),
-        );
-        let torso = f64::midpoint((rs - rh).norm(), (ls - lh).norm());
+        let ([rs, ls, rh, lh], torso) = common::corrected_torso(&loc);
         let t = loc.targets.values().find_map(|t| t.intermediate.as_ref());
         let measured = t.expect("a target").features[2].expect("measured") * torso;
         let (sh, hp) = (nalgebra::center(&rs, &ls), nalgebra::center(&rh, &lh));

@@ -38,18 +38,7 @@ fn p3(a: [f64; 3]) -> Point3<f64> {
 /// The keypoint features by hand from the gated, depth-corrected
 /// keypoints (the breadth, the third, is checked in `tests/breadth.rs`).
 fn features_by_hand(loc: &Localization) -> [f64; 2] {
-    let k = |n: &str| {
-        let r = &loc.keypoints[n];
-        assert!(r.ok, "{n} not usable");
-        p3(r.after_nn_in_base.expect("depth-corrected"))
-    };
-    let (rs, ls, rh, lh) = (
-        k("right_shoulder"),
-        k("left_shoulder"),
-        k("right_hip"),
-        k("left_hip"),
-    );
-    let torso = f64::midpoint((rs - rh).norm(), (ls - lh).norm());
+    let ([rs, ls, rh, lh], torso) = common::corrected_torso(loc);
     [(rs - ls).norm() / torso, (rh - lh).norm() / torso]
 }
 

@@ -205,3 +205,23 @@ pub fn synthetic_capture(
     assert!(cap.keypoints.is_some(), "no keypoint set {keypoints:?}");
     cap
 }
+
+/// The four torso joints a localization's targets used (gated,
+/// depth-corrected: right and left shoulder, right and left hip) and the
+/// torso length the target model divides by (the mean of the two sides'
+/// shoulder → hip distances), worked out here from the report.
+pub fn corrected_torso(loc: &pleura::method::Localization) -> ([nalgebra::Point3<f64>; 4], f64) {
+    let k = |n: &str| {
+        let r = &loc.keypoints[n];
+        assert!(r.ok, "{n} not usable");
+        nalgebra::Point3::from(r.after_nn_in_base.expect("depth-corrected"))
+    };
+    let j = [
+        k("right_shoulder"),
+        k("left_shoulder"),
+        k("right_hip"),
+        k("left_hip"),
+    ];
+    let torso = f64::midpoint((j[0] - j[2]).norm(), (j[1] - j[3]).norm());
+    (j, torso)
+}
