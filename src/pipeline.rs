@@ -189,7 +189,15 @@ pub fn keypoints_from_model(
         hints
     });
     for ((view, sv), hint) in capture.views.iter().zip(scene.views.iter_mut()).zip(hints) {
-        let (r, w) = estimate_view_hinted(service, cfg, Some(&name), hint, &view.color);
+        let color = match view.color_image() {
+            Ok(c) => c,
+            Err(e) => {
+                warnings.push(format!("{}: pose model {name}: {e}", sv.name));
+                sv.keypoints = None;
+                continue;
+            }
+        };
+        let (r, w) = estimate_view_hinted(service, cfg, Some(&name), hint, color);
         warnings.extend(w);
         match r {
             Ok(r) => sv.keypoints = Some(crate::pose::to_keypoints(&r.keypoints)),

@@ -403,7 +403,7 @@ pub fn render(spec: &TorsoSpec) -> Capture {
                 base_from_color: *bfc,
                 device: None,
             },
-            color,
+            color: Some(color),
             depth: DepthImage {
                 width: 640,
                 height: 480,

@@ -223,6 +223,49 @@ fn malformed_capture_exits_65_naming_file_and_field() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("capture.json"));
 }
 
+/// Localizing with the capture's keypoints and no overlay reads no colour
+/// pixel: a colour image cut short is not an error there (its header is
+/// still checked) and the answer is the intact capture's; with an overlay,
+/// which draws on it, the cut image is refused by name.
+#[test]
+fn localize_without_colour_pixels_and_with_them() {
+    let d = tmp("cutcolour");
+    let src = sim();
+    for f in [
+        "capture.json",
+        "cam0_color.png",
+        "cam0_depth.png",
+        "cam1_depth.png",
+        "keypoints.json",
+    ] {
+        std::fs::copy(src.join(f), d.join(f)).expect("copy");
+    }
+    let png = std::fs::read(src.join("cam1_color.png")).expect("read");
+    std::fs::write(d.join("cam1_color.png"), &png[..png.len() / 2]).expect("write");
+    let targets = |dir: &std::path::Path| {
+        let out = pleura([
+            OsStr::new("localize"),
+            dir.as_os_str(),
+            OsStr::new("--json"),
+        ]);
+        assert!(matches!(out.status.code(), Some(0 | 3)), "{out:?}");
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        v["targets"].clone()
+    };
+    assert_eq!(targets(&d), targets(&src));
+    let out = pleura([
+        OsStr::new("localize"),
+        d.as_os_str(),
+        OsStr::new("--overlay"),
+        tmp("cutcolour-overlay").as_os_str(),
+    ]);
+    assert_exit(&out, 65);
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("cam1_color.png"),
+        "{out:?}"
+    );
+}
+
 #[test]
 fn bench_prints_median_and_memory() {
     let out = pleura([

@@ -123,7 +123,8 @@ fn playback_capture_command_reproduces_the_fixture_and_its_targets() {
     for (g, w) in got.views.iter().zip(&fixture.views) {
         assert_eq!(g.meta.name, w.meta.name);
         assert_eq!(g.depth.raw, w.depth.raw, "{} depth", w.meta.name);
-        assert_eq!(g.color.rgb, w.color.rgb, "{} colour", w.meta.name);
+        assert!(g.color.is_some(), "{} colour decoded", w.meta.name);
+        assert_eq!(g.color, w.color, "{} colour", w.meta.name);
         assert_eq!(g.meta.base_from_color, w.meta.base_from_color);
         assert!((g.meta.color_intrinsics.fx - w.meta.color_intrinsics.fx).abs() < 1e-3);
         assert_eq!(

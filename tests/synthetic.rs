@@ -299,8 +299,18 @@ fn skipping_colour_changes_nothing_else() {
     let b = render_subject(&without, 4, 3, SynthPosture::Front);
     for (va, vb) in a.capture.views.iter().zip(&b.capture.views) {
         assert_eq!(va.depth, vb.depth);
-        assert!(vb.color.rgb.iter().all(|c| *c == 0));
-        assert!(va.color.rgb.iter().any(|c| *c != 0));
+        assert!(vb
+            .color_image()
+            .expect("colour")
+            .rgb
+            .iter()
+            .all(|c| *c == 0));
+        assert!(va
+            .color_image()
+            .expect("colour")
+            .rgb
+            .iter()
+            .any(|c| *c != 0));
     }
     assert_eq!(a.keypoint_sets, b.keypoint_sets);
     assert_eq!(a.capture.truth, b.capture.truth);

@@ -62,7 +62,12 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             let t = Instant::now();
             for (v, h) in capture.views.iter().zip(&hints) {
                 let t1 = Instant::now();
-                match worker.estimate(Some(name), owned(&v.color), *h, cfg.pose.timeout()) {
+                match worker.estimate(
+                    Some(name),
+                    owned(v.color_image().map_err(Failure::data)?),
+                    *h,
+                    cfg.pose.timeout(),
+                ) {
                     Ok(r) => {
                         provider.clone_from(&r.provider);
                         if run > 0 {

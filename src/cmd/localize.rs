@@ -97,7 +97,14 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         args.target_model.as_deref(),
     )?;
     let t_load = std::time::Instant::now();
-    let capture = pleura_camera::read_capture(&args.capture).map_err(Failure::data)?;
+    // Colour is read by the pose model and the overlays only: otherwise its
+    // images are checked, not decoded (a few milliseconds of a localization).
+    let color = if args.keypoints == KeypointSource::File && args.overlay.is_none() {
+        pleura_camera::ColorRead::HeaderOnly
+    } else {
+        pleura_camera::ColorRead::Decode
+    };
+    let capture = pleura_camera::read_capture_with(&args.capture, color).map_err(Failure::data)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
     let worker = model_worker(args, cfg)?;
     let keypoints = match &worker {
@@ -239,7 +246,7 @@ fn write_overlays(
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for view in &capture.views {
         let name = &view.meta.name;
-        let mut img = view.color.clone();
+        let mut img = view.color_image()?.clone();
         for k in loc.keypoints.values() {
             if let Some(px) = k.pixels.get(name) {
                 let c = if k.ok {
@@ -272,7 +279,7 @@ fn write_overlays(
         let Some(view) = capture.views.iter().find(|c| c.meta.name == v.name) else {
             continue;
         };
-        let Some(img) = overlay::depth_on_color(v, &view.color) else {
+        let Some(img) = overlay::depth_on_color(v, view.color_image()?) else {
             continue;
         };
         let path = dir.join(format!("{}_depth_on_color.png", v.name));

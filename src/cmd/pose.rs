@@ -214,8 +214,9 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
         let capture = pleura_camera::read_capture(&args.input).map_err(Failure::data)?;
         let scene = super::scene_of(&capture, cfg);
         for (v, sv) in capture.views.iter().zip(&scene.views) {
-            let (r, w) = estimate_view(&worker, cfg, None, sv, &v.color);
-            done.push((v.meta.name.clone(), v.color.clone(), r, w));
+            let color = v.color_image().map_err(Failure::data)?;
+            let (r, w) = estimate_view(&worker, cfg, None, sv, color);
+            done.push((v.meta.name.clone(), color.clone(), r, w));
         }
     } else {
         let img = pleura_camera::read::read_image(&args.input, None)

@@ -456,7 +456,7 @@ pub fn render_subject(
                 base_from_color: rows4(&base_from_color),
                 device: None,
             },
-            color,
+            color: Some(color),
             depth: DepthImage {
                 width: c.width,
                 height: c.height,

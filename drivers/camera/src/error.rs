@@ -38,6 +38,10 @@ pub enum Problem {
     NotRigid { why: String },
     #[error("{0}")]
     Invalid(String),
+    /// The capture was read without decoding its colour images
+    /// ([`crate::ColorRead::HeaderOnly`]) and this needs them.
+    #[error("the colour image was not decoded (the capture was read for its depth only)")]
+    NotDecoded,
     /// A camera (or the recording playing in its place) failed.
     #[error("camera fault ({kind}): {detail}")]
     Camera { kind: CameraFault, detail: String },

@@ -27,7 +27,7 @@ pub use format::{
 pub use frame::{ColorImage, DepthImage};
 pub use median::DepthMedian;
 pub use replay::{
-    keypoints_file_name, read_capture, read_keypoints_named, write_capture,
-    write_capture_compressed, write_keypoints_named, Capture, PngCompression, View,
+    keypoints_file_name, read_capture, read_capture_with, read_keypoints_named, write_capture,
+    write_capture_compressed, write_keypoints_named, Capture, ColorRead, PngCompression, View,
 };
 pub use source::{ReplaySource, RgbdSource, SourceState};

@@ -88,6 +88,44 @@ pub fn read_image(path: &Path, expected: Option<(u32, u32)>) -> Result<DynamicIm
     decode_image(path, &bytes, expected)
 }
 
+/// An image file checked without decoding its pixels: bounded read, a
+/// known format, the size and the pixel format its header declares.
+pub fn check_image_header(
+    path: &Path,
+    expected: (u32, u32),
+    color: image::ColorType,
+) -> Result<(), CaptureError> {
+    use image::ImageDecoder as _;
+    let bytes = read_bounded(path, MAX_IMAGE_BYTES)?;
+    let decode = |e: String| problem(path, Problem::Decode(e));
+    let format = image::guess_format(&bytes).map_err(|e| decode(e.to_string()))?;
+    let decoder = image::ImageReader::with_format(Cursor::new(&bytes), format)
+        .into_decoder()
+        .map_err(|e| decode(e.to_string()))?;
+    let (w, h) = decoder.dimensions();
+    if (w, h) != expected {
+        return Err(problem(
+            path,
+            Problem::WrongSize {
+                expected_w: expected.0,
+                expected_h: expected.1,
+                found_w: w,
+                found_h: h,
+            },
+        ));
+    }
+    if decoder.color_type() != color {
+        return Err(problem(
+            path,
+            Problem::WrongPixelFormat {
+                expected: format!("{color:?}"),
+                found: format!("{:?}", decoder.color_type()),
+            },
+        ));
+    }
+    Ok(())
+}
+
 /// [`read_image`] on bytes already in memory (`path` names them in errors).
 pub fn decode_image(
     path: &Path,

@@ -842,7 +842,7 @@ impl RealSenseCamera {
         Ok(Some(CameraFrame {
             view: View {
                 meta,
-                color: c,
+                color: Some(c),
                 depth: d,
             },
             host_s,

@@ -15,8 +15,31 @@ use crate::frame::{ColorImage, DepthImage};
 #[derive(Debug, Clone, PartialEq)]
 pub struct View {
     pub meta: CameraMeta,
-    pub color: ColorImage,
+    /// `None` when the capture was read for its depth only
+    /// ([`ColorRead::HeaderOnly`]); [`View::color_image`] says so as an
+    /// error.
+    pub color: Option<ColorImage>,
     pub depth: DepthImage,
+}
+
+impl View {
+    /// The colour image, or why there is none.
+    pub fn color_image(&self) -> Result<&ColorImage, CaptureError> {
+        self.color
+            .as_ref()
+            .ok_or_else(|| CaptureError::new(&self.meta.color, "", Problem::NotDecoded))
+    }
+}
+
+/// Whether [`read_capture_with`] decodes the colour images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ColorRead {
+    Decode,
+    /// Checked (bounded read, format, size, 8-bit RGB in the header) but
+    /// not decoded: for work that reads depth and keypoints only
+    /// (`pleura localize` with the capture's keypoints and no overlay).
+    /// A corrupt pixel stream then goes unnoticed, and unused.
+    HeaderOnly,
 }
 
 /// A whole capture: all cameras at one instant, plus the optional files.
@@ -111,11 +134,9 @@ pub fn read_depth(
     })
 }
 
-/// Read and validate a capture folder. Optional files (`keypoints.json`,
-/// `truth.json`) are `None` when absent and an error when malformed.
 /// One camera's images, decoded.
 type Decoded = (
-    Result<ColorImage, CaptureError>,
+    Result<Option<ColorImage>, CaptureError>,
     Result<DepthImage, CaptureError>,
 );
 
@@ -124,7 +145,14 @@ fn join_scoped<T>(h: std::thread::ScopedJoinHandle<'_, T>) -> T {
     h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))
 }
 
+/// Read and validate a capture folder. Optional files (`keypoints.json`,
+/// `truth.json`) are `None` when absent and an error when malformed.
 pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
+    read_capture_with(dir, ColorRead::Decode)
+}
+
+/// [`read_capture`], the colour images decoded or only checked.
+pub fn read_capture_with(dir: &Path, color: ColorRead) -> Result<Capture, CaptureError> {
     if !dir.is_dir() {
         return Err(CaptureError::new(
             dir,
@@ -141,12 +169,19 @@ pub fn read_capture(dir: &Path) -> Result<Capture, CaptureError> {
             .cameras
             .iter()
             .map(|cam| {
-                let c = s.spawn(|| {
-                    read_color(
-                        &dir.join(&cam.color),
+                let c = s.spawn(move || {
+                    let (path, w, h) = (
+                        dir.join(&cam.color),
                         cam.color_intrinsics.width,
                         cam.color_intrinsics.height,
-                    )
+                    );
+                    match color {
+                        ColorRead::Decode => read_color(&path, w, h).map(Some),
+                        ColorRead::HeaderOnly => {
+                            crate::read::check_image_header(&path, (w, h), image::ColorType::Rgb8)
+                                .map(|()| None)
+                        }
+                    }
                 });
                 let d = s.spawn(|| {
                     read_depth(
@@ -265,24 +300,23 @@ pub fn write_capture_compressed(
     write_json(&dir.join("capture.json"), &capture.meta)?;
     for view in &capture.views {
         let cpath = dir.join(&view.meta.color);
+        let color = view.color_image()?;
         let is_jpeg = Path::new(&view.meta.color)
             .extension()
             .and_then(|e| e.to_str())
             .is_some_and(|e| e.eq_ignore_ascii_case("jpg") || e.eq_ignore_ascii_case("jpeg"));
         if is_jpeg {
-            let buf = image::RgbImage::from_raw(
-                view.color.width,
-                view.color.height,
-                view.color.rgb.clone(),
-            )
-            .ok_or_else(|| write_err(&cpath, "colour buffer size does not match its dimensions"))?;
+            let buf = image::RgbImage::from_raw(color.width, color.height, color.rgb.clone())
+                .ok_or_else(|| {
+                    write_err(&cpath, "colour buffer size does not match its dimensions")
+                })?;
             buf.save_with_format(&cpath, image::ImageFormat::Jpeg)
                 .map_err(|e| write_err(&cpath, e))?;
         } else {
             let bytes = encode_png(
-                &view.color.rgb,
-                view.color.width,
-                view.color.height,
+                &color.rgb,
+                color.width,
+                color.height,
                 image::ExtendedColorType::Rgb8,
                 c,
             )

@@ -53,7 +53,7 @@ fn capture() -> Capture {
                 base_from_color: identity(),
                 device: None,
             },
-            color: ColorImage::new(8, 6),
+            color: Some(ColorImage::new(8, 6)),
             depth: DepthImage {
                 width: 8,
                 height: 6,
@@ -412,7 +412,7 @@ fn both_compressions_round_trip_every_sample_exactly() {
                 // Both bytes vary: a swapped byte order would show.
                 *d = (j as u16 * 1031 + i as u16 * 7) | 0x0100;
             }
-            for (j, p) in v.color.rgb.iter_mut().enumerate() {
+            for (j, p) in v.color.as_mut().expect("colour").rgb.iter_mut().enumerate() {
                 *p = (j * 37 % 251) as u8;
             }
         }
@@ -421,7 +421,70 @@ fn both_compressions_round_trip_every_sample_exactly() {
         let back = read_capture(&d).expect("reads");
         for (a, b) in cap.views.iter().zip(&back.views) {
             assert_eq!(a.depth.raw, b.depth.raw, "{name}");
-            assert_eq!(a.color.rgb, b.color.rgb, "{name}");
+            assert!(b.color.is_some(), "{name}");
+            assert_eq!(a.color, b.color, "{name}");
         }
     }
+}
+
+/// Read for depth only, the colour images are checked, not decoded: what
+/// their header can show is still refused, a corrupt pixel stream is not
+/// read at all, and asking for the colour says it was not decoded.
+#[test]
+fn colour_checked_not_decoded() {
+    use pleura_camera::{read_capture_with, ColorRead};
+    let d = written("hdr-ok");
+    let c = read_capture_with(&d, ColorRead::HeaderOnly).expect("reads");
+    assert!(c.views.iter().all(|v| v.color.is_none()));
+    assert_eq!(c.views[0].depth.raw, vec![700; 48]);
+    let e = c.views[1].color_image().expect_err("not decoded");
+    assert_eq!(e.problem, Problem::NotDecoded);
+    assert!(e.file.ends_with("cam1_color.png"), "{e}");
+    let full = read_capture(&d).expect("reads");
+    assert_eq!(
+        full.views[1].color_image().expect("decoded"),
+        &ColorImage::new(8, 6)
+    );
+    // Size and pixel format come from the header: still refused.
+    let d = written("hdr-size");
+    image::RgbImage::new(9, 6)
+        .save(d.join("cam0_color.png"))
+        .expect("save");
+    let e = read_capture_with(&d, ColorRead::HeaderOnly).expect_err("size");
+    assert!(
+        matches!(e.problem, Problem::WrongSize { found_w: 9, .. }),
+        "{e}"
+    );
+    let d = written("hdr-gray");
+    image::GrayImage::new(8, 6)
+        .save(d.join("cam1_color.png"))
+        .expect("save");
+    let e = read_capture_with(&d, ColorRead::HeaderOnly).expect_err("format");
+    assert!(e.file.ends_with("cam1_color.png"));
+    assert!(matches!(e.problem, Problem::WrongPixelFormat { .. }), "{e}");
+    // Not an image at all, and a missing file.
+    let d = written("hdr-junk");
+    std::fs::write(d.join("cam0_color.png"), b"not an image").expect("write");
+    let e = read_capture_with(&d, ColorRead::HeaderOnly).expect_err("junk");
+    assert!(matches!(e.problem, Problem::Decode(_)), "{e}");
+    std::fs::remove_file(d.join("cam0_color.png")).expect("rm");
+    let e = read_capture_with(&d, ColorRead::HeaderOnly).expect_err("missing");
+    assert_eq!(e.problem, Problem::MissingFile);
+    // A JPEG whose pixel stream is cut: refused when decoded, unread (and
+    // unused) when only checked.
+    let d = written("hdr-cut");
+    let mut jpg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
+        .encode_image(&image::RgbImage::from_fn(8, 6, |x, y| {
+            image::Rgb([(x * 30) as u8, (y * 40) as u8, 9])
+        }))
+        .expect("jpeg");
+    // The end-of-image marker and the last bytes of the pixel stream.
+    std::fs::write(d.join("cam0_color.png"), &jpg[..jpg.len() - 4]).expect("write");
+    assert!(matches!(
+        read_capture(&d).expect_err("decoded").problem,
+        Problem::Decode(_)
+    ));
+    let c = read_capture_with(&d, ColorRead::HeaderOnly).expect("header intact");
+    assert!(c.views[0].color.is_none());
 }

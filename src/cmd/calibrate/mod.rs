@@ -935,7 +935,7 @@ fn check_capture(
     Ok(CheckSet {
         images: vec![CheckImage {
             name: view.meta.name.clone(),
-            image: view.color.clone(),
+            image: view.color_image().map_err(Failure::data)?.clone(),
             base_from_gripper: tcp_pose(pose)?,
         }],
         intrinsics: view.meta.color_intrinsics.clone(),
@@ -979,7 +979,7 @@ fn check_live(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<Check
     Ok(CheckSet {
         images: vec![CheckImage {
             name: name.clone(),
-            image: f.view.color,
+            image: f.view.color_image().map_err(Failure::data)?.clone(),
             base_from_gripper: pose6_isometry(&state.tcp_pose),
         }],
         intrinsics: f.view.meta.color_intrinsics,
@@ -1346,7 +1346,7 @@ impl Eye {
                     }
                     Some(_) => {}
                 }
-                Ok(f.view.color)
+                f.view.color_image().cloned().map_err(Failure::data)
             }
         }
     }

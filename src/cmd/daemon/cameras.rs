@@ -210,7 +210,7 @@ impl ReplayCamera {
         .map_err(|e| e.to_string())?;
         let view = Arc::new(View {
             meta: cam,
-            color,
+            color: Some(color),
             depth,
         });
         self.cached = Some((posture, stamps, meta.clone(), view.clone(), dir.clone()));

@@ -171,6 +171,19 @@ impl Cell {
             .iter()
             .map(|(n, t)| (n.clone(), TargetFix::try_from(t)))
             .collect();
+        let colors = taken
+            .capture
+            .views
+            .iter()
+            .map(|v| {
+                v.color_image().map(|c| ViewColor {
+                    name: v.meta.name.clone(),
+                    file: v.meta.color.clone(),
+                    image: c.clone(),
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| e.to_string())?;
         Ok(Done {
             record: LocalizationRecord {
                 id,
@@ -182,16 +195,7 @@ impl Cell {
             localized,
             capture_dir,
             camera_skew_ms: taken.skew_ms,
-            colors: taken
-                .capture
-                .views
-                .iter()
-                .map(|v| ViewColor {
-                    name: v.meta.name.clone(),
-                    file: v.meta.color.clone(),
-                    image: v.color.clone(),
-                })
-                .collect(),
+            colors,
         })
     }
 

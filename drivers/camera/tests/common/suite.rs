@@ -63,7 +63,8 @@ pub fn same_frames(got: &Capture, want: &Capture) {
             &format!("{n} depth scale"),
         );
         assert_eq!(g.depth.raw, w.depth.raw, "{n} depth values");
-        assert_eq!(g.color.rgb, w.color.rgb, "{n} colour values");
+        assert!(g.color.is_some(), "{n} colour decoded");
+        assert_eq!(g.color, w.color, "{n} colour values");
     }
 }
 
