@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use super::refusal::TargetRefusal;
 use crate::geometry::transform::transform_point;
-use crate::pose::person::{segment_person, DepthBoxOptions, PersonSegmentation};
+use crate::pose::person::{segment_person_by, DepthBoxOptions, PersonSegmentation};
 use crate::scene::{Scene, SceneView};
 
 /// Each view's segmentation, made once per scene.
@@ -87,12 +87,9 @@ impl PatientViews {
         let n = (v.depth_camera.width as usize) * (v.depth_camera.height as usize);
         let depth_from_base = pose.try_inverse().unwrap_or_else(Matrix4::identity);
         let seg = if v.depth_raw.len() == n {
-            let metres: Vec<f32> = v
-                .depth_raw
-                .iter()
-                .map(|&r| (f64::from(r) * v.depth_scale_m) as f32)
-                .collect();
-            segment_person(&metres, &v.depth_camera, opts).map_err(|e| e.to_string())
+            // Metres as f32, read only where the segmentation samples.
+            let metres = |i: usize| (f64::from(v.depth_raw[i]) * v.depth_scale_m) as f32;
+            segment_person_by(n, metres, &v.depth_camera, opts).map_err(|e| e.to_string())
         } else {
             Err("no depth image".to_owned())
         };

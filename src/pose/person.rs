@@ -436,17 +436,29 @@ fn stretcher_top(
 
 /// Segment the subject (see the module): the support plane, the largest
 /// connected surface above it, its silhouette distances.
-#[allow(clippy::too_many_lines)]
 pub fn segment_person(
     depth: &[f32],
     camera: &PinholeCamera,
     opts: &DepthBoxOptions,
 ) -> Result<PersonSegmentation, PoseError> {
+    segment_person_by(depth.len(), |i| depth[i], camera, opts)
+}
+
+/// [`segment_person`] on an image of `len` values read by `depth_at`
+/// (metres along the optical axis, 0 = none): only the sampled pixels
+/// (every `opts.stride`-th in both directions) are read, so a raw depth
+/// image need not be converted whole.
+#[allow(clippy::too_many_lines)]
+pub fn segment_person_by(
+    len: usize,
+    depth_at: impl Fn(usize) -> f32,
+    camera: &PinholeCamera,
+    opts: &DepthBoxOptions,
+) -> Result<PersonSegmentation, PoseError> {
     let (w, h) = (camera.width as usize, camera.height as usize);
-    if depth.len() != w * h {
+    if len != w * h {
         return Err(PoseError::NoPerson(format!(
-            "depth has {} values for a {w}×{h} image",
-            depth.len()
+            "depth has {len} values for a {w}×{h} image"
         )));
     }
     let s = opts.stride.max(1);
@@ -458,12 +470,13 @@ pub fn segment_person(
     for gy in 0..gh {
         for gx in 0..gw {
             let (u, v) = (gx * s, gy * s);
-            let z = f64::from(depth[v * w + u]);
+            let d = depth_at(v * w + u);
+            let z = f64::from(d);
             if z > 0.0 && z.is_finite() {
                 points.push(camera.deproject(&Point2::new(u as f64, v as f64), z));
                 cell.push(gy * gw + gx);
                 sampled[gy * gw + gx] = true;
-                depth_m[gy * gw + gx] = depth[v * w + u];
+                depth_m[gy * gw + gx] = d;
             }
         }
     }
@@ -666,6 +679,33 @@ mod tests {
             (b[2] - 60.0).abs() <= 8.0 && (b[3] - 60.0).abs() <= 8.0,
             "{b:?}"
         );
+    }
+
+    /// Read through an accessor, only the stride's pixels are read, and the
+    /// segmentation is the whole image's.
+    #[test]
+    fn segmenting_by_an_accessor_reads_only_the_samples() {
+        let (d, cam) = scene(true);
+        let opts = DepthBoxOptions::default();
+        let read = std::cell::RefCell::new(Vec::new());
+        let by = segment_person_by(
+            d.len(),
+            |i| {
+                read.borrow_mut().push(i);
+                d[i]
+            },
+            &cam,
+            &opts,
+        )
+        .expect("found");
+        let whole = segment_person(&d, &cam, &opts).expect("found");
+        assert_eq!(by.region, whole.region);
+        let read = read.into_inner();
+        let w = cam.width as usize;
+        assert!(read
+            .iter()
+            .all(|i| (i % w) % opts.stride == 0 && (i / w) % opts.stride == 0));
+        assert_eq!(read.len(), d.len() / (opts.stride * opts.stride));
     }
 
     #[test]
