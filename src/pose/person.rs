@@ -91,6 +91,32 @@ fn inliers<'a>(
         .count()
 }
 
+/// Whether more than `beat` of `among` lie within `inlier_m` of the plane,
+/// and then how many: counting stops once the points left cannot lift the
+/// count past `beat` (the answer is the same as counting all of them and
+/// comparing).
+fn inliers_beyond(
+    n: &Vector3<f64>,
+    d: f64,
+    among: &[Point3<f64>],
+    inlier_m: f64,
+    beat: usize,
+) -> Option<usize> {
+    let mut count = 0;
+    // Checked every 64 points: the bound costs less than the test.
+    for (k, chunk) in among.chunks(64).enumerate() {
+        let left = among.len() - k * 64;
+        if count + left <= beat {
+            return None;
+        }
+        count += chunk
+            .iter()
+            .filter(|p| (n.dot(&p.coords) + d).abs() < inlier_m)
+            .count();
+    }
+    (count > beat).then_some(count)
+}
+
 fn ransac(
     points: &[Point3<f64>],
     active: &[bool],
@@ -126,9 +152,15 @@ fn ransac(
             n = -n;
         }
         let d = -n.dot(&a.coords);
-        let count = inliers(&n, d, sub.iter(), opts.inlier_m);
-        if best.is_none_or(|(_, k)| count > k) {
-            best = Some((Plane { n, d }, count));
+        // The first hypothesis beats nothing (> 0 of them is not required:
+        // a count of 0 is kept when nothing better comes).
+        match best {
+            None => best = Some((Plane { n, d }, inliers(&n, d, sub.iter(), opts.inlier_m))),
+            Some((_, k)) => {
+                if let Some(count) = inliers_beyond(&n, d, &sub, opts.inlier_m, k) {
+                    best = Some((Plane { n, d }, count));
+                }
+            }
         }
     }
     best.map(|(p, _)| {
@@ -679,6 +711,38 @@ mod tests {
             (b[2] - 60.0).abs() <= 8.0 && (b[3] - 60.0).abs() <= 8.0,
             "{b:?}"
         );
+    }
+
+    /// Counting with the bound gives what counting all and comparing gives.
+    #[test]
+    fn inliers_beyond_is_count_then_compare() {
+        let mut x = 7u64;
+        let mut next = || {
+            x = x
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for n_points in [0usize, 1, 63, 64, 65, 200, 1000] {
+            let pts: Vec<Point3<f64>> = (0..n_points)
+                .map(|_| Point3::new(next(), next(), 0.05 * next()))
+                .collect();
+            for (n, d) in [
+                (Vector3::z(), -0.02),
+                (Vector3::new(0.0, 0.6, 0.8), -0.3),
+                (Vector3::x(), 5.0),
+            ] {
+                let all = inliers(&n, d, pts.iter(), 0.01);
+                for beat in [0, 1, all.saturating_sub(1), all, all + 1, n_points] {
+                    let want = (all > beat).then_some(all);
+                    assert_eq!(
+                        inliers_beyond(&n, d, &pts, 0.01, beat),
+                        want,
+                        "{n_points} {beat}"
+                    );
+                }
+            }
+        }
     }
 
     /// Read through an accessor, only the stride's pixels are read, and the
