@@ -344,16 +344,15 @@ impl Tsdf {
         let (ifx, ify) = (1.0 / fx, 1.0 / fy);
         let xx: Vec<f32> = (0..w).map(|u| (u as f32 - cx) * ifx).collect();
         let yy: Vec<f32> = (0..h).map(|v| (v as f32 - cy) * ify).collect();
-        let depth_mult: Vec<[f32; 2]> = frame
-            .raw
-            .iter()
-            .enumerate()
-            .map(|(i, &r)| {
+        // Row by row: a pixel's (u, v) without an integer division each.
+        let mut depth_mult: Vec<[f32; 2]> = Vec::with_capacity(w * h);
+        for (row, &y) in frame.raw.chunks_exact(w).zip(&yy) {
+            let y2 = y * y;
+            depth_mult.extend(row.iter().zip(&xx).map(|(&r, &x)| {
                 let d = fused_depth_m(r, frame.scale_m, trunc).unwrap_or(0.0);
-                let m = (1.0 + xx[i % w] * xx[i % w] + yy[i / w] * yy[i / w]).sqrt();
-                [d, m]
-            })
-            .collect();
+                [d, (1.0 + x * x + y2).sqrt()]
+            }));
+        }
         Ok(PreparedFrame {
             depth_mult,
             camera: *cam,
@@ -1190,6 +1189,56 @@ mod kernel_tests {
     /// Weights are bytes: a voxel column integrated 255 times refuses the
     /// 256th frame, before anything changes (a wrapped weight would turn
     /// the average silently wrong).
+    /// The prepared map is the definition, pixel by pixel and to the bit:
+    /// Open3D's float depth (0 where truncated or absent) beside the ray
+    /// length's multiplier, on an image wider than tall.
+    #[test]
+    fn prepared_frame_is_the_per_pixel_definition() {
+        let cam = PinholeCamera {
+            width: 37,
+            height: 23,
+            fx: 30.5,
+            fy: 31.25,
+            cx: 17.3,
+            cy: 11.9,
+            distortion: Distortion::None,
+        };
+        let params = TsdfParams {
+            voxel_m: 0.01,
+            sdf_trunc_m: 0.03,
+            depth_trunc_m: 1.15,
+            block_resolution: 8,
+            depth_sampling_stride: 1,
+        };
+        let raw: Vec<u16> = (0..37 * 23).map(|i| ((i * 977) % 1400) as u16).collect();
+        let frame = DepthFrame {
+            camera: cam,
+            camera_from_base: Matrix4::identity(),
+            raw: &raw,
+            scale_m: 0.001,
+        };
+        let p = Tsdf::new(params)
+            .expect("params")
+            .prepare_frame(&frame)
+            .expect("prepared");
+        let (fx, fy, cx, cy) = (cam.fx as f32, cam.fy as f32, cam.cx as f32, cam.cy as f32);
+        for (i, (&r, got)) in raw.iter().zip(&p.depth_mult).enumerate() {
+            let (u, v) = ((i % 37) as f32, (i / 37) as f32);
+            let (x, y) = ((u - cx) * (1.0 / fx), (v - cy) * (1.0 / fy));
+            let d = fused_depth_m(r, 0.001, 1.15).unwrap_or(0.0);
+            let m = (1.0 + x * x + y * y).sqrt();
+            assert_eq!(
+                (got[0].to_bits(), got[1].to_bits()),
+                (d.to_bits(), m.to_bits()),
+                "pixel {i}"
+            );
+        }
+        assert_eq!(p.depth_mult.len(), raw.len());
+        assert!(
+            p.depth_mult.iter().any(|x| x[0] == 0.0) && p.depth_mult.iter().any(|x| x[0] > 1.0)
+        );
+    }
+
     #[test]
     fn the_256th_observation_is_refused_not_wrapped() {
         let cam = PinholeCamera {
