@@ -1190,7 +1190,7 @@ mod kernel_tests {
     /// 256th frame, before anything changes (a wrapped weight would turn
     /// the average silently wrong).
     /// The prepared map is the definition, pixel by pixel and to the bit:
-    /// Open3D's float depth (0 where truncated or absent) beside the ray
+    /// `Open3D`'s float depth (0 where truncated or absent) beside the ray
     /// length's multiplier, on an image wider than tall.
     #[test]
     fn prepared_frame_is_the_per_pixel_definition() {
