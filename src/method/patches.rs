@@ -164,41 +164,18 @@ impl Patches {
         // cylinder, three voxels beyond it (a raw point's voxels are within
         // one of it, a column's centre within a half-diagonal of its voxels).
         let reach: Vec<([f64; 2], f64)> = disks.iter().map(|(q, r)| (*q, r + 3.0 * vl)).collect();
-        let near_block = |k: &[i32; 3]| {
-            // Distance from a centre to the block's footprint.
-            let lo = [f64::from(k[0]) * block, f64::from(k[1]) * block];
-            reach.iter().any(|(q, r)| {
-                let dx = (lo[0] - q[0]).max(q[0] - (lo[0] + block)).max(0.0);
-                let dy = (lo[1] - q[1]).max(q[1] - (lo[1] + block)).max(0.0);
-                within(dx, dy, *r)
-            })
-        };
         let mut wanted: BlockMap<Vec<bool>> = BlockMap::default();
+        let mut near: Vec<([f64; 2], f64)> = Vec::with_capacity(reach.len());
         for keys in &self.touched {
-            for k in keys.iter().filter(|k| near_block(k)) {
+            for k in keys {
                 if wanted.contains_key(k) {
                     continue;
                 }
-                let done = self.done.get(k);
-                let ox = f64::from(k[0]) * block + 0.5 * vl;
-                let oy = f64::from(k[1]) * block + 0.5 * vl;
-                let mut mask = vec![false; res * res];
-                let mut any = false;
-                for x in 0..res {
-                    for y in 0..res {
-                        let c = [ox + vl * x as f64, oy + vl * y as f64];
-                        let i = x * res + y;
-                        if !done.is_some_and(|d| d[i])
-                            && reach
-                                .iter()
-                                .any(|(q, r)| within(c[0] - q[0], c[1] - q[1], *r))
-                        {
-                            mask[i] = true;
-                            any = true;
-                        }
-                    }
+                near_disks(k, block, &reach, &mut near);
+                if near.is_empty() {
+                    continue;
                 }
-                if any {
+                if let Some(mask) = column_mask(k, block, vl, res, self.done.get(k), &near) {
                     wanted.insert(*k, mask);
                 }
             }
@@ -425,6 +402,53 @@ impl Patches {
 /// A block's key and its zero-crossing points.
 type BlockPoints = ([i32; 3], Vec<Point3<f64>>);
 
+/// The disks (centre, radius) that reach block `k`'s footprint (a square
+/// of side `block`), into `out`. A column centre lies inside the footprint,
+/// at least half a voxel from its edges, so a disk that misses the
+/// footprint contains none of the block's columns: testing only these gives
+/// the mask all the disks give ([`column_mask`]; unit test).
+fn near_disks(k: &[i32; 3], block: f64, disks: &[([f64; 2], f64)], out: &mut Vec<([f64; 2], f64)>) {
+    let lo = [f64::from(k[0]) * block, f64::from(k[1]) * block];
+    out.clear();
+    out.extend(disks.iter().copied().filter(|(q, r)| {
+        // Distance from a centre to the block's footprint.
+        let dx = (lo[0] - q[0]).max(q[0] - (lo[0] + block)).max(0.0);
+        let dy = (lo[1] - q[1]).max(q[1] - (lo[1] + block)).max(0.0);
+        within(dx, dy, *r)
+    }));
+}
+
+/// Block `k`'s `(x, y)` columns (index `x·res + y`) whose centre lies in
+/// one of `disks` and that are not `done`; `None` when there are none.
+fn column_mask(
+    k: &[i32; 3],
+    block: f64,
+    vl: f64,
+    res: usize,
+    done: Option<&Vec<bool>>,
+    disks: &[([f64; 2], f64)],
+) -> Option<Vec<bool>> {
+    let ox = f64::from(k[0]) * block + 0.5 * vl;
+    let oy = f64::from(k[1]) * block + 0.5 * vl;
+    let mut mask = vec![false; res * res];
+    let mut any = false;
+    for x in 0..res {
+        for y in 0..res {
+            let c = [ox + vl * x as f64, oy + vl * y as f64];
+            let i = x * res + y;
+            if !done.is_some_and(|d| d[i])
+                && disks
+                    .iter()
+                    .any(|(q, r)| within(c[0] - q[0], c[1] - q[1], *r))
+            {
+                mask[i] = true;
+                any = true;
+            }
+        }
+    }
+    any.then_some(mask)
+}
+
 /// `dx.hypot(dy) <= r`, decided by the squares where they are far enough
 /// from the boundary that rounding cannot flip it (both are within a few
 /// ulps of the exact distance), by `hypot` itself within 1e-12 of it.
@@ -441,7 +465,62 @@ fn within(dx: f64, dy: f64, r: f64) -> bool {
 
 #[cfg(test)]
 mod tests {
-    use super::within;
+    use super::{column_mask, near_disks, within};
+
+    /// A block's mask from the disks that reach it is the mask of all the
+    /// disks, and a block no disk reaches has no column in any: disks
+    /// beside, across and just off the blocks' edges and corners.
+    #[test]
+    fn near_disks_give_every_disks_mask() {
+        let (block, vl, res) = (16.0 / 512.0, 1.0 / 512.0, 16);
+        let mut state = 0x51u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut near = Vec::new();
+        let (mut tested, mut skipped, mut partial) = (0, 0, 0);
+        for _ in 0..300 {
+            let disks: Vec<([f64; 2], f64)> = (0..1 + (next() * 6.0) as usize)
+                .map(|_| {
+                    let snap = |v: f64| (v / block).round() * block;
+                    // Centres anywhere, or exactly on a block edge.
+                    let q = if next() < 0.3 {
+                        [snap(next() * 0.3 - 0.15), snap(next() * 0.3 - 0.15)]
+                    } else {
+                        [next() * 0.3 - 0.15, next() * 0.3 - 0.15]
+                    };
+                    (q, 0.005 + next() * 0.08)
+                })
+                .collect();
+            let done: Vec<bool> = (0..res * res).map(|_| next() < 0.2).collect();
+            for bx in -6..6 {
+                for by in -6..6 {
+                    let k = [bx, by, 0];
+                    let all = column_mask(&k, block, vl, res, Some(&done), &disks);
+                    near_disks(&k, block, &disks, &mut near);
+                    if near.is_empty() {
+                        assert_eq!(column_mask(&k, block, vl, res, None, &disks), None, "{k:?}");
+                        skipped += 1;
+                    } else {
+                        assert_eq!(
+                            column_mask(&k, block, vl, res, Some(&done), &near),
+                            all,
+                            "{k:?}"
+                        );
+                        tested += 1;
+                        partial += usize::from(near.len() < disks.len());
+                    }
+                }
+            }
+        }
+        assert!(
+            tested > 1000 && skipped > 1000 && partial > 1000,
+            "{tested} {skipped} {partial}"
+        );
+    }
 
     /// The squares' shortcut decides as `hypot` does, at the boundary too.
     #[test]
