@@ -483,7 +483,7 @@ mod tests {
         let mut near = Vec::new();
         let (mut tested, mut skipped, mut partial) = (0, 0, 0);
         for _ in 0..300 {
-            let disks: Vec<([f64; 2], f64)> = (0..1 + (next() * 6.0) as usize)
+            let disks: Vec<([f64; 2], f64)> = (0..=((next() * 6.0) as usize))
                 .map(|_| {
                     let snap = |v: f64| (v / block).round() * block;
                     // Centres anywhere, or exactly on a block edge.
