@@ -195,6 +195,24 @@ pub enum TsdfError {
     TooManyObservations,
 }
 
+/// For each 8-bit lane mask, the word whose byte `l` is 1 where bit `l` is
+/// set.
+const LANE_ONES: [u64; 256] = {
+    let mut t = [0u64; 256];
+    let mut m = 0;
+    while m < 256 {
+        let mut l = 0;
+        while l < 8 {
+            if m & (1 << l) != 0 {
+                t[m] |= 1 << (8 * l);
+            }
+            l += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
 /// The most frames a voxel may observe (its weight is a byte).
 pub const MAX_OBSERVATIONS: u8 = u8::MAX;
 
@@ -813,7 +831,7 @@ impl Tsdf {
 const LANES: usize = 8;
 
 /// Eight consecutive values from `i`.
-fn lanes_at(v: &[f32], i: usize) -> [f32; LANES] {
+fn lanes_at<T: Copy>(v: &[T], i: usize) -> [T; LANES] {
     // One bounds check and one copy (a vector load), not eight.
     v[i..i + LANES].try_into().expect("eight lanes")
 }
@@ -963,17 +981,19 @@ impl Kernel<'_> {
                     let tsdf = (sdf * inv_trunc).min(one);
                     let i = base + z0;
                     let t0 = f32x8::new(lanes_at(&block.tsdf, i));
-                    let w0 = f32x8::new(std::array::from_fn(|l| f32::from(block.weight[i + l])));
+                    let wb: [u8; LANES] = lanes_at(&block.weight, i);
+                    let w0 = f32x8::new(std::array::from_fn(|l| f32::from(wb[l])));
                     // First observation: (t·0 + tsdf)/1 is tsdf exactly; the
                     // scalar path skips the division, the lanes select.
                     let f = w0.cmp_eq(zero).blend(tsdf, (t0 * w0 + tsdf) / (w0 + one));
                     near |= valid & f.cmp_ge(near_lo) & f.cmp_lt(near_hi);
                     block.tsdf[i..i + LANES].copy_from_slice(&valid.blend(f, t0).to_array());
-                    // Whole counts below 256: the cast is exact.
-                    let w1 = valid.blend(w0 + one, w0).to_array();
-                    for (dst, w) in block.weight[i..i + LANES].iter_mut().zip(w1) {
-                        *dst = w as u8;
-                    }
+                    // Each valid lane's weight + 1, the eight bytes as one
+                    // word: every weight is below 255 (the column's count is
+                    // checked before the frame), so no byte carries into the
+                    // next — the scalar path's `weight += 1`.
+                    let w1 = u64::from_le_bytes(wb) + LANE_ONES[valid.move_mask() as usize];
+                    block.weight[i..i + LANES].copy_from_slice(&w1.to_le_bytes());
                 }
             }
         }
@@ -1276,6 +1296,13 @@ mod kernel_tests {
                 .unwrap_or(0)
         };
         assert_eq!(max_weight(&t), 255);
+        // The same frame each time: a voxel it observes has seen all 255
+        // (no weight wrapped or carried into its neighbour's byte).
+        assert!(t
+            .blocks
+            .iter()
+            .flat_map(|b| b.weight.iter())
+            .all(|w| *w == 0 || *w == 255));
         let before: Vec<Vec<u32>> = t
             .blocks
             .iter()
