@@ -79,6 +79,13 @@ struct Plane {
     d: f64,
 }
 
+/// The `k`-th smallest of `v` (its `k`-th value sorted by `total_cmp`;
+/// `v` is reordered), `None` past its end: what sorting and indexing
+/// give, without the sort.
+fn nth(v: &mut [f64], k: usize) -> Option<f64> {
+    (k < v.len()).then(|| *v.select_nth_unstable_by(k, f64::total_cmp).1)
+}
+
 /// Points within `inlier_m` of the plane `n·p + d = 0`.
 fn inliers<'a>(
     n: &Vector3<f64>,
@@ -568,8 +575,8 @@ pub fn segment_person_by(
             .filter(|(_, &c)| label[c] == best)
             .map(|(p, _)| plane.n.dot(&p.coords) + plane.d)
             .collect();
-        h.sort_by(f64::total_cmp);
-        h.get(h.len() * 98 / 100).copied().unwrap_or(0.0)
+        let k = h.len() * 98 / 100;
+        nth(&mut h, k).unwrap_or(0.0)
     };
     let height = tall(&plane, &label, best);
     if best_size > 0 && height > opts.max_subject_height_m {
@@ -608,7 +615,8 @@ pub fn segment_person_by(
             zs.push(p.z);
         }
     }
-    zs.sort_by(f64::total_cmp);
+    let mid = zs.len() / 2;
+    let median_depth_m = nth(&mut zs, mid).unwrap_or(0.0);
     let n = zs.len().max(1) as f64;
     let (bx, by) = ((x0 * s) as f64, (y0 * s) as f64);
     let bw = (((x1 + 1) * s).min(w) - x0 * s) as f64;
@@ -619,7 +627,7 @@ pub fn segment_person_by(
         region: PersonRegion {
             bbox: [bx, by, bw, bh],
             centroid: [sx / n, sy / n],
-            median_depth_m: zs.get(zs.len() / 2).copied().unwrap_or(0.0),
+            median_depth_m,
             share: best_size as f64 / points.len() as f64,
         },
         stride: s,
@@ -711,6 +719,35 @@ mod tests {
             (b[2] - 60.0).abs() <= 8.0 && (b[3] - 60.0).abs() <= 8.0,
             "{b:?}"
         );
+    }
+
+    /// The selected element is the sorted one, ties and signed zeros included.
+    #[test]
+    fn nth_is_sort_then_index() {
+        let mut x = 99u64;
+        for n in [0usize, 1, 2, 7, 100, 1001] {
+            let v: Vec<f64> = (0..n)
+                .map(|_| {
+                    x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+                    match x >> 61 {
+                        0 => 0.0,
+                        1 => -0.0,
+                        2 => 1.5,
+                        _ => (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5,
+                    }
+                })
+                .collect();
+            let mut sorted = v.clone();
+            sorted.sort_by(f64::total_cmp);
+            for k in [0, n / 2, n * 98 / 100, n.saturating_sub(1), n, n + 3] {
+                let mut w = v.clone();
+                assert_eq!(
+                    nth(&mut w, k).map(f64::to_bits),
+                    sorted.get(k).map(|f| f.to_bits()),
+                    "{n} {k}"
+                );
+            }
+        }
     }
 
     /// Counting with the bound gives what counting all and comparing gives.
