@@ -224,9 +224,12 @@ fn malformed_capture_exits_65_naming_file_and_field() {
 }
 
 /// Localizing with the capture's keypoints and no overlay reads no colour
-/// pixel: a colour image cut short is not an error there (its header is
-/// still checked) and the answer is the intact capture's; with an overlay,
-/// which draws on it, the cut image is refused by name.
+/// pixel, but still checks every colour file's integrity as far as its
+/// format carries one: a PNG with a byte changed is refused by name (its
+/// CRC), as decoding it for an overlay refuses it; a JPEG whose pixel
+/// stream is cut (its end marker kept: JPEG has no checksum, and the
+/// strict decoder accepts this one too) is not read, and the answer is
+/// the intact capture's.
 #[test]
 fn localize_without_colour_pixels_and_with_them() {
     let d = tmp("cutcolour");
@@ -240,8 +243,27 @@ fn localize_without_colour_pixels_and_with_them() {
     ] {
         std::fs::copy(src.join(f), d.join(f)).expect("copy");
     }
-    let png = std::fs::read(src.join("cam1_color.png")).expect("read");
-    std::fs::write(d.join("cam1_color.png"), &png[..png.len() / 2]).expect("write");
+    let mut png = std::fs::read(src.join("cam1_color.png")).expect("read");
+    let i = png.len() / 2;
+    png[i] ^= 0x01;
+    std::fs::write(d.join("cam1_color.png"), &png).expect("write");
+    let out = pleura([OsStr::new("localize"), d.as_os_str()]);
+    assert_exit(&out, 65);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("cam1_color.png") && err.contains("CRC"),
+        "{err}"
+    );
+    // The same image as a JPEG, its pixel stream cut to 60 %.
+    let rgb = image::open(src.join("cam1_color.png"))
+        .expect("decodes")
+        .to_rgb8();
+    let mut jpg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
+        .encode_image(&rgb)
+        .expect("jpeg");
+    let cut = [&jpg[..jpg.len() * 6 / 10], &[0xFF, 0xD9][..]].concat();
+    std::fs::write(d.join("cam1_color.png"), &cut).expect("write");
     let targets = |dir: &std::path::Path| {
         let out = pleura([
             OsStr::new("localize"),
@@ -253,6 +275,9 @@ fn localize_without_colour_pixels_and_with_them() {
         v["targets"].clone()
     };
     assert_eq!(targets(&d), targets(&src));
+    // With an overlay the colour is decoded: the changed PNG is refused
+    // there too, by name.
+    std::fs::write(d.join("cam1_color.png"), &png).expect("write");
     let out = pleura([
         OsStr::new("localize"),
         d.as_os_str(),

@@ -89,7 +89,13 @@ pub fn read_image(path: &Path, expected: Option<(u32, u32)>) -> Result<DynamicIm
 }
 
 /// An image file checked without decoding its pixels: bounded read, a
-/// known format, the size and the pixel format its header declares.
+/// known format, the size and the pixel format its header declares, and
+/// its integrity as far as the format carries one: a PNG's chunks framed
+/// end to end with every CRC right (any changed, inserted or missing byte
+/// is caught, as decoding would catch it), a JPEG ending in its
+/// end-of-image marker (a truncated stream; JPEG has no checksum, so a
+/// changed byte in its pixel data is not caught here, and decoding catches
+/// it only where it breaks the entropy code).
 pub fn check_image_header(
     path: &Path,
     expected: (u32, u32),
@@ -123,7 +129,63 @@ pub fn check_image_header(
             },
         ));
     }
-    Ok(())
+    match format {
+        ImageFormat::Png => png_chunks_intact(&bytes),
+        ImageFormat::Jpeg => jpeg_ends_with_its_marker(&bytes),
+        _ => Ok(()),
+    }
+    .map_err(decode)
+}
+
+/// A PNG's chunks from its signature to `IEND`, nothing after it, each
+/// chunk's CRC right.
+fn png_chunks_intact(bytes: &[u8]) -> Result<(), String> {
+    const SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+    if !bytes.starts_with(&SIGNATURE) {
+        return Err("PNG: no signature".into());
+    }
+    let mut at = SIGNATURE.len();
+    loop {
+        let Some(head) = bytes.get(at..at + 8) else {
+            return Err("PNG: ends inside a chunk header (truncated?)".into());
+        };
+        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]) as usize;
+        let kind = &head[4..8];
+        let Some(body) = bytes.get(at + 4..at + 8 + len) else {
+            return Err("PNG: ends inside a chunk (truncated?)".into());
+        };
+        let Some(crc) = bytes.get(at + 8 + len..at + 12 + len) else {
+            return Err("PNG: ends before a chunk's CRC (truncated?)".into());
+        };
+        if crc32fast::hash(body).to_be_bytes() != crc {
+            return Err(format!(
+                "PNG: chunk {} at byte {at} fails its CRC (damaged)",
+                String::from_utf8_lossy(kind)
+            ));
+        }
+        at += 12 + len;
+        if kind == b"IEND" {
+            return if at == bytes.len() {
+                Ok(())
+            } else {
+                Err(format!("PNG: {} bytes after IEND", bytes.len() - at))
+            };
+        }
+    }
+}
+
+/// A JPEG ending in its end-of-image marker (trailing zero padding, as some
+/// writers leave it, allowed): what the strict decoder checks first.
+fn jpeg_ends_with_its_marker(bytes: &[u8]) -> Result<(), String> {
+    let end = bytes
+        .iter()
+        .rposition(|b| *b != 0)
+        .map_or(&bytes[..0], |i| &bytes[..=i]);
+    if end.ends_with(&[0xFF, 0xD9]) {
+        Ok(())
+    } else {
+        Err("the JPEG ends without its end-of-image marker (truncated?)".into())
+    }
 }
 
 /// [`read_image`] on bytes already in memory (`path` names them in errors).
@@ -174,13 +236,7 @@ fn decode_jpeg_strict(bytes: &[u8], w: u32, h: u32) -> Result<DynamicImage, Stri
     use zune_jpeg::zune_core::bytestream::ZCursor;
     use zune_jpeg::zune_core::colorspace::ColorSpace;
     use zune_jpeg::zune_core::options::DecoderOptions;
-    let end = bytes
-        .iter()
-        .rposition(|b| *b != 0)
-        .map_or(&bytes[..0], |i| &bytes[..=i]);
-    if !end.ends_with(&[0xFF, 0xD9]) {
-        return Err("the JPEG ends without its end-of-image marker (truncated?)".into());
-    }
+    jpeg_ends_with_its_marker(bytes)?;
     let opts = DecoderOptions::default()
         .set_strict_mode(true)
         .jpeg_set_out_colorspace(ColorSpace::RGB);

@@ -470,21 +470,57 @@ fn colour_checked_not_decoded() {
     std::fs::remove_file(d.join("cam0_color.png")).expect("rm");
     let e = read_capture_with(&d, ColorRead::HeaderOnly).expect_err("missing");
     assert_eq!(e.problem, Problem::MissingFile);
-    // A JPEG whose pixel stream is cut: refused when decoded, unread (and
-    // unused) when only checked.
-    let d = written("hdr-cut");
+    // A PNG with one byte changed anywhere (a pixel, a header field, a
+    // CRC), one byte more or one less: every chunk's CRC is checked, so
+    // each is refused as decoding refuses it.
+    let png = std::fs::read(written("hdr-png").join("cam0_color.png")).expect("read");
+    for (name, bytes) in [
+        ("flip-idat", {
+            let mut b = png.clone();
+            let i = png.len() - 20;
+            b[i] ^= 0x10;
+            b
+        }),
+        ("flip-ihdr", {
+            let mut b = png.clone();
+            b[24] ^= 0x01;
+            b
+        }),
+        (
+            "inserted",
+            [&png[..png.len() - 12], &[0u8][..], &png[png.len() - 12..]].concat(),
+        ),
+        ("cut", png[..png.len() - 1].to_vec()),
+        ("trailing", [&png[..], &[0u8, 1, 2][..]].concat()),
+    ] {
+        let d = written(&format!("hdr-{name}"));
+        std::fs::write(d.join("cam0_color.png"), &bytes).expect("write");
+        let e = read_capture_with(&d, ColorRead::HeaderOnly).expect_err(name);
+        assert!(e.file.ends_with("cam0_color.png"), "{name}: {e}");
+        assert!(
+            matches!(e.problem, Problem::Decode(_) | Problem::WrongSize { .. }),
+            "{name}: {e}"
+        );
+    }
+    // A JPEG: truncated (no end-of-image marker) is refused either way; its
+    // pixel stream cut short but the marker kept is not read when only
+    // checked (JPEG has no checksum; whether decoding refuses it depends on
+    // where the entropy code breaks: tests/cli.rs has a case it does).
     let mut jpg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 90)
         .encode_image(&image::RgbImage::from_fn(8, 6, |x, y| {
             image::Rgb([(x * 30) as u8, (y * 40) as u8, 9])
         }))
         .expect("jpeg");
-    // The end-of-image marker and the last bytes of the pixel stream.
+    let d = written("hdr-jpeg-truncated");
     std::fs::write(d.join("cam0_color.png"), &jpg[..jpg.len() - 4]).expect("write");
-    assert!(matches!(
-        read_capture(&d).expect_err("decoded").problem,
-        Problem::Decode(_)
-    ));
-    let c = read_capture_with(&d, ColorRead::HeaderOnly).expect("header intact");
+    for how in [ColorRead::Decode, ColorRead::HeaderOnly] {
+        let e = read_capture_with(&d, how).expect_err("truncated");
+        assert!(matches!(e.problem, Problem::Decode(_)), "{how:?}: {e}");
+    }
+    let d = written("hdr-jpeg-cut");
+    let cut = [&jpg[..jpg.len() - 6], &[0xFF, 0xD9][..]].concat();
+    std::fs::write(d.join("cam0_color.png"), &cut).expect("write");
+    let c = read_capture_with(&d, ColorRead::HeaderOnly).expect("header and marker intact");
     assert!(c.views[0].color.is_none());
 }
