@@ -33,6 +33,13 @@ fn sim() -> PathBuf {
     common::sim_fixture("torso-01")
 }
 
+/// Copy these files of one capture folder into another.
+fn copy_files(src: &std::path::Path, dst: &std::path::Path, files: &[&str]) {
+    for f in files {
+        std::fs::copy(src.join(f), dst.join(f)).expect("copy");
+    }
+}
+
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("pleura-cli-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -195,15 +202,17 @@ fn shipped_config_and_ratios_file_are_used() {
 fn malformed_capture_exits_65_naming_file_and_field() {
     let d = tmp("badcap");
     let src = sim();
-    for f in [
-        "cam0_color.png",
-        "cam0_depth.png",
-        "cam1_color.png",
-        "cam1_depth.png",
-        "keypoints.json",
-    ] {
-        std::fs::copy(src.join(f), d.join(f)).expect("copy");
-    }
+    copy_files(
+        &src,
+        &d,
+        &[
+            "cam0_color.png",
+            "cam0_depth.png",
+            "cam1_color.png",
+            "cam1_depth.png",
+            "keypoints.json",
+        ],
+    );
     let text = std::fs::read_to_string(src.join("capture.json")).expect("read");
     std::fs::write(
         d.join("capture.json"),
@@ -234,15 +243,17 @@ fn malformed_capture_exits_65_naming_file_and_field() {
 fn localize_without_colour_pixels_and_with_them() {
     let d = tmp("cutcolour");
     let src = sim();
-    for f in [
-        "capture.json",
-        "cam0_color.png",
-        "cam0_depth.png",
-        "cam1_depth.png",
-        "keypoints.json",
-    ] {
-        std::fs::copy(src.join(f), d.join(f)).expect("copy");
-    }
+    copy_files(
+        &src,
+        &d,
+        &[
+            "capture.json",
+            "cam0_color.png",
+            "cam0_depth.png",
+            "cam1_depth.png",
+            "keypoints.json",
+        ],
+    );
     let mut png = std::fs::read(src.join("cam1_color.png")).expect("read");
     let i = png.len() / 2;
     png[i] ^= 0x01;

@@ -473,13 +473,8 @@ mod tests {
     #[test]
     fn near_disks_give_every_disks_mask() {
         let (block, vl, res) = (16.0 / 512.0, 1.0 / 512.0, 16);
-        let mut state = 0x51u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = crate::synth::rng::Rng::new(&[0x51]);
+        let mut next = || rng.unit();
         let mut near = Vec::new();
         let (mut tested, mut skipped, mut partial) = (0, 0, 0);
         for _ in 0..300 {

@@ -724,17 +724,14 @@ mod tests {
     /// The selected element is the sorted one, ties and signed zeros included.
     #[test]
     fn nth_is_sort_then_index() {
-        let mut x = 99u64;
+        let mut rng = Rng::new(&[99]);
         for n in [0usize, 1, 2, 7, 100, 1001] {
             let v: Vec<f64> = (0..n)
-                .map(|_| {
-                    x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
-                    match x >> 61 {
-                        0 => 0.0,
-                        1 => -0.0,
-                        2 => 1.5,
-                        _ => (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5,
-                    }
+                .map(|_| match rng.next_u64() % 8 {
+                    0 => 0.0,
+                    1 => -0.0,
+                    2 => 1.5,
+                    _ => rng.unit() - 0.5,
                 })
                 .collect();
             let mut sorted = v.clone();
@@ -753,13 +750,8 @@ mod tests {
     /// Counting with the bound gives what counting all and comparing gives.
     #[test]
     fn inliers_beyond_is_count_then_compare() {
-        let mut x = 7u64;
-        let mut next = || {
-            x = x
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            (x >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = Rng::new(&[7]);
+        let mut next = || rng.unit();
         for n_points in [0usize, 1, 63, 64, 65, 200, 1000] {
             let pts: Vec<Point3<f64>> = (0..n_points)
                 .map(|_| Point3::new(next(), next(), 0.05 * next()))

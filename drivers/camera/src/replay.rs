@@ -35,10 +35,12 @@ impl View {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ColorRead {
     Decode,
-    /// Checked (bounded read, format, size, 8-bit RGB in the header) but
-    /// not decoded: for work that reads depth and keypoints only
-    /// (`pleura localize` with the capture's keypoints and no overlay).
-    /// A corrupt pixel stream then goes unnoticed, and unused.
+    /// Checked but not decoded ([`crate::read::check_image_header`]: a
+    /// bounded read, format, size and 8-bit RGB from the header, a PNG's
+    /// chunk CRCs, a JPEG's end marker): for work that reads depth and
+    /// keypoints only (`pleura localize` with the capture's keypoints and
+    /// no overlay). A damaged JPEG pixel stream that keeps its end marker
+    /// then goes unnoticed (JPEG has no checksum), and unused.
     HeaderOnly,
 }
 
