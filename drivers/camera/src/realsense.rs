@@ -247,6 +247,10 @@ pub struct RealSenseCamera {
     streams: Option<Streams>,
     median: DepthMedian,
     last_depth: Option<u64>,
+    /// Metres per depth unit, read once from the streaming device's depth
+    /// sensor when it starts (not per frame: a frame's sensor handle from
+    /// realsense-rust 1.3 is never released and holds the device alive).
+    depth_scale_m: Option<f64>,
     warnings: Vec<String>,
     preset: String,
     /// Called whenever the camera waits (a heartbeat for its owner).
@@ -272,6 +276,7 @@ impl RealSenseCamera {
             streams: None,
             median,
             last_depth: None,
+            depth_scale_m: None,
             warnings: Vec::new(),
             preset: String::new(),
             beat: None,
@@ -554,6 +559,9 @@ impl RealSenseCamera {
                 self.warnings.push(format!("recorded on USB 2: {w}"));
             }
         }
+        let scale = depth_scale_m(pipe.profile().device())
+            .map_err(|e| self.fault(CameraFault::Mismatch, format!("no depth units: {e}")))?;
+        self.depth_scale_m = Some(scale);
         self.summary = Some(dev_summary);
         self.streams = Some(streams);
         self.pipe = Some(pipe);
@@ -749,13 +757,9 @@ impl RealSenseCamera {
         } else {
             &streams.depth
         };
-        let scale = depth
-            .depth_units()
-            .map(f64::from)
-            .map_err(|e| self.fault(CameraFault::BadFrame, format!("no depth units: {e}")))?;
-        if !(scale.is_finite() && scale > 0.0) {
-            return Err(self.fault(CameraFault::BadFrame, format!("depth units {scale}")));
-        }
+        let Some(scale) = self.depth_scale_m else {
+            return Err(self.fault(CameraFault::Unavailable, "not streaming"));
+        };
         let t = Instant::now();
         let d = depth_image(&depth, scale).map_err(|e| self.fault(CameraFault::BadFrame, e))?;
         self.cost.depth_ms += ms(t);
@@ -853,7 +857,15 @@ impl RealSenseCamera {
     /// Stop streaming and release the device.
     pub fn shutdown(&mut self) {
         if let Some(p) = self.pipe.take() {
-            drop(p.stop());
+            // Dropped, not `stop()`ped: realsense-rust 1.3's `stop` forgets
+            // the pipeline's profile, and with it a device handle, so the
+            // (playback) device and its threads lived on until exit, where
+            // a recording reaching its end logged through a logger already
+            // torn down (the exit-time SIGSEGV; the frame's sensor handle,
+            // see `depth_scale_m`, was the other leak). Deleting the
+            // pipeline stops it (librealsense's destructor), then the
+            // profile's device and streams go.
+            drop(p);
         }
         self.align = None;
         self.device = None;
@@ -865,6 +877,24 @@ impl RealSenseCamera {
 impl Drop for RealSenseCamera {
     fn drop(&mut self) {
         self.shutdown();
+    }
+}
+
+/// Metres per depth unit: the `DepthUnits` option of the device's depth
+/// sensor (the sensor list's handles are released when dropped), finite and
+/// positive.
+fn depth_scale_m(dev: &Device) -> Result<f64, String> {
+    let units = dev
+        .sensors()
+        .iter()
+        .filter(|s| s.supports_option(Rs2Option::DepthUnits))
+        .find_map(|s| s.get_option(Rs2Option::DepthUnits))
+        .ok_or("no sensor of the device reports DepthUnits")?;
+    let scale = f64::from(units);
+    if scale.is_finite() && scale > 0.0 {
+        Ok(scale)
+    } else {
+        Err(format!("depth units {scale}"))
     }
 }
 

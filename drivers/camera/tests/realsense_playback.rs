@@ -491,3 +491,61 @@ fn playback_rotated_extrinsic_and_distortion_round_trip() {
     common::suite::same_frames(&src.capture().expect("capture"), &want);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A camera that is closed leaves none of librealsense's threads behind.
+/// Before, two handles realsense-rust 1.3 never releases (the pipeline
+/// profile's device, forgotten by `stop`, and a frame's sensor, taken per
+/// frame for the depth units) kept every played device alive with its
+/// threads, four a camera, until exit, where one reaching the end of its
+/// recording logged through a logger already destroyed: the exit-time
+/// SIGSEGV of this binary, about one run in ten. librealsense's threads
+/// take the name of the thread that made them, so the camera runs on a
+/// thread of its own name and none of that name may outlive it.
+#[test]
+fn a_closed_camera_leaves_no_librealsense_thread_behind() {
+    let Some(rec) = plain() else { return };
+    let want = fixture();
+    let named = |name: &str| {
+        std::fs::read_dir("/proc/self/task")
+            .expect("/proc/self/task")
+            .filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("comm")).ok())
+            .filter(|c| c.trim() == name)
+            .count()
+    };
+    for (name, explicit) in [("rs-leak-shut", true), ("rs-leak-drop", false)] {
+        let c = config(&rec, "cam0", &want);
+        let streaming = std::thread::Builder::new()
+            .name(name.into())
+            .spawn(move || {
+                let quit = AtomicBool::new(false);
+                let mut cam = camera(c);
+                cam.connect().expect("connect");
+                cam.activate(&quit).expect("activate");
+                for _ in 0..3 {
+                    cam.grab(&quit).expect("a frame");
+                }
+                let n = named(name);
+                if explicit {
+                    cam.shutdown();
+                }
+                drop(cam);
+                n
+            })
+            .expect("spawn")
+            .join()
+            .expect("the camera's thread");
+        assert!(
+            streaming > 1,
+            "{name}: librealsense's threads not seen ({streaming})"
+        );
+        let end = Instant::now() + Duration::from_secs(3);
+        while named(name) > 0 && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        assert_eq!(
+            named(name),
+            0,
+            "{name}: librealsense threads outlived the camera"
+        );
+    }
+}
