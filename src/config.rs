@@ -232,6 +232,9 @@ pub struct RobotConfig {
     pub checks: pleura_robot::checks::MotionChecks,
     pub sim: pleura_robot::sim::SimConfig,
     pub ur_rtde: pleura_robot::UrRtdeConfig,
+    /// What the tool carries: given to the controller at every activation
+    /// (`ur_rtde`'s `setPayload`), so its force readings are the contact's.
+    pub payload: pleura_robot::Payload,
 }
 
 impl Default for RobotConfig {
@@ -241,6 +244,7 @@ impl Default for RobotConfig {
             checks: pleura_robot::checks::MotionChecks::default(),
             sim: pleura_robot::sim::SimConfig::default(),
             ur_rtde: pleura_robot::UrRtdeConfig::default(),
+            payload: pleura_robot::Payload::default(),
         }
     }
 }
@@ -256,7 +260,10 @@ impl RobotConfig {
             .map_err(|e| format!("[robot.sim] {e}"))?;
         self.ur_rtde
             .validate()
-            .map_err(|e| format!("[robot.ur_rtde] {e}"))
+            .map_err(|e| format!("[robot.ur_rtde] {e}"))?;
+        self.payload
+            .validate()
+            .map_err(|e| format!("[robot.payload] {e}"))
     }
 }
 
@@ -281,6 +288,17 @@ pub struct ServerConfig {
     pub http_listen: String,
     /// Pages streaming events at once; more are refused (503).
     pub max_pages: usize,
+    /// A TCP client that sends no request for this long, with none
+    /// awaiting its reply, is closed (s): idle connections cannot hold
+    /// every client slot.
+    pub idle_timeout_s: f64,
+    /// HTTP connections to the page at once; more wait in the listen
+    /// backlog (each request's headers must come within 10 s).
+    pub max_http_connections: usize,
+    /// Other `Host` names the page answers to (`name:port`), besides its
+    /// own listen address and `localhost` at its port: a request naming
+    /// any other host is refused (DNS rebinding).
+    pub http_hosts: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -293,6 +311,9 @@ impl Default for ServerConfig {
             max_requests_per_s: 20.0,
             http_listen: "127.0.0.1:7879".into(),
             max_pages: 32,
+            idle_timeout_s: 300.0,
+            max_http_connections: 64,
+            http_hosts: Vec::new(),
         }
     }
 }
@@ -354,6 +375,46 @@ impl ServerConfig {
                 "max_requests_per_s = {} not in [1, 1000]",
                 self.max_requests_per_s
             ));
+        }
+        if !(1.0..=86_400.0).contains(&self.idle_timeout_s) {
+            return Err(format!(
+                "idle_timeout_s = {} not in [1, 86400]",
+                self.idle_timeout_s
+            ));
+        }
+        if !(4..=1024).contains(&self.max_http_connections) {
+            return Err(format!(
+                "max_http_connections = {} not in [4, 1024]",
+                self.max_http_connections
+            ));
+        }
+        if self.max_http_connections <= self.max_pages {
+            return Err(format!(
+                "max_http_connections = {} must exceed max_pages = {}: streaming pages would leave no connection for their commands",
+                self.max_http_connections, self.max_pages
+            ));
+        }
+        for h in &self.http_hosts {
+            let ok = h.rsplit_once(':').is_some_and(|(name, port)| {
+                !name.is_empty()
+                    && port.parse::<u16>().is_ok_and(|p| p > 0)
+                    && name
+                        .bytes()
+                        .all(|b| b.is_ascii_alphanumeric() || b"-.[]:".contains(&b))
+            });
+            if !ok {
+                return Err(format!(
+                    "http_hosts: {h:?} is not name:port (the Host a browser sends)"
+                ));
+            }
+        }
+        if let Some(h) = self.http_addr()? {
+            if h.ip().is_unspecified() && self.http_hosts.is_empty() {
+                return Err(format!(
+                    "http_listen = {:?} listens on every address: http_hosts must name the ones the page is reached by",
+                    self.http_listen
+                ));
+            }
         }
         Ok(())
     }

@@ -8,6 +8,7 @@
 pub mod calib;
 pub mod clock;
 pub mod config;
+pub mod coord;
 pub mod eval;
 pub mod geometry;
 pub mod ingest;

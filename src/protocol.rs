@@ -2,7 +2,9 @@
 //! line, `{"cmd": "...", ...}`, optionally with `"id"` (echoed in the
 //! reply) and `"token"`; a bare line `STOP` is a stop. Parsing is strict
 //! (unknown commands and fields are errors) and pure; the daemon and
-//! `pleura ctl` share it.
+//! `pleura ctl` share it — except for a STOP, which is never refused for
+//! its form: any object whose `cmd` is `stop` (in any case) is one, whatever
+//! else it carries, and so is a bare `stop` line in any case.
 
 use serde::{Deserialize, Serialize};
 
@@ -25,16 +27,23 @@ pub enum Command {
     Move {
         target: String,
         localization_id: String,
+        /// Move on a target resting on a joint placed from one view only.
+        #[serde(default)]
+        confirm_single_view: bool,
     },
     Scan {
         localization_id: String,
         #[serde(default)]
         targets: Option<Vec<String>>,
+        #[serde(default)]
+        confirm_single_view: bool,
     },
     Pause {},
     Resume {},
     Skip {},
     Stop {},
+    /// Freeze the arm now, the retract included.
+    Halt {},
     Retract {},
     ClearFault {},
     Shutdown {},
@@ -51,21 +60,26 @@ impl Command {
             Self::Move {
                 target,
                 localization_id,
+                confirm_single_view,
             } => Request::Move {
                 target,
                 localization_id,
+                confirm_single_view,
             },
             Self::Scan {
                 localization_id,
                 targets,
+                confirm_single_view,
             } => Request::Scan {
                 localization_id,
                 targets,
+                confirm_single_view,
             },
             Self::Pause {} => Request::Pause,
             Self::Resume {} => Request::Resume,
             Self::Skip {} => Request::Skip,
             Self::Stop {} => Request::Stop,
+            Self::Halt {} => Request::Halt,
             Self::Retract {} => Request::Retract,
             Self::ClearFault {} => Request::ClearFault,
             Self::Shutdown {} => Request::Shutdown,
@@ -85,6 +99,7 @@ impl Command {
             Self::Resume {} => "resume",
             Self::Skip {} => "skip",
             Self::Stop {} => "stop",
+            Self::Halt {} => "halt",
             Self::Retract {} => "retract",
             Self::ClearFault {} => "clear_fault",
             Self::Shutdown {} => "shutdown",
@@ -113,12 +128,13 @@ pub struct LineError {
 /// line's id where it was readable, for the reply.
 pub fn parse_line(line: &str) -> Result<Line, (LineError, Option<serde_json::Value>)> {
     let t = line.trim();
-    if t == "STOP" {
-        return Ok(Line {
-            id: None,
-            token: None,
-            command: Command::Stop {},
-        });
+    let stop = |id: Option<serde_json::Value>| Line {
+        id,
+        token: None,
+        command: Command::Stop {},
+    };
+    if t.eq_ignore_ascii_case("stop") {
+        return Ok(stop(None));
     }
     let bad = |message: String, id: Option<serde_json::Value>| {
         (
@@ -134,6 +150,17 @@ pub fn parse_line(line: &str) -> Result<Line, (LineError, Option<serde_json::Val
     let Some(obj) = v.as_object_mut() else {
         return Err(bad("a request is a JSON object".into(), None));
     };
+    let is_stop = obj
+        .get("cmd")
+        .and_then(serde_json::Value::as_str)
+        .is_some_and(|c| c.eq_ignore_ascii_case("stop"));
+    if is_stop {
+        // Never refused for its form: the id is echoed when it can be.
+        let id = obj
+            .remove("id")
+            .filter(|i| i.is_string() || i.is_u64() || i.is_i64());
+        return Ok(stop(id));
+    }
     let id = obj.remove("id");
     if let Some(i) = &id {
         if !(i.is_string() || i.is_u64() || i.is_i64()) {
@@ -176,12 +203,13 @@ mod tests {
             l.command,
             Command::Scan {
                 localization_id: "L1".into(),
-                targets: None
+                targets: None,
+                confirm_single_view: false
             }
         );
         for bad in [
             "",
-            "stop",
+            "stopp",
             "{",
             "[]",
             r#"{"cmd":"fly"}"#,
@@ -199,6 +227,52 @@ mod tests {
         // The id of a bad request is still echoed where it was readable.
         let (_, id) = parse_line(r#"{"cmd":"fly","id":"x"}"#).expect_err("bad");
         assert_eq!(id, Some(serde_json::json!("x")));
+    }
+
+    /// A STOP is never refused for its form (before, an id that was not an
+    /// integer, a token of the wrong type or any extra field made
+    /// `{"cmd":"stop",…}` a bad request: the STOP was lost).
+    #[test]
+    fn a_stop_with_anything_beside_it_is_still_a_stop() {
+        for line in [
+            r#"{"cmd":"stop","id":1.5}"#,
+            r#"{"cmd":"stop","id":{"a":1}}"#,
+            r#"{"cmd":"stop","token":5}"#,
+            r#"{"cmd":"stop","extra":[1,2],"why":"patient coughed"}"#,
+            r#"{"cmd":"STOP"}"#,
+            r#"{"cmd":"Stop","id":"x"}"#,
+            "stop",
+            "Stop\r",
+        ] {
+            let l = parse_line(line).unwrap_or_else(|e| panic!("{line}: {e:?}"));
+            assert_eq!(l.command, Command::Stop {}, "{line}");
+        }
+        assert_eq!(
+            parse_line(r#"{"cmd":"stop","id":"x"}"#).expect("stop").id,
+            Some(serde_json::json!("x"))
+        );
+        assert_eq!(
+            parse_line(r#"{"cmd":"stop","id":1.5}"#).expect("stop").id,
+            None
+        );
+        // Other commands stay strict.
+        assert!(parse_line(r#"{"cmd":"halt","extra":1}"#).is_err());
+        assert_eq!(
+            parse_line(r#"{"cmd":"halt"}"#).expect("halt").command,
+            Command::Halt {}
+        );
+        let l = parse_line(
+            r#"{"cmd":"move","target":"T4","localization_id":"L1","confirm_single_view":true}"#,
+        )
+        .expect("move");
+        assert_eq!(
+            l.command.request(),
+            Some(Request::Move {
+                target: "T4".into(),
+                localization_id: "L1".into(),
+                confirm_single_view: true
+            })
+        );
     }
 
     #[test]

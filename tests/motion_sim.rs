@@ -110,20 +110,27 @@ fn a_whole_approach_stops_at_the_force_limit_and_retracts_to_the_standoff() {
     );
     assert!((z(&mut r) - (SURFACE_Z + 0.05)).abs() < 1e-9);
     // From the start pose (0.3, 0, 0.3), above the clearance height: across
-    // at that height, straight down onto the stand-off, the search, the
-    // retract.
-    assert_eq!(commands(&r), ["moveL", "moveL", "contact", "moveL"]);
+    // at that height, straight down onto the stand-off, the sensor zeroed
+    // there, the search, the retract.
+    assert_eq!(
+        commands(&r),
+        ["moveL", "moveL", "zeroFtSensor", "contact", "moveL"]
+    );
     assert!(ex.fault().is_none());
     assert_eq!(ex.phase(), Phase::Idle);
 }
 
+/// STOP in every phase: the arm is told to stop in the cycle STOP is seen,
+/// and near the skin it then backs out — except in the retract, which is
+/// the safe state itself: it goes on to the stand-off (before, a STOP in
+/// the retract stopped it where it was, the probe near or on the skin).
 #[test]
 fn stop_works_in_every_phase_at_the_cycle_it_is_seen() {
     for (phase, retracts) in [
         (Phase::Transit, false),
         (Phase::ContactSearch, true),
         (Phase::Hold, true),
-        (Phase::Retract, false),
+        (Phase::Retract, true),
     ] {
         let mut r = robot(&FaultPlan::default());
         // STOP the 20th poll into the phase.
@@ -149,21 +156,24 @@ fn stop_works_in_every_phase_at_the_cycle_it_is_seen() {
         );
         // The stopL went out at the simulated time of the poll that saw
         // STOP: poll k comes after k reads of 2 ms, and no read came
-        // between the poll and the stop.
-        let stop_line = r
-            .log
-            .iter()
-            .find(|l| l.contains("stopL"))
-            .expect("stopL sent");
-        let t_stop: f64 = stop_line[2..]
-            .split(' ')
-            .next()
-            .and_then(|t| t.parse().ok())
-            .expect("time");
-        assert!(
-            (t_stop - stop_poll as f64 * 0.002).abs() < 1e-6,
-            "{phase:?}: stop at {t_stop} s for poll {stop_poll}"
-        );
+        // between the poll and the stop. (In the retract: none at all.)
+        let stop_line = r.log.iter().find(|l| l.contains("stopL"));
+        if phase == Phase::Retract {
+            assert!(
+                stop_line.is_none(),
+                "the retract was stopped: {stop_line:?}"
+            );
+        } else {
+            let t_stop: f64 = stop_line.expect("stopL sent")[2..]
+                .split(' ')
+                .next()
+                .and_then(|t| t.parse().ok())
+                .expect("time");
+            assert!(
+                (t_stop - stop_poll as f64 * 0.002).abs() < 1e-6,
+                "{phase:?}: stop at {t_stop} s for poll {stop_poll}"
+            );
+        }
         let s = r.read_state().expect("state");
         assert!(s.tcp_speed_mps == 0.0, "{phase:?}: still moving");
         if retracts {

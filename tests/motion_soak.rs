@@ -156,6 +156,12 @@ impl<R: Robot> Robot for Oracle<R> {
     fn halt(&mut self) -> Result<(), RobotError> {
         self.inner.halt()
     }
+    fn zero_ft_sensor(&mut self) -> Result<(), RobotError> {
+        self.inner.zero_ft_sensor()
+    }
+    fn set_payload(&mut self, payload: &pleura_robot::Payload) -> Result<(), RobotError> {
+        self.inner.set_payload(payload)
+    }
 }
 
 /// A random but valid configuration and target.
@@ -187,6 +193,7 @@ fn scenario(rng: &mut Rng) -> (EnvelopeConfig, ApproachConfig, TargetFix) {
         normal_in_base: n,
         base_from_tool: rot,
         captured_at_s: common::MOTION_NOW_S - rng.uniform(0.0, 35.0),
+        single_view_inputs: Vec::new(),
     };
     (cfg, acfg, fix)
 }
@@ -424,6 +431,7 @@ fn soak_on_the_simulator() {
                         r.max_force_n
                     );
                 }
+                Outcome::Retracted => panic!("case {case}: nobody asked for a recovery"),
                 Outcome::Stopped { .. } | Outcome::Aborted { .. } => {
                     stopped += 1;
                     assert!(input_at.is_some(), "case {case}: stopped by nobody");
@@ -445,13 +453,9 @@ fn soak_on_the_simulator() {
 #[cfg(feature = "ur-rtde")]
 #[test]
 fn soak_through_ur_rtde_and_the_fake_controller() {
-    use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
-    use pleura_robot::ur_rtde::{UrRtdeConfig, UrRtdeRobot};
-    use std::net::{IpAddr, Ipv4Addr};
     let _one = ONE_SOAK
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    let mut rng = Rng::new(&[0x50a6, 2]);
     let injections = [
         Injected::None,
         Injected::Protective(0.8),
@@ -461,6 +465,21 @@ fn soak_through_ur_rtde_and_the_fake_controller() {
         Injected::Stop(StopFault::Hang, false),
     ];
     for (case, inj) in injections.into_iter().enumerate() {
+        // Each case in a child process: ur_rtde's own reconnect thread
+        // can crash the process on the lost link (tests/common/isolate.rs).
+        common::isolate::case(&format!("case {case}"), Duration::from_secs(60), || {
+            ur_case(case, inj);
+        });
+    }
+}
+
+#[cfg(feature = "ur-rtde")]
+fn ur_case(case: usize, inj: Injected) {
+    use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
+    use pleura_robot::ur_rtde::{UrRtdeConfig, UrRtdeRobot};
+    use std::net::{IpAddr, Ipv4Addr};
+    let mut rng = Rng::new(&[0x50a6, 2, case as u64]);
+    {
         // A fixed, reachable target; random chest stiffness and operator.
         let fix = common::motion_target();
         let chest = ContactModel {

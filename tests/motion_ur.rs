@@ -148,6 +148,9 @@ fn a_whole_approach_through_ur_rtde_stops_at_the_force_limit() {
     cell.robot.shutdown();
 }
 
+/// STOP in every phase through ur_rtde: stopped, and near the skin backed
+/// out to the stand-off; in the retract (the safe state) the retract goes
+/// on to the stand-off and no stopL is sent.
 #[test]
 fn stop_through_ur_rtde_works_in_every_phase() {
     let _one = one_robot();
@@ -155,7 +158,7 @@ fn stop_through_ur_rtde_works_in_every_phase() {
         (Phase::Transit, false),
         (Phase::ContactSearch, true),
         (Phase::Hold, true),
-        (Phase::Retract, false),
+        (Phase::Retract, true),
     ]
     .into_iter()
     .enumerate()
@@ -182,6 +185,19 @@ fn stop_through_ur_rtde_works_in_every_phase() {
         );
         let s = cell.fake.snapshot();
         assert!(s.tcp_speed_mps == 0.0, "{phase:?}");
+        if phase == Phase::Retract {
+            // (The contact search's own stop comes before the retract.)
+            let retract = s
+                .commands
+                .iter()
+                .rposition(|c| c.starts_with("moveL") && c.contains("v=0.05"))
+                .expect("the retract's moveL");
+            assert!(
+                !s.commands[retract..].iter().any(|c| c.starts_with("stopL")),
+                "the retract was stopped: {:?}",
+                s.commands
+            );
+        }
         if retracts {
             assert!(
                 (s.tcp_pose[2] - (SURFACE_Z + 0.05)).abs() < 1e-4,
@@ -451,6 +467,12 @@ fn protective_and_emergency_stops_are_told_apart_and_latched() {
 #[test]
 fn a_lost_connection_reconnects_beside_the_loop_and_motion_needs_a_new_activation() {
     let _one = one_robot();
+    // In a child process: ur_rtde's own reconnect thread can crash the
+    // process (tests/common/isolate.rs).
+    common::isolate::case("reconnect", Duration::from_secs(60), lost_link_case);
+}
+
+fn lost_link_case() {
     let mut cell = setup(43, &FaultPlan::default(), |_| {});
     let t = cell.fake.snapshot().time_s;
     cell.fake.set_faults(FaultPlan {
@@ -512,5 +534,63 @@ fn a_lost_connection_reconnects_beside_the_loop_and_motion_needs_a_new_activatio
             cell.fake.snapshot().commands
         );
     }
+    cell.robot.shutdown();
+}
+
+/// The force sensor is zeroed and the payload set through the real
+/// ur_rtde, and the fake plays both: a sensor reading 40 N off (its bias
+/// in the fault plan) reads zero once zeroed, and an approach then holds
+/// at the contact force the tool really feels; zeroed only at the
+/// stand-off, before the search, it still does. (Before, neither call
+/// existed: the bias shifted both the 15 N contact force and the 30 N hard
+/// limit.)
+#[test]
+fn the_ft_sensor_is_zeroed_at_the_standoff_and_the_payload_set() {
+    let _one = one_robot();
+    let biased = FaultPlan {
+        ft_bias_n: [0.0, 0.0, 40.0],
+        ..FaultPlan::default()
+    };
+    let mut cell = setup(58, &biased, |_| {});
+    let reading = |c: &mut Cell| c.robot.read_state().expect("read").force_n();
+    assert!((reading(&mut cell) - 40.0).abs() < 1e-6, "the bias reads");
+    let p = pleura_robot::Payload::default();
+    cell.robot.set_payload(&p).expect("setPayload");
+    cell.robot.zero_ft_sensor().expect("zeroFtSensor");
+    // (The next RTDE sample carries it.)
+    let mut f = reading(&mut cell);
+    for _ in 0..20 {
+        if f < 1e-6 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+        f = reading(&mut cell);
+    }
+    assert!(f < 1e-6, "zeroed: {f} N");
+    let s = cell.fake.snapshot();
+    assert_eq!(s.payload, Some((p.mass_kg, p.cog_m)), "{:?}", s.commands);
+    // The approach: zeroed again at the stand-off, the search stops at the
+    // contact force the tool feels.
+    let (run, _) = approach(&mut cell.robot, &cell.fake, &mut |_, _| OperatorInput::None);
+    let Outcome::Completed(rep) = &run.outcome else {
+        panic!("{:?}: {:?}", run.outcome, cell.fake.snapshot().commands);
+    };
+    let s = cell.fake.snapshot();
+    assert!(
+        s.peak_force_n < 18.0 && s.peak_force_n > 14.0,
+        "{} N felt",
+        s.peak_force_n
+    );
+    assert!(rep.contact_force_n >= 15.0, "{rep:?}");
+    let zeroes = s
+        .commands
+        .iter()
+        .filter(|c| c.contains("zeroFtSensor"))
+        .count();
+    assert_eq!(
+        zeroes, 2,
+        "at activation (here by hand) and at the stand-off: {:?}",
+        s.commands
+    );
     cell.robot.shutdown();
 }

@@ -106,3 +106,68 @@ fn ratios_that_push_targets_off_the_body_are_refused_by_the_patients_surface() {
         assert!(kinds.contains(&k), "no {k} refusal in the sweep: {kinds:?}");
     }
 }
+
+/// A capture with no patient in it (each view's depth a flat plane 0.6 m
+/// from its camera; the keypoints file unchanged) places no target anyone
+/// could move on: nothing segmented a patient, and the joints lie deeper
+/// under that "surface" than a shoulder lies under the skin. Before, T1,
+/// T1L, T2 and T2L were usable, T1L 0.21 m above the triangulated left
+/// shoulder on a surface that is no body, with a capture-level warning
+/// only.
+#[test]
+fn targets_nobody_could_check_are_refused() {
+    let cap = pleura_camera::read_capture(&common::sim_fixture("torso-01")).expect("capture");
+    let mut scene = pleura::ingest::scene_from_capture(&cap);
+    for v in &mut scene.views {
+        let z = (0.6 / v.depth_scale_m).round() as u16;
+        v.depth_raw.iter_mut().for_each(|d| *d = z);
+    }
+    let loc = localize(&scene, &LocalizeOptions::new(Mode::Default)).expect("localizes");
+    assert!(
+        loc.warnings.iter().any(|w| w.contains("not segmented")),
+        "{:?}",
+        loc.warnings
+    );
+    for (name, t) in &loc.targets {
+        assert!(!t.usable, "{name} is usable on a flat plane: {t:?}");
+    }
+    // Those that were usable before are refused for these reasons now.
+    for name in ["T1", "T1L", "T2", "T2L"] {
+        let kinds: Vec<&str> = loc.targets[name]
+            .refusals
+            .iter()
+            .map(TargetRefusal::kind)
+            .collect();
+        assert!(
+            kinds.contains(&"patient_not_segmented") || kinds.contains(&"unusable_keypoint"),
+            "{name}: {kinds:?}"
+        );
+    }
+    // Nearer the cameras (0.5 m) the plane lies farther above the
+    // triangulated shoulders than a shoulder lies under the skin: the
+    // joints are out by the anatomical bound too.
+    let mut near = pleura::ingest::scene_from_capture(&cap);
+    for v in &mut near.views {
+        let z = (0.5 / v.depth_scale_m).round() as u16;
+        v.depth_raw.iter_mut().for_each(|d| *d = z);
+    }
+    let loc = localize(&near, &LocalizeOptions::new(Mode::Default)).expect("localizes");
+    // (The planes face the tilted cameras: the left shoulder lies deepest.)
+    let k = &loc.keypoints["left_shoulder"];
+    assert!(!k.ok, "{k:?}");
+    assert!(
+        k.problems
+            .iter()
+            .any(|p| p.contains("deeper than a shoulder lies")),
+        "{:?}",
+        k.problems
+    );
+    assert!(loc.targets.values().all(|t| !t.usable));
+    // The same capture with its patient: the front targets are usable, no
+    // joint out by the bound.
+    let real = pleura::ingest::scene_from_capture(&cap);
+    let loc = localize(&real, &LocalizeOptions::new(Mode::Default)).expect("localizes");
+    for t in ["T1", "T2", "T4"] {
+        assert!(loc.targets[t].usable, "{t}: {:?}", loc.targets[t].refusals);
+    }
+}

@@ -32,7 +32,15 @@ fn the_core_library_names_no_runtime_or_binary_crate() {
     let mut offenders = Vec::new();
     for p in core {
         let text = std::fs::read_to_string(p).expect("read");
-        for word in ["tokio", "clap::", "anyhow", "tracing_subscriber", "axum"] {
+        for word in [
+            "tokio",
+            "clap::",
+            "anyhow",
+            "tracing_subscriber",
+            "axum",
+            "hyper",
+            "rusqlite",
+        ] {
             if text.contains(word) {
                 offenders.push(format!("{} uses {word}", p.display()));
             }

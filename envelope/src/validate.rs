@@ -71,6 +71,10 @@ pub enum EnvelopeError {
     TooLongContact { travel_m: f64, limit_m: f64 },
     #[error("contact force limit {force_n} N not in (0, {limit_n}] N")]
     ContactForce { force_n: f64, limit_n: f64 },
+    #[error(
+        "a retract must move the probe out along +normal; this one runs {angle_deg:.2}° off it"
+    )]
+    RetractNotOutward { angle_deg: f64 },
 }
 
 /// A requested straight-line move, from where the arm is now.
@@ -374,6 +378,19 @@ impl Envelope {
         if near_skin || m.normal_in_base.is_some() {
             let n = Self::unit_normal(&m.normal_in_base.ok_or(EnvelopeError::ZeroNormal)?)?;
             self.check_cone(&m.target, &n)?;
+        }
+        if m.kind == MoveKind::Retract {
+            // Only away from the patient: out along the normal.
+            let n = Self::unit_normal(&m.normal_in_base.ok_or(EnvelopeError::ZeroNormal)?)?;
+            let d = m.target.position_in_base - m.from.position_in_base;
+            let out = d
+                .try_normalize(1e-9)
+                .map_or(std::f64::consts::PI, |u| u.dot(&n).clamp(-1.0, 1.0).acos());
+            if out > CONTACT_AXIS_TOLERANCE_RAD {
+                return Err(EnvelopeError::RetractNotOutward {
+                    angle_deg: out.to_degrees(),
+                });
+            }
         }
         if near_skin {
             let t = turn(&m.from.base_from_tool, &m.target.base_from_tool);

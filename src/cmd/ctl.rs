@@ -38,7 +38,7 @@ pub struct Args {
     pub cmd: String,
     /// Its arguments as `key=value` (`posture=front`, `target=T1`,
     /// `localization_id=last`: the one the daemon holds,
-    /// `targets=T1,T2`).
+    /// `targets=T1,T2`, `confirm_single_view=true`).
     pub params: Vec<String>,
 }
 
@@ -123,6 +123,15 @@ pub fn run(args: &Args) -> Result<u8, Failure> {
         };
         let value = match k {
             "targets" => json!(v.split(',').map(str::trim).collect::<Vec<_>>()),
+            "confirm_single_view" => match v {
+                "true" => json!(true),
+                "false" => json!(false),
+                _ => {
+                    return Err(Failure::config(anyhow::anyhow!(
+                        "confirm_single_view={v:?}: true or false"
+                    )))
+                }
+            },
             "localization_id" if v == "last" => {
                 let mut q = json!({"cmd": "status", "id": 0});
                 if let Some(t) = &args.token {

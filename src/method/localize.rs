@@ -328,13 +328,17 @@ pub fn prepare_timed(
     }
     // 3. Depth-correct the keypoints (planar NN): the triangulated ones,
     // then the single-view ones at their mirror's measured depth.
-    for kp in keypoints.values_mut().filter(|k| k.single_view.is_none()) {
-        update_keypoint(kp, &surface, opts);
+    for (name, kp) in keypoints
+        .iter_mut()
+        .filter(|(_, k)| k.single_view.is_none())
+    {
+        update_keypoint(name, kp, &surface, opts);
     }
     if single_view {
         place_single_views(&mut keypoints, scene, &poses, &opts.gates, Some(&patient));
         for kp in keypoints.values_mut().filter(|k| k.single_view.is_some()) {
-            update_keypoint(kp, &surface, opts);
+            // (Placed at an anatomical depth by construction.)
+            update_keypoint("", kp, &surface, opts);
         }
     }
     if let Some((p, bytes)) = surface.patch_stats() {
@@ -703,7 +707,7 @@ fn ray_on_patient(
     }
 }
 
-fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOptions) {
+fn update_keypoint(name: &str, kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOptions) {
     let Some(p) = point(kp.triangulated_in_base) else {
         return;
     };
@@ -730,6 +734,31 @@ fn update_keypoint(kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOp
             if dz > 0.0 { "below" } else { "above" },
             g.max_depth_correction_m * 1e3
         ));
+    } else {
+        // The skin over a joint lies above it by an anatomical depth: the
+        // surface there must be the body's around that joint.
+        let deepest = if name.ends_with("shoulder") {
+            Some(("a shoulder", g.max_joint_depth_m[0]))
+        } else if name.ends_with("hip") {
+            Some(("a hip", g.max_joint_depth_m[1]))
+        } else {
+            None
+        };
+        if let Some((what, limit)) = deepest {
+            if dz > limit {
+                problems.push(format!(
+                    "the surface lies {:.0} mm above the triangulated joint, deeper than {what} lies under the skin (at most {:.0} mm): the surface there is not the body around it",
+                    dz * 1e3,
+                    limit * 1e3
+                ));
+            } else if -dz > g.max_joint_height_m {
+                problems.push(format!(
+                    "the triangulated joint lies {:.0} mm above the surface (at most {:.0} mm): a joint lies inside the body, not over it",
+                    -dz * 1e3,
+                    g.max_joint_height_m * 1e3
+                ));
+            }
+        }
     }
     if opts.mode == Mode::Default && !problems.is_empty() {
         kp.ok = false;
@@ -1098,6 +1127,26 @@ fn place_on_surface(
             .patient
             .judge(&t.on_patient, opts.gates.min_silhouette_margin_m),
     );
+    // Movable only where the patient was segmented in the views that
+    // placed it: those whose depth sees the surface here, else those whose
+    // image holds it. Unsegmented, nothing checked it is the patient.
+    let placing: Vec<String> = if t.seen_by.is_empty() {
+        t.pixels
+            .iter()
+            .filter(|(name, px)| {
+                scene.views.iter().any(|v| {
+                    &v.name == *name && v.color_camera.contains(&Point2::new(px[0], px[1]))
+                })
+            })
+            .map(|(n, _)| n.clone())
+            .collect()
+    } else {
+        t.seen_by.clone()
+    };
+    let unsegmented = prepared.patient.unsegmented(&placing);
+    if !unsegmented.is_empty() {
+        problems.push(TargetRefusal::PatientNotSegmented { views: unsegmented });
+    }
     // Probe pose: tool Z = −normal.
     let tool_z = -hit.query_normal;
     let rot = if paper {

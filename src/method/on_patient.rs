@@ -114,6 +114,16 @@ impl PatientViews {
         out
     }
 
+    /// Of `views`, those whose patient was not segmented.
+    #[must_use]
+    pub fn unsegmented(&self, views: &[String]) -> Vec<String> {
+        self.views
+            .iter()
+            .filter(|(n, s, _)| s.is_err() && views.contains(n))
+            .map(|(n, _, _)| n.clone())
+            .collect()
+    }
+
     /// Why a view has no segmentation, for the report.
     #[must_use]
     pub fn failures(&self) -> Vec<String> {
@@ -122,7 +132,7 @@ impl PatientViews {
             .filter_map(|(n, s, _)| {
                 s.as_ref()
                     .err()
-                    .map(|e| format!("{n}: the patient is not segmented ({e}): targets there are not checked against the patient's surface"))
+                    .map(|e| format!("{n}: the patient is not segmented ({e}): targets this view places are refused"))
             })
             .collect()
     }

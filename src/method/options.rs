@@ -63,6 +63,18 @@ pub struct Gates {
     /// up to 0.17 m under the skin; the faulty hip of the real capture lay
     /// 0.5 m below the surface).
     pub max_depth_correction_m: f64,
+    /// How deep under the skin a triangulated joint may lie, metres,
+    /// `[shoulder, hip]` (default `[0.15, 0.25]`: on the synthetic
+    /// population shoulders lie 0.03–0.10 m and hips 0.07–0.18 m under the
+    /// skin, the real capture's shoulders 0.013–0.025 m): deeper, the
+    /// surface over it is not the body around that joint (a plane with no
+    /// patient on it put the left shoulder 0.21 m under), and the joint is
+    /// unusable.
+    pub max_joint_depth_m: [f64; 2],
+    /// How far above the skin a triangulated joint may appear, metres
+    /// (default 0.03, the triangulation's and the depth's noise together):
+    /// a joint lies inside the body, never above it.
+    pub max_joint_height_m: f64,
     /// Largest drop of a target's surface point below the lower of its two
     /// model inputs' skin heights, metres (default 0.10: on the synthetic
     /// population every scan target lies above that; a target beyond the
@@ -112,6 +124,8 @@ impl Default for Gates {
             max_reprojection_px: 8.0,
             max_nn_xy_m: 0.01,
             max_depth_correction_m: 0.25,
+            max_joint_depth_m: [0.15, 0.25],
+            max_joint_height_m: 0.03,
             max_target_drop_m: 0.10,
             min_view_depth_fraction: 0.2,
             depth_range_m: [0.16, 10.0],
@@ -207,7 +221,7 @@ impl LocalizeOptions {
     pub fn validate(&self) -> Result<(), String> {
         let g = &self.gates;
         let s = &self.surface;
-        let checks: [(bool, &str); 19] = [
+        let checks: [(bool, &str); 21] = [
             (
                 (0.0..=100.0).contains(&g.single_view_min_edge_px),
                 "gates.single_view_min_edge_px must be in [0, 100]",
@@ -257,6 +271,14 @@ impl LocalizeOptions {
             (
                 g.max_depth_correction_m > 0.0 && g.max_depth_correction_m <= 0.5,
                 "gates.max_depth_correction_m must be in (0, 0.5]",
+            ),
+            (
+                g.max_joint_depth_m.iter().all(|d| *d > 0.0 && *d <= 0.5),
+                "gates.max_joint_depth_m must be two depths in (0, 0.5] m",
+            ),
+            (
+                g.max_joint_height_m >= 0.0 && g.max_joint_height_m <= 0.2,
+                "gates.max_joint_height_m must be in [0, 0.2] m",
             ),
             (
                 g.max_target_drop_m > 0.0 && g.max_target_drop_m <= 1.0,

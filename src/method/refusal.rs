@@ -48,6 +48,8 @@ pub enum TargetRefusal {
     AtSilhouetteEdge { margin_m: f64, limit_m: f64 },
     #[error("outside every camera image: nobody can check it")]
     NotVisible,
+    #[error("the patient was not segmented in {}, which place this target: nothing checked that the surface here is the patient", views.join(", "))]
+    PatientNotSegmented { views: Vec<String> },
     #[error("no probe orientation can be built on this normal")]
     NoOrientation,
 }
@@ -73,6 +75,7 @@ impl TargetRefusal {
             Self::Unobserved { .. } => "unobserved",
             Self::AtSilhouetteEdge { .. } => "at_silhouette_edge",
             Self::NotVisible => "not_visible",
+            Self::PatientNotSegmented { .. } => "patient_not_segmented",
             Self::NoOrientation => "no_orientation",
         }
     }

@@ -19,6 +19,11 @@ pub enum OperatorInput {
     /// End the approach in a controlled way: stop what moves towards the
     /// patient and retract; a retract already running is let finish.
     Abort,
+    /// Freeze everything now, the retract included (for when the retract
+    /// itself is the danger): the driver's halt — a protective stop on the
+    /// controller — in every phase. Latched as a fault: the arm moves
+    /// again only after `clear_fault` re-arms it.
+    Halt,
 }
 
 /// What the loop owner observed this step.
@@ -47,6 +52,9 @@ pub enum Command {
     Stop,
     /// The escalation when a stop failed or did not stop the arm.
     Halt,
+    /// Zero the force/torque sensor (at the stand-off, before a contact
+    /// search).
+    ZeroFt,
 }
 
 impl Command {
@@ -57,6 +65,7 @@ impl Command {
             Self::Contact(_) => CommandKind::Contact,
             Self::Stop => CommandKind::Stop,
             Self::Halt => CommandKind::Halt,
+            Self::ZeroFt => CommandKind::ZeroFt,
         }
     }
 }
@@ -68,6 +77,7 @@ pub enum CommandKind {
     Contact,
     Stop,
     Halt,
+    ZeroFt,
 }
 
 /// Phases of an approach, as the operator sees them.
@@ -118,6 +128,41 @@ pub enum MotionFault {
     DoesNotStop { speed_mps: f64 },
     #[error("the retract was refused by the envelope: {0}")]
     RetractRefused(EnvelopeError),
+    #[error("halted by the operator during {phase:?}: the arm is frozen where it is; clear_fault re-arms it")]
+    OperatorHalt { phase: Phase },
+    #[error(
+        "{phase:?}: the tool is {deviation_m:.4} m off its commanded path (at most {limit_m:.4} m)"
+    )]
+    PathDeviation {
+        phase: Phase,
+        deviation_m: f64,
+        limit_m: f64,
+    },
+}
+
+impl MotionFault {
+    /// The controller itself holds the arm (a safety stop, a halt, a link
+    /// or a stream that is gone): the host cannot move it, so a probe left
+    /// below its stand-off is the controller's to hold until an operator
+    /// acts. Every other fault leaves the host able to back the probe out.
+    #[must_use]
+    pub fn controller_holds_the_arm(&self) -> bool {
+        match self {
+            Self::Safety { .. }
+            | Self::ProgramStopped { .. }
+            | Self::StopFailed { .. }
+            | Self::StopIneffective { .. }
+            | Self::HaltFailed { .. }
+            | Self::DoesNotStop { .. }
+            | Self::OperatorHalt { .. } => true,
+            Self::Robot { error, .. } => error.requires_safe_stop(),
+            Self::Force { .. }
+            | Self::Overrun { .. }
+            | Self::Unexpected { .. }
+            | Self::RetractRefused(_)
+            | Self::PathDeviation { .. } => false,
+        }
+    }
 }
 
 /// What a finished approach did.
@@ -151,7 +196,25 @@ pub enum Outcome {
         travel_m: f64,
         retracted: bool,
     },
+    /// The operator's retract after a stop or a fault: the probe backed
+    /// out along the normal to its stand-off (a latched fault stays).
+    Retracted,
     Faulted(MotionFault),
+}
+
+impl Outcome {
+    /// The outcome's name as the protocol writes it.
+    #[must_use]
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Completed(_) => "completed",
+            Self::Stopped { .. } => "stopped",
+            Self::Aborted { .. } => "aborted",
+            Self::NoContact { .. } => "no_contact",
+            Self::Retracted => "retracted",
+            Self::Faulted(_) => "faulted",
+        }
+    }
 }
 
 /// What the operator is told.
@@ -201,4 +264,6 @@ pub enum MotionError {
     Busy,
     #[error("the arm is not ready to move: {0}")]
     NotReady(String),
+    #[error("nothing to retract: {0}")]
+    NothingToRetract(String),
 }

@@ -6,6 +6,7 @@
 //! phase; a stop that fails or does not stop the arm is retried, then
 //! escalated to a halt; every fault is latched until an operator clears it.
 
+use nalgebra::Point3;
 use pleura_robot::{MotionStatus, RobotError, RobotState};
 
 use super::envelope::{Envelope, ToolPose};
@@ -74,6 +75,12 @@ struct Run {
     /// safety mode still normal (the two arrive on different RTDE streams:
     /// the cause may show a cycle later).
     program_stopped_since: Option<f64>,
+    /// The straight path the arm was last commanded along (start, end):
+    /// the tool must stay within `path_tolerance_m` of it while it moves.
+    path: Option<(Point3<f64>, Point3<f64>)>,
+    /// The force went over the hard limit while the remedy (a retract, a
+    /// halt) was already running: said once.
+    force_told: bool,
 }
 
 /// The motion task's state across commands.
@@ -84,7 +91,17 @@ pub struct Executor {
     /// Deceleration the driver stops at (to bound how long a stop takes).
     stop_decel_mps2: f64,
     fault: Option<MotionFault>,
+    /// The first fault latched during the run now going (a fault latched
+    /// before it — the recovery retract runs faulted — is not how it ends).
+    run_fault: Option<MotionFault>,
     run: Option<Run>,
+    /// The last approach's plan, kept after it ended: the operator's
+    /// retract after a stop or a fault backs out to its stand-off, and the
+    /// idle force watch knows whether the probe may be on the patient.
+    last_plan: Option<ApproachPlan>,
+    /// The idle force watch acted on this excursion over the limit (reset
+    /// once the force is back under it).
+    idle_force_acted: bool,
 }
 
 fn tool_pose(s: &RobotState) -> ToolPose {
@@ -119,8 +136,26 @@ impl Executor {
             cfg,
             stop_decel_mps2,
             fault: None,
+            run_fault: None,
             run: None,
+            last_plan: None,
+            idle_force_acted: false,
         })
+    }
+
+    /// The last approach's plan (kept after it ended).
+    #[must_use]
+    pub fn last_plan(&self) -> Option<&ApproachPlan> {
+        self.last_plan.as_ref()
+    }
+
+    /// How far the tool at `s` is below the last approach's stand-off (m;
+    /// `None` without one, ≤ 0 at or above it).
+    #[must_use]
+    pub fn below_standoff_m(&self, s: &RobotState) -> Option<f64> {
+        self.last_plan
+            .as_ref()
+            .map(|p| p.below_standoff_m(&tool_pose(s).position_in_base))
     }
 
     #[must_use]
@@ -170,11 +205,42 @@ impl Executor {
         s: &RobotState,
         now_s: f64,
     ) -> Result<Step, MotionError> {
+        let plan = self.plan(fix, s, now_s)?;
+        self.start(plan, s)
+    }
+
+    /// Plan the approach to `fix` from the arm's state `s` without moving
+    /// (the loop owner records the plan before [`Executor::start`]).
+    /// Refused when faulted, busy, the arm is not operational, or the plan
+    /// is refused.
+    pub fn plan(
+        &self,
+        fix: &TargetFix,
+        s: &RobotState,
+        now_s: f64,
+    ) -> Result<ApproachPlan, MotionError> {
+        self.ready(s)?;
+        Ok(plan_approach(
+            fix,
+            &tool_pose(s),
+            &self.envelope,
+            &self.cfg,
+            now_s,
+        )?)
+    }
+
+    /// Whether an approach may begin from the arm's state `s`.
+    fn ready(&self, s: &RobotState) -> Result<(), MotionError> {
         if let Some(f) = &self.fault {
             return Err(MotionError::Faulted(f.clone()));
         }
         if self.run.is_some() {
             return Err(MotionError::Busy);
+        }
+        if let Some(field) = s.non_finite() {
+            return Err(MotionError::NotReady(format!(
+                "the controller reports a non-finite {field}"
+            )));
         }
         if !s.safety.allows_motion() || !s.robot_mode.allows_motion() || !s.program_running {
             return Err(MotionError::NotReady(format!(
@@ -185,12 +251,21 @@ impl Executor {
         if s.motion == MotionStatus::Moving {
             return Err(MotionError::NotReady("the arm is still moving".into()));
         }
-        let plan = plan_approach(fix, &tool_pose(s), &self.envelope, &self.cfg, now_s)?;
+        Ok(())
+    }
+
+    /// Begin a planned approach from the arm's state `s` (the arm must
+    /// still be where it was planned from: the driver refuses a start that
+    /// drifted). Refused as [`Executor::plan`] is.
+    pub fn start(&mut self, plan: ApproachPlan, s: &RobotState) -> Result<Step, MotionError> {
+        self.ready(s)?;
         let t = s.timestamp_s;
         let Some(&m) = plan.transit.first() else {
             return Err(MotionError::NotReady("a transit with no leg".into()));
         };
         let deadline_s = t + self.leg_budget(&m);
+        self.last_plan = Some(plan.clone());
+        self.run_fault = None;
         self.run = Some(Run {
             plan,
             stage: Stage::Transit { deadline_s, leg: 0 },
@@ -201,11 +276,88 @@ impl Executor {
             last_s: t,
             blind: 0,
             program_stopped_since: None,
+            path: Some(segment(&m)),
+            force_told: false,
         });
         Ok(Step {
             commands: vec![Command::Linear(m)],
             events: vec![Event::Phase {
                 phase: Phase::Transit,
+                at_s: t,
+            }],
+        })
+    }
+
+    /// The operator's retract after a stop or a fault: back out along the
+    /// normal of the last approach to its stand-off, from wherever the arm
+    /// rests. Allowed with a fault latched (the fault stays); refused while
+    /// an approach runs, without a last approach, when the arm cannot move,
+    /// or when the probe is at or above its stand-off already.
+    pub fn begin_retract(&mut self, s: &RobotState) -> Result<Step, MotionError> {
+        if self.run.is_some() {
+            return Err(MotionError::Busy);
+        }
+        if let Some(field) = s.non_finite() {
+            return Err(MotionError::NotReady(format!(
+                "the controller reports a non-finite {field}"
+            )));
+        }
+        let Some(plan) = self.last_plan.clone() else {
+            return Err(MotionError::NothingToRetract(
+                "no approach has run since the daemon started".into(),
+            ));
+        };
+        if !s.safety.allows_motion() || !s.robot_mode.allows_motion() || !s.program_running {
+            return Err(MotionError::NotReady(format!(
+                "safety {:?}, robot mode {:?}, program running {}",
+                s.safety, s.robot_mode, s.program_running
+            )));
+        }
+        if s.motion == MotionStatus::Moving {
+            return Err(MotionError::NotReady("the arm is still moving".into()));
+        }
+        let m = match plan.retract_from(&self.envelope, tool_pose(s)) {
+            Ok(Some(m)) => m,
+            Ok(None) => {
+                return Err(MotionError::NothingToRetract(format!(
+                    "the probe is at or above {}'s stand-off",
+                    plan.target
+                )))
+            }
+            Err(e) => {
+                return Err(MotionError::NotReady(format!(
+                    "the envelope refuses it: {e}"
+                )))
+            }
+        };
+        let t = s.timestamp_s;
+        let deadline_s = t + move_budget(
+            m.length_m(),
+            m.speed_mps(),
+            m.accel_mps2(),
+            self.cfg.phase_margin_s,
+        );
+        self.run_fault = None;
+        self.run = Some(Run {
+            plan,
+            stage: Stage::Retract {
+                deadline_s,
+                then: Outcome::Retracted,
+            },
+            phase: Phase::Retract,
+            phase_since_s: t,
+            phases: Vec::new(),
+            contact: None,
+            last_s: t,
+            blind: 0,
+            program_stopped_since: None,
+            path: Some(segment(&m)),
+            force_told: false,
+        });
+        Ok(Step {
+            commands: vec![Command::Linear(m)],
+            events: vec![Event::Phase {
+                phase: Phase::Retract,
                 at_s: t,
             }],
         })
@@ -225,10 +377,7 @@ impl Executor {
     pub fn step(&mut self, obs: &Observation, input: OperatorInput) -> Step {
         let mut out = Step::default();
         let Some(mut run) = self.run.take() else {
-            // Idle: a STOP is still passed on (harmless on a resting arm).
-            if input == OperatorInput::Stop {
-                out.commands.push(Command::Stop);
-            }
+            self.idle(obs, input, &mut out);
             return out;
         };
         let keep = self.advance(&mut run, obs, input, &mut out);
@@ -238,12 +387,77 @@ impl Executor {
         out
     }
 
+    /// No approach runs: a STOP is still passed on (harmless on a resting
+    /// arm), a halt halts; and the force is watched — the probe may rest on
+    /// the patient after a fault, and a patient may move into it.
+    fn idle(&mut self, obs: &Observation, input: OperatorInput, out: &mut Step) {
+        match input {
+            OperatorInput::Stop => out.commands.push(Command::Stop),
+            OperatorInput::Halt => {
+                out.commands.push(Command::Halt);
+                self.latch(MotionFault::OperatorHalt { phase: Phase::Idle }, out);
+                self.run_fault = None;
+            }
+            OperatorInput::Abort | OperatorInput::None => {}
+        }
+        let Observation::State(s) = obs else {
+            return;
+        };
+        if let Some(field) = s.non_finite() {
+            if self.fault.is_none() {
+                let f = MotionFault::Robot {
+                    phase: Phase::Idle,
+                    error: RobotError::NonFinite { field },
+                };
+                self.latch(f, out);
+                self.run_fault = None;
+                out.commands.push(Command::Stop);
+            }
+            return;
+        }
+        let limit = self.envelope.config().max_contact_force_n;
+        let force = s.force_n();
+        if force <= limit {
+            self.idle_force_acted = false;
+            return;
+        }
+        if self.idle_force_acted {
+            return;
+        }
+        self.idle_force_acted = true;
+        let f = MotionFault::Force {
+            phase: Phase::Idle,
+            force_n: force,
+            limit_n: limit,
+        };
+        self.latch(f.clone(), out);
+        // Back the probe out if it is below its stand-off (a fault latched
+        // before stays latched); else hold the arm still.
+        match self.begin_retract(s) {
+            Ok(step) => {
+                self.run_fault = Some(f);
+                out.commands.extend(step.commands);
+                out.events.extend(step.events);
+            }
+            Err(e) => {
+                self.run_fault = None;
+                out.events.push(Event::Warning(format!(
+                    "force {force:.1} N over the {limit:.1} N limit at rest; not retracting: {e}"
+                )));
+                out.commands.push(Command::Stop);
+            }
+        }
+    }
+
     fn latch(&mut self, f: MotionFault, out: &mut Step) {
         tracing::error!("motion fault: {f}");
         out.events.push(Event::Fault(f.clone()));
         if self.fault.is_none() {
-            self.fault = Some(f);
+            self.fault = Some(f.clone());
         }
+        // Taken out of `self.run` while it is advanced: the run's own first
+        // fault is kept here.
+        self.run_fault.get_or_insert(f);
     }
 
     fn set_phase(run: &mut Run, p: Phase, out: &mut Step) {
@@ -281,7 +495,7 @@ impl Executor {
     fn finish(&mut self, run: &mut Run, o: Outcome, out: &mut Step) -> bool {
         // A fault latched during this run is how it ended, whatever came
         // after (an operator STOP during the retract from a force fault).
-        let o = match (&o, &self.fault) {
+        let o = match (&o, &self.run_fault) {
             (Outcome::Faulted(_), _) | (_, None) => o,
             (_, Some(f)) => {
                 out.events
@@ -296,9 +510,13 @@ impl Executor {
         };
         Self::set_phase(run, p, out);
         out.events.push(Event::Finished(o));
+        self.run_fault = None;
         false
     }
 
+    /// The probe may be on the skin (or about to be): a stop there is
+    /// followed by a retract. (A retract running is the safe state itself:
+    /// STOP lets it go on; a fault in it stops it where it is.)
     fn near_skin(stage: &Stage) -> bool {
         matches!(stage, Stage::ContactSearch { .. } | Stage::Hold { .. })
     }
@@ -316,23 +534,56 @@ impl Executor {
         if let Observation::CommandFailed { command, error } = obs {
             return self.command_failed(run, *command, error, out);
         }
-        // STOP (and abort) act before anything else, with or without a read.
+        // STOP, halt and abort act before anything else, with or without a
+        // read.
         match input {
+            OperatorInput::Halt => {
+                if !matches!(run.stage, Stage::Halting { .. }) {
+                    let f = MotionFault::OperatorHalt { phase };
+                    self.latch(f.clone(), out);
+                    Self::begin_halt(run, Outcome::Faulted(f), out);
+                }
+                if matches!(obs, Observation::NoRead) {
+                    return true;
+                }
+            }
             OperatorInput::Stop => {
-                if !matches!(run.stage, Stage::Stopping { .. } | Stage::Halting { .. }) {
-                    // Near the skin the probe then backs out; in transit or
-                    // in a retract it just stops.
-                    let retract = Self::near_skin(&run.stage);
-                    let stopped = Outcome::Stopped {
-                        phase,
-                        retracted: retract,
-                    };
-                    let then = if retract {
-                        After::Retract(stopped)
-                    } else {
-                        After::Finish(stopped)
-                    };
-                    Self::begin_stop(run, then, out);
+                match &run.stage {
+                    Stage::Stopping { .. } | Stage::Halting { .. } => {}
+                    Stage::Retract { deadline_s, then } => {
+                        // The retract is the safe state: a STOP does not
+                        // leave the probe on the skin. It goes on (a halt
+                        // freezes it); the outcome says STOP ended the run.
+                        let then = match then {
+                            Outcome::Faulted(_) | Outcome::Retracted => then.clone(),
+                            _ => Outcome::Stopped {
+                                phase: Phase::Retract,
+                                retracted: true,
+                            },
+                        };
+                        run.stage = Stage::Retract {
+                            deadline_s: *deadline_s,
+                            then,
+                        };
+                        out.events.push(Event::Warning(
+                            "STOP during the retract: the probe goes on backing out to its stand-off (halt freezes it)".into(),
+                        ));
+                    }
+                    Stage::Transit { .. } => {
+                        let stopped = Outcome::Stopped {
+                            phase,
+                            retracted: false,
+                        };
+                        Self::begin_stop(run, After::Finish(stopped), out);
+                    }
+                    Stage::ContactSearch { .. } | Stage::Hold { .. } => {
+                        // Near the skin the probe then backs out.
+                        let stopped = Outcome::Stopped {
+                            phase,
+                            retracted: true,
+                        };
+                        Self::begin_stop(run, After::Retract(stopped), out);
+                    }
                 }
                 if matches!(obs, Observation::NoRead) {
                     return true;
@@ -360,6 +611,11 @@ impl Executor {
         }
         let s = match obs {
             Observation::State(s) => {
+                if let Some(field) = s.non_finite() {
+                    // A NaN says nothing about where the arm is or how fast
+                    // it goes: the arm cannot be seen.
+                    return self.read_failed(run, &RobotError::NonFinite { field }, out);
+                }
                 run.blind = 0;
                 run.last_s = s.timestamp_s;
                 s
@@ -382,13 +638,18 @@ impl Executor {
     ) -> bool {
         let phase = run.phase;
         match command {
-            CommandKind::Linear | CommandKind::Contact => {
+            CommandKind::Linear | CommandKind::Contact | CommandKind::ZeroFt => {
                 let f = MotionFault::Robot {
                     phase,
                     error: error.clone(),
                 };
                 self.latch(f.clone(), out);
-                Self::begin_stop(run, After::Finish(Outcome::Faulted(f)), out);
+                let then = if Self::near_skin(&run.stage) {
+                    After::Retract(Outcome::Faulted(f))
+                } else {
+                    After::Finish(Outcome::Faulted(f))
+                };
+                Self::begin_stop(run, then, out);
                 true
             }
             CommandKind::Stop => {
@@ -433,8 +694,18 @@ impl Executor {
         };
         if run.blind == 1 {
             self.latch(f.clone(), out);
-            if !matches!(run.stage, Stage::Halting { .. }) {
-                Self::begin_stop(run, After::Finish(Outcome::Faulted(f)), out);
+            match &run.stage {
+                Stage::Halting { .. } | Stage::Stopping { .. } => {}
+                stage => {
+                    // Near the skin the probe backs out once the arm is
+                    // seen again (the retract is planned from that read).
+                    let then = if Self::near_skin(stage) {
+                        After::Retract(Outcome::Faulted(f))
+                    } else {
+                        After::Finish(Outcome::Faulted(f))
+                    };
+                    Self::begin_stop(run, then, out);
+                }
             }
             return true;
         }
@@ -476,20 +747,55 @@ impl Executor {
         run.program_stopped_since = None;
         let limit = self.envelope.config().max_contact_force_n;
         let force = s.force_n();
-        let over = force > limit || force.is_nan();
-        if over && self.fault.is_none() {
-            let f = MotionFault::Force {
-                phase,
-                force_n: force,
-                limit_n: limit,
-            };
-            self.latch(f.clone(), out);
-            // Back the probe out along the normal (best effort; latched).
-            Self::begin_stop(run, After::Retract(Outcome::Faulted(f)), out);
-            return Some(true);
+        if force <= limit {
+            return None;
         }
-        None
+        // Over the hard limit, whatever was latched before: back the probe
+        // out along the normal — unless that (or the halt) is what runs.
+        let remedy = matches!(
+            run.stage,
+            Stage::Retract { .. }
+                | Stage::Halting { .. }
+                | Stage::Stopping {
+                    then: After::Retract(_),
+                    ..
+                }
+        );
+        if remedy {
+            if !run.force_told {
+                run.force_told = true;
+                out.events.push(Event::Warning(format!(
+                    "force {force:.1} N over the {limit:.1} N limit during {phase:?}: the probe is already backing out"
+                )));
+            }
+            return None;
+        }
+        let f = MotionFault::Force {
+            phase,
+            force_n: force,
+            limit_n: limit,
+        };
+        self.latch(f.clone(), out);
+        Self::begin_stop(run, After::Retract(Outcome::Faulted(f)), out);
+        Some(true)
     }
+}
+
+/// A command's straight path, start to end.
+fn segment(m: &super::envelope::ValidatedMove) -> (Point3<f64>, Point3<f64>) {
+    (m.from().position_in_base, m.target().position_in_base)
+}
+
+/// How far `p` is from the segment `a → b` (m).
+fn off_path_m(p: &Point3<f64>, (a, b): &(Point3<f64>, Point3<f64>)) -> f64 {
+    let d = b - a;
+    let len2 = d.norm_squared();
+    let s = if len2 > 0.0 {
+        ((p - a).dot(&d) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p - (a + d * s)).norm()
 }
 
 fn unexpected(phase: Phase, status: MotionStatus) -> MotionFault {

@@ -48,6 +48,9 @@ pub struct ApproachConfig {
     /// away from the patient), crosses at it, and descends onto the
     /// stand-off. Between two targets this is the clearance waypoint.
     pub clearance_m: f64,
+    /// While a move runs, the tool may be this far from the straight path
+    /// it was commanded along before the move is stopped as a fault (m).
+    pub path_tolerance_m: f64,
 }
 
 impl Default for ApproachConfig {
@@ -63,6 +66,7 @@ impl Default for ApproachConfig {
             phase_margin_s: 2.0,
             stop_margin_s: 0.3,
             clearance_m: 0.05,
+            path_tolerance_m: 0.005,
         }
     }
 }
@@ -80,6 +84,10 @@ pub struct TargetFix {
     /// When the views it came from were captured (s since the Unix epoch,
     /// injected by whoever captured them).
     pub captured_at_s: f64,
+    /// The joints it rests on that were placed from one view's depth (their
+    /// depth under the skin assumed, not triangulated): moving on it needs
+    /// the operator's confirmation.
+    pub single_view_inputs: Vec<String>,
 }
 
 /// Why a localizer result cannot be moved on.
@@ -166,6 +174,11 @@ impl TryFrom<&TargetResult> for TargetFix {
             normal_in_base: n,
             base_from_tool: probe.base_from_tool,
             captured_at_s,
+            single_view_inputs: t
+                .single_view_inputs
+                .iter()
+                .map(|s| (*s).to_owned())
+                .collect(),
         })
     }
 }
@@ -190,21 +203,49 @@ pub struct ApproachPlan {
     pub retract_accel_mps2: f64,
 }
 
+/// A retract shorter than this is not commanded: the probe is at its
+/// stand-off already (m; a micrometre: below it a move has no direction).
+pub const RETRACT_MIN_M: f64 = 1e-6;
+
 impl ApproachPlan {
-    /// The retract to the stand-off from wherever the arm is, validated.
+    /// How far the tool at `at` is below the stand-off's plane, along the
+    /// normal (m; ≤ 0 at or above it).
+    #[must_use]
+    pub fn below_standoff_m(&self, at: &Point3<f64>) -> f64 {
+        -(at - self.standoff.position_in_base).dot(&self.normal_in_base)
+    }
+
+    /// The retract from wherever the arm is, validated: straight out along
+    /// the normal to the stand-off's plane, keeping the orientation the arm
+    /// has — so a retract starts wherever an arrival may end (within the
+    /// arrival tolerance of the plan's orientation) and never turns the
+    /// probe on the skin. `None` when the tool is at or above the stand-off
+    /// already (within [`RETRACT_MIN_M`]).
     pub fn retract_from(
         &self,
         env: &Envelope,
         at: ToolPose,
-    ) -> Result<ValidatedMove, EnvelopeError> {
+    ) -> Result<Option<ValidatedMove>, EnvelopeError> {
+        let below = self.below_standoff_m(&at.position_in_base);
+        if !below.is_finite() {
+            return Err(EnvelopeError::NonFinite("position"));
+        }
+        if below < RETRACT_MIN_M {
+            return Ok(None);
+        }
+        let target = ToolPose {
+            position_in_base: at.position_in_base + self.normal_in_base * below,
+            base_from_tool: at.base_from_tool,
+        };
         env.validate_move(MoveRequest {
             kind: MoveKind::Retract,
             from: at,
-            target: self.standoff,
+            target,
             speed_mps: self.retract_speed_mps,
             accel_mps2: self.retract_accel_mps2,
             normal_in_base: Some(self.normal_in_base),
         })
+        .map(Some)
     }
 }
 
@@ -254,6 +295,7 @@ impl ApproachConfig {
         positive("phase_margin_s", self.phase_margin_s, 30.0)?;
         positive("stop_margin_s", self.stop_margin_s, 5.0)?;
         positive("clearance_m", self.clearance_m, 0.3)?;
+        positive("path_tolerance_m", self.path_tolerance_m, 0.05)?;
         Ok(())
     }
 }
@@ -332,8 +374,27 @@ pub fn plan_approach(
     };
     plan.retract_from(env, deepest)
         .map_err(envelope("retract from the deepest pose"))?;
+    // The arrival at the stand-off may end within the arrival tolerance of
+    // the plan's orientation, and the retract keeps whatever orientation
+    // the arm has: check one from a pose turned by that much too.
+    let turned = ToolPose {
+        position_in_base: deepest.position_in_base,
+        base_from_tool: r * nalgebra::Rotation3::from_axis_angle(
+            &Vector3::x_axis(),
+            ARRIVAL_TURN_RAD,
+        )
+        .into_inner(),
+    };
+    plan.retract_from(env, turned).map_err(envelope(
+        "retract from the deepest pose, turned as an arrival may be",
+    ))?;
     Ok(plan)
 }
+
+/// The largest orientation error an arrival may have (the drivers'
+/// default arrival tolerance, 0.5°, in rad): a plan's retract is checked
+/// from a pose turned by this much.
+const ARRIVAL_TURN_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
 /// Legs shorter than this are left out (m).
 const MIN_LEG_M: f64 = 1e-3;

@@ -78,7 +78,14 @@ fn command_ok(cfg: &EnvelopeConfig, m: &ValidatedMove) -> bool {
         None => !near_skin,
     };
     let still = !near_skin || (from.base_from_tool - to.base_from_tool).amax() < 2e-3;
+    // A retract goes only out along +normal.
+    let outward = m.kind() != MoveKind::Retract
+        || m.normal_in_base().is_some_and(|n| {
+            let d = to.position_in_base - from.position_in_base;
+            d.norm() > 0.0 && (d.normalize() - n.normalize()).norm() < 2e-3
+        });
     segment_inside(cfg, &from.position_in_base, &to.position_in_base)
+        && outward
         && m.speed_mps() > 0.0
         && m.speed_mps() <= limit
         && m.speed_mps() <= cfg.max_speed_mps
@@ -223,6 +230,7 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
             normal_in_base: n,
             base_from_tool: r,
             captured_at_s: now - age,
+            single_view_inputs: Vec::new(),
         };
         let from_p = Point3::new(
             rng.uniform(-0.5, 0.5),
@@ -285,10 +293,20 @@ fn random_targets_never_plan_a_command_outside_the_envelope() {
                         < 1e-9
                 );
                 assert!(plan.contact.force_limit_n() <= cfg.max_contact_force_n);
-                // The retract from anywhere on the approach line is allowed.
-                let mid = pose(p + n * rng.uniform(-acfg.max_depth_m, acfg.standoff_m), r);
-                let back = plan.retract_from(&env, mid).expect("retract");
+                // The retract from anywhere on the approach line below the
+                // stand-off is allowed, out along the normal to its plane.
+                let mid = pose(
+                    p + n * rng.uniform(-acfg.max_depth_m, acfg.standoff_m - 2e-3),
+                    r,
+                );
+                let back = plan
+                    .retract_from(&env, mid)
+                    .expect("retract")
+                    .expect("below the stand-off: a move");
                 assert!(command_ok(&cfg, &back), "case {case}: retract {back:?}");
+                assert!((back.target().position_in_base - s).norm() < 1e-9);
+                // At the stand-off there is nothing to retract.
+                assert!(plan.retract_from(&env, pose(s, r)).expect("ok").is_none());
                 assert!((0.0..=acfg.max_localization_age_s).contains(&age));
             }
             Err(e) => {
@@ -321,6 +339,7 @@ fn stale_future_and_degenerate_fixes_are_not_planned() {
         normal_in_base: Vector3::z(),
         base_from_tool: r,
         captured_at_s: now - 1.0,
+        single_view_inputs: Vec::new(),
     };
     let cfg = ApproachConfig::default();
     let plan = plan_approach(&good, &from, &env, &cfg, now).expect("planned");

@@ -21,6 +21,7 @@ pub fn apply(robot: &mut dyn Robot, commands: &[Command]) -> Result<(), Observat
             Command::Contact(s) => robot.start_contact(s),
             Command::Stop => robot.stop(),
             Command::Halt => robot.halt(),
+            Command::ZeroFt => robot.zero_ft_sensor(),
         };
         if let Err(error) = r {
             tracing::warn!("{:?} failed: {error}", c.kind());

@@ -8,14 +8,23 @@
 //!  Idle/Localized ─localize─> Capturing ─> Estimating ─> Localized
 //!  Localized ─move/scan─> Approaching(t) [patient check, transit, contact search]
 //!     ─> InContact(t) ─> Holding(t) ─> Retracting(t) ─> Localized (next target of a scan)
-//!  any ─stop─> Stopped          any ─fault─> Faulted(reason) ─clear_fault─> Localized/Idle
+//!  any ─stop─> Stopped          any ─fault / halt─> Faulted(reason) ─clear_fault─> Localized/Idle
+//!  Stopped/Faulted ─retract─> Retracting(t) ─> Stopped/Faulted (the probe backed out)
 //! ```
 //!
 //! Motion is begun only on an operator's `move` or `scan` naming the current
 //! localization, while it is younger than `max_localization_age_s`, for
-//! targets the localizer placed, and only after a fresh depth check finds
-//! the patient within `max_displacement_m` of where they were localized.
-//! Nothing here re-arms the arm after a fault: only `clear_fault` does.
+//! targets the localizer placed (one resting on a joint placed from a single
+//! view only with the operator's `confirm_single_view`), and only after a
+//! fresh depth check finds the patient within `max_displacement_m` of where
+//! they were localized. Nothing here re-arms the arm after a fault: only
+//! `clear_fault` does, once the motion thread confirms it.
+//!
+//! Every approach has a number. The motion thread's events carry it, and
+//! only the events of the approach the session is waiting for count: a
+//! late or duplicated `finished` of an approach a STOP ended can never end
+//! the next one. Until the approach it started has finished, the session
+//! starts no other (`busy`).
 
 #[cfg(test)]
 mod tests;
@@ -142,15 +151,21 @@ pub enum Request {
     Move {
         target: String,
         localization_id: String,
+        /// The operator has seen that the target rests on a joint placed
+        /// from one view's depth and moves on it anyway.
+        confirm_single_view: bool,
     },
     Scan {
         localization_id: String,
         targets: Option<Vec<String>>,
+        confirm_single_view: bool,
     },
     Pause,
     Resume,
     Skip,
     Stop,
+    /// Freeze the arm now, the retract included.
+    Halt,
     Retract,
     ClearFault,
     Shutdown,
@@ -172,15 +187,24 @@ pub enum Input {
         target: String,
         result: Result<f64, String>,
     },
-    /// The motion executor's events.
-    Motion(MotionEvent),
-    /// The executor would not begin the approach (its plan or the envelope
-    /// refused it, the arm was not ready); nothing moved.
+    /// The motion executor's events, with the number of the approach
+    /// they belong to.
+    Motion {
+        approach: u64,
+        event: MotionEvent,
+    },
+    /// The motion thread would not begin approach `approach` (its plan or
+    /// the envelope refused it, the arm was not ready, a STOP came since
+    /// it was asked, its record could not be journaled); nothing moved.
     ApproachRefused {
-        target: String,
+        approach: u64,
         kind: String,
         message: String,
     },
+    /// The motion thread cleared its latched fault (re-arming the arm), or
+    /// why it did not; `Ok(true)`: the probe was below its stand-off and
+    /// backs out now, as the approach the clear was given.
+    FaultCleared(Result<bool, String>),
     /// A component failed in a way that leaves motion unsafe (a camera
     /// vanished mid-approach, the robot link is gone).
     Fault(String),
@@ -196,8 +220,17 @@ pub enum Action {
     /// Take a fresh depth capture and compare it with the localization's
     /// surface around `fix`.
     CheckPatient { fix: TargetFix },
-    /// Begin the approach (the executor plans and validates it).
-    Approach { fix: TargetFix },
+    /// Begin approach number `approach` (the executor plans and validates
+    /// it).
+    Approach { fix: TargetFix, approach: u64 },
+    /// Back the probe out along the last approach's normal to its
+    /// stand-off (the operator's `retract` after a stop or a fault), as
+    /// approach number `approach`.
+    Recover { approach: u64 },
+    /// Clear the motion thread's latched fault and re-arm the arm (backing
+    /// a probe left below its stand-off out, as approach `approach`); the
+    /// answer comes back as [`Input::FaultCleared`].
+    ClearMotionFault { approach: u64 },
     /// Pass an operator input to the running approach.
     Motion(OperatorInput),
     /// Tell the operator (an event line, a journal record).
@@ -255,12 +288,31 @@ struct Scan {
     paused: bool,
     /// The current approach was aborted by `pause` or `skip`.
     aborting: Option<AbortReason>,
+    /// The operator confirmed the single-view targets when the scan began.
+    confirmed_single_view: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum AbortReason {
     Pause,
     Skip,
+}
+
+/// The target whose patient check or approach the session's state
+/// describes, and its approach's number.
+#[derive(Debug, Clone)]
+struct Current {
+    fix: TargetFix,
+    approach: u64,
+}
+
+/// An approach the motion thread was asked for and has not finished.
+#[derive(Debug, Clone, PartialEq)]
+struct Outstanding {
+    approach: u64,
+    target: String,
+    /// An operator's retract after a stop or a fault: the state it ends in.
+    recovery: Option<State>,
 }
 
 /// The session.
@@ -270,8 +322,20 @@ pub struct Session {
     limits: SessionLimits,
     localization: Option<LocalizationRecord>,
     scan: Option<Scan>,
-    /// The target whose patient check or approach is under way.
-    current: Option<TargetFix>,
+    /// The target whose patient check or approach the state describes
+    /// (cleared by STOP and faults: what the motion thread still reports
+    /// of it is bookkeeping only).
+    current: Option<Current>,
+    /// The approach the motion thread runs or may still run.
+    outstanding: Option<Outstanding>,
+    /// The number the next approach gets.
+    next_approach: u64,
+    /// The last target an approach went to (the operator's retract backs
+    /// out of it).
+    last_target: Option<String>,
+    /// A `clear_fault` the motion thread has not answered yet: the approach
+    /// number a back-out would take.
+    clearing: Option<u64>,
     shutting_down: bool,
 }
 
@@ -284,8 +348,25 @@ impl Session {
             localization: None,
             scan: None,
             current: None,
+            outstanding: None,
+            next_approach: 1,
+            last_target: None,
+            clearing: None,
             shutting_down: false,
         }
+    }
+
+    /// The approach the session's state describes (its number): the one it
+    /// checks the patient for, or waits on.
+    #[must_use]
+    pub fn current_approach(&self) -> Option<u64> {
+        self.current.as_ref().map(|c| c.approach)
+    }
+
+    /// The approach the motion thread runs or may still run (its number).
+    #[must_use]
+    pub fn outstanding_approach(&self) -> Option<u64> {
+        self.outstanding.as_ref().map(|o| o.approach)
     }
 
     #[must_use]
@@ -319,45 +400,53 @@ impl Session {
             Input::CapturedForLocalization(r) => Ok(self.captured_for_localization(r)),
             Input::Localized(r) => Ok(self.localized(r)),
             Input::PatientChecked { target, result } => self.patient_checked(&target, result),
-            Input::Motion(e) => Ok(self.motion(&e)),
+            Input::Motion { approach, event } => Ok(self.motion(approach, &event)),
             Input::ApproachRefused {
-                target,
+                approach,
                 kind,
                 message,
-            } => Ok(self.approach_refused(&target, kind, message)),
+            } => Ok(self.approach_refused(approach, kind, message)),
+            Input::FaultCleared(r) => self.fault_cleared(r),
             Input::Fault(why) => Ok(self.fault(why)),
         }
     }
 
     fn request(&mut self, r: Request, now_s: f64) -> Result<Vec<Action>, Refusal> {
-        // STOP is always accepted, whatever the state (shutting down too).
+        // STOP and halt are always accepted, whatever the state (shutting
+        // down too).
         if r == Request::Stop {
             return Ok(self.stop());
+        }
+        if r == Request::Halt {
+            return Ok(self.halt());
         }
         if self.shutting_down {
             return Err(refuse("shutting_down", "the daemon is shutting down"));
         }
         match r {
-            Request::Stop => unreachable!("handled above"),
+            Request::Stop | Request::Halt => unreachable!("handled above"),
             Request::Shutdown => {
                 self.shutting_down = true;
-                let mut a = Vec::new();
+                // Whatever may be queued for the arm is cancelled.
+                let a = vec![Action::Motion(OperatorInput::Stop), Action::Exit];
                 if self.state.in_motion() {
-                    a.push(Action::Motion(OperatorInput::Stop));
                     self.state = State::Stopped;
                 }
+                self.current = None;
                 self.scan = None;
-                a.push(Action::Exit);
                 Ok(a)
             }
             Request::ClearFault => match &self.state {
+                State::Faulted { .. } if self.outstanding.is_some() || self.clearing.is_some() => {
+                    Err(refuse(
+                        "busy",
+                        "the arm is still coming to rest: clear_fault once it has",
+                    ))
+                }
                 State::Faulted { .. } => {
-                    self.state = if self.localization.is_some() {
-                        State::Localized
-                    } else {
-                        State::Idle
-                    };
-                    Ok(Vec::new())
+                    let approach = self.new_approach();
+                    self.clearing = Some(approach);
+                    Ok(vec![Action::ClearMotionFault { approach }])
                 }
                 s => Err(refuse(
                     "invalid_state",
@@ -380,17 +469,22 @@ impl Session {
             Request::Move {
                 target,
                 localization_id,
+                confirm_single_view,
             } => {
                 self.idle_for("move")?;
+                self.arm_at_rest("move")?;
                 let fix = self.fix(&target, &localization_id, now_s)?;
+                confirmed(&[&fix], confirm_single_view)?;
                 self.scan = None;
                 Ok(self.check_patient(fix))
             }
             Request::Scan {
                 localization_id,
                 targets,
+                confirm_single_view,
             } => {
                 self.idle_for("scan")?;
+                self.arm_at_rest("scan")?;
                 let rec = self.current_localization(&localization_id, now_s)?;
                 let names: Vec<String> = match targets {
                     Some(t) => {
@@ -433,6 +527,7 @@ impl Session {
                     .iter()
                     .map(|n| self.fix(n, &localization_id, now_s))
                     .collect::<Result<Vec<_>, _>>()?;
+                confirmed(&fixes.iter().collect::<Vec<_>>(), confirm_single_view)?;
                 let first = fixes.into_iter().next().expect("non-empty");
                 self.scan = Some(Scan {
                     remaining: names[1..].to_vec(),
@@ -440,6 +535,7 @@ impl Session {
                     skipped: Vec::new(),
                     paused: false,
                     aborting: None,
+                    confirmed_single_view: confirm_single_view,
                 });
                 Ok(self.check_patient(first))
             }
@@ -449,6 +545,11 @@ impl Session {
                 };
                 if scan.paused {
                     return Err(refuse("invalid_state", "the scan is already paused"));
+                }
+                if self.state.in_motion() && self.outstanding.is_none() {
+                    // The patient check still runs: nothing has moved. The
+                    // target waits for the resume.
+                    return Ok(self.cancel_check(AbortReason::Pause, now_s));
                 }
                 if self.state.in_motion() {
                     scan.aborting = Some(AbortReason::Pause);
@@ -464,12 +565,16 @@ impl Session {
                 if !paused || self.state != State::Localized {
                     return Err(refuse("invalid_state", "no paused scan to resume"));
                 }
+                self.arm_at_rest("resume")?;
                 Ok(self.next_target(now_s))
             }
             Request::Skip => {
                 let Some(scan) = self.scan.as_mut() else {
                     return Err(refuse("invalid_state", "no scan to skip in"));
                 };
+                if self.state.in_motion() && self.outstanding.is_none() {
+                    return Ok(self.cancel_check(AbortReason::Skip, now_s));
+                }
                 if self.state.in_motion() {
                     scan.aborting = Some(AbortReason::Skip);
                     Ok(vec![Action::Motion(OperatorInput::Abort)])
@@ -490,24 +595,115 @@ impl Session {
                     State::InContact { .. } | State::Holding { .. } | State::Approaching { .. }
                 ) && self.current.is_some()
                 {
+                    if self.outstanding.is_none() {
+                        // Only the patient check runs: the approach is
+                        // called off before anything moves.
+                        return Ok(self.cancel_check(AbortReason::Pause, now_s));
+                    }
                     if let Some(scan) = self.scan.as_mut() {
                         // A retract ends the scan where it is (paused).
                         scan.aborting = Some(AbortReason::Pause);
                     }
-                    Ok(vec![Action::Motion(OperatorInput::Abort)])
-                } else {
-                    Err(refuse(
+                    return Ok(vec![Action::Motion(OperatorInput::Abort)]);
+                }
+                // After a stop or a fault the probe may be left below its
+                // stand-off: the operator's retract backs it out (the
+                // motion thread says whether there is anything to do).
+                let recoverable = matches!(
+                    self.state,
+                    State::Stopped | State::Faulted { .. } | State::Localized | State::Idle
+                );
+                match (&self.last_target, recoverable, &self.outstanding) {
+                    (Some(t), true, None) if self.clearing.is_none() => {
+                        let target = t.clone();
+                        let approach = self.new_approach();
+                        self.outstanding = Some(Outstanding {
+                            approach,
+                            target: target.clone(),
+                            recovery: Some(self.state.clone()),
+                        });
+                        self.state = State::Retracting { target };
+                        Ok(vec![Action::Recover { approach }])
+                    }
+                    (_, true, Some(_)) => Err(refuse(
+                        "busy",
+                        "the arm is still coming to rest: retract once it has",
+                    )),
+                    (None, true, None) => Err(refuse(
+                        "nothing_to_retract",
+                        "no approach has run: there is nothing to back out of",
+                    )),
+                    _ => Err(refuse(
                         "invalid_state",
                         format!("nothing to retract from in {}", self.state.name()),
-                    ))
+                    )),
                 }
             }
+        }
+    }
+
+    /// Pause, skip or retract while the patient check runs, before any
+    /// motion was asked: the check's result will change nothing, the
+    /// session rests; a scan pauses with the target first again (pause,
+    /// retract) or goes on to its next (skip). (Before, the abort went to a
+    /// motion thread with nothing running and was lost: the approach began
+    /// once the check came back.)
+    fn cancel_check(&mut self, why: AbortReason, now_s: f64) -> Vec<Action> {
+        let target = self.current.take().map(|c| c.fix.name);
+        self.state = State::Localized;
+        let Some(scan) = self.scan.as_mut() else {
+            return Vec::new();
+        };
+        match (why, target) {
+            (AbortReason::Skip, Some(t)) => {
+                scan.skipped.push(t.clone());
+                let mut a = vec![Action::Notify(Notice::TargetSkipped {
+                    target: t,
+                    why: "skipped by the operator".into(),
+                })];
+                a.extend(self.next_target(now_s));
+                a
+            }
+            (_, t) => {
+                scan.remaining.splice(0..0, t);
+                scan.paused = true;
+                vec![Action::Notify(Notice::ScanPaused {
+                    remaining: scan.remaining.clone(),
+                })]
+            }
+        }
+    }
+
+    fn new_approach(&mut self) -> u64 {
+        let a = self.next_approach;
+        self.next_approach += 1;
+        a
+    }
+
+    /// Motion is begun only once the last approach has finished (a STOP
+    /// leaves the arm winding down for a moment: retracting near the skin).
+    fn arm_at_rest(&self, what: &str) -> Result<(), Refusal> {
+        match &self.outstanding {
+            None => Ok(()),
+            Some(o) => Err(refuse(
+                "busy",
+                format!(
+                    "{what}: the arm is still coming to rest from {} (approach {})",
+                    o.target, o.approach
+                ),
+            )),
         }
     }
 
     /// Requests that start work need a resting session. Once accepted they
     /// end a paused scan (a new scan replaces it).
     fn idle_for(&self, what: &str) -> Result<(), Refusal> {
+        if self.clearing.is_some() {
+            return Err(refuse(
+                "busy",
+                format!("{what}: a clear_fault is under way"),
+            ));
+        }
         match &self.state {
             State::Idle | State::Localized | State::Stopped => Ok(()),
             State::Faulted { reason } => Err(refuse(
@@ -565,34 +761,115 @@ impl Session {
         self.state = State::Approaching {
             target: fix.name.clone(),
         };
-        self.current = Some(fix.clone());
+        let approach = self.new_approach();
+        self.current = Some(Current {
+            fix: fix.clone(),
+            approach,
+        });
         vec![Action::CheckPatient { fix }]
+    }
+
+    /// The scan's end, told: what was visited, what was not (the target
+    /// under way among the latter).
+    fn end_scan(&mut self) -> Option<Action> {
+        let current = self.current.as_ref().map(|c| c.fix.name.clone());
+        self.scan.take().map(|scan| {
+            Action::Notify(Notice::ScanDone {
+                visited: scan.visited,
+                skipped: scan
+                    .skipped
+                    .into_iter()
+                    .chain(current)
+                    .chain(scan.remaining)
+                    .collect(),
+            })
+        })
     }
 
     fn stop(&mut self) -> Vec<Action> {
         let mut a = vec![Action::Motion(OperatorInput::Stop)];
-        if let Some(scan) = self.scan.take() {
-            a.push(Action::Notify(Notice::ScanDone {
-                visited: scan.visited,
-                skipped: scan.skipped.into_iter().chain(scan.remaining).collect(),
-            }));
-        }
+        a.extend(self.end_scan());
+        // What the motion thread still reports of the approach it stops is
+        // bookkeeping; nothing of it changes the state from here.
+        self.current = None;
         // A fault stays latched: STOP does not clear it.
         if !matches!(self.state, State::Faulted { .. }) {
             self.state = State::Stopped;
+        }
+        if let Some(o) = self.outstanding.as_mut() {
+            if o.recovery.is_some() {
+                // The recovery retract goes on (STOP does not cancel a
+                // retract); it ends in Stopped now, or the fault.
+                if !matches!(o.recovery, Some(State::Faulted { .. })) {
+                    o.recovery = Some(State::Stopped);
+                }
+                if let Some(r) = &o.recovery {
+                    self.state = r.clone();
+                }
+            }
+        }
+        a
+    }
+
+    fn halt(&mut self) -> Vec<Action> {
+        self.clearing = None;
+        let mut a = vec![Action::Motion(OperatorInput::Halt)];
+        a.extend(self.end_scan());
+        self.current = None;
+        let reason =
+            "halted by the operator: the arm is frozen where it is; clear_fault re-arms it";
+        if let Some(o) = self.outstanding.as_mut() {
+            o.recovery = None;
+        }
+        if !matches!(self.state, State::Faulted { .. }) {
+            self.state = State::Faulted {
+                reason: reason.into(),
+            };
         }
         a
     }
 
     fn fault(&mut self, why: String) -> Vec<Action> {
-        let mut a = Vec::new();
-        if self.state.in_motion() {
-            a.push(Action::Motion(OperatorInput::Stop));
-        }
+        let a = vec![Action::Motion(OperatorInput::Stop)];
         self.scan = None;
         self.current = None;
+        if let Some(o) = self.outstanding.as_mut() {
+            o.recovery = None;
+        }
         self.state = State::Faulted { reason: why };
         a
+    }
+
+    fn fault_cleared(&mut self, r: Result<bool, String>) -> Result<Vec<Action>, Refusal> {
+        let Some(approach) = self.clearing.take() else {
+            return Ok(Vec::new());
+        };
+        match r {
+            Ok(backing_out) if matches!(self.state, State::Faulted { .. }) => {
+                let rest = if self.localization.is_some() {
+                    State::Localized
+                } else {
+                    State::Idle
+                };
+                match (backing_out, &self.last_target) {
+                    (true, Some(t)) => {
+                        // Re-armed with the probe below its stand-off: it
+                        // backs out first, then the session rests.
+                        let target = t.clone();
+                        self.outstanding = Some(Outstanding {
+                            approach,
+                            target: target.clone(),
+                            recovery: Some(rest),
+                        });
+                        self.state = State::Retracting { target };
+                    }
+                    _ => self.state = rest,
+                }
+                Ok(Vec::new())
+            }
+            Ok(_) => Ok(Vec::new()),
+            Err(e) => Err(refuse("clear_refused", e)),
+        }
     }
 
     fn captured(&mut self, r: Result<(), String>) -> Vec<Action> {
@@ -660,11 +937,12 @@ impl Session {
         r: Result<f64, String>,
     ) -> Result<Vec<Action>, Refusal> {
         let waiting = matches!(&self.state, State::Approaching { target: t } if t == target)
-            && self.current.as_ref().is_some_and(|f| f.name == target);
+            && self.current.as_ref().is_some_and(|c| c.fix.name == target)
+            && self.outstanding.is_none();
         if !waiting {
             return Ok(Vec::new()); // a STOP or fault came first
         }
-        let fix = self.current.clone().expect("checked");
+        let Current { fix, approach } = self.current.clone().expect("checked");
         let moved = match r {
             Ok(d) if d.is_finite() && d <= self.limits.max_displacement_m => None,
             Ok(d) => Some(refuse(
@@ -688,27 +966,53 @@ impl Session {
             self.state = State::Idle;
             return Err(r);
         }
-        Ok(vec![Action::Approach { fix }])
+        self.outstanding = Some(Outstanding {
+            approach,
+            target: fix.name.clone(),
+            recovery: None,
+        });
+        self.last_target = Some(fix.name.clone());
+        Ok(vec![Action::Approach { fix, approach }])
     }
 
-    fn approach_refused(&mut self, target: &str, kind: String, message: String) -> Vec<Action> {
-        let ours = matches!(&self.state, State::Approaching { target: t } if t == target);
-        if !ours {
-            return Vec::new();
+    fn approach_refused(&mut self, approach: u64, kind: String, message: String) -> Vec<Action> {
+        if self
+            .outstanding
+            .as_ref()
+            .is_none_or(|o| o.approach != approach)
+        {
+            return Vec::new(); // not the one asked for last: nothing to undo
         }
-        self.current = None;
-        self.scan = None;
-        self.state = State::Localized;
+        let o = self.outstanding.take().expect("checked");
+        let ours = self
+            .current
+            .as_ref()
+            .is_some_and(|c| c.approach == approach);
+        if let Some(back) = o.recovery {
+            // The operator's retract had nothing to do, or could not.
+            self.state = back;
+        } else if ours {
+            self.current = None;
+            self.scan = None;
+            self.state = State::Localized;
+        }
         vec![Action::Notify(Notice::Refused { kind, message })]
     }
 
-    fn motion(&mut self, e: &MotionEvent) -> Vec<Action> {
-        let Some(target) = self.current.as_ref().map(|f| f.name.clone()) else {
+    fn motion(&mut self, approach: u64, e: &MotionEvent) -> Vec<Action> {
+        // Only the approach the session asked for last counts: anything
+        // else is late or duplicated.
+        let Some(o) = self.outstanding.clone().filter(|o| o.approach == approach) else {
             return Vec::new();
         };
+        let ours = self
+            .current
+            .as_ref()
+            .is_some_and(|c| c.approach == approach);
+        let target = o.target.clone();
         match e {
             MotionEvent::Phase { phase, .. } => {
-                if matches!(self.state, State::Faulted { .. } | State::Stopped) {
+                if !ours || matches!(self.state, State::Faulted { .. } | State::Stopped) {
                     return Vec::new();
                 }
                 match phase {
@@ -726,44 +1030,57 @@ impl Session {
                 Vec::new()
             }
             MotionEvent::Contact { .. } => {
-                if self.state.in_motion() {
+                if ours && self.state.in_motion() {
                     self.state = State::InContact { target };
                 }
                 Vec::new()
             }
             MotionEvent::Fault(f) => {
+                // A fault latches whatever the session thought.
                 self.scan = None;
+                self.current = None;
+                if let Some(o) = self.outstanding.as_mut() {
+                    o.recovery = None;
+                }
                 self.state = State::Faulted {
                     reason: f.to_string(),
                 };
                 Vec::new()
             }
             MotionEvent::Warning(_) => Vec::new(),
-            MotionEvent::Finished(o) => self.finished(&target, o),
+            MotionEvent::Finished(out) => self.finished(&o, ours, out),
         }
     }
 
-    fn finished(&mut self, target: &str, o: &Outcome) -> Vec<Action> {
-        self.current = None;
-        let outcome = match o {
-            Outcome::Completed(_) => "completed",
-            Outcome::Stopped { .. } => "stopped",
-            Outcome::Aborted { .. } => "aborted",
-            Outcome::NoContact { .. } => "no_contact",
-            Outcome::Faulted(_) => "faulted",
-        };
+    fn finished(&mut self, o: &Outstanding, ours: bool, out: &Outcome) -> Vec<Action> {
+        self.outstanding = None;
+        let target = o.target.as_str();
         let mut a = vec![Action::Notify(Notice::TargetDone {
             target: target.to_owned(),
-            outcome: outcome.into(),
+            outcome: out.name().into(),
         })];
+        if let Outcome::Faulted(f) = out {
+            self.current = None;
+            self.scan = None;
+            self.state = State::Faulted {
+                reason: f.to_string(),
+            };
+            return a;
+        }
+        if let Some(back) = &o.recovery {
+            // The operator's retract ended: back where it was asked.
+            self.state = back.clone();
+            return a;
+        }
+        if !ours {
+            // STOP (or a fault, told already) ended this approach for the
+            // session; the arm has come to rest now.
+            return a;
+        }
+        self.current = None;
+        let o = out;
         match o {
-            Outcome::Faulted(f) => {
-                self.scan = None;
-                self.state = State::Faulted {
-                    reason: f.to_string(),
-                };
-                return a;
-            }
+            Outcome::Faulted(_) => unreachable!("handled above"),
             Outcome::Stopped { .. } => {
                 self.scan = None;
                 if !matches!(self.state, State::Faulted { .. }) {
@@ -825,7 +1142,11 @@ impl Session {
             .as_ref()
             .map(|r| r.id.clone())
             .unwrap_or_default();
-        match self.fix(&next, &id, now_s) {
+        let confirm = scan.confirmed_single_view;
+        match self
+            .fix(&next, &id, now_s)
+            .and_then(|f| confirmed(&[&f], confirm).map(|()| f))
+        {
             Ok(fix) => self.check_patient(fix),
             Err(r) => {
                 // The localization went stale during the scan: it ends.
@@ -850,9 +1171,36 @@ impl Session {
     /// Once an approach of a scan has finished and the arm rests: go on
     /// with the next target unless the scan is paused.
     pub fn continue_scan(&mut self, now_s: f64) -> Vec<Action> {
-        if self.state != State::Localized || self.scan.as_ref().is_none_or(|s| s.paused) {
+        if self.state != State::Localized
+            || self.outstanding.is_some()
+            || self.scan.as_ref().is_none_or(|s| s.paused)
+        {
             return Vec::new();
         }
         self.next_target(now_s)
     }
+}
+
+/// A target resting on a joint placed from one view's depth needs the
+/// operator's word: its joint's depth under the skin is the mirror joint's
+/// measurement or the population's assumed value, not a triangulation.
+fn confirmed(fixes: &[&TargetFix], confirm: bool) -> Result<(), Refusal> {
+    if confirm {
+        return Ok(());
+    }
+    let single: Vec<String> = fixes
+        .iter()
+        .filter(|f| !f.single_view_inputs.is_empty())
+        .map(|f| format!("{} (on {})", f.name, f.single_view_inputs.join(", ")))
+        .collect();
+    if single.is_empty() {
+        return Ok(());
+    }
+    Err(refuse(
+        "needs_confirmation",
+        format!(
+            "{} rest on joints placed from one view's depth only: check them on the page, then send confirm_single_view: true",
+            single.join(", ")
+        ),
+    ))
 }

@@ -15,6 +15,7 @@ fn fix(name: &str) -> TargetFix {
         normal_in_base: Vector3::z(),
         base_from_tool: Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0)),
         captured_at_s: NOW - 1.0,
+        single_view_inputs: Vec::new(),
     }
 }
 
@@ -41,19 +42,47 @@ fn req(s: &mut Session, r: Request) -> Result<Vec<Action>, Refusal> {
     s.handle(Input::Request(r), NOW)
 }
 
+/// The approach a test's motion event is for: whichever the session waits
+/// on (see [`feed`]).
+const OURS: u64 = u64::MAX;
+
+/// Feed an input; a motion event for [`OURS`] goes to the approach the
+/// session waits on.
 fn feed(s: &mut Session, i: Input) -> Vec<Action> {
+    let i = match i {
+        Input::Motion {
+            approach: OURS,
+            event,
+        } => Input::Motion {
+            approach: s.outstanding_approach().unwrap_or(0),
+            event,
+        },
+        i => i,
+    };
     s.handle(i, NOW).expect("accepted")
 }
 
+fn motion(e: MotionEvent) -> Input {
+    Input::Motion {
+        approach: OURS,
+        event: e,
+    }
+}
+
+/// The one action is the approach to `t`.
+fn is_approach(a: &[Action], t: &str) -> bool {
+    matches!(a, [Action::Approach { fix: f, .. }] if *f == fix(t))
+}
+
 fn phase(p: Phase) -> Input {
-    Input::Motion(MotionEvent::Phase {
+    motion(MotionEvent::Phase {
         phase: p,
         at_s: 0.0,
     })
 }
 
 fn contact() -> Input {
-    Input::Motion(MotionEvent::Contact {
+    motion(MotionEvent::Contact {
         travel_m: 0.05,
         force_n: 15.0,
         detected_by: ContactSource::Host,
@@ -61,7 +90,7 @@ fn contact() -> Input {
 }
 
 fn finished(o: Outcome) -> Input {
-    Input::Motion(MotionEvent::Finished(o))
+    motion(MotionEvent::Finished(o))
 }
 
 fn completed(target: &str) -> Outcome {
@@ -100,6 +129,7 @@ fn mv(target: &str) -> Request {
     Request::Move {
         target: target.into(),
         localization_id: "L1".into(),
+        confirm_single_view: false,
     }
 }
 
@@ -112,7 +142,7 @@ fn approach(s: &mut Session, t: &str, outcome: Outcome) -> Vec<Action> {
             result: Ok(0.002),
         },
     );
-    assert_eq!(a, [Action::Approach { fix: fix(t) }]);
+    assert!(is_approach(&a, t), "{a:?}");
     for (i, want) in [
         (
             phase(Phase::Transit),
@@ -172,6 +202,7 @@ fn a_move_is_refused_by_kind_and_changes_nothing() {
             Request::Move {
                 target: "T1".into(),
                 localization_id: "L0".into(),
+                confirm_single_view: false,
             },
             "unknown_localization",
         ),
@@ -251,7 +282,7 @@ fn a_patient_who_moved_is_not_approached_and_the_localization_is_dropped() {
             result: Ok(0.0099),
         },
     );
-    assert_eq!(a, [Action::Approach { fix: fix("T1") }]);
+    assert!(is_approach(&a, "T1"), "{a:?}");
 }
 
 #[test]
@@ -356,7 +387,7 @@ fn a_fault_latches_until_cleared_and_nothing_rearms_the_arm() {
         phase: Phase::Transit,
         limit_s: 3.0,
     };
-    feed(&mut s, Input::Motion(MotionEvent::Fault(f.clone())));
+    feed(&mut s, motion(MotionEvent::Fault(f.clone())));
     assert_eq!(s.state().name(), "Faulted");
     // The approach backs out and finishes faulted: still Faulted.
     feed(&mut s, finished(Outcome::Faulted(f)));
@@ -375,8 +406,24 @@ fn a_fault_latches_until_cleared_and_nothing_rearms_the_arm() {
     // STOP is accepted and keeps the fault.
     req(&mut s, Request::Stop).expect("stop");
     assert_eq!(s.state().name(), "Faulted");
-    // Only the operator clears it; no action moves the arm by itself.
-    assert_eq!(req(&mut s, Request::ClearFault).expect("clear"), []);
+    // Only the operator clears it, once the motion thread confirms; no
+    // action moves the arm by itself.
+    assert!(matches!(
+        req(&mut s, Request::ClearFault).expect("clear")[..],
+        [Action::ClearMotionFault { .. }]
+    ));
+    assert_eq!(
+        s.state().name(),
+        "Faulted",
+        "until the motion thread says so"
+    );
+    assert_eq!(
+        req(&mut s, Request::ClearFault)
+            .expect_err("under way")
+            .kind,
+        "busy"
+    );
+    assert_eq!(feed(&mut s, Input::FaultCleared(Ok(false))), []);
     assert_eq!(s.state(), &State::Localized);
     assert_eq!(
         req(&mut s, Request::ClearFault).expect_err("twice").kind,
@@ -402,6 +449,7 @@ fn scan_of(s: &mut Session, targets: Option<Vec<&str>>) -> Result<Vec<Action>, R
         Request::Scan {
             localization_id: "L1".into(),
             targets: targets.map(|t| t.into_iter().map(str::to_owned).collect()),
+            confirm_single_view: false,
         },
     )
 }
@@ -634,10 +682,11 @@ fn an_approach_the_executor_refuses_returns_to_localized_and_ends_the_scan() {
             result: Ok(0.0),
         },
     );
+    let asked = s.outstanding_approach().expect("asked");
     let a = feed(
         &mut s,
         Input::ApproachRefused {
-            target: "T1".into(),
+            approach: asked,
             kind: "envelope".into(),
             message: "outside the reach".into(),
         },
@@ -645,17 +694,331 @@ fn an_approach_the_executor_refuses_returns_to_localized_and_ends_the_scan() {
     assert_eq!(s.state(), &State::Localized);
     assert!(s.scan_remaining().is_none());
     assert!(matches!(&a[0], Action::Notify(Notice::Refused { kind, .. }) if kind == "envelope"));
-    // Another target's refusal, or one after a STOP, changes nothing.
+    // Another approach's refusal, or one after a STOP, changes nothing.
     req(&mut s, mv("T2")).expect("move");
-    req(&mut s, Request::Stop).expect("stop");
+    feed(
+        &mut s,
+        Input::PatientChecked {
+            target: "T2".into(),
+            result: Ok(0.0),
+        },
+    );
+    let asked = s.outstanding_approach().expect("asked");
     assert!(feed(
         &mut s,
         Input::ApproachRefused {
-            target: "T2".into(),
+            approach: asked + 7,
             kind: "x".into(),
             message: "y".into()
         }
     )
     .is_empty());
+    req(&mut s, Request::Stop).expect("stop");
+    feed(
+        &mut s,
+        Input::ApproachRefused {
+            approach: asked,
+            kind: "stopped".into(),
+            message: "y".into(),
+        },
+    );
     assert_eq!(s.state(), &State::Stopped);
+    assert_eq!(
+        s.outstanding_approach(),
+        None,
+        "the arm rests: nothing waits"
+    );
+}
+
+/// A late `finished` of an approach a STOP ended cannot end the next one
+/// (before, `stop` kept the target and the stopped approach's `finished`
+/// cleared the next target's state: its `move` was never answered). And
+/// the next approach waits until the stopped one has come to rest.
+#[test]
+fn a_late_finished_of_a_stopped_approach_changes_nothing_after_it() {
+    let mut s = localized();
+    req(&mut s, mv("T1")).expect("move");
+    feed(
+        &mut s,
+        Input::PatientChecked {
+            target: "T1".into(),
+            result: Ok(0.0),
+        },
+    );
+    let first = s.outstanding_approach().expect("T1 asked");
+    feed(&mut s, phase(Phase::Hold));
+    req(&mut s, Request::Stop).expect("stop");
+    assert_eq!(s.state(), &State::Stopped);
+    // The arm still backs out: no new motion yet.
+    assert_eq!(req(&mut s, mv("T2")).expect_err("busy").kind, "busy");
+    // Its events after the STOP change nothing…
+    feed(
+        &mut s,
+        Input::Motion {
+            approach: first,
+            event: MotionEvent::Phase {
+                phase: Phase::Retract,
+                at_s: 0.0,
+            },
+        },
+    );
+    assert_eq!(s.state(), &State::Stopped);
+    // …its finish lets the next one begin.
+    let a = feed(
+        &mut s,
+        Input::Motion {
+            approach: first,
+            event: MotionEvent::Finished(Outcome::Stopped {
+                phase: Phase::Hold,
+                retracted: true,
+            }),
+        },
+    );
+    assert!(
+        matches!(&a[..], [Action::Notify(Notice::TargetDone { outcome, .. })] if outcome == "stopped")
+    );
+    req(&mut s, mv("T2")).expect("move");
+    feed(
+        &mut s,
+        Input::PatientChecked {
+            target: "T2".into(),
+            result: Ok(0.0),
+        },
+    );
+    let second = s.outstanding_approach().expect("T2 asked");
+    assert_ne!(first, second);
+    feed(&mut s, phase(Phase::Transit));
+    // A duplicated or late finish of the first approach: nothing.
+    for _ in 0..2 {
+        assert!(feed(
+            &mut s,
+            Input::Motion {
+                approach: first,
+                event: MotionEvent::Finished(completed("T1")),
+            }
+        )
+        .is_empty());
+        assert_eq!(
+            s.state(),
+            &State::Approaching {
+                target: "T2".into()
+            }
+        );
+    }
+    approach_rest(&mut s, "T2");
+}
+
+/// Drive the approach the session waits on from transit to its end.
+fn approach_rest(s: &mut Session, t: &str) {
+    for i in [
+        phase(Phase::ContactSearch),
+        contact(),
+        phase(Phase::Hold),
+        phase(Phase::Retract),
+    ] {
+        feed(s, i);
+    }
+    feed(s, finished(completed(t)));
+    assert_eq!(s.state(), &State::Localized);
+    assert_eq!(s.outstanding_approach(), None);
+}
+
+fn single_view_record() -> LocalizationRecord {
+    let mut r = record("L1");
+    let mut t4 = fix("T4");
+    t4.single_view_inputs = vec!["right_hip".into()];
+    r.targets.insert("T4".into(), Ok(t4));
+    r
+}
+
+/// A target resting on a joint placed from one view's depth moves only
+/// with the operator's word (before, `move` and a `scan` with no list took
+/// it like any other).
+#[test]
+fn single_view_targets_need_the_operators_confirmation() {
+    let mut s = Session::new(SessionLimits::default());
+    req(
+        &mut s,
+        Request::Localize {
+            posture: Posture::Front,
+        },
+    )
+    .expect("localize");
+    feed(&mut s, Input::CapturedForLocalization(Ok(())));
+    feed(&mut s, Input::Localized(Ok(single_view_record())));
+    let e = req(&mut s, mv("T4")).expect_err("needs confirmation");
+    assert_eq!(e.kind, "needs_confirmation");
+    assert!(e.message.contains("T4 (on right_hip)"), "{}", e.message);
+    assert_eq!(s.state(), &State::Localized);
+    // A scan with no list includes T4: refused whole, naming it.
+    let e = scan_of(&mut s, None).expect_err("needs confirmation");
+    assert_eq!(e.kind, "needs_confirmation");
+    // A scan listing only triangulated targets needs nothing.
+    assert!(scan_of(&mut s, Some(vec!["T1"])).is_ok());
+    req(&mut s, Request::Stop).expect("stop");
+    // Confirmed: accepted.
+    let a = req(
+        &mut s,
+        Request::Move {
+            target: "T4".into(),
+            localization_id: "L1".into(),
+            confirm_single_view: true,
+        },
+    )
+    .expect("confirmed");
+    assert!(matches!(&a[..], [Action::CheckPatient { fix }] if fix.name == "T4"));
+}
+
+/// Halt is always accepted and latches a fault; the operator's retract
+/// backs the probe out of a stopped or faulted approach and returns to
+/// where it was asked; `clear_fault` waits for the motion thread's word.
+#[test]
+fn halt_the_operators_retract_and_a_confirmed_clear() {
+    let mut s = localized();
+    req(&mut s, mv("T1")).expect("move");
+    feed(
+        &mut s,
+        Input::PatientChecked {
+            target: "T1".into(),
+            result: Ok(0.0),
+        },
+    );
+    feed(&mut s, phase(Phase::Hold));
+    let a = req(&mut s, Request::Halt).expect("always accepted");
+    assert_eq!(a[0], Action::Motion(OperatorInput::Halt));
+    assert_eq!(s.state().name(), "Faulted");
+    // Nothing to retract from while the halted approach winds down.
+    assert_eq!(
+        req(&mut s, Request::Retract).expect_err("busy").kind,
+        "busy"
+    );
+    feed(
+        &mut s,
+        finished(Outcome::Faulted(MotionFault::OperatorHalt {
+            phase: Phase::Hold,
+        })),
+    );
+    assert_eq!(s.outstanding_approach(), None);
+    // The operator backs the probe out, still faulted afterwards.
+    let a = req(&mut s, Request::Retract).expect("recovery");
+    let Some(Action::Recover { approach }) = a.first().cloned() else {
+        panic!("{a:?}")
+    };
+    assert_eq!(
+        s.state(),
+        &State::Retracting {
+            target: "T1".into()
+        }
+    );
+    assert_eq!(req(&mut s, mv("T2")).expect_err("busy").kind, "busy");
+    feed(
+        &mut s,
+        Input::Motion {
+            approach,
+            event: MotionEvent::Finished(Outcome::Retracted),
+        },
+    );
+    assert_eq!(s.state().name(), "Faulted");
+    // Nothing to do at the stand-off: the motion thread says so, the
+    // state is back where it was.
+    let a = req(&mut s, Request::Retract).expect("asked");
+    let Some(Action::Recover { approach }) = a.first().cloned() else {
+        panic!("{a:?}")
+    };
+    feed(
+        &mut s,
+        Input::ApproachRefused {
+            approach,
+            kind: "nothing_to_retract".into(),
+            message: "at the stand-off".into(),
+        },
+    );
+    assert_eq!(s.state().name(), "Faulted");
+    // clear_fault: the motion thread refuses (still winding down), then
+    // confirms.
+    assert!(matches!(
+        req(&mut s, Request::ClearFault).expect("asked")[..],
+        [Action::ClearMotionFault { .. }]
+    ));
+    let e = s
+        .handle(Input::FaultCleared(Err("still halting".into())), NOW)
+        .expect_err("refused");
+    assert_eq!(e.kind, "clear_refused");
+    assert_eq!(s.state().name(), "Faulted");
+    // Re-armed with the probe low: it backs out first, then rests.
+    let a = req(&mut s, Request::ClearFault).expect("again");
+    let Some(Action::ClearMotionFault { approach }) = a.first().cloned() else {
+        panic!("{a:?}")
+    };
+    feed(&mut s, Input::FaultCleared(Ok(true)));
+    assert_eq!(
+        s.state(),
+        &State::Retracting {
+            target: "T1".into()
+        }
+    );
+    feed(
+        &mut s,
+        Input::Motion {
+            approach,
+            event: MotionEvent::Finished(Outcome::Retracted),
+        },
+    );
+    assert_eq!(s.state(), &State::Localized);
+    // Retract with nothing to back out of is refused by kind.
+    let mut fresh = Session::new(SessionLimits::default());
+    assert_eq!(
+        req(&mut fresh, Request::Stop)
+            .map(|_| ())
+            .and_then(|()| req(&mut fresh, Request::Retract).map(|_| ()))
+            .expect_err("none")
+            .kind,
+        "nothing_to_retract"
+    );
+}
+
+/// Pause, skip or retract while the patient check still runs call the
+/// approach off before anything moves (before, the abort went to a motion
+/// thread with nothing running and was lost: the check came back, the
+/// approach ran to its end, the scan went on).
+#[test]
+fn pause_skip_and_retract_during_the_patient_check_call_the_approach_off() {
+    let check = |s: &mut Session, t: &str| {
+        feed(
+            s,
+            Input::PatientChecked {
+                target: t.into(),
+                result: Ok(0.0),
+            },
+        )
+    };
+    // Pause: the target waits for the resume; the check's result is moot.
+    let mut s = localized();
+    scan_of(&mut s, Some(vec!["T1", "T2"])).expect("scan");
+    let a = req(&mut s, Request::Pause).expect("pause");
+    assert!(
+        matches!(&a[..], [Action::Notify(Notice::ScanPaused { remaining })] if remaining == &["T1", "T2"]),
+        "{a:?}"
+    );
+    assert_eq!(s.state(), &State::Localized);
+    assert!(check(&mut s, "T1").is_empty(), "nothing moves");
+    let a = req(&mut s, Request::Resume).expect("resume");
+    assert!(
+        matches!(&a[..], [Action::CheckPatient { fix }] if fix.name == "T1"),
+        "{a:?}"
+    );
+    // Skip: the next target's check begins.
+    let a = req(&mut s, Request::Skip).expect("skip");
+    assert!(
+        matches!(&a[1..], [Action::CheckPatient { fix }] if fix.name == "T2"),
+        "{a:?}"
+    );
+    assert!(check(&mut s, "T1").is_empty());
+    assert!(is_approach(&check(&mut s, "T2"), "T2"));
+    // Retract of a single move: called off.
+    let mut s = localized();
+    req(&mut s, mv("T1")).expect("move");
+    assert!(req(&mut s, Request::Retract).expect("retract").is_empty());
+    assert_eq!(s.state(), &State::Localized);
+    assert!(check(&mut s, "T1").is_empty());
 }

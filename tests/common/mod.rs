@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+pub mod isolate;
+
 /// The real captures in `../shared/fixtures` (or `$PLEURA_SHARED_FIXTURES`).
 /// `None`, with a line saying so, where they are absent: they are not ours to
 /// redistribute, so a user's checkout does not have them. Under CI (`CI`
@@ -81,6 +83,7 @@ pub fn motion_target() -> pleura::motion::plan::TargetFix {
         )
         .expect("frame"),
         captured_at_s: MOTION_NOW_S - 2.0,
+        single_view_inputs: Vec::new(),
     }
 }
 

@@ -73,13 +73,37 @@ fn request(port: u16, method: &str, path: &str, body: Option<&Value>) -> std::io
 /// One HTTP/1.1 exchange with a server on loopback: the status and the
 /// body (as long as the head says; chunked or unsized: to the end).
 pub fn exchange(port: u16, method: &str, path: &str, body: &str) -> std::io::Result<(u16, String)> {
+    exchange_with(
+        port,
+        method,
+        path,
+        &[
+            ("Host", &format!("127.0.0.1:{port}")),
+            ("Content-Type", "application/json"),
+        ],
+        body,
+    )
+    .map(|(status, _, body)| (status, body))
+}
+
+/// [`exchange`] with these headers (none added but the length): the
+/// status, the head (lower case) and the body.
+pub fn exchange_with(
+    port: u16,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> std::io::Result<(u16, String, String)> {
     let mut s = TcpStream::connect(("127.0.0.1", port))?;
     s.set_read_timeout(Some(Duration::from_secs(60)))?;
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    )?;
+    let mut req = format!("{method} {path} HTTP/1.1\r\n");
+    for (k, v) in headers {
+        req = req + k + ": " + v + "\r\n";
+    }
+    req =
+        req + "Content-Length: " + &body.len().to_string() + "\r\nConnection: close\r\n\r\n" + body;
+    s.write_all(req.as_bytes())?;
     // Read the head, then exactly the body its length says (chromedriver
     // keeps the connection open whatever the request asks).
     let mut raw = Vec::new();
@@ -120,7 +144,7 @@ pub fn exchange(port: u16, method: &str, path: &str, body: &str) -> std::io::Res
         raw.extend_from_slice(&rest);
         dechunk(&String::from_utf8_lossy(&raw[head_end..]))
     };
-    Ok((status, body))
+    Ok((status, head, body))
 }
 
 fn dechunk(mut s: &str) -> String {

@@ -42,6 +42,10 @@ pub enum RobotError {
     StopFailed(String),
     #[error("{what} did not answer within {after_s:.3} s")]
     Timeout { what: String, after_s: f64 },
+    /// The controller reported a state with a NaN or an infinity in it:
+    /// the arm cannot be seen, whatever the rest of the state says.
+    #[error("the controller reported a non-finite {field}")]
+    NonFinite { field: &'static str },
 }
 
 impl RobotError {
@@ -54,6 +58,7 @@ impl RobotError {
             | Self::ConnectionLost(_)
             | Self::StreamLost { .. }
             | Self::ReadFailed(_)
+            | Self::NonFinite { .. }
             | Self::Timeout { .. } => true,
             Self::Config(_)
             | Self::WrongLifecycle(_)
@@ -83,6 +88,7 @@ impl RobotError {
             | Self::NotStarted { .. }
             | Self::NotReached { .. }
             | Self::StopFailed(_)
+            | Self::NonFinite { .. }
             | Self::Timeout { .. } => true,
             Self::Config(_)
             | Self::WrongLifecycle(_)

@@ -65,6 +65,7 @@ mod ur_config;
 pub mod ur_rtde;
 
 pub use error::RobotError;
+
 pub use modes::{RobotMode, SafetyClass, SafetyMode};
 pub use pleura_envelope::{Pose6, ValidatedContact, ValidatedMove};
 pub use ur_config::UrRtdeConfig;
@@ -155,6 +156,36 @@ pub struct RobotState {
 }
 
 impl RobotState {
+    /// The first field holding a NaN or an infinity, if any: such a state
+    /// says nothing about where the arm is or how fast it goes (a NaN speed
+    /// is neither "at rest" nor "too fast"), so the loop owner treats it as
+    /// a read that failed.
+    #[must_use]
+    pub fn non_finite(&self) -> Option<&'static str> {
+        let all = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !self.timestamp_s.is_finite() {
+            Some("timestamp")
+        } else if !all(&self.tcp_pose) {
+            Some("TCP pose")
+        } else if !self.tcp_speed_mps.is_finite() {
+            Some("TCP speed")
+        } else if !all(&self.tcp_force) {
+            Some("TCP force")
+        } else if !all(&self.joint_positions_rad) {
+            Some("joint position")
+        } else {
+            match self.motion {
+                MotionStatus::Contact {
+                    travel_m, force_n, ..
+                } if !(travel_m.is_finite() && force_n.is_finite()) => Some("contact report"),
+                MotionStatus::NoContact { travel_m } if !travel_m.is_finite() => {
+                    Some("contact report")
+                }
+                _ => None,
+            }
+        }
+    }
+
     /// The force's magnitude (N).
     #[must_use]
     pub fn force_n(&self) -> f64 {
@@ -163,6 +194,46 @@ impl RobotState {
             .map(|f| f * f)
             .sum::<f64>()
             .sqrt()
+    }
+}
+
+/// What the tool carries (`[robot.payload]`): the controller subtracts its
+/// weight from the force/torque readings, so a wrong payload shifts every
+/// force the host compares with its contact force and hard limit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Payload {
+    /// The probe and its holder (kg).
+    pub mass_kg: f64,
+    /// Their centre of gravity in the tool flange's frame (m).
+    pub cog_m: [f64; 3],
+}
+
+impl Default for Payload {
+    /// A linear ultrasound probe in a printed holder: about 0.35 kg, 60 mm
+    /// out along the flange's z.
+    fn default() -> Self {
+        Self {
+            mass_kg: 0.35,
+            cog_m: [0.0, 0.0, 0.06],
+        }
+    }
+}
+
+impl Payload {
+    /// Check the numbers (the UR3e carries at most 3 kg); the message names
+    /// the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.mass_kg.is_finite() && (0.0..=3.0).contains(&self.mass_kg)) {
+            return Err(format!("mass_kg = {} must be in [0, 3] kg", self.mass_kg));
+        }
+        if !self.cog_m.iter().all(|c| c.is_finite() && c.abs() <= 0.3) {
+            return Err(format!(
+                "cog_m = {:?} must be 3 numbers within 0.3 m of the flange",
+                self.cog_m
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -202,4 +273,13 @@ pub trait Robot: Send {
     /// protective stop on the controller, the dashboard's program stop),
     /// and no more watchdog heartbeats. Motion needs a new activation.
     fn halt(&mut self) -> Result<(), RobotError>;
+    /// Zero the force/torque sensor where the tool is now (ur_rtde's
+    /// `zeroFtSensor`): called at the stand-off, at rest and touching
+    /// nothing, before each contact search, so that a sensor's drift does
+    /// not move the contact force or the hard limit. Needs the driver
+    /// active.
+    fn zero_ft_sensor(&mut self) -> Result<(), RobotError>;
+    /// Tell the controller what the tool carries (ur_rtde's `setPayload`);
+    /// called after every activation. Needs the driver active.
+    fn set_payload(&mut self, payload: &Payload) -> Result<(), RobotError>;
 }

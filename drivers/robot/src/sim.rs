@@ -54,6 +54,10 @@ pub struct FaultPlan {
     pub progress_delay_s: f64,
     /// The chest the probe meets.
     pub contact: Option<ContactModel>,
+    /// The force/torque sensor's bias (N, base frame): its reading is the
+    /// force felt plus this until `zeroFtSensor` zeroes it where the tool
+    /// then is (a real sensor drifts by several newtons with temperature).
+    pub ft_bias_n: [f64; 3],
 }
 
 impl FaultPlan {
@@ -89,6 +93,16 @@ impl FaultPlan {
             return Err(format!(
                 "progress_delay_s = {} must be in [0, 10] s",
                 self.progress_delay_s
+            ));
+        }
+        if !self
+            .ft_bias_n
+            .iter()
+            .all(|b| b.is_finite() && b.abs() <= 100.0)
+        {
+            return Err(format!(
+                "ft_bias_n = {:?} must be 3 numbers within 100 N",
+                self.ft_bias_n
             ));
         }
         if let Some(c) = &self.contact {
@@ -183,6 +197,10 @@ pub struct SimRobot {
     safety: SafetyMode,
     connected: bool,
     command: Command,
+    /// What the sensor read when it was last zeroed (N): subtracted from
+    /// every reading since.
+    ft_zero_n: [f64; 3],
+    payload: Option<crate::Payload>,
     /// Commands executed, for tests and logs.
     pub log: Vec<String>,
 }
@@ -205,8 +223,71 @@ impl SimRobot {
             safety: SafetyMode::Normal,
             connected: false,
             command: Command::None,
+            ft_zero_n: [0.0; 3],
+            payload: None,
             log: Vec::new(),
         })
+    }
+
+    /// The force the tool really feels (N, base frame), whatever its sensor
+    /// reads: for tests' oracles.
+    #[must_use]
+    pub fn true_force(&self) -> [f64; 3] {
+        self.kin.force()
+    }
+
+    /// Where the tool is (for tests' oracles: no cycle passes).
+    #[must_use]
+    pub fn tcp_pose(&self) -> Pose6 {
+        self.kin.pose()
+    }
+
+    /// The payload the controller was last given.
+    #[must_use]
+    pub fn payload(&self) -> Option<crate::Payload> {
+        self.payload
+    }
+
+    /// Change the fault plan from now on (a test's injected fault; times in
+    /// the plan are simulated seconds since start). Checked like any plan.
+    pub fn set_faults(&mut self, faults: FaultPlan) -> Result<(), RobotError> {
+        faults
+            .validate()
+            .map_err(|e| RobotError::Config(format!("robot.sim.faults.{e}")))?;
+        self.cfg.faults = faults;
+        Ok(())
+    }
+
+    /// The fault plan now.
+    #[must_use]
+    pub fn faults(&self) -> &FaultPlan {
+        &self.cfg.faults
+    }
+
+    /// The controller's safety mode now.
+    #[must_use]
+    pub fn safety(&self) -> SafetyMode {
+        self.safety
+    }
+
+    /// A person releases the safety stop at the controller (a protective
+    /// stop unlocked on the pendant; an emergency stop released by whoever
+    /// pressed it): the safety mode is normal again and the plan's stops
+    /// are spent. Motion still needs a new activation. pleura never does
+    /// this itself; tests play the person.
+    pub fn release_safety_stop(&mut self) {
+        self.cfg.faults.protective_stop_at_s = None;
+        self.cfg.faults.emergency_stop_at_s = None;
+        self.safety = SafetyMode::Normal;
+        self.log
+            .push(format!("t={:.3} safety stop released", self.now_s));
+    }
+
+    /// The sensor's reading: the force felt, its bias, less its zero.
+    fn ft_reading(&self) -> [f64; 3] {
+        let f = self.kin.force();
+        let b = self.cfg.faults.ft_bias_n;
+        std::array::from_fn(|i| f[i] + b[i] - self.ft_zero_n[i])
     }
 
     /// Simulated time (s).
@@ -366,7 +447,7 @@ impl Robot for SimRobot {
             }
         }
         let motion = self.status()?;
-        let force = self.kin.force();
+        let force = self.ft_reading();
         Ok(RobotState {
             timestamp_s: now,
             tcp_pose: self.kin.pose(),
@@ -479,6 +560,31 @@ impl Robot for SimRobot {
         self.kin.stop(10.0, self.now_s);
         self.command = Command::Stop;
         self.lifecycle = Lifecycle::Connected;
+        Ok(())
+    }
+
+    fn zero_ft_sensor(&mut self) -> Result<(), RobotError> {
+        self.active()?;
+        let f = self.kin.force();
+        let b = self.cfg.faults.ft_bias_n;
+        self.ft_zero_n = std::array::from_fn(|i| f[i] + b[i]);
+        self.log.push(format!(
+            "t={:.3} zeroFtSensor {:?}",
+            self.now_s, self.ft_zero_n
+        ));
+        Ok(())
+    }
+
+    fn set_payload(&mut self, payload: &crate::Payload) -> Result<(), RobotError> {
+        self.active()?;
+        payload
+            .validate()
+            .map_err(|e| RobotError::Rejected(format!("setPayload: {e}")))?;
+        self.payload = Some(*payload);
+        self.log.push(format!(
+            "t={:.3} setPayload {} kg at {:?}",
+            self.now_s, payload.mass_kg, payload.cog_m
+        ));
         Ok(())
     }
 }

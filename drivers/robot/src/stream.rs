@@ -160,6 +160,12 @@ impl<R: Robot> Robot for Streaming<R> {
     fn halt(&mut self) -> Result<(), RobotError> {
         self.inner.halt()
     }
+    fn zero_ft_sensor(&mut self) -> Result<(), RobotError> {
+        self.inner.zero_ft_sensor()
+    }
+    fn set_payload(&mut self, payload: &crate::Payload) -> Result<(), RobotError> {
+        self.inner.set_payload(payload)
+    }
 }
 
 #[cfg(test)]

@@ -29,6 +29,7 @@ use pleura::synth::rng::Rng;
 use pleura_camera::{DistortionModel, IntrinsicsMeta};
 
 use super::Failure;
+use pleura::coord::motion::Arm as _;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -1253,6 +1254,20 @@ fn move_to(
                     s.safety, s.program_running
                 ));
             }
+            // The tag meets nothing on its way: a force over the hard limit
+            // (or none that can be read) stops the arm and the calibration.
+            let limit = env.config().max_contact_force_n;
+            if let Some(field) = s.non_finite() {
+                let _ = robot.stop();
+                return Err(format!("the controller reports a non-finite {field}"));
+            }
+            if s.force_n() > limit {
+                let _ = robot.stop();
+                return Err(format!(
+                    "force {:.1} N over the {limit:.1} N limit: the arm met something; stopped",
+                    s.force_n()
+                ));
+            }
             match s.motion {
                 MotionStatus::Reached => break,
                 MotionStatus::Moving if std::time::Instant::now() <= deadline => {}
@@ -1532,4 +1547,53 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         json: false,
         out: Some(a.out.join("calibration.json")),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use pleura_robot::motion::ContactModel;
+    use pleura_robot::sim::{SimConfig, SimRobot};
+    use pleura_robot::Robot;
+
+    /// A calibration move that meets something is stopped on the force
+    /// (before, `move_to` watched safety and program state only: a tag
+    /// pressed into whatever lay in its way went on to its pose).
+    #[test]
+    fn a_calibration_move_that_meets_something_is_stopped_on_the_force() {
+        let mut r = SimRobot::new(
+            SimConfig::default(),
+            pleura_robot::checks::MotionChecks::default(),
+        )
+        .expect("sim");
+        r.connect().expect("connect");
+        r.activate().expect("activate");
+        // Something 5 cm under the start pose, in the way down.
+        r.set_patient(Some(ContactModel {
+            surface_point: [0.3, 0.0, 0.25],
+            normal: [0.0, 0.0, 1.0],
+            stiffness_n_per_m: 25_000.0,
+        }))
+        .expect("patient");
+        let env = pleura_envelope::Envelope::new(pleura_envelope::EnvelopeConfig::default())
+            .expect("envelope");
+        let here = pleura_envelope::ToolPose::from_pose6(&r.read_state().expect("read").tcp_pose);
+        let to = pleura_envelope::ToolPose {
+            position_in_base: nalgebra::Point3::new(0.3, 0.0, 0.15),
+            ..here
+        };
+        let e = super::move_to(
+            &mut r,
+            &env,
+            &pleura::motion::plan::ApproachConfig::default(),
+            &to,
+        )
+        .expect_err("stopped");
+        assert!(e.contains("over the 30.0 N limit"), "{e}");
+        let s = r.read_state().expect("read");
+        assert!(
+            s.tcp_pose[2] > 0.245,
+            "stopped at the obstacle: {:?}",
+            s.tcp_pose
+        );
+    }
 }

@@ -13,10 +13,14 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
+use pleura::coord::hub::{Commit, Then};
 use rusqlite::{params, Connection};
 use serde_json::Value;
 
 use super::hub::Reply;
+
+/// A record whose commit the session task waits for, and how it went.
+pub type Committed = (Commit, Result<(), String>);
 
 /// Records waiting for the writer.
 pub const QUEUE: usize = 4096;
@@ -50,7 +54,7 @@ enum Job {
         at_s: f64,
         kind: String,
         body: String,
-        then: Option<(Reply, Value)>,
+        then: Then<Reply>,
     },
     Close(f64),
 }
@@ -68,6 +72,9 @@ pub struct Journal {
     /// Why a write failed (the journal is then refused to every request
     /// but STOP, and the arm is stopped: hub.rs).
     failed: Arc<Mutex<Option<String>>>,
+    /// Transactions committed so far: the writer's progress (the service
+    /// watchdog needs it to move while records wait).
+    commits: Arc<AtomicUsize>,
 }
 
 /// Open (or create) the database and its schema, in WAL mode with full
@@ -97,7 +104,12 @@ pub fn connect(path: &Path) -> Result<Connection, String> {
 impl Journal {
     /// Open the journal at `path`, mark sessions left open as interrupted,
     /// and begin a new session.
-    pub fn open(path: &Path, now_s: f64, max_size_mb: f64) -> Result<Self, String> {
+    pub fn open(
+        path: &Path,
+        now_s: f64,
+        max_size_mb: f64,
+        committed: tokio::sync::mpsc::Sender<Committed>,
+    ) -> Result<Self, String> {
         let mut c = connect(path)?;
         // Bounded: past this size every write fails (SQLITE_FULL), which the
         // daemon treats as a journal failure.
@@ -136,9 +148,23 @@ impl Journal {
         let w2 = waiting.clone();
         let failed = Arc::new(Mutex::new(None));
         let f2 = failed.clone();
+        let commits = Arc::new(AtomicUsize::new(0));
+        let c2 = commits.clone();
         let join = std::thread::Builder::new()
             .name("pleura-journal".into())
-            .spawn(move || write(c, session, &rx, &w2, &f2))
+            .spawn(move || {
+                write(
+                    c,
+                    session,
+                    &rx,
+                    &Progress {
+                        waiting: &w2,
+                        failed: &f2,
+                        commits: &c2,
+                        committed: &committed,
+                    },
+                );
+            })
             .map_err(|e| format!("cannot start the journal thread: {e}"))?;
         let mut captures = path.as_os_str().to_owned();
         captures.push(".captures");
@@ -150,7 +176,16 @@ impl Journal {
             interrupted,
             captures: PathBuf::from(captures),
             failed,
+            commits,
         })
+    }
+
+    /// The writer's progress: transactions committed, records waiting.
+    pub fn progress(&self) -> (usize, usize) {
+        (
+            self.commits.load(Ordering::SeqCst),
+            self.waiting.load(Ordering::SeqCst),
+        )
     }
 
     /// Why the journal could not be written, once it could not.
@@ -185,36 +220,37 @@ impl Journal {
     /// Record something (never blocks; a full queue drops it and says so
     /// in the log).
     pub fn record(&self, at_s: f64, kind: &str, body: &Value) {
+        self.record_then(at_s, kind, body, Then::Nothing);
+    }
+
+    /// Record something and, once it has committed, do `then`: send a
+    /// reply, or tell the session task (a plan waits for it). A journal
+    /// that cannot take it answers `journal_unavailable` for a reply, and
+    /// says the record failed for a commit; a plain record is dropped
+    /// (logged). Never blocks.
+    pub fn record_then(&self, at_s: f64, kind: &str, body: &Value, then: Then<Reply>) {
         let job = Job::Record {
             at_s,
             kind: kind.to_owned(),
             body: body.to_string(),
-            then: None,
+            then,
         };
-        if self.push(job).is_err() {
-            tracing::error!(kind, "journal queue full: a record was dropped");
-        }
-    }
-
-    /// Record a request with its reply; the reply is sent once the record
-    /// has committed. A journal that cannot take it answers
-    /// `journal_unavailable` instead.
-    pub fn record_then_reply(&self, at_s: f64, body: &Value, reply: Reply, value: Value) {
-        let job = Job::Record {
-            at_s,
-            kind: "request".into(),
-            body: body.to_string(),
-            then: Some((reply, value)),
+        let Err(Job::Record { then, .. }) = self.push(job) else {
+            return;
         };
-        if let Err(Job::Record {
-            then: Some((reply, _)),
-            ..
-        }) = self.push(job)
-        {
-            let _ = reply.send(super::hub::error(
-                "journal_unavailable",
-                "the journal cannot take the record",
-            ));
+        match then {
+            Then::Nothing => tracing::error!(kind, "journal queue full: a record was dropped"),
+            Then::Reply(reply, _) => {
+                let _ = reply.send(pleura::coord::hub::error(
+                    "journal_unavailable",
+                    "the journal cannot take the record",
+                ));
+            }
+            Then::Commit(c) => tracing::error!(
+                kind,
+                ?c,
+                "journal queue full: a record the arm waits for was dropped (it will not move)"
+            ),
         }
     }
 
@@ -227,13 +263,15 @@ impl Journal {
     }
 }
 
-fn write(
-    mut c: Connection,
-    session: i64,
-    rx: &Receiver<Job>,
-    waiting: &AtomicUsize,
-    failed: &Mutex<Option<String>>,
-) {
+/// What the writer reports through.
+struct Progress<'a> {
+    waiting: &'a AtomicUsize,
+    failed: &'a Mutex<Option<String>>,
+    commits: &'a AtomicUsize,
+    committed: &'a tokio::sync::mpsc::Sender<Committed>,
+}
+
+fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, p: &Progress<'_>) {
     let mut closed = None;
     while closed.is_none() {
         let Ok(first) = rx.recv() else { break };
@@ -248,9 +286,14 @@ fn write(
         // Every reply is taken first: a failing insert still answers
         // (journal_unavailable) for itself and the rest of the batch.
         let mut replies = Vec::new();
+        let mut commits = Vec::new();
         for job in &mut batch {
             if let Job::Record { then, .. } = job {
-                replies.extend(then.take());
+                match std::mem::replace(then, Then::Nothing) {
+                    Then::Nothing => {}
+                    Then::Reply(r, v) => replies.push((r, v)),
+                    Then::Commit(c) => commits.push(c),
+                }
             }
         }
         let r = (|| -> rusqlite::Result<()> {
@@ -278,24 +321,35 @@ fn write(
             }
             t.commit()
         })();
-        waiting.fetch_sub(n, Ordering::SeqCst);
+        p.waiting.fetch_sub(n, Ordering::SeqCst);
         match r {
             Ok(()) => {
+                p.commits.fetch_add(1, Ordering::SeqCst);
                 for (reply, v) in replies {
                     let _ = reply.send(v);
+                }
+                for c in commits {
+                    // The session task never waits on this thread: a
+                    // moment's wait here cannot deadlock.
+                    let _ = p.committed.blocking_send((c, Ok(())));
                 }
             }
             Err(e) => {
                 tracing::error!("journal write failed: {e}");
-                failed
+                p.failed
                     .lock()
                     .unwrap_or_else(std::sync::PoisonError::into_inner)
                     .get_or_insert_with(|| e.to_string());
                 for (reply, _) in replies {
-                    let _ = reply.send(super::hub::error(
+                    let _ = reply.send(pleura::coord::hub::error(
                         "journal_unavailable",
                         &format!("the record could not be written: {e}"),
                     ));
+                }
+                for c in commits {
+                    let _ = p
+                        .committed
+                        .blocking_send((c, Err(format!("the record could not be written: {e}"))));
                 }
             }
         }

@@ -56,8 +56,12 @@ const EVENT_QUEUE: usize = 1024;
 /// Component lifecycle changes awaiting the session task (full: dropped
 /// and counted; `status` always shows the current state).
 const COMPONENT_QUEUE: usize = 256;
-/// The health monitor's period.
-const HEALTH_EVERY: Duration = Duration::from_secs(1);
+/// The health monitor's period (it also times out unconfirmed STOPs: a
+/// tenth of [`pleura::coord::hub::STOP_ACK_TIMEOUT_S`]'s resolution is
+/// enough).
+const HEALTH_EVERY: Duration = Duration::from_millis(100);
+/// Journal commits the session task waits for (a plan's record).
+const COMMIT_QUEUE: usize = 64;
 
 pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     let mut cfg = cfg.clone();
@@ -73,6 +77,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
             .validate()
             .map_err(|e| Failure::config(anyhow::anyhow!("--http-listen: {e}")))?;
     }
+    real_arm_on_live_cameras(&cfg).map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
     let opts = super::options(&cfg, None, None)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -140,10 +145,12 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
         max_displacement_m: cfg.daemon.max_displacement_m,
     };
     let grace = Duration::from_secs_f64(cfg.daemon.shutdown_grace_s);
+    let (commit_tx, mut commit_rx) = mpsc::channel(COMMIT_QUEUE);
     let journal = journal::Journal::open(
         std::path::Path::new(&cfg.journal.path),
         cell::now_s(),
         cfg.journal.max_size_mb,
+        commit_tx,
     )
     .map_err(|e| Failure::config(anyhow::anyhow!("[journal] {e}")))?;
     for s in &journal.interrupted {
@@ -186,25 +193,29 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
         cameras,
         captures: cfg.journal.write_captures.then(|| journal.captures.clone()),
     });
-    let mut hub = hub::Hub::new(
-        Session::new(limits),
-        cell.clone(),
+    // The server's STOP fast path: the epoch the motion loop acts on
+    // before anything else, bumped directly and the loop woken (no queue,
+    // no hop through the session); the session task is told too.
+    let signal = motion.signal();
+    let pages_open = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut hub = hub::Shell::new(hub::Parts {
+        pages_open: pages_open.clone(),
+        session: Session::new(limits),
+        cell: cell.clone(),
         motion,
-        events.clone(),
-        hub_tx.clone(),
+        events: events.clone(),
+        tx: hub_tx.clone(),
         journal,
-        registry.clone(),
-    );
-    // The server's STOP fast path: the flag the motion loop reads first
-    // every cycle, set directly and the loop woken (no queue, no hop
-    // through the session).
-    let stopper = hub.motion().stopper();
+        registry: registry.clone(),
+    });
     let shared = server::Shared {
         cfg: cfg.server.clone(),
         hub: hub_tx.clone(),
         events: events.clone(),
-        stop: Arc::new(move || stopper.stop()),
+        signal: signal.clone(),
         clients: Arc::new(Semaphore::new(cfg.server.max_clients)),
+        overflow: Arc::new(Semaphore::new(server::OVERFLOW_CONNECTIONS)),
+        pages_open,
     };
     let page = match http {
         None => None,
@@ -216,11 +227,18 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
                 "contact_force_n": cfg.motion.approach.contact_force_n,
                 "max_contact_force_n": cfg.motion.envelope.max_contact_force_n,
             });
+            let session = web::new_session_token().map_err(|e| {
+                Failure::other(anyhow::anyhow!(
+                    "the page's session token: /dev/urandom: {e}"
+                ))
+            })?;
             let web = web::Web::new(
                 shared.clone(),
                 std::path::PathBuf::from(&cfg.journal.path),
                 cfg.journal.write_captures.then(|| journal_captures.clone()),
                 info,
+                at,
+                session,
             );
             Some((at, tokio::spawn(web::serve(l, web))))
         }
@@ -247,12 +265,17 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
     let mut ping = tokio::time::interval(ping_every);
     let mut health = tokio::time::interval(HEALTH_EVERY);
     let mut last_cycles = hub.motion().cycles();
-    let mut sigterm = signal(tokio::signal::unix::SignalKind::terminate())?;
-    let mut sigint = signal(tokio::signal::unix::SignalKind::interrupt())?;
+    let mut last_journal = hub.journal().progress();
+    let mut sigterm = unix_signal(tokio::signal::unix::SignalKind::terminate())?;
+    let mut sigint = unix_signal(tokio::signal::unix::SignalKind::interrupt())?;
     loop {
         tokio::select! {
+            // A STOP first, whatever else waits.
+            biased;
+            () = signal.hub.notified() => hub.stop_signal(),
             Some(m) = motion_rx.recv() => hub.motion_msg(m),
-            Some(m) = hub_rx.recv() => hub.result(m),
+            Some(c) = commit_rx.recv() => hub.committed(c),
+            Some(m) = hub_rx.recv() => hub.message(m),
             _ = sigterm.recv() => shutdown_request(&mut hub, "SIGTERM"),
             _ = sigint.recv() => shutdown_request(&mut hub, "SIGINT"),
             Some(c) = changes_rx.recv() => hub.component(&c, lost_changes.load(std::sync::atomic::Ordering::Relaxed)),
@@ -260,33 +283,39 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
                 if let Some(p) = &pose {
                     p.check();
                 }
-                hub.check_journal();
+                hub.tick();
             }
             _ = ping.tick(), if notifier.watchdog.is_some() => {
                 let cycles = hub.motion().cycles();
-                let fresh = registry.heartbeats_fresh(ping_every.max(HEALTH_EVERY * 2));
-                if cycles > last_cycles && hub.journal().alive() && fresh.is_ok() {
+                let fresh = registry.heartbeats_fresh(ping_every.max(Duration::from_secs(2)));
+                let journal = hub.journal().progress();
+                let writing = journal_writing(hub.journal().alive(), journal, last_journal);
+                if cycles > last_cycles && writing && fresh.is_ok() {
                     notifier.send("WATCHDOG=1");
                 } else {
-                    tracing::error!(cycles, stale = ?fresh.err(), "a component's heartbeat is stale: the service watchdog is not fed");
+                    tracing::error!(cycles, ?journal, writing, stale = ?fresh.err(), "a component's heartbeat is stale: the service watchdog is not fed");
                 }
                 last_cycles = cycles;
+                last_journal = journal;
             }
         }
-        if hub.exiting {
+        if hub.exiting() {
             break;
         }
     }
-    // The arm comes to rest (the session already told it to stop) while
-    // its events still reach the clients; then the motion thread ends and
-    // the server closes.
+    // The arm comes to rest (the session already told it to stop), backs
+    // out and parks while its events still reach the clients; then the
+    // motion thread ends and the server closes.
     notifier.send("STOPPING=1\nSTATUS=stopping: bringing the arm to rest");
     hub.motion().begin_shutdown();
     let deadline = tokio::time::Instant::now() + grace;
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     while !hub.motion().is_finished() && tokio::time::Instant::now() < deadline {
         tokio::select! {
+            biased;
+            () = signal.hub.notified() => hub.stop_signal(),
             Some(m) = motion_rx.recv() => hub.motion_msg(m),
+            Some(c) = commit_rx.recv() => hub.committed(c),
             _ = tick.tick() => {}
         }
     }
@@ -313,6 +342,52 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
             grace.as_secs_f64()
         )))
     }
+}
+
+/// The journal's writer makes progress: its thread runs, and nothing
+/// waits for it or a transaction committed since the last ping
+/// (`progress`: commits so far, records waiting). A writer that lives but
+/// is stuck (a disk that blocks every write) is not fed to the watchdog.
+fn journal_writing(alive: bool, now: (usize, usize), last: (usize, usize)) -> bool {
+    alive && (now.1 == 0 || now.0 > last.0)
+}
+
+/// A real arm never moves on recorded data: `[robot] driver = "ur-rtde"`
+/// with replay cameras (no `[[cameras]]`) or librealsense recordings played
+/// in their place is refused — the targets would be a recording's and the
+/// patient check would compare a replayed frame with itself. A loopback
+/// host is a fake controller (`pleura sim-ur`, a commissioning engineer's
+/// bench): allowed.
+fn real_arm_on_live_cameras(cfg: &PleuraConfig) -> Result<(), String> {
+    if cfg.robot.driver != pleura::config::RobotDriver::UrRtde {
+        return Ok(());
+    }
+    let host = &cfg.robot.ur_rtde.host;
+    let loopback = host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback());
+    if loopback {
+        return Ok(());
+    }
+    if cfg.cameras.is_empty() {
+        return Err(format!(
+            "[robot] driver = \"ur-rtde\" with [robot.ur_rtde] host = {host:?} drives a real arm, but the cameras are replays ([daemon] replay_front / replay_side; no [[cameras]]): a real arm never moves on recorded data"
+        ));
+    }
+    let played: Vec<String> = cfg
+        .cameras
+        .iter()
+        .filter(|c| c.playback.is_some())
+        .map(|c| format!("[[cameras]] {} playback", c.name))
+        .collect();
+    if !played.is_empty() {
+        return Err(format!(
+            "[robot] driver = \"ur-rtde\" with [robot.ur_rtde] host = {host:?} drives a real arm, but {} plays a recording: a real arm never moves on recorded data",
+            played.join(", ")
+        ));
+    }
+    Ok(())
 }
 
 /// What `STATUS=` says once ready: where it listens, and what runs
@@ -346,18 +421,19 @@ fn readiness(
     )
 }
 
-fn shutdown_request(hub: &mut hub::Hub, why: &str) {
+fn shutdown_request(hub: &mut hub::Shell, why: &str) {
     tracing::info!("{why}: shutting down");
     let (tx, _rx) = oneshot::channel();
     hub.request(&Command::Shutdown {}, tx);
-    if !hub.exiting {
+    if !hub.exiting() {
         // Already shutting down (or refused): stop the arm and leave.
-        hub.stop_now();
-        hub.exiting = true;
+        hub.exit_now();
     }
 }
 
-fn signal(kind: tokio::signal::unix::SignalKind) -> Result<tokio::signal::unix::Signal, Failure> {
+fn unix_signal(
+    kind: tokio::signal::unix::SignalKind,
+) -> Result<tokio::signal::unix::Signal, Failure> {
     tokio::signal::unix::signal(kind)
         .map_err(|e| Failure::other(anyhow::anyhow!("signal handler: {e}")))
 }
@@ -465,4 +541,24 @@ fn live_cameras(
     Err(Failure::config(anyhow::anyhow!(
         "[[cameras]] needs a pleura built with the `realsense` feature (scripts/setup_realsense.sh; docs/cameras.md)"
     )))
+}
+
+#[cfg(test)]
+mod tests {
+    /// Before, `WATCHDOG=1` needed only the writer's thread to live: one
+    /// stuck on a blocking write fed the watchdog for ever.
+    #[test]
+    fn the_watchdog_needs_the_journal_to_make_progress() {
+        use super::journal_writing;
+        assert!(journal_writing(true, (5, 0), (5, 0)), "idle: nothing waits");
+        assert!(
+            journal_writing(true, (6, 40), (5, 10)),
+            "records wait, one committed"
+        );
+        assert!(
+            !journal_writing(true, (5, 40), (5, 10)),
+            "records wait, none committed"
+        );
+        assert!(!journal_writing(false, (6, 0), (5, 0)), "the thread ended");
+    }
 }

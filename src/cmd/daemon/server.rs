@@ -1,15 +1,19 @@
 //! The command server: newline-delimited JSON over TCP (docs/protocol.md).
 //! Each client has a reader (bounded lines, a token bucket, the token
-//! check) and a writer fed by a bounded channel that merges its replies
-//! with the broadcast events. A client that misbehaves gets an error line
-//! and never affects the session or another client: a long line is
-//! refused and skipped, requests too fast are refused, one client too many
-//! is told so and closed, a slow reader misses events (and is told how
-//! many), never replies. A STOP is passed to the motion thread before it
-//! is queued for the session, and is never rate-limited or token-checked.
+//! check, an idle timeout) and a writer fed by a bounded channel that
+//! merges its replies with the broadcast events. A client that misbehaves
+//! gets an error line and never affects the session or another client: a
+//! long line is refused and skipped, requests too fast are refused, a slow
+//! reader misses events (and is told how many), never replies. A
+//! connection whose first line is an HTTP request line is closed with
+//! nothing done (a web page can make a browser send one: its body would
+//! otherwise be read as requests). One client too many is still read: if
+//! its first line is a STOP, the STOP is taken, and then it is closed. A
+//! STOP bumps the motion thread's stop epoch before it is queued for the
+//! session, and is never rate-limited or token-checked.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use pleura::config::ServerConfig;
 use pleura::protocol::{parse_line, Command, Line};
@@ -19,11 +23,17 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{broadcast, mpsc, oneshot, OwnedSemaphorePermit, Semaphore};
 
 use super::hub::{error, Msg};
+use super::motion::Signal;
 
 /// Lines waiting for a client's socket (replies and events together).
 const CLIENT_QUEUE: usize = 256;
 /// Requests one client may have awaiting their replies.
 pub const IN_FLIGHT: usize = 8;
+/// Connections past `max_clients` read at once for a STOP in their first
+/// line; more than this are closed unread.
+pub const OVERFLOW_CONNECTIONS: usize = 16;
+/// How long a connection past `max_clients` has to send its first line.
+const OVERFLOW_FIRST_LINE: Duration = Duration::from_secs(2);
 
 /// What every connection shares.
 #[derive(Clone)]
@@ -31,9 +41,13 @@ pub struct Shared {
     pub cfg: ServerConfig,
     pub hub: mpsc::Sender<Msg>,
     pub events: broadcast::Sender<String>,
-    /// STOP's fast path to the motion thread.
-    pub stop: Arc<dyn Fn() + Send + Sync>,
+    /// STOP's fast path: the motion thread's stop epoch.
+    pub signal: Arc<Signal>,
     pub clients: Arc<Semaphore>,
+    /// Connections past `max_clients` being read for a STOP.
+    pub overflow: Arc<Semaphore>,
+    /// The operator's pages streaming events now (`status` shows it).
+    pub pages_open: Arc<std::sync::atomic::AtomicUsize>,
 }
 
 /// Accept clients until the listener fails or the task is dropped.
@@ -47,12 +61,12 @@ pub async fn serve(listener: TcpListener, shared: Shared) {
         let shared = shared.clone();
         tokio::spawn(async move {
             let Ok(permit) = shared.clients.clone().try_acquire_owned() else {
-                let mut sock = sock;
-                let line = error(
-                    "too_many_clients",
-                    &format!("{} clients are connected already", shared.cfg.max_clients),
-                );
-                let _ = sock.write_all(format!("{line}\n").as_bytes()).await;
+                // Still read: a STOP is always taken.
+                let Ok(extra) = shared.overflow.clone().try_acquire_owned() else {
+                    return;
+                };
+                overflowing(sock, &shared).await;
+                drop(extra);
                 return;
             };
             tracing::info!(%peer, "client connected");
@@ -61,6 +75,66 @@ pub async fn serve(listener: TcpListener, shared: Shared) {
             drop(permit);
         });
     }
+}
+
+/// A client past `max_clients`: its first line is read (bounded, within
+/// [`OVERFLOW_FIRST_LINE`]); a STOP is taken and answered, anything else
+/// is told the server is full; then it is closed.
+async fn overflowing(sock: TcpStream, shared: &Shared) {
+    let (rd, mut wr) = sock.into_split();
+    let mut reader = BufReader::new(rd);
+    let mut buf = Vec::new();
+    let max = shared.cfg.max_line_bytes as u64;
+    let read = tokio::time::timeout(
+        OVERFLOW_FIRST_LINE,
+        (&mut reader).take(max + 1).read_until(b'\n', &mut buf),
+    )
+    .await;
+    let full = error(
+        "too_many_clients",
+        &format!(
+            "{} clients are connected already: this connection takes a STOP only",
+            shared.cfg.max_clients
+        ),
+    );
+    let line = match (read, std::str::from_utf8(&buf).map(parse_line)) {
+        (Ok(Ok(_)), Ok(Ok(l))) if l.command == (Command::Stop {}) => {
+            let id = l.id.clone();
+            let inflight = Arc::new(Semaphore::new(1));
+            let mut never = || false;
+            let v = match submit(l, shared, &mut never, &inflight, 1).await {
+                Submitted::Now(v) => v,
+                Submitted::Later(rx, _) => {
+                    match tokio::time::timeout(Duration::from_secs(2), rx).await {
+                        Ok(Ok(v)) => v,
+                        _ => {
+                            json!({"ok": true, "note": "the arm was stopped; the session did not answer in time"})
+                        }
+                    }
+                }
+            };
+            let mut v = with_id(v, id.as_ref());
+            v["note"] = json!("too many clients: this connection took the STOP and is closed");
+            v
+        }
+        _ => full,
+    };
+    let _ = wr.write_all(format!("{line}\n").as_bytes()).await;
+}
+
+/// `METHOD target HTTP/x.y`: the first line of an HTTP request, which a
+/// browser sends for any page that asks it to (a fetch, a form).
+fn http_request_line(line: &str) -> bool {
+    let mut parts = line.trim_end_matches(['\r', '\n']).split(' ');
+    let (Some(method), Some(target), Some(version), None) =
+        (parts.next(), parts.next(), parts.next(), parts.next())
+    else {
+        return false;
+    };
+    (1..=16).contains(&method.len())
+        && method.bytes().all(|b| b.is_ascii_uppercase())
+        && !target.is_empty()
+        && version.starts_with("HTTP/")
 }
 
 /// A token bucket of `rate` per second, `rate` deep.
@@ -156,16 +230,50 @@ async fn client(sock: TcpStream, shared: &Shared) {
     // Requests of this client awaiting their reply (a localize, a move):
     // the reader goes on meanwhile, so a STOP is read at once.
     let inflight = Arc::new(Semaphore::new(IN_FLIGHT));
+    let idle = Duration::from_secs_f64(shared.cfg.idle_timeout_s);
+    let mut first = true;
+    // A read cut by the idle timeout keeps what it read (read_until
+    // appends): the next read goes on with the same line.
+    let mut partial = false;
     loop {
-        buf.clear();
-        let Ok(n) = (&mut reader)
-            .take(max as u64 + 1)
-            .read_until(b'\n', &mut buf)
-            .await
-        else {
-            break;
+        if !std::mem::take(&mut partial) {
+            buf.clear();
+        }
+        let read = tokio::time::timeout(
+            idle,
+            (&mut reader)
+                .take(max as u64 + 1)
+                .read_until(b'\n', &mut buf),
+        )
+        .await;
+        let n = match read {
+            Ok(Ok(n)) => n,
+            Ok(Err(_)) => break,
+            Err(_) if inflight.available_permits() < IN_FLIGHT => {
+                // A request still awaits its reply: not idle.
+                partial = true;
+                continue;
+            }
+            Err(_) => {
+                let bye = json!({"event": "closed", "reason": format!(
+                    "no request for {:.0} s: idle connections are closed", idle.as_secs_f64()
+                )});
+                let _ = out_tx.send(bye.to_string()).await;
+                break;
+            }
         };
         if n == 0 {
+            break;
+        }
+        if std::mem::take(&mut first) && std::str::from_utf8(&buf).is_ok_and(http_request_line) {
+            // A browser made to talk to this port by some web page: close
+            // it with nothing done.
+            tracing::warn!("an HTTP request on the protocol's port: closed unread");
+            let e = error(
+                "not_the_protocol",
+                "this port speaks newline-delimited JSON, not HTTP: closed",
+            );
+            let _ = out_tx.send(e.to_string()).await;
             break;
         }
         if buf.last() != Some(&b'\n') {
@@ -275,9 +383,11 @@ pub async fn submit(
     inflight_max: usize,
 ) -> Submitted {
     let is_stop = line.command == (Command::Stop {});
+    let is_halt = line.command == (Command::Halt {});
+    let mut stop_epoch = None;
     if is_stop {
-        // Before anything else: the arm stops at its next cycle.
-        (shared.stop)();
+        // Before anything else: the arm stops at once.
+        stop_epoch = Some(shared.signal.stop());
     } else {
         if !token_ok(&shared.cfg, line.token.as_deref()) {
             return Submitted::Now(error(
@@ -285,7 +395,10 @@ pub async fn submit(
                 "this request needs the configured token",
             ));
         }
-        if !rate_ok() {
+        if is_halt {
+            // Never rate-limited: the arm freezes at once.
+            stop_epoch = Some(shared.signal.halt());
+        } else if !rate_ok() {
             return Submitted::Now(error(
                 "rate_limited",
                 &format!(
@@ -295,7 +408,7 @@ pub async fn submit(
             ));
         }
     }
-    let permit = if is_stop {
+    let permit = if is_stop || is_halt {
         None
     } else {
         match inflight.clone().try_acquire_owned() {
@@ -312,15 +425,17 @@ pub async fn submit(
     let msg = Msg::Request {
         command: line.command,
         reply: tx,
+        stop_epoch,
     };
-    // STOP never waits behind a full queue: it was already acted on.
-    let queued = if is_stop {
+    // STOP never waits behind a full queue: it was already acted on (and
+    // the session task hears of it by the signal).
+    let queued = if stop_epoch.is_some() {
         shared.hub.try_send(msg).map_err(|_| ())
     } else {
         shared.hub.send(msg).await.map_err(|_| ())
     };
     if queued.is_err() {
-        return Submitted::Now(if is_stop {
+        return Submitted::Now(if stop_epoch.is_some() {
             json!({"ok": true, "note": "the arm was stopped; the session is busy"})
         } else {
             error("unavailable", "the session has ended")
@@ -332,4 +447,31 @@ pub async fn submit(
 /// Whether a request's token is the configured one (any, when none is set).
 pub fn token_ok(cfg: &ServerConfig, token: Option<&str>) -> bool {
     cfg.token.is_empty() || token.is_some_and(|t| same(t, &cfg.token))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::http_request_line;
+
+    #[test]
+    fn http_request_lines_are_told_from_protocol_lines() {
+        for http in [
+            "POST / HTTP/1.1\r\n",
+            "GET /api/events HTTP/1.0\n",
+            "OPTIONS * HTTP/1.1\r\n",
+            "PUT /x HTTP/2\r\n",
+        ] {
+            assert!(http_request_line(http), "{http:?}");
+        }
+        for line in [
+            "STOP\n",
+            "{\"cmd\":\"status\"}\n",
+            "GET\n",
+            "get / http/1.1\n",
+            "POST / HTTP/1.1 extra\n",
+            "POST  HTTP/1.1\n",
+        ] {
+            assert!(!http_request_line(line), "{line:?}");
+        }
+    }
 }

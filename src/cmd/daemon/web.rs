@@ -10,16 +10,28 @@
 //! journal's capture folders (`/captures/<id>/<file>`).
 //!
 //! Bounds: request bodies are at most `[server] max_line_bytes`; at most
-//! `[server] max_pages` event streams at once (more get 503); a page that
-//! reads too slowly misses events (the broadcast's `lagged`, told to it),
-//! never slows the session or the motion loop, which never wait on a page.
+//! `[server] max_pages` event streams at once (more get 503) and
+//! `[server] max_http_connections` connections (more wait in the backlog;
+//! each request's headers must arrive within 10 s); a page that reads too
+//! slowly misses events (the broadcast's `lagged`, told to it), never
+//! slows the session or the motion loop, which never wait on a page.
+//!
+//! Only the operator's own page may act (docs/page.md "Who may act"):
+//! every request must name the page's own host (`Host`: its listen
+//! address, `localhost` at its port, or `[server] http_hosts` — DNS
+//! rebinding gets nowhere); a command must come from the page's own
+//! `Origin`, as `application/json`, with the per-start session token the
+//! page carries in a header (`X-Pleura-Session`, never in a URL); STOP is
+//! refused only from a foreign origin; no response may be framed
+//! (`frame-ancestors 'none'`).
 
 use std::convert::Infallible;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::Next;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -34,6 +46,13 @@ use super::server::{submit, token_ok, with_id, Bucket, Shared, Submitted};
 
 /// Requests of all pages together awaiting their replies.
 const IN_FLIGHT: usize = 16;
+/// A request's headers must arrive within this (slow clients cannot hold
+/// connections).
+const HEADER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+/// The header that carries the page's per-start session token.
+pub const SESSION_HEADER: &str = "x-pleura-session";
+/// Where the page's HTML holds its session token.
+const SESSION_MARK: &str = "__PLEURA_SESSION__";
 /// The largest file `/captures/` serves (a colour frame is ~1 MB).
 const MAX_FILE_BYTES: u64 = 32 << 20;
 
@@ -58,6 +77,10 @@ pub struct Web {
     info: Value,
     /// The journal's database, for its recent sessions.
     journal: PathBuf,
+    /// The `Host` values this page answers to, lower case.
+    hosts: Vec<String>,
+    /// The per-start token: only a page this daemon served holds it.
+    session: String,
 }
 
 #[derive(Default)]
@@ -66,12 +89,44 @@ struct Latest {
     check_images: Option<(String, String)>,
 }
 
+/// A fresh random token (128 bits from the kernel's generator, hex).
+pub fn new_session_token() -> std::io::Result<String> {
+    use std::io::Read;
+    let mut b = [0u8; 16];
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut b)?;
+    Ok(b.iter().fold(String::with_capacity(32), |mut s, x| {
+        use std::fmt::Write as _;
+        let _ = write!(s, "{x:02x}");
+        s
+    }))
+}
+
+/// The `Host` values a page listening on `at` answers to: its own address,
+/// `localhost` at its port (loopback only), and the configured others.
+pub fn allowed_hosts(at: std::net::SocketAddr, extra: &[String]) -> Vec<String> {
+    let port = at.port();
+    let mut hosts: Vec<String> = extra.iter().map(|h| h.to_ascii_lowercase()).collect();
+    if !at.ip().is_unspecified() {
+        hosts.push(at.to_string());
+    }
+    if at.ip().is_loopback() {
+        hosts.push(format!("localhost:{port}"));
+        hosts.push(format!("127.0.0.1:{port}"));
+        hosts.push(format!("[::1]:{port}"));
+    }
+    hosts.sort();
+    hosts.dedup();
+    hosts
+}
+
 impl Web {
     pub fn new(
         shared: Shared,
         journal: PathBuf,
         captures: Option<PathBuf>,
         info: Value,
+        at: std::net::SocketAddr,
+        session: String,
     ) -> Arc<Self> {
         let latest = Arc::new(Mutex::new(Latest::default()));
         // Keep the latest localization (one subscriber, ends with the bus).
@@ -86,6 +141,7 @@ impl Web {
                 }
             }
         });
+        let shared_hosts = shared.cfg.http_hosts.clone();
         Arc::new(Self {
             bucket: Mutex::new(Bucket::new(shared.cfg.max_requests_per_s)),
             inflight: Arc::new(Semaphore::new(IN_FLIGHT)),
@@ -95,8 +151,103 @@ impl Web {
             latest,
             info,
             journal,
+            hosts: allowed_hosts(at, &shared_hosts),
+            session,
         })
     }
+
+    fn host_ok(&self, headers: &HeaderMap) -> bool {
+        headers
+            .get(header::HOST)
+            .and_then(|h| h.to_str().ok())
+            .is_some_and(|h| self.hosts.iter().any(|a| a.eq_ignore_ascii_case(h)))
+    }
+
+    /// The request's `Origin`: `None` when it sent none, `Some(ours)`.
+    fn origin(&self, headers: &HeaderMap) -> Option<bool> {
+        headers.get(header::ORIGIN).map(|o| {
+            o.to_str().ok().is_some_and(|o| {
+                o.strip_prefix("http://")
+                    .is_some_and(|h| self.hosts.iter().any(|a| a.eq_ignore_ascii_case(h)))
+            })
+        })
+    }
+
+    /// Whether a command comes from this daemon's own page: its origin, as
+    /// JSON, with its session token. `Err`: the refusal.
+    fn is_the_pages(&self, headers: &HeaderMap) -> Result<(), Response> {
+        if self.origin(headers) != Some(true) {
+            return Err(refused(
+                StatusCode::FORBIDDEN,
+                "forbidden_origin",
+                "commands are taken from the operator's page only (its own Origin)",
+            ));
+        }
+        let json = headers
+            .get(header::CONTENT_TYPE)
+            .and_then(|c| c.to_str().ok())
+            .is_some_and(|c| {
+                c.split(';')
+                    .next()
+                    .is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json"))
+            });
+        if !json {
+            return Err(refused(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "bad_content_type",
+                "a command is application/json",
+            ));
+        }
+        let token = headers.get(SESSION_HEADER).and_then(|t| t.to_str().ok());
+        if !token.is_some_and(|t| same_token(t, &self.session)) {
+            return Err(refused(
+                StatusCode::FORBIDDEN,
+                "unauthorized",
+                "a command needs the page's session token (reload the page: the daemon restarted)",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Constant-time comparison.
+fn same_token(a: &str, b: &str) -> bool {
+    a.len() == b.len()
+        && a.bytes()
+            .zip(b.bytes())
+            .fold(0u8, |acc, (x, y)| acc | (x ^ y))
+            == 0
+}
+
+/// Every request: the page's own host only; every response: not to be
+/// framed, sniffed or referred.
+async fn guard(State(w): State<Arc<Web>>, req: Request, next: Next) -> Response {
+    let mut r = if w.host_ok(req.headers()) {
+        next.run(req).await
+    } else {
+        refused(
+            StatusCode::MISDIRECTED_REQUEST,
+            "forbidden_host",
+            "this page answers to its own address only",
+        )
+    };
+    let h = r.headers_mut();
+    h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
+    h.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    h.insert(
+        header::REFERRER_POLICY,
+        HeaderValue::from_static("no-referrer"),
+    );
+    if !h.contains_key(header::CONTENT_SECURITY_POLICY) {
+        h.insert(
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static("frame-ancestors 'none'"),
+        );
+    }
+    r
 }
 
 fn remember(keep: &Mutex<Latest>, line: String) {
@@ -139,13 +290,35 @@ pub fn router(web: Arc<Web>) -> Router {
         .route("/api/journal", get(journal))
         .route("/captures/{id}/{file}", get(capture_file))
         .layer(DefaultBodyLimit::max(max_body))
+        .layer(axum::middleware::from_fn_with_state(web.clone(), guard))
         .with_state(web)
 }
 
-/// Serve the page until the task is dropped.
+/// Serve the page until the task is dropped: at most
+/// `max_http_connections` connections at once (the next waits in the
+/// listen backlog), each request's headers within [`HEADER_TIMEOUT`].
 pub async fn serve(listener: tokio::net::TcpListener, web: Arc<Web>) {
-    if let Err(e) = axum::serve(listener, router(web)).await {
-        tracing::error!("the operator's page stopped: {e}");
+    let conns = Arc::new(Semaphore::new(web.shared.cfg.max_http_connections));
+    let app = router(web);
+    loop {
+        let Ok(permit) = conns.clone().acquire_owned().await else {
+            return;
+        };
+        let Ok((sock, _)) = listener.accept().await else {
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+            continue;
+        };
+        let svc = hyper_util::service::TowerToHyperService::new(app.clone());
+        tokio::spawn(async move {
+            let conn = hyper::server::conn::http1::Builder::new()
+                .timer(hyper_util::rt::TokioTimer::new())
+                .header_read_timeout(HEADER_TIMEOUT)
+                .serve_connection(hyper_util::rt::TokioIo::new(sock), svc);
+            if let Err(e) = conn.await {
+                tracing::debug!("a page connection ended: {e}");
+            }
+            drop(permit);
+        });
     }
 }
 
@@ -160,13 +333,25 @@ fn asset(body: &'static str, kind: &'static str) -> Response {
         .into_response()
 }
 
-async fn index() -> Response {
-    let mut r = asset(INDEX_HTML, "text/html; charset=utf-8");
-    // Nothing but our own origin: no CDN, no inline script.
+async fn index(State(w): State<Arc<Web>>) -> Response {
+    // The page carries its session token (in the document, never a URL).
+    let html = INDEX_HTML.replace(SESSION_MARK, &w.session);
+    let mut r = (
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("text/html; charset=utf-8"),
+            ),
+            (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
+        ],
+        html,
+    )
+        .into_response();
+    // Nothing but our own origin: no CDN, no inline script, no framing.
     r.headers_mut().insert(
         header::CONTENT_SECURITY_POLICY,
         HeaderValue::from_static(
-            "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; connect-src 'self'",
+            "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; connect-src 'self'; frame-ancestors 'none'; form-action 'self'; base-uri 'none'",
         ),
     );
     r
@@ -220,8 +405,15 @@ async fn run(w: &Web, line: Line) -> Value {
     with_id(v, id.as_ref())
 }
 
-/// `POST /api/command`: one protocol request as the body.
-async fn command(State(w): State<Arc<Web>>, body: axum::body::Bytes) -> Response {
+/// `POST /api/command`: one protocol request as the body, from the page.
+async fn command(
+    State(w): State<Arc<Web>>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Response {
+    if let Err(r) = w.is_the_pages(&headers) {
+        return r;
+    }
     let Ok(text) = std::str::from_utf8(&body) else {
         return Json(error("bad_request", "a request must be UTF-8")).into_response();
     };
@@ -234,8 +426,16 @@ async fn command(State(w): State<Arc<Web>>, body: axum::body::Bytes) -> Response
     }
 }
 
-/// `POST /api/stop`: STOP, whatever the body (no token, never limited).
-async fn stop(State(w): State<Arc<Web>>) -> Json<Value> {
+/// `POST /api/stop`: STOP, whatever the body (no token, never limited),
+/// from anything but a foreign origin.
+async fn stop(State(w): State<Arc<Web>>, headers: HeaderMap) -> Response {
+    if w.origin(&headers) == Some(false) {
+        return refused(
+            StatusCode::FORBIDDEN,
+            "forbidden_origin",
+            "STOP from another web page is not taken",
+        );
+    }
     Json(
         run(
             &w,
@@ -247,6 +447,23 @@ async fn stop(State(w): State<Arc<Web>>) -> Json<Value> {
         )
         .await,
     )
+    .into_response()
+}
+
+/// One page streaming: counted while its stream lives.
+struct PageOpen(Arc<std::sync::atomic::AtomicUsize>);
+
+impl PageOpen {
+    fn new(n: Arc<std::sync::atomic::AtomicUsize>) -> Self {
+        n.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Self(n)
+    }
+}
+
+impl Drop for PageOpen {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+    }
 }
 
 /// `GET /api/events`: the daemon's events as server-sent events, after a
@@ -263,6 +480,7 @@ async fn events(State(w): State<Arc<Web>>, Query(q): Query<TokenQuery>) -> Respo
             &format!("{} pages are streaming already", w.shared.cfg.max_pages),
         );
     };
+    let open = PageOpen::new(w.shared.pages_open.clone());
     // Subscribed before the snapshot: nothing falls between the two.
     let rx = w.shared.events.subscribe();
     let mut status = run(
@@ -285,7 +503,7 @@ async fn events(State(w): State<Arc<Web>>, Query(q): Query<TokenQuery>) -> Respo
         first.extend(l.check_images.as_ref().map(|x| x.1.clone()));
     }
     let stream = futures_util::stream::unfold(
-        (rx, first.into_iter(), permit),
+        (rx, first.into_iter(), (permit, open)),
         |(mut rx, mut first, permit)| async move {
             if let Some(line) = first.next() {
                 return Some((

@@ -5,7 +5,10 @@
 
 use pleura_robot::{MotionStatus, RobotState};
 
-use super::{move_budget, tool_pose, unexpected, After, Executor, Run, Stage, AT_REST_MPS};
+use super::{
+    move_budget, off_path_m, segment, tool_pose, unexpected, After, Executor, Run, Stage,
+    AT_REST_MPS,
+};
 use crate::motion::events::{ApproachReport, Command, Event, MotionFault, Outcome, Phase, Step};
 
 impl Executor {
@@ -13,12 +16,30 @@ impl Executor {
         let t = s.timestamp_s;
         let phase = run.phase;
         let overrun = |limit_s: f64| MotionFault::Overrun { phase, limit_s };
+        // A move that leaves its straight path is stopped: the envelope
+        // validated the path, not wherever the arm goes instead.
+        let moving = matches!(
+            run.stage,
+            Stage::Transit { .. } | Stage::ContactSearch { .. } | Stage::Retract { .. }
+        );
+        if let (true, Some(path)) = (moving, &run.path) {
+            let off = off_path_m(&tool_pose(s).position_in_base, path);
+            if off.is_nan() || off > self.cfg.path_tolerance_m {
+                let f = MotionFault::PathDeviation {
+                    phase,
+                    deviation_m: off,
+                    limit_m: self.cfg.path_tolerance_m,
+                };
+                return self.fault_and_stop(run, f, out);
+            }
+        }
         match run.stage.clone() {
             Stage::Transit { deadline_s, leg } => match s.motion {
                 MotionStatus::Moving if t <= deadline_s => true,
                 MotionStatus::Reached if leg + 1 < run.plan.transit.len() => {
                     let m = run.plan.transit[leg + 1];
                     out.commands.push(Command::Linear(m));
+                    run.path = Some(segment(&m));
                     run.stage = Stage::Transit {
                         deadline_s: t + self.leg_budget(&m),
                         leg: leg + 1,
@@ -33,7 +54,12 @@ impl Executor {
                         c.accel_mps2(),
                         self.cfg.phase_margin_s,
                     );
+                    // At rest at the stand-off, touching nothing: the
+                    // force sensor is zeroed here, so its drift moves
+                    // neither the contact force nor the hard limit.
+                    out.commands.push(Command::ZeroFt);
                     out.commands.push(Command::Contact(c));
+                    run.path = Some((c.from().position_in_base, c.deepest().position_in_base));
                     run.stage = Stage::ContactSearch {
                         deadline_s: t + budget,
                     };
@@ -182,10 +208,13 @@ impl Executor {
         true
     }
 
-    /// Back out to the stand-off from where the arm is, validated now.
+    /// Back out to the stand-off from where the arm is, validated now
+    /// (nothing to do at or above it).
     fn retract(&mut self, run: &mut Run, s: &RobotState, then: Outcome, out: &mut Step) -> bool {
         match run.plan.retract_from(&self.envelope, tool_pose(s)) {
-            Ok(m) => {
+            Ok(None) => self.finish(run, then, out),
+            Ok(Some(m)) => {
+                run.path = Some(segment(&m));
                 let budget = move_budget(
                     m.length_m(),
                     m.speed_mps(),

@@ -2,7 +2,7 @@
 use super::*;
 use crate::motion::envelope::EnvelopeConfig;
 use nalgebra::{Matrix3, Point3, Vector3};
-use pleura_robot::{RobotMode, SafetyMode};
+use pleura_robot::{ContactSource, RobotMode, SafetyMode};
 
 const NOW: f64 = 1.8e9;
 
@@ -46,6 +46,7 @@ fn begun() -> Executor {
         normal_in_base: Vector3::z(),
         base_from_tool: down(),
         captured_at_s: NOW - 1.0,
+        single_view_inputs: Vec::new(),
     };
     let step = ex
         .begin(&fix, &state(1.0, 0.3, MotionStatus::Idle), NOW)
@@ -206,6 +207,7 @@ fn transit_rises_crosses_and_descends_one_leg_at_a_time() {
         normal_in_base: Vector3::z(),
         base_from_tool: down(),
         captured_at_s: NOW - 1.0,
+        single_view_inputs: Vec::new(),
     };
     let linear = |step: &Step| match step.commands[..] {
         [Command::Linear(m)] => m,
@@ -254,6 +256,332 @@ fn transit_rises_crosses_and_descends_one_leg_at_a_time() {
         )),
         OperatorInput::None,
     );
-    assert!(matches!(step.commands[..], [Command::Contact(_)]));
+    // The force sensor is zeroed at the stand-off first.
+    assert!(matches!(
+        step.commands[..],
+        [Command::ZeroFt, Command::Contact(_)]
+    ));
     assert_eq!(ex.phase(), Phase::ContactSearch);
+}
+
+/// `begun()`'s approach at the stand-off: the contact search starts.
+fn searching() -> Executor {
+    let mut ex = begun();
+    let step = ex.step(
+        &Observation::State(state(3.0, 0.1, MotionStatus::Reached)),
+        OperatorInput::None,
+    );
+    assert!(matches!(
+        step.commands[..],
+        [Command::ZeroFt, Command::Contact(_)]
+    ));
+    ex
+}
+
+/// … on the skin (z = 0.05), holding.
+fn holding() -> Executor {
+    let mut ex = searching();
+    ex.step(
+        &Observation::State(state(
+            3.5,
+            0.05,
+            MotionStatus::Contact {
+                travel_m: 0.05,
+                force_n: 15.0,
+                detected_by: ContactSource::Host,
+            },
+        )),
+        OperatorInput::None,
+    );
+    assert_eq!(ex.phase(), Phase::Hold);
+    ex
+}
+
+fn at_rest(t: f64, z: f64) -> Observation {
+    Observation::State(state(t, z, MotionStatus::Stopped))
+}
+
+/// A STOP once the retract has begun lets it go on: the probe is never
+/// left on the skin by a second press (before, the second STOP stopped the
+/// retract where it was — one press sets the flag twice — and the run
+/// ended "stopped" with the probe on the patient).
+#[test]
+fn a_stop_during_the_retract_lets_it_back_out() {
+    let mut ex = holding();
+    assert_eq!(
+        ex.step(&Observation::NoRead, OperatorInput::Stop).commands,
+        [Command::Stop]
+    );
+    let step = ex.step(&at_rest(3.6, 0.05), OperatorInput::None);
+    let retract = match step.commands[..] {
+        [Command::Linear(m)] => m,
+        ref c => panic!("a retract, not {c:?}"),
+    };
+    assert_eq!(ex.phase(), Phase::Retract);
+    // The same press again (its second path), and another press.
+    for _ in 0..2 {
+        let step = ex.step(&Observation::NoRead, OperatorInput::Stop);
+        assert!(step.commands.is_empty(), "{step:?}");
+        assert_eq!(ex.phase(), Phase::Retract);
+    }
+    let step = ex.step(
+        &Observation::State(state(3.7, 0.06, MotionStatus::Moving)),
+        OperatorInput::Stop,
+    );
+    assert!(step.commands.is_empty(), "{step:?}");
+    let step = ex.step(
+        &Observation::State(state(
+            4.5,
+            retract.target().position_in_base.z,
+            MotionStatus::Reached,
+        )),
+        OperatorInput::None,
+    );
+    assert_eq!(
+        step.finished(),
+        Some(&Outcome::Stopped {
+            phase: Phase::Retract,
+            retracted: true
+        })
+    );
+    // A retract after the hold, stopped: it goes on too.
+    let mut ex = holding();
+    ex.step(
+        &Observation::State(state(5.0, 0.05, MotionStatus::Idle)),
+        OperatorInput::None,
+    );
+    assert_eq!(ex.phase(), Phase::Retract);
+    assert!(ex
+        .step(&Observation::NoRead, OperatorInput::Stop)
+        .commands
+        .is_empty());
+    assert_eq!(ex.phase(), Phase::Retract);
+}
+
+/// Halt freezes everything, the retract included, and latches.
+#[test]
+fn halt_freezes_every_phase_and_latches() {
+    let mut ex = holding();
+    ex.step(
+        &Observation::State(state(5.0, 0.05, MotionStatus::Idle)),
+        OperatorInput::None,
+    );
+    assert_eq!(ex.phase(), Phase::Retract);
+    let step = ex.step(&Observation::NoRead, OperatorInput::Halt);
+    assert_eq!(step.commands, [Command::Halt]);
+    assert!(matches!(ex.fault(), Some(MotionFault::OperatorHalt { .. })));
+    let mut s = state(5.1, 0.052, MotionStatus::Stopped);
+    s.tcp_speed_mps = 0.0;
+    let step = ex.step(&Observation::State(s), OperatorInput::None);
+    assert!(matches!(
+        step.finished(),
+        Some(Outcome::Faulted(MotionFault::OperatorHalt {
+            phase: Phase::Retract
+        }))
+    ));
+    // At rest too: the driver's halt, latched.
+    let mut ex = begun();
+    ex.step(&Observation::NoRead, OperatorInput::Stop);
+    ex.step(&at_rest(1.2, 0.2), OperatorInput::None);
+    assert_eq!(ex.phase(), Phase::Idle);
+    let step = ex.step(&Observation::NoRead, OperatorInput::Halt);
+    assert_eq!(step.commands, [Command::Halt]);
+    assert_eq!(ex.phase(), Phase::Faulted);
+}
+
+/// A NaN in the state is an arm that cannot be seen: stop, then halt (a
+/// NaN speed while stopping never escalated before: neither "at rest" nor
+/// past a deadline computed from it).
+#[test]
+fn a_non_finite_state_is_a_blind_arm_and_escalates() {
+    let mut ex = begun();
+    ex.step(&Observation::NoRead, OperatorInput::Stop);
+    let mut s = state(1.1, 0.25, MotionStatus::Moving);
+    s.tcp_speed_mps = f64::NAN;
+    let step = ex.step(&Observation::State(s), OperatorInput::None);
+    assert!(matches!(
+        ex.fault(),
+        Some(MotionFault::Robot {
+            error: RobotError::NonFinite { field: "TCP speed" },
+            ..
+        })
+    ));
+    assert!(step.commands.is_empty(), "already stopping: {step:?}");
+    s.timestamp_s = 1.102;
+    let step = ex.step(&Observation::State(s), OperatorInput::None);
+    assert_eq!(step.commands, [Command::Halt]);
+    // A NaN force in the hold: the probe backs out once the arm is seen.
+    let mut ex = holding();
+    let mut s = state(3.6, 0.05, MotionStatus::Idle);
+    s.tcp_force[2] = f64::NAN;
+    assert_eq!(
+        ex.step(&Observation::State(s), OperatorInput::None)
+            .commands,
+        [Command::Stop]
+    );
+    let step = ex.step(&at_rest(3.7, 0.05), OperatorInput::None);
+    assert!(
+        matches!(step.commands[..], [Command::Linear(_)]),
+        "{step:?}"
+    );
+    assert_eq!(ex.phase(), Phase::Retract);
+}
+
+/// The tool off its commanded straight path is stopped (the envelope
+/// validated the path, not wherever the arm goes instead).
+#[test]
+fn a_tool_off_its_path_is_stopped_as_a_fault() {
+    let mut ex = begun();
+    // On the descent (x = 0.3, y = 0.1): 4 mm off is within 5 mm.
+    let mut s = state(1.1, 0.2, MotionStatus::Moving);
+    s.tcp_pose[0] += 0.004;
+    assert!(ex
+        .step(&Observation::State(s), OperatorInput::None)
+        .commands
+        .is_empty());
+    s.tcp_pose[0] += 0.002;
+    s.timestamp_s = 1.102;
+    let step = ex.step(&Observation::State(s), OperatorInput::None);
+    assert_eq!(step.commands, [Command::Stop]);
+    assert!(matches!(
+        ex.fault(),
+        Some(MotionFault::PathDeviation { deviation_m, .. }) if (deviation_m - 0.006).abs() < 1e-9
+    ));
+}
+
+/// The force is watched whatever was latched before, and at rest: a
+/// fault's stop that meets more than the hard limit backs the probe out
+/// (before, any fault latched first switched the force check off), and a
+/// probe left on the patient whom the patient pushes into is backed out.
+#[test]
+fn the_force_is_watched_after_a_fault_and_at_rest() {
+    let limit = EnvelopeConfig::default().max_contact_force_n;
+    // A retract that overruns is stopped where it is; a force over the
+    // limit while it stops turns that into a retract again.
+    let mut ex = holding();
+    ex.step(
+        &Observation::State(state(5.0, 0.05, MotionStatus::Idle)),
+        OperatorInput::None,
+    );
+    assert_eq!(ex.phase(), Phase::Retract);
+    let step = ex.step(
+        &Observation::State(state(60.0, 0.06, MotionStatus::Moving)),
+        OperatorInput::None,
+    );
+    assert_eq!(step.commands, [Command::Stop]);
+    assert!(matches!(ex.fault(), Some(MotionFault::Overrun { .. })));
+    let mut s = state(60.01, 0.06, MotionStatus::Moving);
+    s.tcp_force[2] = limit + 5.0;
+    let step = ex.step(&Observation::State(s), OperatorInput::None);
+    assert!(
+        step.events
+            .iter()
+            .any(|e| matches!(e, Event::Fault(MotionFault::Force { .. }))),
+        "{step:?}"
+    );
+    let step = ex.step(&at_rest(60.2, 0.06), OperatorInput::None);
+    assert!(
+        matches!(step.commands[..], [Command::Linear(_)]),
+        "{step:?}"
+    );
+    // At rest after the run, the probe below its stand-off: the patient
+    // pushes past the limit and the probe backs out.
+    let mut ex = holding();
+    ex.step(&Observation::NoRead, OperatorInput::Halt);
+    let mut rest = state(3.6, 0.05, MotionStatus::Stopped);
+    rest.tcp_speed_mps = 0.0;
+    ex.step(&Observation::State(rest), OperatorInput::None);
+    assert_eq!(ex.phase(), Phase::Faulted);
+    let mut pushed = rest;
+    pushed.timestamp_s = 4.0;
+    pushed.tcp_force[2] = limit + 1.0;
+    let step = ex.step(&Observation::State(pushed), OperatorInput::None);
+    assert!(
+        step.events.iter().any(|e| matches!(
+            e,
+            Event::Fault(MotionFault::Force {
+                phase: Phase::Idle,
+                ..
+            })
+        )),
+        "{step:?}"
+    );
+    assert!(
+        matches!(step.commands[..], [Command::Linear(_)]),
+        "{step:?}"
+    );
+    assert_eq!(ex.phase(), Phase::Retract);
+    // Once: the next cycle over the limit commands nothing new.
+    pushed.timestamp_s = 4.002;
+    pushed.motion = MotionStatus::Moving;
+    assert!(ex
+        .step(&Observation::State(pushed), OperatorInput::None)
+        .commands
+        .is_empty());
+}
+
+/// The probe ends its contact within the arrival tolerance of the plan's
+/// orientation (0.5°); the retract keeps the arm's orientation and is
+/// accepted (before, it had to be within 1e-3 rad of the actual pose's
+/// orientation to the plan's: `RetractRefused` with the probe on the skin).
+#[test]
+fn a_retract_starts_wherever_an_arrival_may_end() {
+    let mut ex = searching();
+    let mut s = state(
+        3.5,
+        0.05,
+        MotionStatus::Contact {
+            travel_m: 0.05,
+            force_n: 15.0,
+            detected_by: ContactSource::Host,
+        },
+    );
+    let turned = ToolPose {
+        position_in_base: Point3::new(0.3, 0.1, 0.05),
+        base_from_tool: down()
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), 0.45f64.to_radians())
+                .into_inner(),
+    };
+    s.tcp_pose = turned.to_pose6();
+    ex.step(&Observation::State(s), OperatorInput::None);
+    s.timestamp_s = 5.0;
+    s.motion = MotionStatus::Idle;
+    let step = ex.step(&Observation::State(s), OperatorInput::None);
+    let m = match step.commands[..] {
+        [Command::Linear(m)] => m,
+        ref c => panic!("a retract, not {c:?} ({:?})", ex.fault()),
+    };
+    // Straight out along the normal, the orientation kept.
+    assert!((m.target().position_in_base - Point3::new(0.3, 0.1, 0.1)).norm() < 1e-9);
+    assert!((m.target().base_from_tool - turned.base_from_tool).amax() < 1e-12);
+}
+
+/// The operator's retract after a stop or fault: out to the stand-off
+/// from wherever the probe rests below it, the fault kept; nothing to do
+/// at the stand-off.
+#[test]
+fn the_operators_retract_backs_out_of_a_faulted_stop() {
+    let mut ex = holding();
+    ex.step(&Observation::NoRead, OperatorInput::Halt);
+    let mut rest = state(3.6, 0.05, MotionStatus::Stopped);
+    rest.tcp_speed_mps = 0.0;
+    ex.step(&Observation::State(rest), OperatorInput::None);
+    assert_eq!(ex.phase(), Phase::Faulted);
+    assert!((ex.below_standoff_m(&rest).expect("a plan") - 0.05).abs() < 1e-9);
+    let step = ex.begin_retract(&rest).expect("a retract");
+    assert!(matches!(step.commands[..], [Command::Linear(_)]));
+    let step = ex.step(
+        &Observation::State(state(5.0, 0.1, MotionStatus::Reached)),
+        OperatorInput::None,
+    );
+    assert_eq!(step.finished(), Some(&Outcome::Retracted));
+    assert!(
+        matches!(ex.fault(), Some(MotionFault::OperatorHalt { .. })),
+        "kept"
+    );
+    let at = state(5.1, 0.1, MotionStatus::Idle);
+    assert!(matches!(
+        ex.begin_retract(&at),
+        Err(MotionError::NothingToRetract(_))
+    ));
 }

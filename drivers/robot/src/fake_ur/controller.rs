@@ -45,6 +45,9 @@ pub struct ControllerSnapshot {
     /// The control script's contact detection is running.
     pub contact_detection: bool,
     pub commands: Vec<String>,
+    /// The payload the control script was last given (`setPayload`: kg,
+    /// centre of gravity in the flange frame, m).
+    pub payload: Option<(f64, [f64; 3])>,
     /// Wall-clock instant each command was executed (same order).
     pub command_instants: Vec<std::time::Instant>,
     pub script_uploads: usize,
@@ -83,6 +86,10 @@ pub struct Controller {
     pub(crate) commands: Vec<String>,
     pub(crate) command_instants: Vec<std::time::Instant>,
     pub(crate) script_uploads: usize,
+    /// What the force/torque sensor read when `zero_ftsensor()` last ran:
+    /// subtracted from every reading since (N, base frame).
+    pub(crate) ft_zero: [f64; 3],
+    pub(crate) payload: Option<(f64, [f64; 3])>,
 }
 
 impl Controller {
@@ -113,7 +120,24 @@ impl Controller {
             commands: Vec::new(),
             command_instants: Vec::new(),
             script_uploads: 0,
+            ft_zero: [0.0; 3],
+            payload: None,
         }
+    }
+
+    /// The force/torque sensor's reading, as `actual_TCP_force` streams it:
+    /// the force felt, plus the fault plan's bias, less the last zero (N).
+    pub(crate) fn ft_reading(&self) -> [f64; 3] {
+        let f = self.kin.force();
+        let b = self.faults.ft_bias_n;
+        std::array::from_fn(|i| f[i] + b[i] - self.ft_zero[i])
+    }
+
+    /// `zero_ftsensor()`: the reading here becomes zero.
+    pub(crate) fn zero_ft(&mut self) {
+        let f = self.kin.force();
+        let b = self.faults.ft_bias_n;
+        self.ft_zero = std::array::from_fn(|i| f[i] + b[i]);
     }
 
     #[must_use]
@@ -131,6 +155,7 @@ impl Controller {
             watchdog_hz: self.script.watchdog_hz(),
             contact_detection: self.script.contact_detection(),
             commands: self.commands.clone(),
+            payload: self.payload,
             command_instants: self.command_instants.clone(),
             script_uploads: self.script_uploads,
         }
@@ -263,7 +288,7 @@ impl Controller {
             return Value::Double(self.in_double[i]);
         }
         let p = self.kin.pose();
-        let f = self.kin.force();
+        let f = self.ft_reading();
         let v = self.velocity;
         let playing = self.runtime_state == RUNTIME_PLAYING;
         let normal = self.safety_mode == SAFETY_NORMAL;
@@ -275,10 +300,14 @@ impl Controller {
             "actual_TCP_speed" | "target_TCP_speed" => {
                 Value::Vector6d([v.x, v.y, v.z, 0.0, 0.0, 0.0])
             }
-            "actual_TCP_force" | "ft_raw_wrench" => {
-                Value::Vector6d([f[0], f[1], f[2], 0.0, 0.0, 0.0])
+            "actual_TCP_force" => Value::Vector6d([f[0], f[1], f[2], 0.0, 0.0, 0.0]),
+            "ft_raw_wrench" => {
+                // Raw: the bias in, the zero not taken off.
+                let r = self.kin.force();
+                let b = self.faults.ft_bias_n;
+                Value::Vector6d([r[0] + b[0], r[1] + b[1], r[2] + b[2], 0.0, 0.0, 0.0])
             }
-            "tcp_force_scalar" => Value::Double(self.force_n()),
+            "tcp_force_scalar" => Value::Double((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()),
             "robot_mode" => Value::Int32(ROBOT_MODE_RUNNING),
             "safety_mode" | "safety_status" => Value::Int32(self.safety_mode),
             "runtime_state" => Value::Uint32(self.runtime_state),

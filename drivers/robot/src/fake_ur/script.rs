@@ -20,6 +20,7 @@ use crate::{MotionStatus, Pose6};
 pub mod cmd {
     pub const MOVE_L: i32 = 3;
     pub const ZERO_FT_SENSOR: i32 = 8;
+    pub const SET_PAYLOAD: i32 = 17;
     pub const PROTECTIVE_STOP: i32 = 31;
     pub const STOP_L: i32 = 33;
     pub const SET_WATCHDOG: i32 = 35;
@@ -185,7 +186,19 @@ impl Controller {
                 self.script.pending = Some(Pending::UntilContact);
             }
             cmd::ZERO_FT_SENSOR => {
-                self.log("zeroFtSensor".into());
+                self.zero_ft();
+                self.log(format!(
+                    "zeroFtSensor: the reading {:?} N is zero now",
+                    self.ft_zero
+                ));
+                self.out_int[0] = 2;
+            }
+            cmd::SET_PAYLOAD => {
+                // The script: mass in float register 0, the centre of
+                // gravity in 1..3 (all zero: the controller keeps its own).
+                let cog = [d[1], d[2], d[3]];
+                self.log(format!("setPayload {} kg at {cog:?} m", d[0]));
+                self.payload = Some((d[0], cog));
                 self.out_int[0] = 2;
             }
             cmd::PROTECTIVE_STOP => {

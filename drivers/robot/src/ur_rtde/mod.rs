@@ -530,6 +530,47 @@ impl Robot for UrRtdeRobot {
             }
         }
     }
+
+    fn zero_ft_sensor(&mut self) -> Result<(), RobotError> {
+        self.zero_ft()
+    }
+
+    fn set_payload(&mut self, payload: &crate::Payload) -> Result<(), RobotError> {
+        self.payload(payload)
+    }
+}
+
+impl UrRtdeRobot {
+    fn zero_ft(&mut self) -> Result<(), RobotError> {
+        if self.lifecycle != Lifecycle::Active {
+            return Err(RobotError::WrongLifecycle(self.lifecycle));
+        }
+        self.call(
+            Call::ZeroFtSensor,
+            Priority::Normal,
+            self.cfg.call_timeout_s,
+            "zeroFtSensor",
+        )
+        .map(|_| ())
+    }
+
+    fn payload(&mut self, p: &crate::Payload) -> Result<(), RobotError> {
+        if self.lifecycle != Lifecycle::Active {
+            return Err(RobotError::WrongLifecycle(self.lifecycle));
+        }
+        p.validate()
+            .map_err(|e| RobotError::Rejected(format!("setPayload: {e}")))?;
+        self.call(
+            Call::SetPayload {
+                mass_kg: p.mass_kg,
+                cog_m: p.cog_m,
+            },
+            Priority::Normal,
+            self.cfg.call_timeout_s,
+            "setPayload",
+        )
+        .map(|_| ())
+    }
 }
 
 impl Drop for UrRtdeRobot {

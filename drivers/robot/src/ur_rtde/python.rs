@@ -60,6 +60,13 @@ pub(crate) enum Call {
     ReadContactDetection,
     StopContactDetection,
     ProtectiveStop,
+    /// `zeroFtSensor`: the sensor reads zero where the tool is.
+    ZeroFtSensor,
+    /// `setPayload(mass, cog)`.
+    SetPayload {
+        mass_kg: f64,
+        cog_m: [f64; 3],
+    },
     Shutdown,
 }
 
@@ -261,6 +268,24 @@ fn handle(py: Python<'_>, cfg: &UrRtdeConfig, st: &mut Py3, call: Call) -> Reply
                 .call_method0("triggerProtectiveStop")
                 .map_err(|e| RobotError::StopFailed(py_err(&e)))?;
             Ok(Answer::Done)
+        }
+        Call::ZeroFtSensor => {
+            if command_flag(py, st, "zeroFtSensor")? {
+                Ok(Answer::Done)
+            } else {
+                Err(RobotError::Rejected("zeroFtSensor returned false".into()))
+            }
+        }
+        Call::SetPayload { mass_kg, cog_m } => {
+            let ok: bool = control(py, st)?
+                .call_method1("setPayload", (mass_kg, cog_m.to_vec()))
+                .and_then(|v| v.extract())
+                .map_err(|e| RobotError::Rejected(py_err(&e)))?;
+            if ok {
+                Ok(Answer::Done)
+            } else {
+                Err(RobotError::Rejected("setPayload returned false".into()))
+            }
         }
         Call::Shutdown => {
             release_control(py, st);

@@ -2,12 +2,16 @@
 // daemon's event stream (/api/events: the TCP protocol's events, after a
 // status snapshot and the latest localization); every button posts the
 // protocol's request (/api/command) and shows its reply; STOP posts to
-// /api/stop, which needs no token and is never rate-limited.
+// /api/stop, which needs no token and is never rate-limited. Every command
+// carries the page's session token in a header: the daemon takes commands
+// from this page only (docs/page.md, "Who may act").
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const MOTION_STATES = ["Approaching", "InContact", "Holding", "Retracting"];
 const PLOT_SECONDS = 30;
+
+const SESSION = (document.querySelector('meta[name="pleura-session"]') || {}).content || "";
 
 const page = {
   token: sessionStorage.getItem("pleura-token") || "",
@@ -58,7 +62,7 @@ async function post(body) {
   try {
     const res = await fetch("/api/command", {
       method: "POST",
-      headers: { "Content-Type": "application/json" },
+      headers: { "Content-Type": "application/json", "X-Pleura-Session": SESSION },
       body: JSON.stringify(body),
     });
     r = await res.json();
@@ -74,7 +78,7 @@ async function post(body) {
 async function stop() {
   say("STOP sent", "refused");
   try {
-    const res = await fetch("/api/stop", { method: "POST" });
+    const res = await fetch("/api/stop", { method: "POST", headers: { "X-Pleura-Session": SESSION } });
     const r = await res.json();
     say(r.ok ? "STOP: the arm was told to stop" : replyText("stop", r), r.ok ? "ok" : "refused");
     log(replyText("stop", r));
@@ -199,6 +203,8 @@ function showLocalization(loc) {
     sel.append(opt);
   }
   if (keep && loc.targets && loc.targets[keep]) sel.value = keep;
+  // A new localization: single-view targets need the operator's word again.
+  $("confirm-single-view").checked = false;
   $("loc-warnings").textContent = (loc.warnings || []).join(" · ");
   $("check-images").textContent = "";
 }
@@ -407,11 +413,13 @@ async function start() {
   $("move").addEventListener("click", () => {
     const target = $("move-target").value;
     if (!page.loc || !target) { say("move refused — no localization: press Localize first", "refused"); return; }
-    post({ cmd: "move", target, localization_id: page.loc.localization_id });
+    post({ cmd: "move", target, localization_id: page.loc.localization_id,
+      confirm_single_view: $("confirm-single-view").checked });
   });
   $("scan").addEventListener("click", () => {
     if (!page.loc) { say("scan refused — no localization: press Localize first", "refused"); return; }
-    post({ cmd: "scan", localization_id: page.loc.localization_id });
+    post({ cmd: "scan", localization_id: page.loc.localization_id,
+      confirm_single_view: $("confirm-single-view").checked });
   });
   $("token").value = page.token;
   $("token").addEventListener("change", () => {
