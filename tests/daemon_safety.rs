@@ -22,23 +22,7 @@ use harness::{Client, Daemon};
 
 /// The journal's records of session 1, in order.
 fn journal(d: &Daemon) -> Vec<Value> {
-    let db = d.dir.join("journal.sqlite3");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pleura"))
-        .args([
-            "journal",
-            "--journal",
-            db.to_str().expect("utf-8"),
-            "show",
-            "1",
-        ])
-        .output()
-        .expect("pleura journal");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout)
+    d.journal(&["show", "1"])
         .lines()
         .map(|l| serde_json::from_str(l).expect("a JSON record"))
         .collect()

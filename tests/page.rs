@@ -474,20 +474,7 @@ attack();
     assert_eq!(s["shutting_down"], false, "{s}");
     assert!(s["localization_id"].is_null(), "{s}");
     // Nothing the other page sent reached the session's journal.
-    let db = d.dir.join("journal.sqlite3");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pleura"))
-        .args([
-            "journal",
-            "--journal",
-            db.to_str().expect("utf-8"),
-            "show",
-            "1",
-            "--kind",
-            "request",
-        ])
-        .output()
-        .expect("pleura journal");
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = d.journal(&["show", "1", "--kind", "request"]);
     assert!(
         !text.contains("localize") && !text.contains("shutdown"),
         "{text}"

@@ -576,19 +576,24 @@ impl<P: Ports> Hub<P> {
             },
         }
         if stopping {
-            // Work cut short by the STOP is answered now.
-            for s in [
-                self.pending.capture.take(),
-                self.pending.localize.take(),
-                self.pending.motion.take(),
-            ]
-            .into_iter()
-            .flatten()
-            {
-                Self::answer(p, s, error("stopped", "STOP ended this request"));
-            }
+            self.answer_cut_short(p);
         }
         self.settle(p);
+    }
+
+    /// Work cut short by a STOP (a capture, a localization, a motion
+    /// request waiting) is answered now.
+    fn answer_cut_short(&mut self, p: &mut P) {
+        for s in [
+            self.pending.capture.take(),
+            self.pending.localize.take(),
+            self.pending.motion.take(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            Self::answer(p, s, error("stopped", "STOP ended this request"));
+        }
     }
 
     /// STOP replies whose epoch the motion loop has acted on.
@@ -621,16 +626,7 @@ impl<P: Ports> Hub<P> {
         let _ = self.feed(p, Input::Request(req), now_s);
         self.handling_epoch = None;
         self.epoch = self.epoch.max(epoch);
-        for s in [
-            self.pending.capture.take(),
-            self.pending.localize.take(),
-            self.pending.motion.take(),
-        ]
-        .into_iter()
-        .flatten()
-        {
-            Self::answer(p, s, error("stopped", "STOP ended this request"));
-        }
+        self.answer_cut_short(p);
         self.settle(p);
     }
 

@@ -510,15 +510,8 @@ impl MotionLoop {
         if self.planned.is_some() || self.running.is_some() {
             return Self::refuse(out, approach, &MotionError::Busy);
         }
-        let s = match arm.robot().read_state() {
-            Ok(s) => s,
-            Err(e) => {
-                return out.push(MotionMsg::Refused {
-                    approach,
-                    kind: "robot",
-                    message: format!("the arm cannot be read: {e}"),
-                })
-            }
+        let Some(s) = Self::state_for(arm, approach, out) else {
+            return;
         };
         if let Err(e) = arm.place_patient(fix) {
             return out.push(MotionMsg::Refused {
@@ -560,15 +553,8 @@ impl MotionLoop {
                 message: format!("approach {approach} has no plan waiting"),
             });
         };
-        let s = match arm.robot().read_state() {
-            Ok(s) => s,
-            Err(e) => {
-                return out.push(MotionMsg::Refused {
-                    approach,
-                    kind: "robot",
-                    message: format!("the arm cannot be read: {e}"),
-                })
-            }
+        let Some(s) = Self::state_for(arm, approach, out) else {
+            return;
         };
         let target = p.plan.target.clone();
         match self.exec.start(p.plan, &s) {
@@ -581,29 +567,50 @@ impl MotionLoop {
         }
     }
 
+    /// The arm's state for `approach`'s request; `None` (refused, typed
+    /// `robot`) when it cannot be read.
+    fn state_for(arm: &mut dyn Arm, approach: u64, out: &mut Vec<MotionMsg>) -> Option<RobotState> {
+        match arm.robot().read_state() {
+            Ok(s) => Some(s),
+            Err(e) => {
+                out.push(MotionMsg::Refused {
+                    approach,
+                    kind: "robot",
+                    message: format!("the arm cannot be read: {e}"),
+                });
+                None
+            }
+        }
+    }
+
+    /// A retract began as approach `approach` (towards the last plan's
+    /// target): said, and its first step carried out.
+    fn retract_begun(
+        &mut self,
+        arm: &mut dyn Arm,
+        approach: u64,
+        step: Step,
+        out: &mut Vec<MotionMsg>,
+    ) {
+        self.running = Some(approach);
+        let target = self
+            .exec
+            .last_plan()
+            .map_or_else(String::new, |p| p.target.clone());
+        out.push(MotionMsg::Begun { approach, target });
+        self.carry_out(arm, step, out);
+    }
+
     fn recover(&mut self, arm: &mut dyn Arm, approach: u64, out: &mut Vec<MotionMsg>) {
         if self.planned.is_some() || self.running.is_some() {
             return Self::refuse(out, approach, &MotionError::Busy);
         }
-        let s = match arm.robot().read_state() {
-            Ok(s) => s,
-            Err(e) => {
-                return out.push(MotionMsg::Refused {
-                    approach,
-                    kind: "robot",
-                    message: format!("the arm cannot be read: {e}"),
-                })
-            }
+        let Some(s) = Self::state_for(arm, approach, out) else {
+            return;
         };
         match self.exec.begin_retract(&s) {
             Ok(step) => {
-                self.running = Some(approach);
-                let target = self
-                    .exec
-                    .last_plan()
-                    .map_or_else(String::new, |p| p.target.clone());
-                out.push(MotionMsg::Begun { approach, target });
-                self.carry_out(arm, step, out);
+                self.retract_begun(arm, approach, step, out);
             }
             Err(e) => Self::refuse(out, approach, &e),
         }
@@ -621,13 +628,7 @@ impl MotionLoop {
         }
         match self.exec.begin_retract(&s) {
             Ok(step) => {
-                self.running = Some(approach);
-                let target = self
-                    .exec
-                    .last_plan()
-                    .map_or_else(String::new, |p| p.target.clone());
-                out.push(MotionMsg::Begun { approach, target });
-                self.carry_out(arm, step, out);
+                self.retract_begun(arm, approach, step, out);
                 true
             }
             Err(e) => {

@@ -237,21 +237,7 @@ impl Executor {
         if self.run.is_some() {
             return Err(MotionError::Busy);
         }
-        if let Some(field) = s.non_finite() {
-            return Err(MotionError::NotReady(format!(
-                "the controller reports a non-finite {field}"
-            )));
-        }
-        if !s.safety.allows_motion() || !s.robot_mode.allows_motion() || !s.program_running {
-            return Err(MotionError::NotReady(format!(
-                "safety {:?}, robot mode {:?}, program running {}",
-                s.safety, s.robot_mode, s.program_running
-            )));
-        }
-        if s.motion == MotionStatus::Moving {
-            return Err(MotionError::NotReady("the arm is still moving".into()));
-        }
-        Ok(())
+        arm_can_move(s)
     }
 
     /// Begin a planned approach from the arm's state `s` (the arm must
@@ -265,11 +251,29 @@ impl Executor {
         };
         let deadline_s = t + self.leg_budget(&m);
         self.last_plan = Some(plan.clone());
+        Ok(self.begin_run(
+            plan,
+            Stage::Transit { deadline_s, leg: 0 },
+            Phase::Transit,
+            t,
+            m,
+        ))
+    }
+
+    /// A run begins at `t` in `stage` (`phase`) with the move `m`.
+    fn begin_run(
+        &mut self,
+        plan: ApproachPlan,
+        stage: Stage,
+        phase: Phase,
+        t: f64,
+        m: super::envelope::ValidatedMove,
+    ) -> Step {
         self.run_fault = None;
         self.run = Some(Run {
             plan,
-            stage: Stage::Transit { deadline_s, leg: 0 },
-            phase: Phase::Transit,
+            stage,
+            phase,
             phase_since_s: t,
             phases: Vec::new(),
             contact: None,
@@ -279,13 +283,10 @@ impl Executor {
             path: Some(segment(&m)),
             force_told: false,
         });
-        Ok(Step {
+        Step {
             commands: vec![Command::Linear(m)],
-            events: vec![Event::Phase {
-                phase: Phase::Transit,
-                at_s: t,
-            }],
-        })
+            events: vec![Event::Phase { phase, at_s: t }],
+        }
     }
 
     /// The operator's retract after a stop or a fault: back out along the
@@ -307,15 +308,7 @@ impl Executor {
                 "no approach has run since the daemon started".into(),
             ));
         };
-        if !s.safety.allows_motion() || !s.robot_mode.allows_motion() || !s.program_running {
-            return Err(MotionError::NotReady(format!(
-                "safety {:?}, robot mode {:?}, program running {}",
-                s.safety, s.robot_mode, s.program_running
-            )));
-        }
-        if s.motion == MotionStatus::Moving {
-            return Err(MotionError::NotReady("the arm is still moving".into()));
-        }
+        arm_can_move(s)?;
         let m = match plan.retract_from(&self.envelope, tool_pose(s)) {
             Ok(Some(m)) => m,
             Ok(None) => {
@@ -337,30 +330,16 @@ impl Executor {
             m.accel_mps2(),
             self.cfg.phase_margin_s,
         );
-        self.run_fault = None;
-        self.run = Some(Run {
+        Ok(self.begin_run(
             plan,
-            stage: Stage::Retract {
+            Stage::Retract {
                 deadline_s,
                 then: Outcome::Retracted,
             },
-            phase: Phase::Retract,
-            phase_since_s: t,
-            phases: Vec::new(),
-            contact: None,
-            last_s: t,
-            blind: 0,
-            program_stopped_since: None,
-            path: Some(segment(&m)),
-            force_told: false,
-        });
-        Ok(Step {
-            commands: vec![Command::Linear(m)],
-            events: vec![Event::Phase {
-                phase: Phase::Retract,
-                at_s: t,
-            }],
-        })
+            Phase::Retract,
+            t,
+            m,
+        ))
     }
 
     /// How long one transit leg may take (s).
@@ -782,6 +761,26 @@ impl Executor {
 }
 
 /// A command's straight path, start to end.
+/// The controller's state lets a move begin: finite, safety and robot mode
+/// allow motion, the program runs, the arm is at rest.
+fn arm_can_move(s: &RobotState) -> Result<(), MotionError> {
+    if let Some(field) = s.non_finite() {
+        return Err(MotionError::NotReady(format!(
+            "the controller reports a non-finite {field}"
+        )));
+    }
+    if !s.safety.allows_motion() || !s.robot_mode.allows_motion() || !s.program_running {
+        return Err(MotionError::NotReady(format!(
+            "safety {:?}, robot mode {:?}, program running {}",
+            s.safety, s.robot_mode, s.program_running
+        )));
+    }
+    if s.motion == MotionStatus::Moving {
+        return Err(MotionError::NotReady("the arm is still moving".into()));
+    }
+    Ok(())
+}
+
 fn segment(m: &super::envelope::ValidatedMove) -> (Point3<f64>, Point3<f64>) {
     (m.from().position_in_base, m.target().position_in_base)
 }

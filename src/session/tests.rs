@@ -62,6 +62,17 @@ fn feed(s: &mut Session, i: Input) -> Vec<Action> {
     s.handle(i, NOW).expect("accepted")
 }
 
+/// The patient check of `target` passed (the patient has not moved).
+fn checked(s: &mut Session, target: &str) {
+    feed(
+        s,
+        Input::PatientChecked {
+            target: target.into(),
+            result: Ok(0.0),
+        },
+    );
+}
+
 fn motion(e: MotionEvent) -> Input {
     Input::Motion {
         approach: OURS,
@@ -375,13 +386,7 @@ fn stop_is_accepted_in_every_state_and_stops_the_arm() {
 fn a_fault_latches_until_cleared_and_nothing_rearms_the_arm() {
     let mut s = localized();
     req(&mut s, mv("T1")).expect("move");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T1".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T1");
     feed(&mut s, phase(Phase::Transit));
     let f = MotionFault::Overrun {
         phase: Phase::Transit,
@@ -506,13 +511,7 @@ fn a_scan_with_a_target_it_cannot_visit_is_refused_whole() {
 fn pause_resume_and_skip_control_a_scan() {
     let mut s = localized();
     scan_of(&mut s, Some(vec!["T1", "T2", "T1L"])).expect("scan");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T1".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T1");
     feed(&mut s, contact());
     // Pause on the skin: a controlled retract, then paused with T1 first.
     assert_eq!(
@@ -539,13 +538,7 @@ fn pause_resume_and_skip_control_a_scan() {
     let a = req(&mut s, Request::Resume).expect("resume");
     assert_eq!(a, [Action::CheckPatient { fix: fix("T2") }]);
     // Skip during motion: aborted, then the next target.
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T2".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T2");
     assert_eq!(
         req(&mut s, Request::Skip).expect("skip"),
         [Action::Motion(OperatorInput::Abort)]
@@ -675,13 +668,7 @@ fn state_names_are_the_protocols() {
 fn an_approach_the_executor_refuses_returns_to_localized_and_ends_the_scan() {
     let mut s = localized();
     scan_of(&mut s, Some(vec!["T1", "T2"])).expect("scan");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T1".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T1");
     let asked = s.outstanding_approach().expect("asked");
     let a = feed(
         &mut s,
@@ -696,13 +683,7 @@ fn an_approach_the_executor_refuses_returns_to_localized_and_ends_the_scan() {
     assert!(matches!(&a[0], Action::Notify(Notice::Refused { kind, .. }) if kind == "envelope"));
     // Another approach's refusal, or one after a STOP, changes nothing.
     req(&mut s, mv("T2")).expect("move");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T2".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T2");
     let asked = s.outstanding_approach().expect("asked");
     assert!(feed(
         &mut s,
@@ -738,13 +719,7 @@ fn an_approach_the_executor_refuses_returns_to_localized_and_ends_the_scan() {
 fn a_late_finished_of_a_stopped_approach_changes_nothing_after_it() {
     let mut s = localized();
     req(&mut s, mv("T1")).expect("move");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T1".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T1");
     let first = s.outstanding_approach().expect("T1 asked");
     feed(&mut s, phase(Phase::Hold));
     req(&mut s, Request::Stop).expect("stop");
@@ -778,13 +753,7 @@ fn a_late_finished_of_a_stopped_approach_changes_nothing_after_it() {
         matches!(&a[..], [Action::Notify(Notice::TargetDone { outcome, .. })] if outcome == "stopped")
     );
     req(&mut s, mv("T2")).expect("move");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T2".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T2");
     let second = s.outstanding_approach().expect("T2 asked");
     assert_ne!(first, second);
     feed(&mut s, phase(Phase::Transit));
@@ -876,13 +845,7 @@ fn single_view_targets_need_the_operators_confirmation() {
 fn halt_the_operators_retract_and_a_confirmed_clear() {
     let mut s = localized();
     req(&mut s, mv("T1")).expect("move");
-    feed(
-        &mut s,
-        Input::PatientChecked {
-            target: "T1".into(),
-            result: Ok(0.0),
-        },
-    );
+    checked(&mut s, "T1");
     feed(&mut s, phase(Phase::Hold));
     let a = req(&mut s, Request::Halt).expect("always accepted");
     assert_eq!(a[0], Action::Motion(OperatorInput::Halt));

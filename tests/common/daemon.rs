@@ -132,6 +132,23 @@ impl Daemon {
         }
     }
 
+    /// `pleura journal --journal <this daemon's journal> <args…>`: its
+    /// standard output (the command must succeed).
+    pub fn journal(&self, args: &[&str]) -> String {
+        let db = self.dir.join("journal.sqlite3");
+        let out = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .args(["journal", "--journal", db.to_str().expect("utf-8")])
+            .args(args)
+            .output()
+            .expect("pleura journal");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
     pub fn client(&self) -> Client {
         Client::connect(&self.addr)
     }
