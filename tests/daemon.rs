@@ -625,46 +625,113 @@ fn rng(seed: u64) -> impl FnMut() -> u64 {
 }
 
 #[test]
-fn a_seeded_soak_of_malformed_lines_from_several_clients_moves_nothing() {
-    let d = Daemon::start("soak", &[("server", "max_requests_per_s = 1000.0")]);
-    let mut watcher = d.client();
+fn a_seeded_soak_from_several_clients_moves_the_arm_only_on_well_formed_requests() {
+    // Four clients send 400 lines each, real commands (the current
+    // localization's id, real targets) and the same lines mutated. The
+    // oracle is the test's own: its JSON parser reads back every line it
+    // sent; a reply that says `ok` must answer a line that parses, and
+    // the arm moves in no more approaches than accepted, well-formed
+    // `move`s, `scan`s (one a target) and `resume`s asked for. A watcher reads every event to a
+    // quiet point and must never be told `lagged`.
+    let d = Daemon::start(
+        "soak",
+        &[
+            ("server", "max_requests_per_s = 1000.0"),
+            ("motion.approach", "max_localization_age_s = 120.0"),
+        ],
+    );
+    let mut operator = d.client();
+    // Two localizations: moves naming the first (a real id, no longer
+    // current) must all be refused.
+    let old_lid = operator.localize();
+    let lid = operator.localize();
+    assert_ne!(old_lid, lid);
     let seed: u64 = std::env::var("PLEURA_FUZZ_SEED").map_or(1, |s| s.parse().expect("integer"));
-    let templates = [
-        r#"{"cmd":"status"}"#,
-        r#"{"cmd":"localize","posture":"front"}"#,
-        r#"{"cmd":"move","target":"T1","localization_id":"L1-0"}"#,
-        r#"{"cmd":"scan","localization_id":"x","targets":["T1","T2"]}"#,
-        r#"{"cmd":"pause"}"#,
-        r#"{"cmd":"resume"}"#,
-        r#"{"cmd":"skip"}"#,
-        r#"{"cmd":"retract"}"#,
-        r#"{"cmd":"clear_fault"}"#,
-        r#"{"cmd":"capture","posture":"side"}"#,
-        "STOP",
-    ];
+    let templates: Vec<String> = [
+        r#""cmd":"status""#.to_owned(),
+        format!(r#""cmd":"move","target":"T1","localization_id":"{lid}""#),
+        format!(r#""cmd":"move","target":"T2L","localization_id":"{lid}""#),
+        format!(r#""cmd":"move","target":"T1","localization_id":"{old_lid}""#),
+        format!(r#""cmd":"scan","localization_id":"{lid}","targets":["T2","T1L"]"#),
+        r#""cmd":"pause""#.to_owned(),
+        r#""cmd":"resume""#.to_owned(),
+        r#""cmd":"skip""#.to_owned(),
+        r#""cmd":"retract""#.to_owned(),
+        r#""cmd":"clear_fault""#.to_owned(),
+        r#""cmd":"capture","posture":"side""#.to_owned(),
+    ]
+    .into();
+    let templates = std::sync::Arc::new(templates);
+    // The watcher: every event, read as it comes, until told to stop and
+    // quiet for 2 s.
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let watcher = {
+        let done = done.clone();
+        let s = TcpStream::connect(&d.addr).expect("connect");
+        s.set_read_timeout(Some(Duration::from_millis(200)))
+            .expect("timeout");
+        std::thread::spawn(move || {
+            let mut r = BufReader::new(s);
+            let mut log: Vec<Value> = Vec::new();
+            let mut quiet_since = Instant::now();
+            let mut l = String::new();
+            loop {
+                match r.read_line(&mut l) {
+                    Ok(0) => break,
+                    Ok(_) => {
+                        log.push(serde_json::from_str(l.trim()).expect("an event is JSON"));
+                        l.clear();
+                        quiet_since = Instant::now();
+                    }
+                    // A timeout keeps what was read of a line in `l`.
+                    Err(_) => {
+                        if done.load(std::sync::atomic::Ordering::SeqCst)
+                            && quiet_since.elapsed() > Duration::from_secs(2)
+                        {
+                            break;
+                        }
+                    }
+                }
+            }
+            log
+        })
+    };
     let addr = d.addr.clone();
     let clients: Vec<_> = (0..4u64)
         .map(|k| {
             let addr = addr.clone();
+            let templates = templates.clone();
             std::thread::spawn(move || {
-                let mut next = rng(seed.wrapping_mul(31).wrapping_add(k + 1));
+                let mut next = rng(seed.wrapping_mul(31).wrapping_add(2 * k + 1));
                 let s = TcpStream::connect(&addr).expect("connect");
                 s.set_nodelay(true).expect("nodelay");
                 let mut w = s.try_clone().expect("clone");
-                // Drain whatever comes back, so the daemon never waits on us.
+                // Every reply (not an event) that comes back, drained as
+                // it comes so the daemon never waits on us.
                 let reader = std::thread::spawn(move || {
                     let mut r = BufReader::new(s);
                     let mut l = String::new();
-                    let mut n = 0u64;
+                    let mut replies = Vec::new();
                     while r.read_line(&mut l).is_ok_and(|k| k > 0) {
-                        n += 1;
+                        let v: Value = serde_json::from_str(l.trim()).expect("a reply is JSON");
+                        if v.get("event").is_none() {
+                            replies.push(v);
+                        }
                         l.clear();
                     }
-                    n
+                    replies
                 });
-                for _ in 0..500 {
-                    let t = templates[(next() % templates.len() as u64) as usize];
-                    let mut b = t.as_bytes().to_vec();
+                let mut sent = Vec::new();
+                for i in 0..400u64 {
+                    // STOP one line in 50 (else no approach would ever
+                    // begin); a few ms between lines.
+                    let t = if next() % 50 == 0 {
+                        r#""cmd":"stop""#
+                    } else {
+                        &templates[(next() % templates.len() as u64) as usize]
+                    };
+                    std::thread::sleep(Duration::from_micros(1000 + next() % 3000));
+                    let mut b = format!(r#"{{"id":"c{k}-{i}",{t}}}"#).into_bytes();
                     match next() % 6 {
                         0 => {
                             let i = (next() % b.len() as u64) as usize;
@@ -680,17 +747,124 @@ fn a_seeded_soak_of_malformed_lines_from_several_clients_moves_nothing() {
                     if w.write_all(&b).is_err() {
                         break;
                     }
+                    sent.push(b);
                 }
                 let _ = w.shutdown(std::net::Shutdown::Write);
-                reader.join().expect("reader")
+                (sent, reader.join().expect("reader"))
             })
         })
         .collect();
-    let replies: u64 = clients.into_iter().map(|c| c.join().expect("client")).sum();
-    assert!(replies >= 1000, "{replies} lines came back for 2000 sent");
-    // Still up and answering; memory bounded; nothing moved.
-    let s = watcher.ask(json!({"cmd": "status"}));
+    // The operator's own move, asked until one is taken amid the noise:
+    // the soak must see the arm move to judge what moved it.
+    let mut operator_moves = 0;
+    for _ in 0..40 {
+        let r = operator.ask(json!({"cmd": "move", "target": "T4", "localization_id": lid}));
+        if r["ok"] == true {
+            operator_moves += 1;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let runs: Vec<(Vec<Vec<u8>>, Vec<Value>)> = clients
+        .into_iter()
+        .map(|c| c.join().expect("client"))
+        .collect();
+    // Bring the arm to rest, then let the watcher read to a quiet point.
+    assert_eq!(operator.ask(json!({"cmd": "stop"}))["ok"], true);
+    done.store(true, std::sync::atomic::Ordering::SeqCst);
+    let events = watcher.join().expect("watcher");
+
+    // What the test's own parser makes of the lines it sent: the parsed
+    // requests by their parsed id (a mutated id may repeat another's).
+    let mut parsed = std::collections::HashMap::<String, Vec<Value>>::new();
+    let mut sent_n = 0;
+    for (sent, _) in &runs {
+        sent_n += sent.len();
+        for b in sent {
+            if let Ok(v @ Value::Object(_)) = serde_json::from_slice::<Value>(b) {
+                if let Some(id) = v["id"].as_str() {
+                    parsed.entry(id.to_owned()).or_default().push(v);
+                }
+            }
+        }
+    }
+    // How many approaches a request may start: a move one, a scan one a
+    // target, a resume (a scan's current target again) one; `None` for a
+    // move or scan the daemon must refuse (another localization's id).
+    let approaches = |v: &Value| match v["cmd"].as_str() {
+        Some("move" | "scan") if v["localization_id"] != json!(lid) => None,
+        Some("move" | "scan") => Some(v["targets"].as_array().map_or(1, Vec::len)),
+        Some("resume") => Some(1),
+        _ => Some(0),
+    };
+    let mut accepted_motion = operator_moves;
+    let mut allowed = operator_moves;
+    let mut refused = 0;
+    let mut kinds = std::collections::BTreeMap::<String, usize>::new();
+    for (sent, replies) in &runs {
+        assert_eq!(replies.len(), sent.len(), "every line is answered once");
+        for r in replies {
+            if r["ok"] != true {
+                refused += 1;
+                *kinds
+                    .entry(r["error"]["kind"].as_str().unwrap_or("?").to_owned())
+                    .or_insert(0) += 1;
+                continue;
+            }
+            let id = r["id"]
+                .as_str()
+                .unwrap_or_else(|| panic!("an accepted line has its id: {r}"));
+            let lines = parsed
+                .get(id)
+                .unwrap_or_else(|| panic!("{r} answers no line a JSON parser reads as {id:?}"));
+            let n = lines
+                .iter()
+                .filter_map(approaches)
+                .max()
+                .unwrap_or_else(|| panic!("{lines:?} must be refused, yet: {r}"));
+            if n > 0 {
+                accepted_motion += 1;
+                allowed += n;
+            }
+        }
+    }
+    assert!(
+        refused * 5 > sent_n,
+        "{refused} of {sent_n} refused: the mutations reach the parser"
+    );
+    // The arm's side: the approaches the motion thread commanded the arm
+    // in (a `command` event that moves it, numbered by approach). The
+    // session's `Approaching` state is no proof: it is entered for the
+    // patient check, before a plan may be refused.
+    let moved: std::collections::BTreeSet<u64> = events
+        .iter()
+        .filter(|e| {
+            e["event"] == "command" && matches!(e["command"].as_str(), Some("linear" | "contact"))
+        })
+        .map(|e| {
+            e["approach"]
+                .as_u64()
+                .expect("a motion command names its approach")
+        })
+        .collect();
+    // Not vacuous: the soak did move the arm.
+    assert!(
+        accepted_motion > 0 && !moved.is_empty(),
+        "the arm never moved: the soak proves nothing ({kinds:?})"
+    );
+    assert!(
+        moved.len() <= allowed,
+        "{} approaches moved the arm; accepted, well-formed requests asked for at most {allowed}",
+        moved.len()
+    );
+    assert!(
+        !events.iter().any(|e| e["event"] == "lagged"),
+        "the watcher was told it lagged"
+    );
+    // Still up and answering, at rest; memory bounded.
+    let s = operator.ask(json!({"cmd": "status"}));
     assert_eq!(s["ok"], true, "{s}");
+    assert!(s["approach"].is_null(), "the arm is at rest: {s}");
     let status = std::fs::read_to_string(format!("/proc/{}/status", d.child.id())).expect("proc");
     let hwm_kib: u64 = status
         .lines()
@@ -698,13 +872,6 @@ fn a_seeded_soak_of_malformed_lines_from_several_clients_moves_nothing() {
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
         .expect("VmHWM");
     assert!(hwm_kib < 512 * 1024, "peak {} MiB", hwm_kib >> 10);
-    assert!(
-        !watcher
-            .log
-            .iter()
-            .any(|e| e["event"] == "phase" || e["event"] == "contact"),
-        "something moved"
-    );
 }
 
 /// The component named `name` in a status reply.
