@@ -312,6 +312,7 @@ fn soak_on_the_simulator() {
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let mut rng = Rng::new(&[0x50a6, 1]);
     let (mut completed, mut stopped, mut faulted, mut refused) = (0, 0, 0, 0);
+    let mut stop_faults = 0;
     for case in 0..400 {
         let (cfg, acfg, fix) = scenario(&mut rng);
         let env = Envelope::new(cfg).expect("valid envelope");
@@ -403,6 +404,16 @@ fn soak_on_the_simulator() {
                             "case {case} ({inj:?}): {latched}"
                         );
                     }
+                    // A stop that fails, hangs or is ignored is the fault
+                    // when the operator's STOP (or abort) is what asked
+                    // for it.
+                    if matches!(inj, Injected::Stop(..)) {
+                        stop_faults += 1;
+                        assert!(
+                            fault_matches(inj, latched),
+                            "case {case} ({inj:?}, {input:?} at {input_at:?}): {latched}"
+                        );
+                    }
                     if r.max_force_n > cfg.max_contact_force_n
                         && input_at.is_none()
                         && timed.is_none()
@@ -434,6 +445,13 @@ fn soak_on_the_simulator() {
                 Outcome::Retracted => panic!("case {case}: nobody asked for a recovery"),
                 Outcome::Stopped { .. } | Outcome::Aborted { .. } => {
                     stopped += 1;
+                    // A stop fault injected, the stop cannot have simply
+                    // worked.
+                    assert!(
+                        !matches!(inj, Injected::Stop(..)),
+                        "case {case} ({inj:?}): {:?} despite the stop fault",
+                        run.outcome
+                    );
                     assert!(input_at.is_some(), "case {case}: stopped by nobody");
                     assert!(
                         r.max_force_n <= cfg.max_contact_force_n,
@@ -446,8 +464,8 @@ fn soak_on_the_simulator() {
             },
         }
     }
-    eprintln!("soak (sim): {completed} completed, {stopped} stopped/aborted, {faulted} faulted, {refused} refused");
-    assert!(completed > 30 && stopped > 10 && faulted > 60 && refused > 10);
+    eprintln!("soak (sim): {completed} completed, {stopped} stopped/aborted, {faulted} faulted ({stop_faults} by a failed stop), {refused} refused");
+    assert!(completed > 30 && stopped > 10 && faulted > 60 && refused > 10 && stop_faults > 5);
 }
 
 #[cfg(feature = "ur-rtde")]

@@ -284,6 +284,12 @@ fn a_host_frozen_in_transit_is_stopped_by_the_watchdog() {
         OperatorInput::None
     });
     let before = frozen_at.expect("froze");
+    // The arm was moving when the host froze: what stops it is the net.
+    assert!(
+        before.tcp_speed_mps > 0.05,
+        "the arm was at {} m/s when the host froze",
+        before.tcp_speed_mps
+    );
     let s = cell.fake.snapshot();
     assert!(logged(&cell, "RTDE watchdog:"), "{:?}", s.commands);
     // 10 Hz: silent > 100 ms stops the program; at 0.1 m/s the arm coasts

@@ -71,6 +71,9 @@ struct Run {
     last_s: f64,
     /// Consecutive failed reads.
     blind: u32,
+    /// The fault the first of them latched: the one a blind run ends with
+    /// (not the stop's or halt's phase it reached since).
+    blind_fault: Option<MotionFault>,
     /// When the controller's program was first seen stopped with the
     /// safety mode still normal (the two arrive on different RTDE streams:
     /// the cause may show a cycle later).
@@ -279,6 +282,7 @@ impl Executor {
             contact: None,
             last_s: t,
             blind: 0,
+            blind_fault: None,
             program_stopped_since: None,
             path: Some(segment(&m)),
             force_told: false,
@@ -596,6 +600,7 @@ impl Executor {
                     return self.read_failed(run, &RobotError::NonFinite { field }, out);
                 }
                 run.blind = 0;
+                run.blind_fault = None;
                 run.last_s = s.timestamp_s;
                 s
             }
@@ -667,10 +672,13 @@ impl Executor {
     /// The arm cannot be seen: stop; if it stays unseen, halt.
     fn read_failed(&mut self, run: &mut Run, e: &RobotError, out: &mut Step) -> bool {
         run.blind += 1;
-        let f = MotionFault::Robot {
-            phase: run.phase,
-            error: e.clone(),
-        };
+        let f = run
+            .blind_fault
+            .get_or_insert_with(|| MotionFault::Robot {
+                phase: run.phase,
+                error: e.clone(),
+            })
+            .clone();
         if run.blind == 1 {
             self.latch(f.clone(), out);
             match &run.stage {

@@ -281,8 +281,10 @@ print(json.dumps(out))
     assert_eq!(r["watchdog"], true, "{r}");
     assert_eq!(r["running_while_kicked"], true, "{r}");
     assert_eq!(r["running_after_silence"], false, "{r}");
+    // The firing line ("RTDE watchdog: … not updated"), not the arming
+    // one ("RTDE watchdog armed").
     assert!(
-        s.commands.iter().any(|c| c.contains("RTDE watchdog")),
+        s.commands.iter().any(|c| c.contains("RTDE watchdog:")),
         "{:?}",
         s.commands
     );

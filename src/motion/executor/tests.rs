@@ -161,7 +161,15 @@ fn a_blind_arm_is_stopped_then_halted_and_a_deadline_is_a_fault() {
         ex.step(&lost, OperatorInput::None).commands,
         [Command::Halt]
     );
-    assert!(ex.step(&lost, OperatorInput::None).finished().is_some());
+    // Blind through the halt: the run ends, faulted with the fault the
+    // first lost read latched (where it struck: the transit).
+    let step = ex.step(&lost, OperatorInput::None);
+    let latched = MotionFault::Robot {
+        phase: Phase::Transit,
+        error: RobotError::ReadFailed("x".into()),
+    };
+    assert_eq!(ex.fault(), Some(&latched));
+    assert_eq!(step.finished(), Some(&Outcome::Faulted(latched)));
     // A transit that never arrives overruns: 0.2 m at 0.1 m/s plus the
     // margins is well under 10 s.
     let mut ex = begun();
