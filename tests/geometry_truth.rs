@@ -135,14 +135,13 @@ fn fuse(shape: &dyn Shape) -> (Tsdf, Vec<Point3<f64>>, Vec<Point3<f64>>) {
 /// Check surface distance and normals where the surface faces the cameras
 /// (within 60° of straight up) and lies inside `core` (away from the edges
 /// of what was observed, where neighbourhoods are one-sided).
+/// The README's figures, as printed: the fused surface within 0.35 mm
+/// (well inside half a voxel, 0.98 mm) and default mode's normals within
+/// 0.25°.
 fn check(shape: &dyn Shape, core: impl Fn(&Point3<f64>) -> bool) {
-    let half_voxel = TsdfParams::default().voxel_m / 2.0;
     let (dist, deg) = measure(shape, core, NormalFit::Quadric);
-    assert!(
-        dist < half_voxel,
-        "surface off by {dist} m (half voxel {half_voxel})"
-    );
-    assert!(deg < 1.0, "normal off by {deg} deg");
+    assert!(dist < 0.35e-3, "surface off by {dist} m (README: 0.35 mm)");
+    assert!(deg < 0.25, "normal off by {deg} deg (README: 0.25°)");
 }
 
 /// Worst surface distance (m) and worst normal error (degrees).

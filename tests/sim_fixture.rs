@@ -13,21 +13,123 @@ fn scene() -> (pleura::scene::Scene, pleura_camera::Capture) {
     (pleura::ingest::scene_from_capture(&capture), capture)
 }
 
+/// The targets on the synthetic torso, computed from its analytic
+/// definition by a plain transcription of ../shared/METHOD.md step 5 that
+/// shares nothing with `method::targets` or `TorsoSpec::truth_targets`:
+/// the torso is the half-ellipse z = stretcher + depth·√(1 − u²),
+/// u = (x − centre)/half-width, below the shoulder line; the joints sit at
+/// the spec's offsets and are lifted to the skin above them; the ratios are
+/// the reference defaults as METHOD.md prints them; `t2` points caudally
+/// (front models) or towards the midline (side models); normals are the
+/// ellipse's analytic gradient. Positions (m) and unit normals by name.
+fn independent_truth(spec: &TorsoSpec) -> Vec<(&'static str, [f64; 3], [f64; 3])> {
+    let cx = spec.center_x_m;
+    let skin = |x: f64, y: f64| {
+        let u = (x - cx) / spec.half_width_m;
+        assert!(u.abs() < 1.0 && y <= spec.shoulder_y_m && y > spec.hip_y_m - 0.15);
+        [
+            x,
+            y,
+            spec.stretcher_z_m + spec.depth_m * (1.0 - u * u).sqrt(),
+        ]
+    };
+    let normal = |x: f64| {
+        let u = (x - cx) / spec.half_width_m;
+        // dz/dx of the ellipse; nothing varies along y below the shoulders.
+        let dzdx = -spec.depth_m * u / (spec.half_width_m * (1.0 - u * u).sqrt());
+        let n = (dzdx * dzdx + 1.0).sqrt();
+        [-dzdx / n, 0.0, 1.0 / n]
+    };
+    let (sy, hy) = (spec.shoulder_y_m, spec.hip_y_m);
+    let right_shoulder = skin(cx - spec.shoulder_offset_m, sy);
+    let left_shoulder = skin(cx + spec.shoulder_offset_m, sy);
+    let right_hip = skin(cx - spec.hip_offset_m, hy);
+    let left_hip = skin(cx + spec.hip_offset_m, hy);
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let norm = |a: [f64; 3]| (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    // The horizontal unit perpendicular to `d`, the one whose dot with
+    // `towards` (a horizontal direction) is positive.
+    let perp = |d: [f64; 3], towards: [f64; 2]| {
+        let h = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        let p = [-d[1] / h, d[0] / h];
+        if p[0] * towards[0] + p[1] * towards[1] > 0.0 {
+            p
+        } else {
+            [-p[0], -p[1]]
+        }
+    };
+    // Front: F3 = F1 + r1·(F2 − F1), T = F3 + r2·‖F2 − F1‖·t2 (caudal: −y).
+    let front = |f1: [f64; 3], f2: [f64; 3], r1: f64, r2: f64| {
+        let d = sub(f2, f1);
+        let t2 = perp(d, [0.0, -1.0]);
+        let l = norm(d);
+        [
+            f1[0] + r1 * d[0] + r2 * l * t2[0],
+            f1[1] + r1 * d[1] + r2 * l * t2[1],
+        ]
+    };
+    // Side: S3 = S1 + r1·(S2 − S1), T4 = S3 + r2·‖S3 − S1‖·t2 (medial).
+    let side = |s1: [f64; 3], s2: [f64; 3], r1: f64, r2: f64| {
+        let d = sub(s2, s1);
+        let medial = [cx - s1[0], 0.0];
+        let t2 = perp(d, medial);
+        let l13 = r1 * norm(d);
+        [
+            s1[0] + r1 * d[0] + r2 * l13 * t2[0],
+            s1[1] + r1 * d[1] + r2 * l13 * t2[1],
+        ]
+    };
+    let xy = [
+        ("T1", front(right_shoulder, left_shoulder, 0.3, 0.1)),
+        ("T2", front(right_shoulder, left_shoulder, 0.3, 0.55)),
+        ("T1L", front(left_shoulder, right_shoulder, 0.3, 0.1)),
+        ("T2L", front(left_shoulder, right_shoulder, 0.3, 0.55)),
+        ("T4", side(right_shoulder, right_hip, 0.35, 0.1)),
+        ("T4L", side(left_shoulder, left_hip, 0.35, 0.1)),
+    ];
+    xy.iter()
+        .map(|(n, [x, y])| (*n, skin(*x, *y), normal(*x)))
+        .collect()
+}
+
+#[test]
+fn the_committed_truth_is_the_independent_transcriptions() {
+    // truth.json (written by the generator through the method's own target
+    // code) against the transcription: the same targets to 1e-9 m, the
+    // central-difference normals to 1e-4°.
+    let (_, capture) = scene();
+    let truth = capture.truth.expect("truth.json");
+    let ours = independent_truth(&TorsoSpec::default());
+    assert_eq!(truth.targets.len(), ours.len());
+    for (name, p, n) in ours {
+        let t = &truth.targets[name];
+        let e = dist(p, t.position_in_base);
+        assert!(e < 1e-9, "{name}: truth.json {e} m from the transcription");
+        let a = angle_deg(n, t.normal_in_base, false);
+        assert!(a < 1e-4, "{name}: truth.json's normal {a} deg off");
+    }
+}
+
 #[test]
 fn default_mode_recovers_analytic_truth() {
-    let (scene, capture) = scene();
-    let truth = capture.truth.expect("truth.json");
+    // The README's figures, at the precision it prints them: every target
+    // within 0.07 mm and 0.21° of the independent truth (noise-free depth:
+    // what is left is fusion and 1 mm quantisation).
+    let (scene, _) = scene();
     let loc = localize(&scene, &LocalizeOptions::new(Mode::Default)).expect("localizes");
     assert_eq!(loc.targets.len(), 6);
-    for (name, t) in &truth.targets {
+    let (mut worst_mm, mut worst_deg) = (0.0f64, 0.0f64);
+    for (name, p, n) in independent_truth(&TorsoSpec::default()) {
         let got = &loc.targets[name];
         assert!(got.usable, "{name}: {:?}", got.refusals);
-        let e = dist(got.position_in_base.expect("placed"), t.position_in_base);
-        let a = angle_deg(got.normal_in_base.expect("normal"), t.normal_in_base, false);
-        // Noise-free depth: what is left is fusion and 1 mm quantisation.
-        assert!(e < 0.5e-3, "{name}: {e} m from truth");
-        assert!(a < 0.5, "{name}: normal {a} deg from truth");
+        let e = dist(got.position_in_base.expect("placed"), p) * 1e3;
+        let a = angle_deg(got.normal_in_base.expect("normal"), n, false);
+        eprintln!("{name}: {e:.4} mm, {a:.4} deg");
+        worst_mm = worst_mm.max(e);
+        worst_deg = worst_deg.max(a);
     }
+    assert!(worst_mm < 0.075, "worst {worst_mm} mm (README: 0.07 mm)");
+    assert!(worst_deg < 0.215, "worst {worst_deg} deg (README: 0.21°)");
 }
 
 #[test]
