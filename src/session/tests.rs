@@ -356,7 +356,39 @@ fn stop_is_accepted_in_every_state_and_stops_the_arm() {
                 s
             }),
         ),
+        // Where a STOP must back the probe out (or let the retract go on).
+        (
+            "Holding",
+            Box::new(|| {
+                let mut s = localized();
+                req(&mut s, mv("T1")).expect("move");
+                checked(&mut s, "T1");
+                feed(&mut s, contact());
+                feed(&mut s, phase(Phase::Hold));
+                s
+            }),
+        ),
+        (
+            "Retracting",
+            Box::new(|| {
+                let mut s = localized();
+                req(&mut s, mv("T1")).expect("move");
+                checked(&mut s, "T1");
+                feed(&mut s, contact());
+                feed(&mut s, phase(Phase::Retract));
+                s
+            }),
+        ),
+        (
+            "Stopped",
+            Box::new(|| {
+                let mut s = localized();
+                req(&mut s, Request::Stop).expect("stop");
+                s
+            }),
+        ),
     ];
+    assert_eq!(reach.len(), 9, "every state but Faulted (its own test)");
     for (name, make) in &reach {
         let mut s = make();
         assert_eq!(s.state().name(), *name);
