@@ -40,8 +40,13 @@ pub fn python() -> Option<PathBuf> {
                 .map(PathBuf::from)
                 .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
                 .map(|c| c.join("pleura/rs-venv"))
-        })?;
-    let py = venv.join("bin/python");
+        });
+    // No place to look (no PLEURA_*_VENV, XDG_CACHE_HOME or HOME): the
+    // same skip, said, as a missing venv — never a silent one.
+    let py = venv.map_or_else(
+        || PathBuf::from("<PLEURA_*_VENV, XDG_CACHE_HOME and HOME all unset>/bin/python"),
+        |v| v.join("bin/python"),
+    );
     if py.is_file() {
         return Some(py);
     }
