@@ -905,7 +905,7 @@ mod tests {
             "[robot.ur_rtde]\nhost = \"\"\n",
             "[robot.sim]\ncycle_s = 0.0\n",
             "[robot.checks]\nstop_decel_mps2 = 0.0\n",
-            "[robot.checks.start_tolerance]\nposition_m = 0.5\nangle_deg = 1.0\n",
+            "# key: position_m\n[robot.checks.start_tolerance]\nposition_m = 0.5\nangle_deg = 1.0\n",
             "[robot]\nunknown = 1\n",
             // No coercion: a string is not a bool, a float not an integer.
             "[localize.surface]\nuse_roi = \"yes\"\n",
@@ -935,11 +935,33 @@ mod tests {
             // exhausted memory before it was refused here.
             "[localize.surface.tsdf]\nsdf_trunc_m = 40000000.0\n",
             "[synth]\nthreads = 100000\n",
-            "[[pose.models]]\nname = \"m\"\npath = \"m.onnx\"\ndecoder = \"blazepose\"\ninput = [256, 256]\nmean = [0.0, nan, 0.0]\nstd = [1.0, 1.0, 1.0]\nchannel_order = \"rgb\"\nlayout = \"nhwc\"\nkeypoints = \"blazepose33\"\n",
-            concat!("[[synth.cell.cameras]]\nname = \"a\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n", "[[synth.cell.cameras]]\nname = \"b\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640000000\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n"),
-            "[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
+            "# key: mean\n[[pose.models]]\nname = \"m\"\npath = \"m.onnx\"\ndecoder = \"blazepose\"\ninput = [256, 256]\nmean = [0.0, nan, 0.0]\nstd = [1.0, 1.0, 1.0]\nchannel_order = \"rgb\"\nlayout = \"nhwc\"\nkeypoints = \"blazepose33\"\n",
+            concat!("# key: width\n[[synth.cell.cameras]]\nname = \"a\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n", "[[synth.cell.cameras]]\nname = \"b\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640000000\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n"),
+            "# key: \"a\" appears twice\n[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
         ] {
-            assert!(PleuraConfig::from_toml(bad).is_err(), "accepted: {bad}");
+            let e = PleuraConfig::from_toml(bad)
+                .expect_err(&format!("accepted: {bad}"))
+                .to_string();
+            // Refused for its own value: the message names the key (the
+            // last one set, or what a `# key:` comment names where a case
+            // sets several).
+            let key = bad
+                .lines()
+                .rev()
+                .find_map(|l| l.strip_prefix("# key: "))
+                .or_else(|| {
+                    bad.lines()
+                        .rev()
+                        .find_map(|l| l.split_once(" = ").map(|(k, _)| k.trim()))
+                })
+                .expect("a key");
+            assert!(e.contains(key), "{bad:?} refused for another reason: {e}");
+            // A key the configuration does not know is refused as such;
+            // every other case must be refused for its value.
+            assert!(
+                key.contains("unknown") || !e.contains("unknown field"),
+                "{bad:?} refused as an unknown key: {e}"
+            );
         }
     }
 }
