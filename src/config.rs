@@ -939,9 +939,9 @@ mod tests {
             concat!("# key: width\n[[synth.cell.cameras]]\nname = \"a\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n", "[[synth.cell.cameras]]\nname = \"b\"\nbase_from_color = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]\ncolor = [600.0, 600.0, 320.0, 240.0]\ndepth = [600.0, 600.0, 320.0, 240.0]\nwidth = 640000000\nheight = 480\ndepth_origin_in_color_m = [0.015, 0.0, 0.0]\n"),
             "# key: \"a\" appears twice\n[synth]\ndefault_pose_model = \"a\"\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"x\"\nquality = 0.1\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n[[synth.pose_models]]\nkey = \"a\"\nlabel = \"y\"\nquality = 0.2\nshared_fraction = 0.5\nside_hip_miss = 0.0\nside_hip_swap = 0.0\n",
         ] {
-            let e = PleuraConfig::from_toml(bad)
-                .expect_err(&format!("accepted: {bad}"))
-                .to_string();
+            let Err(e) = PleuraConfig::from_toml(bad) else {
+                panic!("accepted: {bad}");
+            };
             // Refused for its own value: the message names the key (the
             // last one set, or what a `# key:` comment names where a case
             // sets several).
