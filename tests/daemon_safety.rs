@@ -28,18 +28,6 @@ fn journal(d: &Daemon) -> Vec<Value> {
         .collect()
 }
 
-/// Wait for the reply carrying `id` (events and other replies are logged).
-fn reply_to(c: &mut Client, id: u64) -> Value {
-    loop {
-        let l = c.line();
-        if l.get("event").is_some() {
-            c.log.push(l);
-        } else if l["id"] == json!(id) {
-            return l;
-        }
-    }
-}
-
 /// Until the session has no approach outstanding (the arm has come to
 /// rest), within `secs`.
 fn until_at_rest(c: &mut Client, secs: f64) -> Value {
@@ -133,7 +121,7 @@ fn stop_at_random_moments_never_leaves_the_arm_moving() {
                     match kind {
                         2 => {
                             // Paused at once, then resumed: STOP around the resume.
-                            let _ = reply_to(&mut c, id);
+                            let _ = c.reply_to(id);
                             let p = c.ask(json!({"cmd": "pause"}));
                             assert_eq!(p["ok"], true, "trial {trial}: pause {p}");
                             until_at_rest(&mut c, 30.0);
@@ -152,7 +140,7 @@ fn stop_at_random_moments_never_leaves_the_arm_moving() {
                     c.next_id += 1;
                     let sid = c.next_id;
                     c.send_raw(&json!({"cmd": "stop", "id": sid}).to_string());
-                    let r = reply_to(&mut c, sid);
+                    let r = c.reply_to(sid);
                     assert_eq!(r["ok"], true, "trial {trial}: {r}");
                     let rest = until_at_rest(&mut c, 30.0);
                     assert!(

@@ -296,6 +296,18 @@ fn a_patient_who_moved_is_not_approached_and_the_localization_is_dropped() {
     assert!(is_approach(&a, "T1"), "{a:?}");
 }
 
+/// A move to T1 in contact, then in `then` (the hold, the retract) if given.
+fn on_the_skin(then: Option<Phase>) -> Session {
+    let mut s = localized();
+    req(&mut s, mv("T1")).expect("move");
+    checked(&mut s, "T1");
+    feed(&mut s, contact());
+    if let Some(p) = then {
+        feed(&mut s, phase(p));
+    }
+    s
+}
+
 #[test]
 fn stop_is_accepted_in_every_state_and_stops_the_arm() {
     // Reach each state, then STOP.
@@ -340,45 +352,11 @@ fn stop_is_accepted_in_every_state_and_stops_the_arm() {
                 s
             }),
         ),
-        (
-            "InContact",
-            Box::new(|| {
-                let mut s = localized();
-                req(&mut s, mv("T1")).expect("move");
-                feed(
-                    &mut s,
-                    Input::PatientChecked {
-                        target: "T1".into(),
-                        result: Ok(0.0),
-                    },
-                );
-                feed(&mut s, contact());
-                s
-            }),
-        ),
-        // Where a STOP must back the probe out (or let the retract go on).
-        (
-            "Holding",
-            Box::new(|| {
-                let mut s = localized();
-                req(&mut s, mv("T1")).expect("move");
-                checked(&mut s, "T1");
-                feed(&mut s, contact());
-                feed(&mut s, phase(Phase::Hold));
-                s
-            }),
-        ),
-        (
-            "Retracting",
-            Box::new(|| {
-                let mut s = localized();
-                req(&mut s, mv("T1")).expect("move");
-                checked(&mut s, "T1");
-                feed(&mut s, contact());
-                feed(&mut s, phase(Phase::Retract));
-                s
-            }),
-        ),
+        // On the skin, where a STOP must back the probe out (or let the
+        // retract go on).
+        ("InContact", Box::new(|| on_the_skin(None))),
+        ("Holding", Box::new(|| on_the_skin(Some(Phase::Hold)))),
+        ("Retracting", Box::new(|| on_the_skin(Some(Phase::Retract)))),
         (
             "Stopped",
             Box::new(|| {

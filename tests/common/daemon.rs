@@ -224,6 +224,12 @@ impl Client {
         let id = self.next_id;
         v["id"] = json!(id);
         self.send_raw(&v.to_string());
+        self.reply_to(id)
+    }
+
+    /// Wait for the reply carrying `id` (events are logged, other replies
+    /// dropped).
+    pub fn reply_to(&mut self, id: u64) -> Value {
         loop {
             let l = self.line();
             if l.get("event").is_some() {

@@ -355,18 +355,17 @@ mod tests {
     /// too many have not ended, no new worker is started.
     #[test]
     fn hung_workers_reapers_are_reclaimed_and_bound_new_starts() {
+        /// `Hung`, whose thread also outlives its drop until released.
         struct Stuck(Arc<std::sync::atomic::AtomicBool>);
         impl PoseService for Stuck {
             fn estimate(
                 &self,
-                _: Option<&str>,
-                _: OwnedImage,
-                _: PersonHint,
+                model: Option<&str>,
+                image: OwnedImage,
+                hint: PersonHint,
                 t: Duration,
             ) -> Result<PoseResult, PoseError> {
-                Err(PoseError::Timeout {
-                    after_s: t.as_secs_f64(),
-                })
+                Hung.estimate(model, image, hint, t)
             }
         }
         impl Drop for Stuck {

@@ -174,8 +174,9 @@ pub fn with_id(mut v: Value, id: Option<&Value>) -> Value {
     v
 }
 
-/// Constant-time comparison of the token.
-fn same(a: &str, b: &str) -> bool {
+/// Constant-time comparison of a token (the protocol's, the page's
+/// session token).
+pub(super) fn same_token(a: &str, b: &str) -> bool {
     a.len() == b.len()
         && a.bytes()
             .zip(b.bytes())
@@ -446,7 +447,7 @@ pub async fn submit(
 
 /// Whether a request's token is the configured one (any, when none is set).
 pub fn token_ok(cfg: &ServerConfig, token: Option<&str>) -> bool {
-    cfg.token.is_empty() || token.is_some_and(|t| same(t, &cfg.token))
+    cfg.token.is_empty() || token.is_some_and(|t| same_token(t, &cfg.token))
 }
 
 #[cfg(test)]

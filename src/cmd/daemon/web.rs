@@ -199,7 +199,7 @@ impl Web {
             ));
         }
         let token = headers.get(SESSION_HEADER).and_then(|t| t.to_str().ok());
-        if !token.is_some_and(|t| same_token(t, &self.session)) {
+        if !token.is_some_and(|t| super::server::same_token(t, &self.session)) {
             return Err(refused(
                 StatusCode::FORBIDDEN,
                 "unauthorized",
@@ -208,15 +208,6 @@ impl Web {
         }
         Ok(())
     }
-}
-
-/// Constant-time comparison.
-fn same_token(a: &str, b: &str) -> bool {
-    a.len() == b.len()
-        && a.bytes()
-            .zip(b.bytes())
-            .fold(0u8, |acc, (x, y)| acc | (x ^ y))
-            == 0
 }
 
 /// Every request: the page's own host only; every response: not to be

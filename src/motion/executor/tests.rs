@@ -286,19 +286,24 @@ fn searching() -> Executor {
     ex
 }
 
+/// The search's contact, at the skin (z = 0.05) 3.5 s in, 15 N.
+fn contact_at_the_skin() -> RobotState {
+    state(
+        3.5,
+        0.05,
+        MotionStatus::Contact {
+            travel_m: 0.05,
+            force_n: 15.0,
+            detected_by: ContactSource::Host,
+        },
+    )
+}
+
 /// … on the skin (z = 0.05), holding.
 fn holding() -> Executor {
     let mut ex = searching();
     ex.step(
-        &Observation::State(state(
-            3.5,
-            0.05,
-            MotionStatus::Contact {
-                travel_m: 0.05,
-                force_n: 15.0,
-                detected_by: ContactSource::Host,
-            },
-        )),
+        &Observation::State(contact_at_the_skin()),
         OperatorInput::None,
     );
     assert_eq!(ex.phase(), Phase::Hold);
@@ -535,15 +540,7 @@ fn the_force_is_watched_after_a_fault_and_at_rest() {
 #[test]
 fn a_retract_starts_wherever_an_arrival_may_end() {
     let mut ex = searching();
-    let mut s = state(
-        3.5,
-        0.05,
-        MotionStatus::Contact {
-            travel_m: 0.05,
-            force_n: 15.0,
-            detected_by: ContactSource::Host,
-        },
-    );
+    let mut s = contact_at_the_skin();
     let turned = ToolPose {
         position_in_base: Point3::new(0.3, 0.1, 0.05),
         base_from_tool: down()
