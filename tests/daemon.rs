@@ -631,7 +631,8 @@ fn a_seeded_soak_from_several_clients_moves_the_arm_only_on_well_formed_requests
     // oracle is the test's own: its JSON parser reads back every line it
     // sent; a reply that says `ok` must answer a line that parses, and
     // the arm moves in no more approaches than accepted, well-formed
-    // `move`s, `scan`s (one a target) and `resume`s asked for. A watcher reads every event to a
+    // `move`s, `scan`s (one a target), `resume`s, `retract`s and
+    // `clear_fault`s asked for. A watcher reads every event to a
     // quiet point and must never be told `lagged`.
     let d = Daemon::start(
         "soak",
@@ -789,12 +790,14 @@ fn a_seeded_soak_from_several_clients_moves_the_arm_only_on_well_formed_requests
         }
     }
     // How many approaches a request may start: a move one, a scan one a
-    // target, a resume (a scan's current target again) one; `None` for a
-    // move or scan the daemon must refuse (another localization's id).
+    // target; one each a resume (a scan's current target again), a retract
+    // and a clear_fault (a recovery backing a probe out, numbered as an
+    // approach of its own); `None` for a move or scan the daemon must
+    // refuse (another localization's id).
     let approaches = |v: &Value| match v["cmd"].as_str() {
         Some("move" | "scan") if v["localization_id"] != json!(lid) => None,
         Some("move" | "scan") => Some(v["targets"].as_array().map_or(1, Vec::len)),
-        Some("resume") => Some(1),
+        Some("resume" | "retract" | "clear_fault") => Some(1),
         _ => Some(0),
     };
     let mut accepted_motion = operator_moves;
