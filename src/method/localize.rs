@@ -332,13 +332,13 @@ pub fn prepare_timed(
         .iter_mut()
         .filter(|(_, k)| k.single_view.is_none())
     {
-        update_keypoint(name, kp, &surface, opts);
+        update_keypoint(kp, Some(name), &surface, opts);
     }
     if single_view {
         place_single_views(&mut keypoints, scene, &poses, &opts.gates, Some(&patient));
         for kp in keypoints.values_mut().filter(|k| k.single_view.is_some()) {
-            // (Placed at an anatomical depth by construction.)
-            update_keypoint("", kp, &surface, opts);
+            // Placed at an anatomical depth by construction: no joint gate.
+            update_keypoint(kp, None, &surface, opts);
         }
     }
     if let Some((p, bytes)) = surface.patch_stats() {
@@ -707,7 +707,14 @@ fn ray_on_patient(
     }
 }
 
-fn update_keypoint(name: &str, kp: &mut KeypointResult, surface: &Surface, opts: &LocalizeOptions) {
+/// Depth-correct one keypoint; `joint`, its name, where the joint-depth
+/// gates apply (a triangulated shoulder or hip).
+fn update_keypoint(
+    kp: &mut KeypointResult,
+    joint: Option<&str>,
+    surface: &Surface,
+    opts: &LocalizeOptions,
+) {
     let Some(p) = point(kp.triangulated_in_base) else {
         return;
     };
@@ -737,12 +744,10 @@ fn update_keypoint(name: &str, kp: &mut KeypointResult, surface: &Surface, opts:
     } else {
         // The skin over a joint lies above it by an anatomical depth: the
         // surface there must be the body's around that joint.
-        let deepest = if name.ends_with("shoulder") {
-            Some(("a shoulder", g.max_joint_depth_m[0]))
-        } else if name.ends_with("hip") {
-            Some(("a hip", g.max_joint_depth_m[1]))
-        } else {
-            None
+        let deepest = match joint {
+            Some(n) if n.ends_with("shoulder") => Some(("a shoulder", g.max_joint_depth_m[0])),
+            Some(n) if n.ends_with("hip") => Some(("a hip", g.max_joint_depth_m[1])),
+            _ => None,
         };
         if let Some((what, limit)) = deepest {
             if dz > limit {
