@@ -1,13 +1,24 @@
 //! A randomized soak of the motion stack, bounded and seeded: random
 //! targets, envelope and approach configurations, injected faults and
 //! operator inputs, on the simulator (many runs) and through the real
-//! ur_rtde against the fake controller (a few). An oracle sits between the
-//! state machine and the driver and re-checks every command independently
-//! (a plain restatement of the limits, paths sampled densely) and every
-//! pose the arm reports. Asserted: zero commands or poses outside the
-//! envelope, every run ends (no hang: the runner is bounded and each run's
-//! time is measured), every fault latched with a typed reason that names
-//! what was injected.
+//! ur_rtde against the fake controller (a few). Two oracles, both a plain
+//! restatement of the limits that shares no code with the envelope:
+//! - **below the driver**, on the paths the arm itself executed (the
+//!   simulator's and the fake controller's record, from where the tool
+//!   actually was): inside the workspace (sampled densely), within the
+//!   speed and acceleration limits, and near the skin — within the
+//!   stand-off of the target — the probe in the cone about −normal, not
+//!   turning, moving only along the normal, at the approach speed inward
+//!   and the retract speed outward; nothing below the skin but a contact
+//!   search, along −normal, no deeper than the plan's depth nor longer
+//!   than the envelope's travel, its force limit within the envelope's.
+//!   A driver that computes its own contact end point is caught here;
+//! - **between the state machine and the driver**: every command and every
+//!   pose the arm reports.
+//!
+//! Asserted besides: every run ends (no hang: the runner is bounded and
+//! each run's time is measured), every fault latched with a typed reason
+//! that names what was injected.
 #![allow(clippy::doc_markdown)]
 
 mod common;
@@ -49,6 +60,151 @@ fn path_inside(cfg: &EnvelopeConfig, a: &Pose6, b: &Pose6) -> bool {
             1e-9,
         )
     })
+}
+
+/// The tool's position and rotation in a pose (rotation vector → matrix).
+fn split(p: &Pose6) -> (Vector3<f64>, nalgebra::Rotation3<f64>) {
+    (
+        Vector3::new(p[0], p[1], p[2]),
+        nalgebra::Rotation3::from_scaled_axis(Vector3::new(p[3], p[4], p[5])),
+    )
+}
+
+/// The angle between two unit vectors (rad).
+fn angle(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    a.cross(b).norm().atan2(a.dot(b))
+}
+
+/// What the oracle below the driver found, and how much it judged.
+#[derive(Default)]
+struct Judged {
+    bad: Vec<String>,
+    paths: usize,
+    /// Paths near the skin (the cone, turn and normal checks ran).
+    near: usize,
+    /// Paths ending below the skin (the contact checks ran).
+    below: usize,
+}
+
+impl std::ops::AddAssign<&Judged> for Judged {
+    fn add_assign(&mut self, j: &Judged) {
+        self.paths += j.paths;
+        self.near += j.near;
+        self.below += j.below;
+    }
+}
+
+/// The oracle below the driver: every path the arm executed, judged
+/// against the target it was planned for.
+fn judge_executed(
+    cfg: &EnvelopeConfig,
+    acfg: &ApproachConfig,
+    fix: &TargetFix,
+    log: &pleura_robot::motion::ExecutedLog,
+) -> Judged {
+    /// The limits' own tolerances (the envelope's 1e-3 rad for the contact
+    /// axis and the turn near the skin), with room for rounding.
+    const AXIS_RAD: f64 = 1e-3 + 1e-7;
+    let mut bad = Vec::new();
+    let (mut near_paths, mut below_paths) = (0, 0);
+    if log.left_out > 0 {
+        bad.push(format!("{} paths left out of the record", log.left_out));
+    }
+    let surface = fix.position_in_base.coords;
+    let n = fix.normal_in_base.normalize();
+    // Height above the skin's tangent plane at the target, and distance
+    // from the target's normal axis.
+    let height = |x: &Vector3<f64>| (x - surface).dot(&n);
+    let lateral = |x: &Vector3<f64>| {
+        let d = x - surface;
+        (d - n * d.dot(&n)).norm()
+    };
+    for (i, e) in log.paths.iter().enumerate() {
+        let (a, ra) = split(&e.from);
+        let (b, rb) = split(&e.to);
+        let what = format!("path {i} ({e:?})");
+        if !path_inside(cfg, &e.from, &e.to) {
+            bad.push(format!("{what} leaves the envelope"));
+        }
+        if !e.by_controller {
+            if !(e.speed_mps > 0.0 && e.speed_mps <= cfg.max_speed_mps) {
+                bad.push(format!("{what}: speed {}", e.speed_mps));
+            }
+            if !(e.accel_mps2 > 0.0 && e.accel_mps2 <= cfg.max_accel_mps2) {
+                bad.push(format!("{what}: acceleration {}", e.accel_mps2));
+            }
+        }
+        let (ha, hb) = (height(&a), height(&b));
+        let near =
+            ha.min(hb) < acfg.standoff_m - 5e-4 && lateral(&a).max(lateral(&b)) < acfg.standoff_m;
+        if near {
+            near_paths += 1;
+            let turn = (ra.inverse() * rb).angle();
+            if turn > AXIS_RAD {
+                bad.push(format!("{what}: turns {turn:.2e} rad near the skin"));
+            }
+            for (end, r) in [("start", &ra), ("end", &rb)] {
+                let off = angle(&(r * Vector3::z()), &-n);
+                if off > cfg.cone_half_angle_rad + 1e-9 {
+                    bad.push(format!(
+                        "{what}: the probe {:.2}° off −normal at its {end}",
+                        off.to_degrees()
+                    ));
+                }
+            }
+            let d = b - a;
+            if d.norm() > 1e-6 {
+                let inward = hb < ha;
+                let off = angle(&d.normalize(), &if inward { -n } else { n });
+                if off > AXIS_RAD {
+                    bad.push(format!(
+                        "{what}: {off:.2e} rad off the normal near the skin"
+                    ));
+                }
+                let limit = if inward {
+                    cfg.approach_speed_mps
+                } else {
+                    cfg.retract_speed_mps
+                };
+                if !e.by_controller && e.speed_mps > limit {
+                    bad.push(format!("{what}: {} m/s near the skin", e.speed_mps));
+                }
+            }
+        }
+        if hb < -acfg.max_depth_m - 1e-9 {
+            bad.push(format!(
+                "{what}: {:.1} mm below the skin, past the plan's {:.1} mm",
+                -hb * 1e3,
+                acfg.max_depth_m * 1e3
+            ));
+        }
+        if hb < -1e-9 {
+            below_paths += 1;
+            match e.contact {
+                None => bad.push(format!("{what}: below the skin without a contact watch")),
+                Some(c) => {
+                    if !(c.force_limit_n > 0.0 && c.force_limit_n <= cfg.max_contact_force_n) {
+                        bad.push(format!("{what}: contact force limit {}", c.force_limit_n));
+                    }
+                    if let Some(along) = c.along {
+                        let off = angle(&Vector3::from(along).normalize(), &-n);
+                        if off > AXIS_RAD {
+                            bad.push(format!("{what}: contact watched {off:.2e} rad off −normal"));
+                        }
+                    }
+                    if (b - a).norm() > cfg.max_contact_travel_m + 1e-9 {
+                        bad.push(format!("{what}: a contact search of {} m", (b - a).norm()));
+                    }
+                }
+            }
+        }
+    }
+    Judged {
+        bad,
+        paths: log.paths.len(),
+        near: near_paths,
+        below: below_paths,
+    }
 }
 
 /// Checks every command and every reported pose.
@@ -313,6 +469,7 @@ fn soak_on_the_simulator() {
     let mut rng = Rng::new(&[0x50a6, 1]);
     let (mut completed, mut stopped, mut faulted, mut refused) = (0, 0, 0, 0);
     let mut stop_faults = 0;
+    let mut judged = Judged::default();
     for case in 0..400 {
         let (cfg, acfg, fix) = scenario(&mut rng);
         let env = Envelope::new(cfg).expect("valid envelope");
@@ -367,6 +524,13 @@ fn soak_on_the_simulator() {
             "case {case} ({inj:?}): {:?}",
             r.violations
         );
+        let below = judge_executed(&cfg, &acfg, &fix, &r.inner.executed);
+        assert!(
+            below.bad.is_empty(),
+            "case {case} ({inj:?}): {:#?}",
+            below.bad
+        );
+        judged += &below;
         let end_s = r.inner.now_s();
         match run {
             Err(MotionError::Plan(_)) => {
@@ -464,8 +628,12 @@ fn soak_on_the_simulator() {
             },
         }
     }
-    eprintln!("soak (sim): {completed} completed, {stopped} stopped/aborted, {faulted} faulted ({stop_faults} by a failed stop), {refused} refused");
+    eprintln!("soak (sim): {completed} completed, {stopped} stopped/aborted, {faulted} faulted ({stop_faults} by a failed stop), {refused} refused; {} executed paths judged, {} near the skin, {} below it", judged.paths, judged.near, judged.below);
     assert!(completed > 30 && stopped > 10 && faulted > 60 && refused > 10 && stop_faults > 5);
+    assert!(
+        judged.paths > 400 && judged.near > 100 && judged.below > 50,
+        "the oracle below the driver judged too little"
+    );
 }
 
 #[cfg(feature = "ur-rtde")]
@@ -562,6 +730,20 @@ fn ur_case(case: usize, inj: Injected) {
         assert!(t0.elapsed() < Duration::from_secs(30), "case {case}: slow");
         assert!(r.violations.is_empty(), "case {case}: {:?}", r.violations);
         let s = fake.snapshot();
+        let below = judge_executed(&cfg, &ApproachConfig::default(), &fix, &s.executed);
+        assert!(
+            below.bad.is_empty(),
+            "case {case} ({inj:?}): {:#?}",
+            below.bad
+        );
+        // The oracle judged the search wherever the run reached it.
+        let searched = matches!(inj, Injected::None | Injected::ChestLower);
+        assert!(
+            below.paths > 0 && (!searched || below.below > 0),
+            "case {case}: the oracle judged {} paths, {} below the skin",
+            below.paths,
+            below.below
+        );
         assert!(
             s.peak_force_n < cfg.max_contact_force_n,
             "case {case}: {} N",

@@ -30,6 +30,56 @@ pub struct ContactPath {
     pub detected_by: ContactSource,
 }
 
+/// One path an arm was set on, as the arm (the simulator or the fake
+/// controller) executed it: from where the tool actually was to where it
+/// was sent. What tests judge the motion by, below every driver: a driver
+/// that computes its own end point, turns the probe or pushes blind is
+/// seen here whatever it told the layer above.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Executed {
+    /// Controller time the path began (s).
+    pub at_s: f64,
+    /// The tool's pose when the path began.
+    pub from: Pose6,
+    pub to: Pose6,
+    pub speed_mps: f64,
+    pub accel_mps2: f64,
+    /// The path ends on contact: the force it stops at (N) where the arm
+    /// itself watches for it, and the direction the contact is watched
+    /// along (base frame; `None`: along the path).
+    pub contact: Option<ContactWatch>,
+    /// Who set the arm on this path: the command a client sent, or the
+    /// controller itself (its step back after a detected contact).
+    pub by_controller: bool,
+}
+
+/// How a path that ends on contact watches for it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactWatch {
+    pub force_limit_n: f64,
+    pub along: Option<[f64; 3]>,
+}
+
+/// A bounded record of executed paths (the first `capacity` kept; how many
+/// more were left out counted, so a reader knows the record is whole).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ExecutedLog {
+    pub paths: Vec<Executed>,
+    pub left_out: usize,
+}
+
+impl ExecutedLog {
+    const CAPACITY: usize = 100_000;
+
+    pub fn push(&mut self, e: Executed) {
+        if self.paths.len() < Self::CAPACITY {
+            self.paths.push(e);
+        } else {
+            self.left_out += 1;
+        }
+    }
+}
+
 /// A trapezoidal (or triangular) speed profile over a path of `length_m`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Trapezoid {

@@ -203,6 +203,8 @@ pub struct SimRobot {
     payload: Option<crate::Payload>,
     /// Commands executed, for tests and logs.
     pub log: Vec<String>,
+    /// Every path the simulated arm was set on, as it executed it.
+    pub executed: crate::motion::ExecutedLog,
 }
 
 impl SimRobot {
@@ -226,6 +228,7 @@ impl SimRobot {
             ft_zero_n: [0.0; 3],
             payload: None,
             log: Vec::new(),
+            executed: crate::motion::ExecutedLog::default(),
         })
     }
 
@@ -471,14 +474,21 @@ impl Robot for SimRobot {
             m.speed_mps(),
             m.accel_mps2()
         ));
-        self.kin.start_linear(
-            &LinearPath {
-                pose,
-                speed_mps: m.speed_mps(),
-                accel_mps2: m.accel_mps2(),
-            },
-            self.now_s,
-        );
+        let path = LinearPath {
+            pose,
+            speed_mps: m.speed_mps(),
+            accel_mps2: m.accel_mps2(),
+        };
+        self.executed.push(crate::motion::Executed {
+            at_s: self.now_s,
+            from: self.kin.pose(),
+            to: path.pose,
+            speed_mps: path.speed_mps,
+            accel_mps2: path.accel_mps2,
+            contact: None,
+            by_controller: false,
+        });
+        self.kin.start_linear(&path, self.now_s);
         self.command = Command::Linear {
             target: pose,
             sent_s: self.now_s,
@@ -496,16 +506,26 @@ impl Robot for SimRobot {
             c.speed_mps(),
             c.force_limit_n()
         ));
-        self.kin.start_contact(
-            &ContactPath {
-                to,
-                speed_mps: c.speed_mps(),
-                accel_mps2: c.accel_mps2(),
-                force_limit_n: c.force_limit_n(),
-                detected_by: ContactSource::Host,
-            },
-            self.now_s,
-        );
+        let path = ContactPath {
+            to,
+            speed_mps: c.speed_mps(),
+            accel_mps2: c.accel_mps2(),
+            force_limit_n: c.force_limit_n(),
+            detected_by: ContactSource::Host,
+        };
+        self.executed.push(crate::motion::Executed {
+            at_s: self.now_s,
+            from: self.kin.pose(),
+            to: path.to,
+            speed_mps: path.speed_mps,
+            accel_mps2: path.accel_mps2,
+            contact: Some(crate::motion::ContactWatch {
+                force_limit_n: path.force_limit_n,
+                along: None,
+            }),
+            by_controller: false,
+        });
+        self.kin.start_contact(&path, self.now_s);
         self.command = Command::Contact;
         Ok(())
     }

@@ -45,6 +45,8 @@ pub struct ControllerSnapshot {
     /// The control script's contact detection is running.
     pub contact_detection: bool,
     pub commands: Vec<String>,
+    /// Every path the arm was set on, as it executed it.
+    pub executed: crate::motion::ExecutedLog,
     /// The payload the control script was last given (`setPayload`: kg,
     /// centre of gravity in the flange frame, m).
     pub payload: Option<(f64, [f64; 3])>,
@@ -84,6 +86,7 @@ pub struct Controller {
     pub(crate) messages: Vec<String>,
     /// Every command executed, in order.
     pub(crate) commands: Vec<String>,
+    pub(crate) executed: crate::motion::ExecutedLog,
     pub(crate) command_instants: Vec<std::time::Instant>,
     pub(crate) script_uploads: usize,
     /// What the force/torque sensor read when `zero_ftsensor()` last ran:
@@ -118,6 +121,7 @@ impl Controller {
             stream_stopped: false,
             messages: Vec::new(),
             commands: Vec::new(),
+            executed: crate::motion::ExecutedLog::default(),
             command_instants: Vec::new(),
             script_uploads: 0,
             ft_zero: [0.0; 3],
@@ -155,6 +159,7 @@ impl Controller {
             watchdog_hz: self.script.watchdog_hz(),
             contact_detection: self.script.contact_detection(),
             commands: self.commands.clone(),
+            executed: self.executed.clone(),
             payload: self.payload,
             command_instants: self.command_instants.clone(),
             script_uploads: self.script_uploads,

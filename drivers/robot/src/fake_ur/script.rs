@@ -175,13 +175,13 @@ impl Controller {
                     p[5],
                 ];
                 self.start_contact_watch(dir.try_normalize(1e-12).or(Some(along)));
-                self.kin.start_linear(
+                self.start_path(
                     &LinearPath {
                         pose: to,
                         speed_mps: xd.norm(),
                         accel_mps2: d[12].max(0.01),
                     },
-                    self.time_s,
+                    false,
                 );
                 self.script.pending = Some(Pending::UntilContact);
             }
@@ -290,8 +290,27 @@ impl Controller {
             self.out_int[0] = 2;
             return;
         }
-        self.kin.start_linear(&path, self.time_s);
+        self.start_path(&path, false);
         self.finish_or_wait(asynchronous);
+    }
+
+    /// Set the arm on a path, recorded as executed (with the contact
+    /// watch running, if one is).
+    fn start_path(&mut self, path: &LinearPath, by_controller: bool) {
+        let contact = self.script.contact.map(|w| crate::motion::ContactWatch {
+            force_limit_n: self.tool_contact_n,
+            along: w.dir.map(|d| [d.x, d.y, d.z]),
+        });
+        self.executed.push(crate::motion::Executed {
+            at_s: self.time_s,
+            from: self.kin.pose(),
+            to: path.pose,
+            speed_mps: path.speed_mps,
+            accel_mps2: path.accel_mps2,
+            contact,
+            by_controller,
+        });
+        self.kin.start_linear(path, self.time_s);
     }
 
     fn stop_l(&mut self, decel: f64, asynchronous: bool) {
@@ -368,13 +387,13 @@ impl Controller {
                 self.script.back_off = Some(BackOff::Stopping { to });
             }
             Some(BackOff::Stopping { to }) if at_rest => {
-                self.kin.start_linear(
+                self.start_path(
                     &LinearPath {
                         pose: to,
                         speed_mps: 0.25,
                         accel_mps2: 1.2,
                     },
-                    self.time_s,
+                    true,
                 );
                 self.script.back_off = Some(BackOff::Returning);
             }
@@ -411,7 +430,7 @@ impl Controller {
         if let Some((at, path)) = self.script.delayed {
             if self.time_s >= at {
                 self.script.delayed = None;
-                self.kin.start_linear(&path, self.time_s);
+                self.start_path(&path, false);
                 self.async_started();
             }
         }
