@@ -147,24 +147,196 @@ fn one_cycle(d: &Daemon) -> Client {
     c
 }
 
+/// An arm the test owns: a fake UR controller in the test's process, on
+/// its own loopback address, that the daemon drives through the real
+/// `ur_rtde` (`driver = "ur-rtde"`). The test reads the controller — the
+/// pose, the speed, the force, every path it executed and every command it
+/// was sent — and so judges the arm, not what the daemon says of it.
+#[cfg(feature = "ur-rtde")]
+struct TestArm {
+    fake: pleura_robot::fake_ur::FakeUr,
+    host: String,
+}
+
+#[cfg(feature = "ur-rtde")]
+impl TestArm {
+    fn start(last_octet: u8) -> Self {
+        use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
+        let ip = std::net::Ipv4Addr::new(127, 0, 0, last_octet);
+        let fake = FakeUr::start(&FakeUrConfig {
+            host: std::net::IpAddr::V4(ip),
+            start_pose: pleura_robot::sim::SimConfig::default().start_pose,
+            // Above the host's contact force: the host finds the contact
+            // and holds the probe pressed (the controller's detection,
+            // at 10 N, would back it off to where the touch began).
+            tool_contact_n: 25.0,
+            ..FakeUrConfig::default()
+        })
+        .expect("the test's fake controller");
+        Self {
+            fake,
+            host: ip.to_string(),
+        }
+    }
+
+    /// The daemon's `[robot]` and `[robot.ur_rtde]` lines for this arm.
+    fn config(&self) -> [(&'static str, String); 2] {
+        [
+            ("robot", "driver = \"ur-rtde\"".to_owned()),
+            ("robot.ur_rtde", format!("host = {:?}", self.host)),
+        ]
+    }
+
+    /// Put a chest (a plane of skin, 25 kN/m) at a localized target, as
+    /// the daemon's in-process fake does: the test owns the patient too.
+    fn place_patient(&self, target: &Value) {
+        let v = |k: &str| -> [f64; 3] {
+            let a = target[k]
+                .as_array()
+                .unwrap_or_else(|| panic!("{k}: {target}"));
+            std::array::from_fn(|i| a[i].as_f64().expect("number"))
+        };
+        self.fake.set_faults(pleura_robot::sim::FaultPlan {
+            contact: Some(pleura_robot::motion::ContactModel {
+                surface_point: v("position_in_base"),
+                normal: v("normal_in_base"),
+                stiffness_n_per_m: 25_000.0,
+            }),
+            ..pleura_robot::sim::FaultPlan::default()
+        });
+    }
+
+    fn stops_sent(&self) -> usize {
+        self.fake
+            .snapshot()
+            .commands
+            .iter()
+            .filter(|c| c.starts_with("stopL"))
+            .count()
+    }
+}
+
+#[cfg(feature = "ur-rtde")]
+fn position(p: &[f64; 6]) -> nalgebra::Vector3<f64> {
+    nalgebra::Vector3::new(p[0], p[1], p[2])
+}
+
+/// STOP in each phase, judged at the controller: the `stopL` reached it
+/// by the time the STOP was answered, the arm came to rest within its
+/// stopping distance and stayed there, and near the skin it was backed out
+/// to the stand-off, off the skin.
+#[cfg(feature = "ur-rtde")]
 #[test]
 fn stop_in_every_phase_stops_the_arm() {
-    let d = Daemon::start("stop", &[]);
+    let arm = TestArm::start(153);
+    let cfg = arm.config();
+    let cfg: Vec<(&str, &str)> = cfg.iter().map(|(t, l)| (*t, l.as_str())).collect();
+    let d = Daemon::start("stop", &cfg);
     let mut c = d.client();
+    let standoff = pleura::motion::plan::ApproachConfig::default().standoff_m;
+    let decel = pleura_robot::checks::MotionChecks::default().stop_decel_mps2;
     for phase in ["transit", "contact_search", "hold"] {
-        let id = c.localize();
+        let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+        assert_eq!(r["ok"], true, "{r}");
+        let id = r["localization_id"].as_str().expect("id").to_owned();
+        let target = r["targets"]["T2"].clone();
+        arm.place_patient(&target);
         let r = c.ask(json!({"cmd": "move", "target": "T2", "localization_id": id}));
         assert_eq!(r["ok"], true, "{phase}: {r}");
+        let surface = nalgebra::Vector3::from_iterator(
+            target["position_in_base"]
+                .as_array()
+                .expect("p")
+                .iter()
+                .map(|v| v.as_f64().expect("n")),
+        );
+        let n = nalgebra::Vector3::from_iterator(
+            target["normal_in_base"]
+                .as_array()
+                .expect("n")
+                .iter()
+                .map(|v| v.as_f64().expect("n")),
+        )
+        .normalize();
+        let height = |p: &[f64; 6]| (position(p) - surface).dot(&n);
         c.until(30.0, |e| e["event"] == "phase" && e["phase"] == phase);
-        // A bare STOP line, as a panic button sends it.
+        // Well into the phase: moving (transit), moving 3 mm or more below
+        // the stand-off (search), pressing (hold).
+        assert!(
+            arm.fake.wait_for(Duration::from_secs(10), |s| match phase {
+                "hold" => s.force_n > 1.0,
+                "contact_search" =>
+                    s.tcp_speed_mps > 0.005 && height(&s.tcp_pose) < standoff - 3e-3,
+                _ => s.tcp_speed_mps > 0.005,
+            }),
+            "{phase}: the arm is not in the phase"
+        );
+        let stops = arm.stops_sent();
+        let before = arm.fake.snapshot();
+        // A STOP line with an id, as a panic button sends it, and its reply.
         let from = c.log.len();
-        c.send_raw("STOP");
-        let e = c.until(5.0, |e| e["event"] == "finished");
+        c.send_raw(r#"{"cmd":"stop","id":"panic"}"#);
+        let reply = loop {
+            let l = c.line();
+            if l.get("event").is_some() {
+                c.log.push(l);
+            } else if l["id"] == "panic" {
+                break l;
+            }
+        };
+        assert_eq!(reply["ok"], true, "{phase}: {reply}");
+        // The controller has the stopL by the time the STOP is answered.
+        assert!(
+            arm.stops_sent() > stops,
+            "{phase}: the STOP was answered, no stopL reached the controller: {:?}",
+            &arm.fake.snapshot().commands[before.commands.len()..]
+        );
+        let e = c.until(15.0, |e| e["event"] == "finished");
         assert_eq!(e["outcome"], "stopped", "{phase}: {e}");
         assert!(
             c.states_since(from).contains(&"Stopped".to_owned()),
             "{phase}"
         );
+        // At rest, and it stays there.
+        assert!(
+            arm.fake
+                .wait_for(Duration::from_secs(5), |s| s.tcp_speed_mps < 1e-6),
+            "{phase}: the arm still moves"
+        );
+        let rest = arm.fake.snapshot();
+        std::thread::sleep(Duration::from_millis(500));
+        let later = arm.fake.snapshot();
+        assert!(
+            (position(&later.tcp_pose) - position(&rest.tcp_pose)).norm() < 1e-9
+                && later.tcp_speed_mps < 1e-6,
+            "{phase}: the arm moved after it came to rest"
+        );
+        let at_stop = position(&before.tcp_pose);
+        let height = height(&rest.tcp_pose);
+        if phase == "transit" {
+            // Stopped where it was: within the stopping distance of where
+            // it was when the STOP was sent, plus what it travels at that
+            // speed in the 0.2 s a loaded machine may take to deliver it.
+            let v = before.tcp_speed_mps;
+            let bound = v * v / (2.0 * decel) + v * 0.2 + 1e-3;
+            let went = (position(&rest.tcp_pose) - at_stop).norm();
+            assert!(
+                went < bound,
+                "transit: {went} m after the STOP (at most {bound} m)"
+            );
+            assert!(
+                height > standoff - 1e-3,
+                "transit: ended below the stand-off"
+            );
+        } else {
+            // Near the skin: backed out along the normal to the stand-off,
+            // off the skin.
+            assert!(
+                (height - standoff).abs() < 1e-3,
+                "{phase}: ended {height} m above the skin, not at the {standoff} m stand-off"
+            );
+            assert!(rest.force_n < 0.1, "{phase}: {} N at rest", rest.force_n);
+        }
         let s = c.ask(json!({"cmd": "status"}));
         assert_eq!(s["state"], "Stopped", "{phase}");
     }
@@ -216,11 +388,13 @@ fn stale_unknown_and_moved_patient_moves_are_refused_and_nothing_moves() {
     std::thread::sleep(Duration::from_millis(3200));
     let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
     assert_eq!(r["error"]["kind"], "stale_localization", "{r}");
-    assert!(
-        !c.log.iter().any(|e| e["event"] == "phase"),
-        "nothing moved: {:?}",
-        c.log
-    );
+    // Every event to a quiet point: no command reached the arm, no
+    // approach began, and the session never left the localized states.
+    // (`Approaching` is entered for the patient check, before a plan may
+    // be refused: the arm's commands are the proof.)
+    let s = c.settle(1.5, 20.0);
+    assert!(c.motions().is_empty(), "the arm moved: {:?}", c.motions());
+    assert!(s["approach"].is_null() && s["state"] == "Localized", "{s}");
 }
 
 #[test]
@@ -489,8 +663,40 @@ fn sigkill_after_an_acknowledged_localization_loses_nothing_and_restart_does_not
     assert_eq!(sessions.len(), 2, "{sessions:?}");
     assert_eq!(sessions[0]["status"], "interrupted");
     assert_eq!(sessions[1]["status"], "open");
-    std::thread::sleep(Duration::from_millis(200));
-    assert!(!c.log.iter().any(|e| e["event"] == "phase"));
+    // Nothing moves after the restart: every event to a quiet point, and
+    // the restarted session's journal, which holds every command sent to
+    // the arm since it started (whoever was listening), has none.
+    let s = c.settle(1.5, 20.0);
+    assert!(c.motions().is_empty(), "the arm moved: {:?}", c.motions());
+    assert!(s["approach"].is_null(), "{s}");
+    let out = pleura(&["journal", "--journal", db, "show", "2", "--kind", "command"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let moving: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            let v: Value = serde_json::from_str(l).expect("json");
+            matches!(v["body"]["command"].as_str(), Some("linear" | "contact"))
+        })
+        .collect();
+    assert!(
+        moving.is_empty(),
+        "the arm was moved after the restart: {moving:?}"
+    );
+    // (The activation's zeroFtSensor is there: the query reads commands.)
+    assert!(text.contains("zero_ft_sensor"), "{text}");
+    // That query is not blind: the same session's requests are there, the
+    // refused move among them.
+    let out = pleura(&["journal", "--journal", db, "show", "2", "--kind", "request"]);
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("\"move\""),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
 }
 
 #[test]
@@ -572,8 +778,15 @@ fn robot_disconnect(d: &Daemon) {
     let id = c.localize();
     let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
     assert_eq!(r["ok"], true, "{r}");
+    // The fault the drop is (a lost connection, in the search the drop
+    // struck), not merely some fault: `MotionFault::Robot` with
+    // `RobotError::ConnectionLost`, as its text says it.
     let f = c.until(30.0, state_is("Faulted"));
-    assert!(f["reason"].as_str().is_some_and(|r| !r.is_empty()), "{f}");
+    let reason = f["reason"].as_str().unwrap_or_default();
+    assert!(
+        reason.starts_with("robot fault during ContactSearch: connection to the controller lost: "),
+        "{f}"
+    );
     // Latched: no motion until an operator clears it.
     let r = c.ask(json!({"cmd": "move", "target": "T1", "localization_id": id}));
     assert_eq!(r["error"]["kind"], "faulted", "{r}");
@@ -588,8 +801,9 @@ fn robot_disconnect(d: &Daemon) {
         "fault",
     ]);
     assert!(
-        String::from_utf8_lossy(&out.stdout).lines().count() >= 1,
-        "the fault is journaled: {}",
+        String::from_utf8_lossy(&out.stdout).contains("connection to the controller lost"),
+        "the fault is journaled, as what it was: {}{}",
+        String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
 }

@@ -265,6 +265,65 @@ impl Client {
         }
     }
 
+    /// Read every event until none has come for `quiet_s` (at most
+    /// `max_s` in all), then ask `status`: its reply comes after every
+    /// event sent before it on this connection, so the log then holds all
+    /// the daemon said up to a quiet point. For "nothing moves" checks: a
+    /// log that fills only while a test reads it sees nothing new.
+    pub fn settle(&mut self, quiet_s: f64, max_s: f64) -> Value {
+        let sock = self.r.get_ref().try_clone().expect("clone");
+        sock.set_read_timeout(Some(Duration::from_millis(50)))
+            .expect("timeout");
+        let t = Instant::now();
+        let mut quiet_since = Instant::now();
+        let mut l = String::new();
+        loop {
+            assert!(
+                t.elapsed().as_secs_f64() < max_s,
+                "the daemon was never quiet for {quiet_s} s within {max_s} s"
+            );
+            match self.r.read_line(&mut l) {
+                Ok(0) => panic!("the daemon closed the connection"),
+                Ok(_) => {
+                    let v: Value =
+                        serde_json::from_str(l.trim()).unwrap_or_else(|e| panic!("{l:?}: {e}"));
+                    assert!(v.get("event").is_some(), "a reply nobody asked for: {v}");
+                    self.log.push(v);
+                    l.clear();
+                    quiet_since = Instant::now();
+                }
+                // A timeout keeps what was read of a line in `l`.
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    if l.is_empty() && quiet_since.elapsed().as_secs_f64() >= quiet_s {
+                        break;
+                    }
+                }
+                Err(e) => panic!("read: {e}"),
+            }
+        }
+        sock.set_read_timeout(Some(Duration::from_secs(60)))
+            .expect("timeout");
+        self.ask(json!({"cmd": "status"}))
+    }
+
+    /// Events logged that set the arm moving: a `command` event for a
+    /// linear move or a contact search, or a `phase` an approach entered.
+    pub fn motions(&self) -> Vec<&Value> {
+        self.log
+            .iter()
+            .filter(|e| {
+                (e["event"] == "command"
+                    && matches!(e["command"].as_str(), Some("linear" | "contact")))
+                    || e["event"] == "phase"
+            })
+            .collect()
+    }
+
     /// The state events logged since index `from`.
     pub fn states_since(&self, from: usize) -> Vec<String> {
         self.log[from..]
