@@ -48,6 +48,42 @@ fn solve(dir: &Path, extra: &[&str]) -> (Output, serde_json::Value) {
     (out, v)
 }
 
+/// A 4×4 transform from its JSON rows.
+fn transform(v: &serde_json::Value) -> nalgebra::Matrix4<f64> {
+    let rows = v.as_array().unwrap_or_else(|| panic!("a 4×4 matrix: {v}"));
+    assert_eq!(rows.len(), 4, "{v}");
+    nalgebra::Matrix4::from_fn(|i, j| rows[i][j].as_f64().unwrap_or_else(|| panic!("{v}")))
+}
+
+/// How far a solved transform is from the truth, by the test's own
+/// arithmetic (not the `truth_error` the binary reports): the distance
+/// between the translations (mm) and the angle of the relative rotation
+/// (°, from its trace).
+fn error_against(truth: &serde_json::Value, solved: &serde_json::Value) -> (f64, f64) {
+    let (t, s) = (transform(truth), transform(solved));
+    let mm = (t.fixed_view::<3, 1>(0, 3) - s.fixed_view::<3, 1>(0, 3)).norm() * 1e3;
+    let r = t.fixed_view::<3, 3>(0, 0).transpose() * s.fixed_view::<3, 3>(0, 0);
+    let deg = ((r.trace() - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees();
+    // A rotation the solver returned, not any matrix.
+    let rs = s.fixed_view::<3, 3>(0, 0);
+    assert!(
+        (rs.transpose() * rs - nalgebra::Matrix3::identity()).norm() < 1e-9
+            && rs.determinant() > 0.0,
+        "not a rotation: {solved}"
+    );
+    (mm, deg)
+}
+
+/// The truth a synthetic folder was rendered from (what `calibrate synth`
+/// drew its images with).
+fn rendered_truth(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("truth.json")).expect("truth.json"))
+        .expect("json")
+}
+
 #[test]
 fn every_solver_recovers_the_rendered_truth_and_writes_the_calibration_file() {
     let dir = tmp("exact");
@@ -63,11 +99,10 @@ fn every_solver_recovers_the_rendered_truth_and_writes_the_calibration_file() {
             "{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let t = &v["truth_error"];
-        let (mm, deg) = (
-            t["base_from_camera_mm"].as_f64().expect("mm"),
-            t["base_from_camera_deg"].as_f64().expect("deg"),
-        );
+        // The solved transform against the rendered truth, and the file
+        // it wrote, both by the test's arithmetic.
+        let truth = rendered_truth(&dir)["base_from_camera"].clone();
+        let (mm, deg) = error_against(&truth, &v["base_from_camera"]);
         assert!(mm < 1.0 && deg < 0.1, "{solver}: {mm} mm {deg}°");
         assert!(v["reprojection_px"].as_f64().expect("px") < 0.3, "{v}");
         assert_eq!(v["refined"], true);
@@ -98,12 +133,10 @@ fn noise_degrades_the_refined_solution_gracefully() {
     );
     let (out, v) = solve(&dir, &[]);
     assert!(out.status.success());
-    let mm = v["truth_error"]["base_from_camera_mm"]
-        .as_f64()
-        .expect("mm");
-    let deg = v["truth_error"]["base_from_camera_deg"]
-        .as_f64()
-        .expect("deg");
+    let (mm, deg) = error_against(
+        &rendered_truth(&dir)["base_from_camera"],
+        &v["base_from_camera"],
+    );
     assert!(mm < 2.0 && deg < 0.5, "{mm} mm {deg}°");
     // The residuals tell of the noise: the corners are about 1 px off.
     let px = v["reprojection_px"].as_f64().expect("px");
@@ -312,6 +345,9 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
             (out, child)
         })
         .collect();
+    let truths: Vec<serde_json::Value> = (0..2)
+        .map(|i| meta["cameras"][i]["base_from_color"].clone())
+        .collect();
     let mut solved = Vec::new();
     for (out, child) in runs {
         let o = child.wait_with_output().expect("wait");
@@ -326,12 +362,10 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
             &std::fs::read_to_string(out.join("calibration.json")).expect("calibration"),
         )
         .expect("json");
-        let e = &cal["truth_error"];
-        assert!(
-            e["base_from_camera_mm"].as_f64().expect("mm") < 1.0
-                && e["base_from_camera_deg"].as_f64().expect("deg") < 0.1,
-            "{e}"
-        );
+        // Against the truth this test wrote and rendered from, by its own
+        // arithmetic.
+        let (mm, deg) = error_against(&truths[solved.len()], &cal["base_from_color"]);
+        assert!(mm < 1.0 && deg < 0.1, "{mm} mm {deg}°");
         solved.push(cal["base_from_color"].clone());
     }
     // The capture with the solved calibrations in place of the true ones.
