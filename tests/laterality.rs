@@ -82,7 +82,25 @@ fn check(label: &str, scene: &Scene, per_view: bool) -> (usize, usize) {
         let loc = localize(&s, &LocalizeOptions::new(Mode::Default)).expect("localizes");
         for (name, t) in &loc.targets {
             if !t.usable {
-                refused_n += 1;
+                // A target the true labels place, refused under the swap:
+                // refused for what the swap did — its laterality, or a
+                // swapped joint the views no longer agree on — not for
+                // some other reason a localizer that refuses everything
+                // would give.
+                if base[name].is_some() {
+                    refused_n += 1;
+                    assert!(
+                        t.refusals.iter().any(|r| match r {
+                            TargetRefusal::InconsistentLaterality { .. } => true,
+                            TargetRefusal::UnusableKeypoint { joint, .. } =>
+                                ["left_shoulder", "right_shoulder", "left_hip", "right_hip"]
+                                    .contains(joint),
+                            _ => false,
+                        }),
+                        "{label}, {what}: {name} refused, not for the swap: {:?}",
+                        t.refusals
+                    );
+                }
                 continue;
             }
             placed_n += 1;
@@ -113,6 +131,13 @@ fn check(label: &str, scene: &Scene, per_view: bool) -> (usize, usize) {
             }
         }
     }
+    // Not vacuous: swapped variants were judged — placed where the true
+    // labels put them, or refused for their laterality.
+    assert!(
+        placed_n + refused_n > 0,
+        "{label}: {placed_n} placements checked, {refused_n} refused"
+    );
+    eprintln!("{label}: {placed_n} swapped placements checked, {refused_n} refused");
     (placed_n, refused_n)
 }
 

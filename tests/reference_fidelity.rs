@@ -16,8 +16,9 @@ const BEFORE_NN_M: f64 = 5e-10;
 const AFTER_NN_M: f64 = 5e-10;
 const NN_POINT_M: f64 = 5e-10;
 const NORMAL_DEG: f64 = 1e-5;
-/// The down-sampled cloud, point by point (its bounding box), and the sum
-/// of its sorted coordinates.
+/// The down-sampled cloud's bounding box (its corners) and the sum of its
+/// sorted coordinates: what `reference.json` holds of the cloud (not its
+/// points).
 const CLOUD_M: f64 = 5e-10;
 const CLOUD_SUM_M: f64 = 1e-8;
 

@@ -61,6 +61,10 @@ fn args(a: &[&str]) -> Vec<String> {
 struct Sweep {
     name: &'static str,
     dir: PathBuf,
+    /// The fewest cases a round of this sweep must run: a sweep whose
+    /// corpus shrank (a field list come back empty, a loop cut short)
+    /// fails instead of passing on nothing.
+    min_per_round: usize,
     cases: usize,
     slowest_s: f64,
     peak_kib: u64,
@@ -68,12 +72,13 @@ struct Sweep {
 }
 
 impl Sweep {
-    fn new(name: &'static str) -> Self {
+    fn new(name: &'static str, min_per_round: usize) -> Self {
         let dir = corpus().root.join(name);
         std::fs::create_dir_all(&dir).expect("sweep dir");
         Self {
             name,
             dir,
+            min_per_round,
             cases: 0,
             slowest_s: 0.0,
             peak_kib: 0,
@@ -144,6 +149,13 @@ impl Sweep {
             self.slowest_s,
             self.peak_kib >> 10,
             self.failures.len()
+        );
+        let at_least = self.min_per_round * seeds().len();
+        assert!(
+            self.cases >= at_least,
+            "fuzz {}: {} cases run, at least {at_least} expected",
+            self.name,
+            self.cases
         );
         assert!(
             self.failures.is_empty(),
@@ -224,12 +236,12 @@ fn must_fail(o: &Outcome) -> Result<(), String> {
 
 /// Every field of capture.json and keypoints.json through `localize` (and
 /// capture.json through `pose` on the capture), then byte-level mutations.
-fn sweep_capture_file(name: &'static str, file: &str) {
+fn sweep_capture_file(name: &'static str, file: &str, min_cases: usize) {
     let c = corpus();
     let base_text = std::fs::read_to_string(c.capture.join(file)).expect("read");
     let base = read_json(&c.capture.join(file));
     let fields = json_fields(&base);
-    let mut sw = Sweep::new(name);
+    let mut sw = Sweep::new(name, min_cases);
     for seed in seeds() {
         for (i, f) in fields.iter().enumerate() {
             let mut r = Rng::new(seed, i as u64);
@@ -284,12 +296,12 @@ fn sweep_capture_file(name: &'static str, file: &str) {
 
 #[test]
 fn every_field_of_capture_json() {
-    sweep_capture_file("capture-json", "capture.json");
+    sweep_capture_file("capture-json", "capture.json", 80);
 }
 
 #[test]
 fn every_field_of_keypoints_json() {
-    sweep_capture_file("keypoints-json", "keypoints.json");
+    sweep_capture_file("keypoints-json", "keypoints.json", 42);
 }
 
 /// Every field of a synthetic capture's truth.json (front, and the side's
@@ -298,7 +310,7 @@ fn every_field_of_keypoints_json() {
 #[test]
 fn every_field_of_truth_json() {
     let c = corpus();
-    let mut sw = Sweep::new("truth-json");
+    let mut sw = Sweep::new("truth-json", 120);
     let ratios = c.root.join("ratios.json");
     let front = c.synth.join("s000-front");
     let side = c.synth.join("s000-side");
@@ -380,7 +392,7 @@ fn every_field_of_truth_json() {
 #[test]
 fn every_image_bytes_and_headers() {
     let c = corpus();
-    let mut sw = Sweep::new("images");
+    let mut sw = Sweep::new("images", 80);
     let mut inputs: Vec<(&Path, &str)> = [
         "cam0_color.png",
         "cam0_depth.png",
@@ -465,7 +477,7 @@ fn every_image_bytes_and_headers() {
 #[test]
 fn every_key_of_the_configuration() {
     let c = corpus();
-    let mut sw = Sweep::new("config");
+    let mut sw = Sweep::new("config", 230);
     let base: toml::Table = c.config.parse().expect("shipped config parses");
     let fields = toml_fields(&base);
     let capture = c.capture.to_string_lossy().into_owned();
@@ -529,7 +541,7 @@ fn every_key_of_the_configuration() {
 #[test]
 fn every_field_of_the_ratios_and_the_fault_plan() {
     let c = corpus();
-    let mut sw = Sweep::new("ratios-faults");
+    let mut sw = Sweep::new("ratios-faults", 95);
     let capture = c.capture.to_string_lossy().into_owned();
     let synth = c.synth.to_string_lossy().into_owned();
     let ratios: serde_json::Value = serde_json::from_str(&c.ratios).expect("ratios json");
@@ -634,7 +646,7 @@ fn every_field_of_the_ratios_and_the_fault_plan() {
 #[test]
 fn special_files_in_place_of_every_input() {
     let c = corpus();
-    let mut sw = Sweep::new("special");
+    let mut sw = Sweep::new("special", 36);
     let kinds = ["fifo", "/dev/zero", "directory", "empty", "dangling link"];
     let files = [
         "capture.json",
@@ -718,7 +730,7 @@ fn special_files_in_place_of_every_input() {
 #[test]
 fn every_numeric_argument_refuses_edge_values() {
     let c = corpus();
-    let mut sw = Sweep::new("arguments");
+    let mut sw = Sweep::new("arguments", 60);
     let capture = c.capture.to_string_lossy().into_owned();
     let synth = c.synth.to_string_lossy().into_owned();
     let image = c

@@ -293,7 +293,7 @@ fn seeded_garbage_on_every_port_never_panics_leaks_or_silences_the_fake() {
     .expect("fake starts");
     healthy(&f, "start");
     let before = open_fds();
-    let mut cases = 0;
+    let mut cases: u64 = 0;
     for s in seed..seed + rounds {
         for i in 0..1500u64 {
             let mut r = Rng::new(s, i);
@@ -336,8 +336,13 @@ fn seeded_garbage_on_every_port_never_panics_leaks_or_silences_the_fake() {
         "{cases} cases left descriptors open: {before} before, {after} after"
     );
     assert_eq!(PANICS.load(Ordering::SeqCst), 0, "a fake thread panicked");
-    eprintln!(
-        "fuzz fake: {cases} cases on three ports, {} commands logged",
-        f.snapshot().commands.len()
+    let logged = f.snapshot().commands.len();
+    eprintln!("fuzz fake: {cases} cases on three ports, {logged} commands logged");
+    // Every case was sent, and the fake read them: a sweep that reached
+    // no parser (the ports closed, every connection refused) fails.
+    assert_eq!(cases, 1500 * rounds, "cases run");
+    assert!(
+        logged > 1000,
+        "{logged} commands logged: the fake did not read the cases"
     );
 }
