@@ -6,11 +6,13 @@ truncated at DEPTH_TRUNC (default 4 m); extract_point_cloud;
 voxel_down_sample(0.01). Prints the raw and down-sampled counts as JSON and,
 with OUT, saves the raw points (numpy .npy, float64, N x 3).
 
-A development oracle, not a test dependency (Open3D is ~400 MB): set up with
-  python3 -m venv ~/.cache/pleura/o3d19-venv
-  ~/.cache/pleura/o3d19-venv/bin/pip install open3d==0.19.0
-(0.19 is the reference's; PyPI's open3d-cpu 0.20 wheel fuses nothing here).
-Usage: open3d_cloud.py CAPTURE_DIR [OUT.npy] [DEPTH_TRUNC]
+With --downsampled FILE, also writes the down-sampled points as raw
+little-endian float64 (x, y, z per point): what tests/reference_fidelity.rs
+compares paper mode's cloud with, point by point.
+
+Set up with scripts/setup_open3d.sh (0.19 is the reference's; PyPI's
+open3d-cpu 0.20 wheel fuses nothing here).
+Usage: open3d_cloud.py CAPTURE_DIR [OUT.npy] [DEPTH_TRUNC] [--downsampled FILE]
 Compare with `pleura localize CAPTURE_DIR --mode paper --json` (surface:
 raw_points, points); docs/benchmarks.md has the comparison.
 """
@@ -20,9 +22,15 @@ import sys
 import numpy as np
 import open3d as o3d
 
-d = sys.argv[1]
-out = sys.argv[2] if len(sys.argv) > 2 else None
-trunc = float(sys.argv[3]) if len(sys.argv) > 3 else 4.0
+args = sys.argv[1:]
+down_out = None
+if "--downsampled" in args:
+    i = args.index("--downsampled")
+    down_out = args[i + 1]
+    del args[i:i + 2]
+d = args[0]
+out = args[1] if len(args) > 1 and args[1] != "-" else None
+trunc = float(args[2]) if len(args) > 2 else 4.0
 meta = json.load(open(f"{d}/capture.json"))
 vol = o3d.pipelines.integration.ScalableTSDFVolume(
     voxel_length=1.0 / 512, sdf_trunc=0.04,
@@ -46,4 +54,7 @@ pc = vol.extract_point_cloud()
 raw = np.asarray(pc.points)
 if out:
     np.save(out, raw)
-print(json.dumps({"raw_points": len(raw), "points": len(pc.voxel_down_sample(0.01).points)}))
+down = np.asarray(pc.voxel_down_sample(0.01).points)
+if down_out:
+    down.astype("<f8").tofile(down_out)
+print(json.dumps({"raw_points": len(raw), "points": len(down)}))

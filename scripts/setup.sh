@@ -45,6 +45,9 @@ fi
 ./scripts/setup_realsense.sh
 # OpenCV from PyPI: the tests cross-check the hand-eye solvers against it.
 ./scripts/setup_opencv.sh
+# Open3D 0.19 from PyPI: the reference's fusion, run beside paper mode to
+# compare the clouds point by point (tests/reference_fidelity.rs).
+./scripts/setup_open3d.sh
 # With the ur_rtde driver: the main job drives the fake controller through
 # it; with the RealSense driver: `pleura cameras`, `pleura capture` and
 # [[cameras]] work from this binary.

@@ -118,8 +118,8 @@ fn claims() -> Vec<Claim> {
             "the set-up's downloads on a fresh machine (scripts/setup_models.sh)",
         ),
         context(
-            "0.19, ~400 MB, a development oracle",
-            "Open3D's wheel size: why it is a development oracle, not a test dependency",
+            "`scripts/open3d-requirements.txt`, ≈ 1.8 GB installed",
+            "the Open3D venv's size on disk (scripts/setup_open3d.sh)",
         ),
         test(
             "1e-9 m (see below)",
@@ -170,10 +170,16 @@ fn claims() -> Vec<Claim> {
             "CLOUD_SUM_M: f64 = 1e-8",
         ),
         test(
-            "bounding box's corners by up to 2.3e-10 m",
+            "matched one to one with Open3D 0.19's run beside it | 5e-7 m",
             "tests/reference_fidelity.rs",
-            "paper_mode_cloud_matches_the_reference_fingerprint",
-            "CLOUD_M: f64 = 5e-10",
+            "paper_mode_cloud_matches_open3d_point_by_point",
+            "CLOUD_POINT_M: f64 = 5e-7",
+        ),
+        test(
+            "2.2e-10 m, the farthest 2.3e-7 m (0.23 µm)",
+            "tests/reference_fidelity.rs",
+            "paper_mode_cloud_matches_open3d_point_by_point",
+            "CLOUD_POINT_M: f64 = 5e-7",
         ),
         test(
             "within 0.07 mm and",
@@ -455,9 +461,9 @@ fn read(p: &Path) -> String {
 
 /// A figure: a number with a unit (what a reader takes as a claim).
 fn has_figure(line: &str) -> bool {
-    const UNITS: [&str; 21] = [
+    const UNITS: [&str; 22] = [
         "mm", "°", "ms", "m/s²", "m/s", "m", "%", "s", "N", "Hz", "MiB", "GiB", "KiB", "px", "×",
-        "min", "µs", "kN/m", "cm", "kg", "MB",
+        "min", "µs", "kN/m", "cm", "kg", "MB", "GB",
     ];
     let chars: Vec<char> = line.chars().collect();
     let mut i = 0;

@@ -2,8 +2,12 @@
 //! `atp-vitpose-01` (`reference.json`, Open3D-based), at the precision the
 //! README claims: every keypoint, every target (T2 included, well defined
 //! or not) before and after the surface update, every normal, the
-//! nearest cloud point, and the down-sampled cloud's fingerprint. A
-//! faster kernel that drifts fails here.
+//! nearest cloud point, the down-sampled cloud's fingerprint, and — with
+//! Open3D 0.19 run beside it on the same capture, as the reference fuses
+//! it (`scripts/open3d_cloud.py`) — every down-sampled point. A faster
+//! kernel that drifts fails here.
+
+#![allow(clippy::doc_markdown)]
 
 mod common;
 
@@ -21,6 +25,11 @@ const NORMAL_DEG: f64 = 1e-5;
 /// points).
 const CLOUD_M: f64 = 5e-10;
 const CLOUD_SUM_M: f64 = 1e-8;
+/// Each down-sampled point against Open3D's, matched one to one: the
+/// bounding box and the sums agree to 5e-10 m, single points less well
+/// (2.3e-7 m at worst, median 2.2e-10 m, 2026-12-22) — the zero-crossings
+/// interpolated in another order and precision.
+const CLOUD_POINT_M: f64 = 5e-7;
 
 /// The angle between two directions (deg), precise near 0 (atan2 of the
 /// cross and dot products, where acos loses half the digits).
@@ -178,5 +187,149 @@ fn paper_mode_cloud_matches_the_reference_fingerprint() {
     assert!(
         dist(lo, bmin) < CLOUD_M && dist(hi, bmax) < CLOUD_M,
         "bbox {lo:?} {hi:?}"
+    );
+}
+
+/// The Open3D 0.19 venv's Python (`scripts/setup_open3d.sh`), or `None`
+/// (a skip, said, on a user's machine; a failure under CI).
+fn open3d_python() -> Option<std::path::PathBuf> {
+    let venv = std::env::var_os("PLEURA_O3D_VENV")
+        .map(std::path::PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("XDG_CACHE_HOME")
+                .map(std::path::PathBuf::from)
+                .or_else(|| {
+                    std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache"))
+                })
+                .map(|c| c.join("pleura/o3d19-venv"))
+        });
+    let python = venv.map(|v| v.join("bin/python")).filter(|p| p.is_file());
+    if python.is_none() {
+        let ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "0" && v != "false");
+        assert!(
+            !ci,
+            "the Open3D 0.19 venv is missing and CI is set: run scripts/setup_open3d.sh"
+        );
+        eprintln!("SKIPPED: no Open3D 0.19 venv (scripts/setup_open3d.sh, or PLEURA_O3D_VENV)");
+    }
+    python
+}
+
+/// Paper mode's down-sampled cloud is Open3D's, point by point: Open3D
+/// 0.19 fuses the same capture as the reference does, and every point of
+/// ours is matched to one of its points (a bijection) within the README's
+/// 5e-7 m. Open3D's cloud is first checked against `reference.json`'s
+/// fingerprint: the oracle run here is the reference's.
+#[test]
+fn paper_mode_cloud_matches_open3d_point_by_point() {
+    let Some(dir) = shared_fixture("atp-vitpose-01") else {
+        return;
+    };
+    let Some(python) = open3d_python() else {
+        return;
+    };
+    let out = std::env::temp_dir().join(format!("pleura-o3d-{}.f64", std::process::id()));
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/open3d_cloud.py");
+    let run = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(&dir)
+        .args(["-", "4.0", "--downsampled"])
+        .arg(&out)
+        .output()
+        .expect("Open3D runs");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let bytes = std::fs::read(&out).expect("Open3D's points");
+    let _ = std::fs::remove_file(&out);
+    let theirs: Vec<[f64; 3]> = bytes
+        .chunks_exact(24)
+        .map(|c| {
+            std::array::from_fn(|i| {
+                f64::from_le_bytes(c[i * 8..i * 8 + 8].try_into().expect("8 bytes"))
+            })
+        })
+        .collect();
+    // The oracle is the reference: its count and bounding box are
+    // reference.json's.
+    let cloud = &reference(&dir)["cloud"];
+    assert_eq!(
+        theirs.len() as u64,
+        cloud["point_count_downsampled"].as_u64().expect("n"),
+        "Open3D here is not the reference's"
+    );
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in &theirs {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    assert!(
+        dist(lo, v3(&cloud["bbox_downsampled_min_in_base"])) < 1e-12
+            && dist(hi, v3(&cloud["bbox_downsampled_max_in_base"])) < 1e-12,
+        "Open3D here is not the reference's: bbox {lo:?} {hi:?}"
+    );
+    let capture = pleura_camera::read_capture(&dir).expect("fixture reads");
+    let scene = pleura::ingest::scene_from_capture(&capture);
+    let prep = pleura::method::localize::prepare(&scene, &LocalizeOptions::new(Mode::Paper))
+        .expect("prepares");
+    let ours = &prep.surface.points;
+    assert_eq!(ours.len(), theirs.len(), "down-sampled points");
+    // Open3D's points in 1 mm cells; each of ours to the nearest of the
+    // 27 cells about it (one point per 1 cm voxel: no two within 1e-6 m).
+    let cell = |p: [f64; 3]| -> [i64; 3] { std::array::from_fn(|a| (p[a] * 1e3).floor() as i64) };
+    let mut grid = std::collections::HashMap::<[i64; 3], Vec<usize>>::new();
+    for (i, p) in theirs.iter().enumerate() {
+        grid.entry(cell(*p)).or_default().push(i);
+    }
+    let mut taken = vec![false; theirs.len()];
+    let mut worst = 0.0f64;
+    let mut all = Vec::with_capacity(ours.len());
+    for (k, q) in ours.iter().enumerate() {
+        let q = [q.x, q.y, q.z];
+        let c = cell(q);
+        let mut best: Option<(f64, usize)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    for &i in grid
+                        .get(&[c[0] + dx, c[1] + dy, c[2] + dz])
+                        .into_iter()
+                        .flatten()
+                    {
+                        let d = dist(q, theirs[i]);
+                        if best.is_none_or(|(b, _)| d < b) {
+                            best = Some((d, i));
+                        }
+                    }
+                }
+            }
+        }
+        let (d, i) =
+            best.unwrap_or_else(|| panic!("our point {k} {q:?}: no Open3D point within 1 mm"));
+        assert!(
+            !taken[i],
+            "our point {k} {q:?} matches Open3D's {i}, already matched"
+        );
+        taken[i] = true;
+        worst = worst.max(d);
+        all.push(d);
+    }
+    all.sort_by(f64::total_cmp);
+    let q = |f: f64| all[((all.len() - 1) as f64 * f) as usize];
+    eprintln!(
+        "cloud, point by point against Open3D 0.19: {} points, each within {worst:.3e} m (median {:.1e}, 99.9 % {:.1e}; {} beyond 1e-9 m, {} beyond 1e-8 m)",
+        ours.len(),
+        q(0.5),
+        q(0.999),
+        all.iter().filter(|d| **d > 1e-9).count(),
+        all.iter().filter(|d| **d > 1e-8).count()
+    );
+    assert!(
+        worst < CLOUD_POINT_M,
+        "a down-sampled point {worst:e} m from Open3D's"
     );
 }
