@@ -205,7 +205,7 @@ fn open3d_python() -> Option<std::path::PathBuf> {
         });
     let python = venv.map(|v| v.join("bin/python")).filter(|p| p.is_file());
     if python.is_none() {
-        let ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "0" && v != "false");
+        let ci = common::under_ci();
         assert!(
             !ci,
             "the Open3D 0.19 venv is missing and CI is set: run scripts/setup_open3d.sh"

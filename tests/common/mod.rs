@@ -10,6 +10,12 @@ pub mod isolate;
 /// redistribute, so a user's checkout does not have them. Under CI (`CI`
 /// set, as CI services and `.ci/run` do) an absent fixture fails the test
 /// instead: there a skip would hide that the real-data checks never ran.
+/// `CI` is set (`.ci/run` sets it): a check that cannot run here must fail
+/// instead of skipping.
+pub fn under_ci() -> bool {
+    std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "0" && v != "false")
+}
+
 pub fn shared_fixture(name: &str) -> Option<PathBuf> {
     let base = std::env::var_os("PLEURA_SHARED_FIXTURES").map_or_else(
         || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"),
@@ -19,9 +25,8 @@ pub fn shared_fixture(name: &str) -> Option<PathBuf> {
     if dir.join("capture.json").is_file() {
         Some(dir)
     } else {
-        let ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "0" && v != "false");
         assert!(
-            !ci,
+            !under_ci(),
             "shared fixture {} not found and CI is set: the real-capture checks must run in CI",
             dir.display()
         );
