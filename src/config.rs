@@ -569,6 +569,13 @@ pub struct CalibrationConfig {
     pub tilt_deg: f64,
     pub min_distance_m: f64,
     pub max_distance_m: f64,
+    /// The floor the tag and its bracket stay above, base frame z (m): the
+    /// stretcher's top plus a margin. Every planned pose keeps the lowest
+    /// point the tag assembly can reach (the gripper's height less the
+    /// farthest tag corner's distance from the flange, whatever the
+    /// orientation) above it; the legs between poses never go lower than
+    /// their ends, so every swept path stays above it too.
+    pub floor_z_m: f64,
 }
 
 impl Default for CalibrationConfig {
@@ -587,6 +594,7 @@ impl Default for CalibrationConfig {
             tilt_deg: 35.0,
             min_distance_m: 0.30,
             max_distance_m: 0.70,
+            floor_z_m: -0.10,
         }
     }
 }
@@ -626,7 +634,19 @@ impl CalibrationConfig {
         if self.max_distance_m <= self.min_distance_m {
             return Err("max_distance_m must exceed min_distance_m".into());
         }
+        if !(-1.0..=1.0).contains(&self.floor_z_m) {
+            return Err(format!("floor_z_m = {} not in [-1, 1]", self.floor_z_m));
+        }
         Ok(())
+    }
+
+    /// How far below the flange the tag assembly can reach, in any
+    /// orientation (m): the farthest tag corner's distance from the flange.
+    #[must_use]
+    pub fn tag_reach_m(&self) -> f64 {
+        let t = &self.gripper_from_tag;
+        let offset = (t[0][3] * t[0][3] + t[1][3] * t[1][3] + t[2][3] * t[2][3]).sqrt();
+        offset + self.size_m * std::f64::consts::FRAC_1_SQRT_2
     }
 }
 
@@ -907,6 +927,8 @@ mod tests {
             "[robot.checks]\nstop_decel_mps2 = 0.0\n",
             "# key: position_m\n[robot.checks.start_tolerance]\nposition_m = 0.5\nangle_deg = 1.0\n",
             "[robot]\nunknown = 1\n",
+            "[calibration]\nfloor_z_m = 2.0\n",
+            "[calibration]\nfloor_z_m = nan\n",
             // No coercion: a string is not a bool, a float not an integer.
             "[localize.surface]\nuse_roi = \"yes\"\n",
             "[localize]\nthreads = 2.5\n",

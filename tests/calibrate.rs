@@ -334,7 +334,7 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
                 // stopped the program; the watchdog itself is tested in
                 // motion_ur, motion_soak and calibrate_live.
                 .env("PLEURA__ROBOT__UR_RTDE__WATCHDOG_HZ", "2.0")
-                .args(["calibrate", "run", "--camera", cam, "--out"])
+                .args(["calibrate", "run", "--no-patient", "--camera", cam, "--out"])
                 .arg(&out)
                 .arg("--render-truth")
                 .arg(&truth)
@@ -568,4 +568,100 @@ fn check_on_a_capture_reprojects_the_tag_through_its_calibration() {
     assert!(String::from_utf8_lossy(&none.stderr).contains("--tcp-pose"));
     let garbled = check(&["--tcp-pose".as_ref(), "1,2,nan".as_ref()]);
     assert_eq!(garbled.status.code(), Some(64));
+}
+
+/// `calibrate run` moves the tag through the space a patient lies in: it
+/// is refused without the operator's `--no-patient`, and a plan with a
+/// pose whose tag could reach below `[calibration] floor_z_m` is refused
+/// before anything moves; `calibrate plan` keeps every pose's tag
+/// assembly above the floor, a higher floor included.
+#[test]
+fn a_calibration_run_needs_the_confirmation_and_stays_above_the_floor() {
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let work = tmp("floor");
+    std::fs::create_dir_all(&work).expect("dir");
+    let run = |extra: &[&str], env: &[(&str, &str)], out: &Path| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
+        c.current_dir(&repo)
+            .env("PLEURA__ROBOT__DRIVER", "sim")
+            .args(["calibrate", "run", "--camera", "cam0", "--out"])
+            .arg(out)
+            .args(extra);
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        c.output().expect("pleura runs")
+    };
+    // No confirmation: refused as a usage error, nothing written.
+    let out = work.join("unconfirmed");
+    let o = run(&[], &[], &out);
+    assert_eq!(
+        o.status.code(),
+        Some(64),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--no-patient"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!out.exists(), "nothing is written");
+    // The plan, and its poses against the floor (the test's own
+    // arithmetic: the farthest tag corner from the flange).
+    let plan_for = |floor: f64| -> serde_json::Value {
+        let o = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .current_dir(&repo)
+            .env("PLEURA__CALIBRATION__FLOOR_Z_M", floor.to_string())
+            .args(["calibrate", "plan", "--camera", "cam0"])
+            .output()
+            .expect("plan");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).expect("plan json")
+    };
+    let reach = 0.06 + 0.072 * std::f64::consts::FRAC_1_SQRT_2;
+    for floor in [-0.10, 0.0] {
+        let plan = plan_for(floor);
+        let poses = plan["poses"].as_array().expect("poses");
+        assert_eq!(poses.len(), 30, "floor {floor}");
+        let lowest = poses
+            .iter()
+            .map(|p| p["base_from_gripper"][2][3].as_f64().expect("z"))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            lowest >= floor + reach,
+            "floor {floor}: a gripper at {lowest} m lets the tag below it"
+        );
+    }
+    // A plan made for a lower floor, run under a higher one: refused,
+    // naming the pose and the floor, before the arm or the camera is
+    // touched.
+    let low = plan_for(-0.10);
+    let lowest = low["poses"]
+        .as_array()
+        .expect("poses")
+        .iter()
+        .map(|p| p["base_from_gripper"][2][3].as_f64().expect("z"))
+        .fold(f64::INFINITY, f64::min);
+    let file = work.join("plan.json");
+    std::fs::write(&file, low.to_string()).expect("plan");
+    let floor = format!("{}", lowest - reach + 0.01);
+    let out = work.join("below");
+    let o = run(
+        &["--no-patient", "--plan", file.to_str().expect("utf-8")],
+        &[("PLEURA__CALIBRATION__FLOOR_Z_M", &floor)],
+        &out,
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(65),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("below the calibration floor") && err.contains("Nothing moved"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing is written");
 }

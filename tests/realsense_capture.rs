@@ -326,6 +326,7 @@ mod calibrate_live {
             .args([
                 "calibrate",
                 "run",
+                "--no-patient",
                 "--camera",
                 "cam0",
                 "--settle-ms",
@@ -426,6 +427,7 @@ mod calibrate_live {
             .args([
                 "calibrate",
                 "run",
+                "--no-patient",
                 "--camera",
                 "cam0",
                 "--settle-ms",
@@ -458,7 +460,14 @@ mod calibrate_live {
         );
         // A camera the configuration does not have cannot be read live.
         let out = arm_cmd(Some(&moving))
-            .args(["calibrate", "run", "--camera", "cam1", "--out"])
+            .args([
+                "calibrate",
+                "run",
+                "--no-patient",
+                "--camera",
+                "cam1",
+                "--out",
+            ])
             .arg(dir.join("none"))
             .output()
             .expect("run");

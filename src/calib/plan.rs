@@ -3,7 +3,8 @@
 //! working distance, facing the camera, tilted about varied axes), the
 //! gripper inside the envelope (workspace box, UR3e reach from the
 //! shoulder, outside the keep-out) with a UR3e joint solution near the
-//! home configuration. Candidates are drawn along the
+//! home configuration, and the tag assembly above the calibration floor
+//! (`min_gripper_z_m`). Candidates are drawn along the
 //! camera's rays, then chosen greedily, each the farthest (in position and
 //! orientation together) from those already chosen. Pure and seeded.
 
@@ -27,6 +28,9 @@ pub struct PlanSpec {
     /// The corners' distance from the image border, at least (px).
     pub margin_px: f64,
     pub seed: u64,
+    /// The lowest the gripper may be (base z, m): the calibration floor
+    /// plus how far below the flange the tag assembly reaches.
+    pub min_gripper_z_m: f64,
 }
 
 impl Default for PlanSpec {
@@ -38,6 +42,7 @@ impl Default for PlanSpec {
             max_distance_m: 0.70,
             margin_px: 25.0,
             seed: 1,
+            min_gripper_z_m: f64::NEG_INFINITY,
         }
     }
 }
@@ -78,12 +83,20 @@ pub fn in_view(
 }
 
 /// The legs the run moves by (up to the higher height keeping the
-/// orientation, across while turning, down), followed step by step (1 cm,
-/// 2°) with a UR3e joint solution near the previous one at every step and
-/// no joint jumping more than 0.3 rad: the joints at the end, or `None`
-/// where the arm would stop (a singularity, a joint limit, a branch jump).
+/// orientation, across while turning, down), each inside the envelope as
+/// the run validates it (a rise can leave the reach sphere even when both
+/// ends are in it), followed step by step (1 cm, 2°) with a UR3e joint
+/// solution near the previous one at every step and no joint jumping more
+/// than 0.3 rad: the joints at the end, or `None` where the envelope would
+/// refuse a leg or the arm would stop (a singularity, a joint limit, a
+/// branch jump).
 #[must_use]
-pub fn route(from: &Isometry3<f64>, to: &Isometry3<f64>, q: [f64; 6]) -> Option<[f64; 6]> {
+pub fn route(
+    env: &Envelope,
+    from: &Isometry3<f64>,
+    to: &Isometry3<f64>,
+    q: [f64; 6],
+) -> Option<[f64; 6]> {
     use pleura_robot::ur3e;
     let z = from.translation.z.max(to.translation.z);
     let rise = Isometry3::from_parts(
@@ -97,6 +110,11 @@ pub fn route(from: &Isometry3<f64>, to: &Isometry3<f64>, q: [f64; 6]) -> Option<
     let mut q = q;
     let mut at = *from;
     for next in [rise, over, *to] {
+        env.check_segment(
+            &Point3::from(at.translation.vector),
+            &Point3::from(next.translation.vector),
+        )
+        .ok()?;
         let d = (next.translation.vector - at.translation.vector).norm();
         let a = at.rotation.angle_to(&next.rotation).to_degrees();
         let n = ((d / 0.01).max(a / 2.0).ceil() as usize).max(1);
@@ -155,7 +173,7 @@ pub fn plan(
         let base_from_tag = Isometry3::from_parts(Translation3::from(p.coords), spin * tilt * face);
         let g = base_from_tag * gripper_from_tag.inverse();
         let gp = Point3::from(g.translation.vector);
-        if env.check_position(&gp).is_err() {
+        if env.check_position(&gp).is_err() || gp.z < spec.min_gripper_z_m {
             continue;
         }
         // A UR3e joint solution exists (the controller stops where none does).
@@ -210,6 +228,12 @@ pub fn plan(
     }
     // The visiting order: from the start, the nearest pose the arm can
     // reach by its legs, until enough.
+    if start.translation.vector.z < spec.min_gripper_z_m {
+        return Err(format!(
+            "the arm starts at z = {:.3} m, below the calibration floor's {:.3} m for the gripper: move it up first",
+            start.translation.vector.z, spec.min_gripper_z_m
+        ));
+    }
     let start_tool = pleura_envelope::ToolPose {
         position_in_base: Point3::from(start.translation.vector),
         base_from_tool: start.rotation.to_rotation_matrix().into_inner(),
@@ -224,7 +248,7 @@ pub fn plan(
         let Some((i, qn)) = left
             .iter()
             .enumerate()
-            .find_map(|(i, g)| route(&at, g, q).map(|qn| (i, qn)))
+            .find_map(|(i, g)| route(env, &at, g, q).map(|qn| (i, qn)))
         else {
             break;
         };

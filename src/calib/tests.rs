@@ -306,3 +306,65 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
     .expect_err("nothing in view");
     assert!(e.contains("reachable poses"), "{e}");
 }
+
+/// Every leg `calibrate run` moves by between planned poses (the park
+/// route: up, across, down) passes the envelope the run validates it with,
+/// from the start on; and with a floor, every gripper stays above it.
+/// Found by the calibration floor (2026-12-22): the planner checked the
+/// legs' joints, not the envelope, and a rise left the reach sphere.
+#[test]
+fn every_leg_between_planned_poses_passes_the_envelope_and_the_floor() {
+    use super::plan::{plan, PlanSpec};
+    use super::tag::{Family, TagSpec};
+    use crate::geometry::camera::PinholeCamera;
+    use crate::motion::plan::{plan_park, ApproachConfig};
+    use pleura_envelope::{Envelope, EnvelopeConfig, ToolPose};
+    let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
+    let cam = PinholeCamera::ideal(640, 480, 613.2, 612.1, 318.2, 235.9);
+    let t = Truth::reference_like();
+    let tag = TagSpec {
+        family: Family::TagStandard41h12,
+        id: 0,
+        size_m: 0.072,
+    };
+    let start = Isometry3::from_parts(
+        Translation3::new(0.3, 0.0, 0.3),
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+    );
+    let tool = |g: &Isometry3<f64>| ToolPose {
+        position_in_base: nalgebra::Point3::from(g.translation.vector),
+        base_from_tool: g.rotation.to_rotation_matrix().into_inner(),
+    };
+    let mut legs = 0;
+    for (seed, min_z) in [(1, f64::NEG_INFINITY), (2, 0.0), (3, 0.02), (4, 0.05)] {
+        let spec = PlanSpec {
+            samples: 10,
+            seed,
+            min_gripper_z_m: min_z,
+            ..PlanSpec::default()
+        };
+        let p = plan(
+            &env,
+            &cam,
+            &t.base_from_camera,
+            &t.gripper_from_tag,
+            &tag,
+            &spec,
+            &start,
+        )
+        .unwrap_or_else(|e| panic!("seed {seed}, floor {min_z}: {e}"));
+        let mut at = start;
+        for g in &p.base_from_gripper {
+            assert!(
+                g.translation.z >= min_z,
+                "seed {seed}: {} below {min_z}",
+                g.translation.z
+            );
+            plan_park(&tool(&at), &tool(g), &env, &ApproachConfig::default())
+                .unwrap_or_else(|e| panic!("seed {seed}: a leg the run would be refused: {e}"));
+            legs += 1;
+            at = *g;
+        }
+    }
+    assert_eq!(legs, 40);
+}

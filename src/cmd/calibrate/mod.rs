@@ -93,6 +93,11 @@ pub struct RunArgs {
     /// before taking the view (the arm rings down, exposure settles).
     #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(0..=10_000))]
     pub settle_ms: u64,
+    /// Confirm that nobody lies on the stretcher and nothing is in the
+    /// arm's way: the tag goes through the space a patient lies in. Refused
+    /// without it.
+    #[arg(long)]
+    pub no_patient: bool,
 }
 
 #[derive(clap::Args)]
@@ -1181,6 +1186,7 @@ fn plan_json(
         max_distance_m: c.max_distance_m,
         margin_px: 25.0,
         seed,
+        min_gripper_z_m: c.floor_z_m + c.tag_reach_m(),
     };
     let y = handeye::isometry(&c.gripper_from_tag);
     let cam = pleura::ingest::camera_from_meta(&k);
@@ -1416,7 +1422,28 @@ fn hold_while<T: Send>(
     })
 }
 
+/// Every planned pose keeps the tag assembly above the calibration floor:
+/// the gripper at least `min_z` high (the floor plus the tag's reach).
+fn check_floor(poses: &[serde_json::Value], min_z: f64, floor: f64) -> Result<(), Failure> {
+    for (i, p) in poses.iter().enumerate() {
+        let z = p["base_from_gripper"][2][3]
+            .as_f64()
+            .ok_or_else(|| Failure::data(anyhow::anyhow!("plan pose {i}: no base_from_gripper")))?;
+        if z.is_nan() || z < min_z {
+            return Err(Failure::data(anyhow::anyhow!(
+                "plan pose {i} puts the gripper at z = {z:.3} m: its tag could reach below the calibration floor ([calibration] floor_z_m = {floor:.3} m; the gripper must stay above {min_z:.3} m). Nothing moved"
+            )));
+        }
+    }
+    Ok(())
+}
+
 fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
+    if !a.no_patient {
+        return Err(Failure::config(anyhow::anyhow!(
+            "calibrate run moves the tag through the space a patient lies in: clear the stretcher and the arm's way, then confirm with --no-patient"
+        )));
+    }
     if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
         return Err(Failure::config(anyhow::anyhow!(
             "{} exists and is not empty",
@@ -1428,6 +1455,10 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
             .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", p.display())))?,
         None => plan_json(cfg, &a.camera, a.seed)?,
     };
+    let floor = cfg.calibration.floor_z_m;
+    let min_z = floor + cfg.calibration.tag_reach_m();
+    let poses = plan["poses"].as_array().cloned().unwrap_or_default();
+    check_floor(&poses, min_z, floor)?;
     let (_, k) = placement(cfg, &a.camera)?;
     let spec = cfg.calibration.tag();
     let truth = match &a.render_truth {
@@ -1464,8 +1495,19 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         a.camera,
         driver.describe()
     );
+    // The arm itself starts above the floor (its first leg rises from
+    // where it is).
+    let z = driver
+        .robot()
+        .read_state()
+        .map_err(|e| Failure::other(anyhow::anyhow!("the arm cannot be read: {e}")))?
+        .tcp_pose[2];
+    if z.is_nan() || z < min_z {
+        return Err(Failure::other(anyhow::anyhow!(
+            "the arm is at z = {z:.3} m, below the calibration floor's {min_z:.3} m for the gripper ([calibration] floor_z_m = {floor:.3} m): move it up first. Nothing moved"
+        )));
+    }
     std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
-    let poses = plan["poses"].as_array().cloned().unwrap_or_default();
     let mut entries = Vec::new();
     for (i, p) in poses.iter().enumerate() {
         let m: [[f64; 4]; 4] = serde_json::from_value(p["base_from_gripper"].clone())
