@@ -34,7 +34,7 @@ if [ ${#need_apt[@]} -gt 0 ]; then
   else sudo apt-get update -qq && sudo apt-get install -y -qq "${need_apt[@]}"; fi
 fi
 if ! command -v cargo >/dev/null 2>&1; then
-  echo "setup: cargo not found. pleura needs Rust >= 1.85 (Debian 12's packaged rustc is too old);" >&2
+  echo "setup: cargo not found. pleura needs Rust >= 1.89 (Debian 12's packaged rustc is too old);" >&2
   echo "setup: install a toolchain with rustup, then run this script again." >&2
   exit 1
 fi

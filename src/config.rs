@@ -235,6 +235,11 @@ pub struct RobotConfig {
     /// What the tool carries: given to the controller at every activation
     /// (`ur_rtde`'s `setPayload`), so its force readings are the contact's.
     pub payload: pleura_robot::Payload,
+    /// Where the arm's lock lives (one file per controller address: the
+    /// daemon and `calibrate run` each hold it while they drive the arm).
+    /// Empty: systemd's `$RUNTIME_DIRECTORY`, else `/run/pleura` (made if
+    /// it can be), else `pleura` in the temporary directory.
+    pub lock_dir: String,
 }
 
 impl Default for RobotConfig {
@@ -245,6 +250,7 @@ impl Default for RobotConfig {
             sim: pleura_robot::sim::SimConfig::default(),
             ur_rtde: pleura_robot::UrRtdeConfig::default(),
             payload: pleura_robot::Payload::default(),
+            lock_dir: String::new(),
         }
     }
 }

@@ -940,7 +940,7 @@ fn a_seeded_soak_from_several_clients_moves_the_arm_only_on_well_formed_requests
                 for i in 0..400u64 {
                     // STOP one line in 50 (else no approach would ever
                     // begin); a few ms between lines.
-                    let t = if next() % 50 == 0 {
+                    let t = if next().is_multiple_of(50) {
                         r#""cmd":"stop""#
                     } else {
                         &templates[(next() % templates.len() as u64) as usize]
@@ -1403,4 +1403,77 @@ mod playback {
             "{text}"
         );
     }
+}
+
+/// One process drives the arm: while the daemon holds it, `calibrate run`
+/// on the same controller is refused before it connects, naming the
+/// daemon's process; once the daemon has gone, the arm is free again.
+#[cfg(feature = "ur-rtde")]
+#[test]
+fn a_calibration_is_refused_while_the_daemon_holds_the_arm() {
+    let locks = std::env::temp_dir().join(format!("pleura-locks-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&locks);
+    let lock_line = format!("lock_dir = {:?}", locks.to_string_lossy());
+    let mut d = Daemon::start(
+        "arm-lock",
+        &[
+            FAKE_UR,
+            ("robot", &lock_line),
+            ("robot.ur_rtde", "host = \"127.0.0.155\""),
+        ],
+    );
+    let mut c = d.client();
+    assert_eq!(c.ask(json!({"cmd": "status"}))["ok"], true);
+    // The truth to render the tag from (the replay capture's camera).
+    let meta: Value = serde_json::from_str(
+        &std::fs::read_to_string(d.dir.join("camera/capture.json")).expect("capture"),
+    )
+    .expect("json");
+    let truth = d.dir.join("truth.json");
+    std::fs::write(
+        &truth,
+        json!({
+            "base_from_camera": meta["cameras"][0]["base_from_color"],
+            "gripper_from_tag": [[1.0, 0.0, 0.0, 0.06], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        })
+        .to_string(),
+    )
+    .expect("truth");
+    let calibrate = |out: &str| {
+        Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .arg("--config")
+            .arg(d.dir.join("cell.toml"))
+            .args([
+                "calibrate",
+                "run",
+                "--no-patient",
+                "--camera",
+                "cam0",
+                "--out",
+            ])
+            .arg(d.dir.join(out))
+            .arg("--render-truth")
+            .arg(&truth)
+            .env("PLEURA__CALIBRATION__SAMPLES", "3")
+            .output()
+            .expect("pleura runs")
+    };
+    let o = calibrate("cal-refused");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(64), "{err}");
+    assert!(
+        err.contains("the arm at 127.0.0.155 is in use by")
+            && err.contains(&format!("pid {} (", d.child.id()))
+            && err.contains("daemon"),
+        "{err}"
+    );
+    // The daemon still has its arm.
+    assert_eq!(c.ask(json!({"cmd": "status"}))["ok"], true);
+    // Gone (however it ends: here SIGKILL), the arm is free.
+    d.child.kill().expect("kill");
+    d.child.wait().expect("reaped");
+    let o = calibrate("cal-free");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("is in use by"), "{err}");
+    let _ = std::fs::remove_dir_all(&locks);
 }

@@ -101,7 +101,7 @@ pub fn run(args: &Args, cfg: &PleuraConfig) -> Result<u8, Failure> {
     for i in 0..args.runs {
         let s = robot.read_state().map_err(Failure::other)?;
         let from = ToolPose::from_pose6(&s.tcp_pose);
-        let y = if i % 2 == 0 { 0.15 } else { -0.15 };
+        let y = if i.is_multiple_of(2) { 0.15 } else { -0.15 };
         let m = env
             .validate_move(MoveRequest {
                 kind: MoveKind::Transit,

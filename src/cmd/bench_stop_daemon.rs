@@ -370,9 +370,9 @@ fn trials(
     let mut seed = 0x9e37_79b9_u64;
     let total = 2 * args.runs as usize;
     let mut i = 0;
-    let mut block = 0;
+    let mut block: u32 = 0;
     while i < total {
-        let pages_now = if block % 2 == 0 {
+        let pages_now = if block.is_multiple_of(2) {
             0
         } else {
             args.pages as usize
@@ -382,7 +382,11 @@ fn trials(
             .collect::<Result<Vec<_>, _>>()
             .context("opening the pages")?;
         for _ in 0..BLOCK.min(total - i) {
-            let via = if i % 2 == 0 { Via::Tcp } else { Via::Page };
+            let via = if i.is_multiple_of(2) {
+                Via::Tcp
+            } else {
+                Via::Page
+            };
             seed ^= seed << 13;
             seed ^= seed >> 7;
             seed ^= seed << 17;

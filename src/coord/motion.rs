@@ -698,7 +698,7 @@ impl MotionLoop {
     pub fn cycle(&mut self, arm: &mut dyn Arm, out: &mut Vec<MotionMsg>) {
         self.cycles += 1;
         self.stopped_this_cycle = false;
-        if self.cycles % ALIVE_EVERY == 0 {
+        if self.cycles.is_multiple_of(ALIVE_EVERY) {
             out.push(MotionMsg::Alive {
                 cycles: self.cycles,
                 phase: self.phase(),

@@ -642,7 +642,7 @@ impl Tsdf {
     }
 
     fn extract_block(&self, b: usize, out: &mut Vec<Point3<f64>>) {
-        self.extract_block_with(b, out, self.params.block_resolution % LANES == 0);
+        self.extract_block_with(b, out, self.params.block_resolution.is_multiple_of(LANES));
     }
 
     /// A block's points in voxel order (x, then y, then z; per voxel the
@@ -902,7 +902,7 @@ impl Kernel<'_> {
                 *n = n.saturating_add(1);
             }
         }
-        if self.camera.distortion == Distortion::None && self.res % LANES == 0 {
+        if self.camera.distortion == Distortion::None && self.res.is_multiple_of(LANES) {
             self.integrate_block_lanes(block, key, columns);
         } else {
             self.integrate_block_scalar(block, key, columns);
@@ -1108,7 +1108,7 @@ mod kernel_tests {
         let mut depth = Vec::new();
         for v in 0..h {
             for u in 0..w {
-                let hole = (u * 7 + v * 3) % 11 == 0;
+                let hole = (u * 7 + v * 3).is_multiple_of(11);
                 let step = if u > 40 { 0.03 } else { 0.0 };
                 let d = 0.55 + 0.002 * f64::from(v) + step;
                 depth.push(if hole {
@@ -1352,7 +1352,7 @@ mod kernel_tests {
             let raw: Vec<u16> = (0..48u16)
                 .flat_map(|v| {
                     (0..64u16).map(move |u| {
-                        if (u * 7 + v * 3) % 11 == 0 {
+                        if (u * 7 + v * 3).is_multiple_of(11) {
                             0
                         } else {
                             500 + 3 * v + u + if u > 40 { 30 } else { 0 }

@@ -797,7 +797,7 @@ mod tests {
         let w = cam.width as usize;
         assert!(read
             .iter()
-            .all(|i| (i % w) % opts.stride == 0 && (i / w) % opts.stride == 0));
+            .all(|i| (i % w).is_multiple_of(opts.stride) && (i / w).is_multiple_of(opts.stride)));
         assert_eq!(read.len(), d.len() / (opts.stride * opts.stride));
     }
 

@@ -258,7 +258,7 @@ fn sweep_capture_file(name: &'static str, file: &str, min_cases: usize) {
                 consistent_localize,
             );
             #[cfg(feature = "onnx")]
-            if file == "capture.json" && i % 3 == 0 {
+            if file == "capture.json" && i.is_multiple_of(3) {
                 let dir = sw.case_dir(seed, i + 10_000);
                 copy_dir(&c.capture, &dir);
                 let (text, _) = mutate_json_at(&mut Rng::new(seed, i as u64), &base, f);
@@ -328,7 +328,7 @@ fn every_field_of_truth_json() {
             .map(|f| (side.as_path(), &sb, f)),
     );
     let run = |sw: &mut Sweep, id: (u64, usize), what: &str, dir: &Path| {
-        let argv = if id.1 % 2 == 0 {
+        let argv = if id.1.is_multiple_of(2) {
             args(&["fit", "in", "--out", "r.json"])
         } else {
             args(&[
@@ -492,7 +492,7 @@ fn every_key_of_the_configuration() {
             let dir = sw.case_dir(seed, i);
             std::fs::write(dir.join("c.toml"), &text).expect("write");
             let argv = match f[0].as_str() {
-                "synth" if i % 2 == 0 => args(&[
+                "synth" if i.is_multiple_of(2) => args(&[
                     "--config",
                     "c.toml",
                     "synth",
@@ -502,7 +502,9 @@ fn every_key_of_the_configuration() {
                     "o",
                 ]),
                 #[cfg(feature = "onnx")]
-                "pose" if i % 2 == 0 => args(&["--config", "c.toml", "pose", &image, "--json"]),
+                "pose" if i.is_multiple_of(2) => {
+                    args(&["--config", "c.toml", "pose", &image, "--json"])
+                }
                 _ => args(&["--config", "c.toml", "localize", &capture, "--json"]),
             };
             let localize = argv[2] == "localize";

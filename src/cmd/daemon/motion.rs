@@ -152,6 +152,8 @@ pub enum Driver {
         /// The in-process fake controller (`driver = "fake-ur"`) and its
         /// fault plan; `None`: a real arm.
         fake: Option<(pleura_robot::fake_ur::FakeUr, pleura_robot::sim::FaultPlan)>,
+        /// This process owns the arm while the driver lives.
+        _lock: super::arm_lock::ArmLock,
     },
 }
 
@@ -230,10 +232,13 @@ pub fn driver(cfg: &PleuraConfig) -> Result<Driver, String> {
             Err("[robot] driver = \"ur-rtde\" needs pleura built with --features ur-rtde".into())
         }
         #[cfg(feature = "ur-rtde")]
-        RobotDriver::UrRtde => ur(cfg, None),
+        RobotDriver::UrRtde => ur(cfg, None, take_arm(cfg)?),
         #[cfg(feature = "ur-rtde")]
         RobotDriver::FakeUr => {
             use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
+            // The arm first: a second process on this address is refused
+            // saying who holds it, before anything listens or connects.
+            let lock = take_arm(cfg)?;
             let host: std::net::IpAddr = cfg.robot.ur_rtde.host.parse().map_err(|e| {
                 format!(
                     "[robot.ur_rtde] host = {:?}: the fake controller needs an IP address ({e})",
@@ -253,15 +258,39 @@ pub fn driver(cfg: &PleuraConfig) -> Result<Driver, String> {
                 ..FakeUrConfig::default()
             })
             .map_err(|e| format!("the fake UR controller cannot listen on {host}: {e}"))?;
-            ur(cfg, Some((fake, faults)))
+            ur(cfg, Some((fake, faults)), lock)
         }
     }
+}
+
+/// Take the lock of the arm at `[robot.ur_rtde] host` for this process
+/// (its command line says who holds it to the one refused).
+#[cfg(feature = "ur-rtde")]
+fn take_arm(cfg: &PleuraConfig) -> Result<super::arm_lock::ArmLock, String> {
+    let mut who: String = std::env::args()
+        .map(|a| {
+            std::path::Path::new(&a)
+                .file_name()
+                .map_or(a.clone(), |n| n.to_string_lossy().into_owned())
+        })
+        .take(8)
+        .collect::<Vec<_>>()
+        .join(" ");
+    who.truncate(200);
+    let lock = super::arm_lock::acquire(
+        &super::arm_lock::lock_dir(&cfg.robot.lock_dir),
+        &cfg.robot.ur_rtde.host,
+        &who,
+    )?;
+    tracing::info!("this process owns the arm: {}", lock.path.display());
+    Ok(lock)
 }
 
 #[cfg(feature = "ur-rtde")]
 fn ur(
     cfg: &PleuraConfig,
     fake: Option<(pleura_robot::fake_ur::FakeUr, pleura_robot::sim::FaultPlan)>,
+    lock: super::arm_lock::ArmLock,
 ) -> Result<Driver, String> {
     let mut robot =
         pleura_robot::ur_rtde::UrRtdeRobot::new(cfg.robot.ur_rtde.clone(), cfg.robot.checks)
@@ -270,7 +299,11 @@ fn ur(
         .connect()
         .map_err(|e| format!("connecting to {}: {e}", cfg.robot.ur_rtde.host))?;
     robot.activate().map_err(|e| format!("activating: {e}"))?;
-    Ok(Driver::Ur { robot, fake })
+    Ok(Driver::Ur {
+        robot,
+        fake,
+        _lock: lock,
+    })
 }
 
 /// Start the motion thread on `driver`.
