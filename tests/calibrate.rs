@@ -665,3 +665,87 @@ fn a_calibration_run_needs_the_confirmation_and_stays_above_the_floor() {
     );
     assert!(!out.exists(), "nothing is written");
 }
+
+/// Ctrl-C (SIGINT) or SIGTERM during `calibrate run` stops the arm before
+/// the process ends: the run says so and exits 130, mid-run.
+#[test]
+fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
+    use std::io::BufRead;
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo.join("sim-fixtures/torso-01/capture.json")).expect("read"),
+    )
+    .expect("json");
+    let work = tmp("interrupt");
+    std::fs::create_dir_all(&work).expect("dir");
+    for signal in ["-INT", "-TERM"] {
+        let truth = work.join("truth.json");
+        std::fs::write(
+            &truth,
+            serde_json::json!({
+                "base_from_camera": meta["cameras"][0]["base_from_color"],
+                "gripper_from_tag": [[1.0, 0.0, 0.0, 0.06], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+            })
+            .to_string(),
+        )
+        .expect("truth");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .current_dir(&repo)
+            .env("PLEURA__ROBOT__DRIVER", "sim")
+            .args([
+                "calibrate",
+                "run",
+                "--no-patient",
+                "--camera",
+                "cam0",
+                "--out",
+            ])
+            .arg(work.join(format!("run{signal}")))
+            .arg("--render-truth")
+            .arg(&truth)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("run");
+        // Mid-run: the second pose reached, the third under way.
+        let mut lines = std::io::BufReader::new(child.stdout.take().expect("stdout")).lines();
+        let mut seen = Vec::new();
+        for l in lines.by_ref() {
+            let l = l.expect("line");
+            let done = l.starts_with("pose 1: reached");
+            seen.push(l);
+            if done {
+                break;
+            }
+        }
+        assert!(
+            seen.last()
+                .is_some_and(|l| l.starts_with("pose 1: reached")),
+            "{seen:?}"
+        );
+        let t = std::time::Instant::now();
+        assert!(Command::new("kill")
+            .args([signal, &child.id().to_string()])
+            .status()
+            .expect("kill")
+            .success());
+        let rest: Vec<String> = lines.map_while(Result::ok).collect();
+        let o = child.wait_with_output().expect("wait");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            t.elapsed().as_secs_f64() < 5.0,
+            "{signal}: took {:?}",
+            t.elapsed()
+        );
+        assert_eq!(o.status.code(), Some(130), "{signal}: {err}");
+        assert!(
+            err.contains("interrupted: the arm was stopped and is at rest"),
+            "{signal}: {err}"
+        );
+        // It went no further: no pose after the one under way was reached.
+        assert!(
+            rest.iter().filter(|l| l.contains(": reached")).count() <= 1,
+            "{signal}: {rest:?}"
+        );
+    }
+}

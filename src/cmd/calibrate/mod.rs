@@ -181,7 +181,15 @@ pub struct BenchArgs {
 pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
     match &args.command {
         Sub::Plan(a) => plan(a, cfg),
-        Sub::Run(a) => run_cell(a, cfg),
+        // An interrupted run ends as a signal's would (128 + SIGINT), its
+        // arm stopped first.
+        Sub::Run(a) => run_cell(a, cfg).map_err(|f| {
+            if interrupted() {
+                Failure { code: 130, ..f }
+            } else {
+                f
+            }
+        }),
         Sub::Synth(a) => synth(a),
         Sub::Solve(a) => solve(a),
         Sub::Bench(a) => bench(a),
@@ -1246,6 +1254,9 @@ fn move_to(
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(budget);
         loop {
             std::thread::sleep(period);
+            if interrupted() {
+                return Err(stop_for_interrupt(robot));
+            }
             let s = match robot.read_state() {
                 Ok(s) => s,
                 Err(e) => {
@@ -1393,6 +1404,9 @@ fn hold_while<T: Send>(
         let mut fault = None;
         while !h.is_finished() {
             std::thread::sleep(period);
+            if interrupted() && fault.is_none() {
+                fault = Some(stop_for_interrupt(robot));
+            }
             match robot.read_state() {
                 Ok(s) if !s.safety.allows_motion() || !s.program_running => {
                     let _ = robot.stop();
@@ -1420,6 +1434,81 @@ fn hold_while<T: Send>(
             None => Ok((out, moved)),
         }
     })
+}
+
+/// Ctrl-C or SIGTERM during `calibrate run`: the arm is stopped and the run
+/// ends (the signal no longer kills the process with the arm moving).
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+fn interrupted() -> bool {
+    INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst)
+}
+
+/// Take SIGINT and SIGTERM for the run: they set [`INTERRUPTED`], which
+/// every wait of the run reads each control cycle. Returns once the
+/// handlers are installed.
+fn catch_interrupts() -> Result<(), Failure> {
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
+    std::thread::Builder::new()
+        .name("calibrate-signals".into())
+        .spawn(move || {
+            let rt = match tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                Ok(rt) => rt,
+                Err(e) => {
+                    let _ = tx.send(Err(e.to_string()));
+                    return;
+                }
+            };
+            rt.block_on(async move {
+                use tokio::signal::unix::{signal, SignalKind};
+                let (mut int, mut term) = match (
+                    signal(SignalKind::interrupt()),
+                    signal(SignalKind::terminate()),
+                ) {
+                    (Ok(i), Ok(t)) => (i, t),
+                    (Err(e), _) | (_, Err(e)) => {
+                        let _ = tx.send(Err(e.to_string()));
+                        return;
+                    }
+                };
+                let _ = tx.send(Ok(()));
+                tokio::select! {
+                    _ = int.recv() => {}
+                    _ = term.recv() => {}
+                }
+                INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst);
+                eprintln!("calibrate run: interrupted: stopping the arm");
+            });
+        })
+        .map_err(Failure::other)?;
+    rx.recv()
+        .map_err(Failure::other)?
+        .map_err(|e| Failure::other(anyhow::anyhow!("cannot take SIGINT/SIGTERM: {e}")))
+}
+
+/// The arm is stopped on an interrupt; wait (bounded) for it to rest.
+fn stop_for_interrupt(robot: &mut dyn pleura_robot::Robot) -> String {
+    let stopped = robot.stop();
+    let period = std::time::Duration::from_secs_f64(robot.cycle_s());
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(3);
+    let mut rest = false;
+    while std::time::Instant::now() < deadline {
+        std::thread::sleep(period);
+        if robot.read_state().is_ok_and(|s| s.tcp_speed_mps < 1e-3) {
+            rest = true;
+            break;
+        }
+    }
+    match (stopped, rest) {
+        (Ok(()), true) => "interrupted: the arm was stopped and is at rest".into(),
+        (Ok(()), false) => {
+            "interrupted: the arm was told to stop but was not seen at rest within 3 s".into()
+        }
+        (Err(e), _) => format!("interrupted: stopping the arm failed ({e})"),
+    }
 }
 
 /// Every planned pose keeps the tag assembly above the calibration floor:
@@ -1488,6 +1577,7 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
     let mut k = k;
     let env = pleura_envelope::Envelope::new(cfg.motion.envelope)
         .map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
+    catch_interrupts()?;
     let mut driver = super::daemon::motion::driver(cfg)
         .map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
     println!(
