@@ -334,6 +334,7 @@ fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_
                 // stopped the program; the watchdog itself is tested in
                 // motion_ur, motion_soak and calibrate_live.
                 .env("PLEURA__ROBOT__UR_RTDE__WATCHDOG_HZ", "2.0")
+                .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
                 .args(["calibrate", "run", "--no-patient", "--camera", cam, "--out"])
                 .arg(&out)
                 .arg("--render-truth")
@@ -584,6 +585,7 @@ fn a_calibration_run_needs_the_confirmation_and_stays_above_the_floor() {
         let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
         c.current_dir(&repo)
             .env("PLEURA__ROBOT__DRIVER", "sim")
+            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
             .args(["calibrate", "run", "--camera", "cam0", "--out"])
             .arg(out)
             .args(extra);
@@ -666,8 +668,10 @@ fn a_calibration_run_needs_the_confirmation_and_stays_above_the_floor() {
     assert!(!out.exists(), "nothing is written");
 }
 
-/// Ctrl-C (SIGINT) or SIGTERM during `calibrate run` stops the arm before
-/// the process ends: the run says so and exits 130, mid-run.
+/// Ctrl-C (SIGINT), SIGTERM or the operator's STOP from another terminal
+/// (`pleura ctl stop` on the address the run prints) during `calibrate
+/// run` stops the arm before the process ends: the run says so and exits
+/// 130, mid-run.
 #[test]
 fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
     use std::io::BufRead;
@@ -678,7 +682,7 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
     .expect("json");
     let work = tmp("interrupt");
     std::fs::create_dir_all(&work).expect("dir");
-    for signal in ["-INT", "-TERM"] {
+    for signal in ["-INT", "-TERM", "ctl stop"] {
         let truth = work.join("truth.json");
         std::fs::write(
             &truth,
@@ -692,6 +696,7 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
         let mut child = Command::new(env!("CARGO_BIN_EXE_pleura"))
             .current_dir(&repo)
             .env("PLEURA__ROBOT__DRIVER", "sim")
+            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
             .args([
                 "calibrate",
                 "run",
@@ -700,7 +705,7 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
                 "cam0",
                 "--out",
             ])
-            .arg(work.join(format!("run{signal}")))
+            .arg(work.join(format!("run{}", signal.replace(' ', "-"))))
             .arg("--render-truth")
             .arg(&truth)
             .stdout(std::process::Stdio::piped())
@@ -724,11 +729,26 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
             "{seen:?}"
         );
         let t = std::time::Instant::now();
-        assert!(Command::new("kill")
-            .args([signal, &child.id().to_string()])
-            .status()
-            .expect("kill")
-            .success());
+        if signal == "ctl stop" {
+            // Where the run takes its STOP, as it printed it.
+            let addr = seen
+                .iter()
+                .find_map(|l| l.strip_prefix("calibrate run: STOP is taken on "))
+                .and_then(|l| l.split_whitespace().next())
+                .unwrap_or_else(|| panic!("no STOP address in {seen:?}"))
+                .to_owned();
+            let o = Command::new(env!("CARGO_BIN_EXE_pleura"))
+                .args(["ctl", "--connect", &addr, "stop"])
+                .output()
+                .expect("ctl");
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        } else {
+            assert!(Command::new("kill")
+                .args([signal, &child.id().to_string()])
+                .status()
+                .expect("kill")
+                .success());
+        }
         let rest: Vec<String> = lines.map_while(Result::ok).collect();
         let o = child.wait_with_output().expect("wait");
         let err = String::from_utf8_lossy(&o.stderr);
@@ -742,6 +762,9 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
             err.contains("interrupted: the arm was stopped and is at rest"),
             "{signal}: {err}"
         );
+        if signal == "ctl stop" {
+            assert!(err.contains("STOP from 127.0.0.1:"), "{err}");
+        }
         // It went no further: no pose after the one under way was reached.
         assert!(
             rest.iter().filter(|l| l.contains(": reached")).count() <= 1,

@@ -249,6 +249,7 @@ mod calibrate_live {
         c.current_dir(recordings::repo())
             .env_remove("PLEURA_LOG")
             .env("PLEURA__ROBOT__DRIVER", "sim")
+            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
             .env("PLEURA__MOTION__ENVELOPE__TRANSIT_SPEED_MPS", "0.25")
             .env("PLEURA__MOTION__ENVELOPE__MAX_SPEED_MPS", "0.25")
             .env("PLEURA__MOTION__APPROACH__TRANSIT_ACCEL_MPS2", "0.5");

@@ -15,6 +15,7 @@
 #[cfg(feature = "apriltag")]
 pub mod detect;
 mod live;
+mod stop_line;
 
 use std::path::{Path, PathBuf};
 
@@ -1436,8 +1437,9 @@ fn hold_while<T: Send>(
     })
 }
 
-/// Ctrl-C or SIGTERM during `calibrate run`: the arm is stopped and the run
-/// ends (the signal no longer kills the process with the arm moving).
+/// Ctrl-C, SIGTERM or the operator's STOP during `calibrate run`: the arm
+/// is stopped and the run ends (a signal no longer kills the process with
+/// the arm moving).
 static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 fn interrupted() -> bool {
@@ -1578,8 +1580,16 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
     let env = pleura_envelope::Envelope::new(cfg.motion.envelope)
         .map_err(|e| Failure::config(anyhow::anyhow!("{e}")))?;
     catch_interrupts()?;
+    // The arm (its lock first: a daemon driving it is named), then the
+    // operator's STOP where `pleura ctl stop` sends it, before any move.
     let mut driver = super::daemon::motion::driver(cfg)
         .map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
+    let stop_at = stop_line::listen(&cfg.server.listen, |peer| {
+        INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst);
+        eprintln!("calibrate run: STOP from {peer}: stopping the arm");
+    })
+    .map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
+    println!("calibrate run: STOP is taken on {stop_at} (pleura ctl stop)");
     println!(
         "calibrate run: camera {}, arm: {}",
         a.camera,
