@@ -582,6 +582,12 @@ pub struct CalibrationConfig {
     /// orientation) above it; the legs between poses never go lower than
     /// their ends, so every swept path stays above it too.
     pub floor_z_m: f64,
+    /// A solved calibration is refused past these (written only as
+    /// `calibration.rejected.json`, exit 3). Measured on rendered data:
+    /// 0.07 px / 0.15 mm without noise, 1.3 px / 3.7 mm with 1 px of corner
+    /// noise; a tag size off by 1.2× gives 8.8 px, by 1.8× 25 px.
+    pub max_reprojection_px: f64,
+    pub max_loo_translation_mm: f64,
 }
 
 impl Default for CalibrationConfig {
@@ -601,6 +607,8 @@ impl Default for CalibrationConfig {
             min_distance_m: 0.30,
             max_distance_m: 0.70,
             floor_z_m: -0.10,
+            max_reprojection_px: 1.5,
+            max_loo_translation_mm: 5.0,
         }
     }
 }
@@ -631,6 +639,13 @@ impl CalibrationConfig {
             ("tilt_deg", self.tilt_deg, 0.0, 80.0),
             ("min_distance_m", self.min_distance_m, 0.1, 3.0),
             ("max_distance_m", self.max_distance_m, 0.1, 3.0),
+            ("max_reprojection_px", self.max_reprojection_px, 0.05, 20.0),
+            (
+                "max_loo_translation_mm",
+                self.max_loo_translation_mm,
+                0.05,
+                100.0,
+            ),
         ];
         for (key, v, lo, hi) in ranges {
             if !(lo..=hi).contains(&v) {
@@ -935,6 +950,8 @@ mod tests {
             "[robot]\nunknown = 1\n",
             "[calibration]\nfloor_z_m = 2.0\n",
             "[calibration]\nfloor_z_m = nan\n",
+            "[calibration]\nmax_reprojection_px = 0.0\n",
+            "[calibration]\nmax_loo_translation_mm = 1000.0\n",
             // No coercion: a string is not a bool, a float not an integer.
             "[localize.surface]\nuse_roi = \"yes\"\n",
             "[localize]\nthreads = 2.5\n",

@@ -181,21 +181,42 @@ fn degenerate_folders_are_refused_or_warned_never_silently_solved() {
         "{skipped:?}"
     );
     assert!(v["warnings"].to_string().contains("skipped"));
-    // A wrong tag size: the poses scale, the samples disagree, and it says so.
+    // A wrong tag size: the poses scale, the samples disagree — refused
+    // (exit 3), written only as calibration.rejected.json. 0.13 m is the
+    // tagStandard41h12 trap: the printed edge measured for the border
+    // square (9/5 of it: every pose scaled by 1.8).
     let dir = tmp("size");
     synth(&dir, &["--samples", "20"]);
-    std::fs::write(
-        dir.join("tag.json"),
-        r#"{"family": "tagStandard41h12", "id": 0, "size_m": 0.06}"#,
-    )
-    .expect("write");
-    let (out, v) = solve(&dir, &[]);
-    assert!(out.status.success());
-    assert!(
-        v["warnings"].to_string().contains("check the tag's size"),
-        "{}",
-        v["warnings"]
-    );
+    for size in [0.06, 0.13] {
+        std::fs::write(
+            dir.join("tag.json"),
+            format!(r#"{{"family": "tagStandard41h12", "id": 0, "size_m": {size}}}"#),
+        )
+        .expect("write");
+        let file = dir.join("calibration.json");
+        std::fs::write(&file, "{}").expect("a stale accepted file");
+        let (out, v) = solve(&dir, &["--out", file.to_str().expect("utf-8")]);
+        assert_eq!(
+            out.status.code(),
+            Some(3),
+            "{size}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            v["rejected"].to_string().contains("max_reprojection_px")
+                && v["warnings"].to_string().contains("check the tag's size"),
+            "{size}: {v}"
+        );
+        assert!(
+            !file.exists(),
+            "{size}: a refused calibration leaves no calibration.json"
+        );
+        let rejected: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("calibration.rejected.json")).expect("rejected file"),
+        )
+        .expect("json");
+        assert!(!rejected["rejected"].as_array().expect("reasons").is_empty());
+    }
     // One orientation for every pose: refused, saying why.
     let dir = tmp("one-orientation");
     synth(&dir, &["--samples", "10"]);

@@ -192,7 +192,7 @@ pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failur
             }
         }),
         Sub::Synth(a) => synth(a),
-        Sub::Solve(a) => solve(a),
+        Sub::Solve(a) => solve(a, &cfg.calibration),
         Sub::Bench(a) => bench(a),
         Sub::Check(a) => check(a, cfg),
     }
@@ -435,6 +435,9 @@ pub struct Report {
     pub pairs_rejected: usize,
     pub per_sample: Vec<serde_json::Value>,
     pub warnings: Vec<String>,
+    /// Why the calibration is refused (empty: accepted): over `[calibration]
+    /// max_reprojection_px` or `max_loo_translation_mm`.
+    pub rejected: Vec<String>,
     /// Against truth.json, when the folder has one.
     pub truth_error: Option<serde_json::Value>,
 }
@@ -569,6 +572,7 @@ pub fn solve_detected(
         pairs_rejected: closed.pairs_rejected,
         per_sample,
         warnings,
+        rejected: Vec::new(),
         truth_error,
     })
 }
@@ -579,7 +583,7 @@ fn read_text(p: &Path) -> Result<String, Failure> {
 }
 
 #[cfg(not(feature = "apriltag"))]
-fn solve(_: &SolveArgs) -> Result<u8, Failure> {
+fn solve(_: &SolveArgs, _: &pleura::config::CalibrationConfig) -> Result<u8, Failure> {
     Err(Failure::config(anyhow::anyhow!(
         "tag detection needs a pleura built with the `apriltag` feature"
     )))
@@ -658,7 +662,7 @@ fn grey_of(img: &pleura_camera::ColorImage) -> Vec<u8> {
 }
 
 #[cfg(feature = "apriltag")]
-fn solve(a: &SolveArgs) -> Result<u8, Failure> {
+fn solve(a: &SolveArgs, limits: &pleura::config::CalibrationConfig) -> Result<u8, Failure> {
     let solver: Solver = a
         .solver
         .parse()
@@ -692,10 +696,39 @@ fn solve(a: &SolveArgs) -> Result<u8, Failure> {
     }
     let d = detect_all(&images, k, &spec).map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
     let pc = pleura::ingest::camera_from_meta(k);
-    let report = solve_detected(&d, &pc, &spec, solver, !a.no_refine, truth.as_ref())
+    let mut report = solve_detected(&d, &pc, &spec, solver, !a.no_refine, truth.as_ref())
         .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", dir.display())))?;
+    // A result past the limits is refused: written only as
+    // `<out>.rejected.json`, never where a camera's calibration reads it.
+    if report.reprojection_px.is_nan() || report.reprojection_px > limits.max_reprojection_px {
+        report.rejected.push(format!(
+            "reprojection {:.2} px over the {:.2} px limit ([calibration] max_reprojection_px): check the tag's size (a tagStandard41h12's is its border square, 5/9 of the printed edge), the intrinsics and the gripper poses",
+            report.reprojection_px, limits.max_reprojection_px
+        ));
+    }
+    if report.loo_translation_mm.is_nan()
+        || report.loo_translation_mm > limits.max_loo_translation_mm
+    {
+        report.rejected.push(format!(
+            "leave-one-out {:.2} mm over the {:.2} mm limit ([calibration] max_loo_translation_mm): the samples disagree",
+            report.loo_translation_mm, limits.max_loo_translation_mm
+        ));
+    }
+    let rejected = !report.rejected.is_empty();
     if let Some(out) = &a.out {
-        write_json(out, &report)?;
+        if rejected {
+            let stem = out.file_stem().map_or_else(
+                || "calibration".to_owned(),
+                |s| s.to_string_lossy().into_owned(),
+            );
+            let to = out.with_file_name(format!("{stem}.rejected.json"));
+            write_json(&to, &report)?;
+            // A stale accepted file would still be read: it goes.
+            let _ = std::fs::remove_file(out);
+            eprintln!("calibration refused, written to {} only", to.display());
+        } else {
+            write_json(out, &report)?;
+        }
     }
     if a.json {
         println!(
@@ -726,6 +759,12 @@ fn solve(a: &SolveArgs) -> Result<u8, Failure> {
         for (name, why) in &report.skipped {
             println!("skipped {name}: {why}");
         }
+    }
+    if rejected {
+        for r in &report.rejected {
+            eprintln!("refused: {r}");
+        }
+        return Ok(crate::EXIT_REFUSED);
     }
     Ok(0)
 }
@@ -1682,13 +1721,16 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         write_json(&a.out.join("truth.json"), truth)?;
     }
     drop(eye);
-    solve(&SolveArgs {
-        dir: a.out.clone(),
-        solver: a.solver.clone(),
-        no_refine: false,
-        json: false,
-        out: Some(a.out.join("calibration.json")),
-    })
+    solve(
+        &SolveArgs {
+            dir: a.out.clone(),
+            solver: a.solver.clone(),
+            no_refine: false,
+            json: false,
+            out: Some(a.out.join("calibration.json")),
+        },
+        &cfg.calibration,
+    )
 }
 
 #[cfg(test)]
