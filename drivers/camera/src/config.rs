@@ -280,6 +280,12 @@ impl RealSenseConfig {
         #[derive(Deserialize)]
         struct Calibration {
             base_from_color: [[f64; 4]; 4],
+            /// The camera it was solved for (`calibrate solve`'s files).
+            #[serde(default)]
+            camera_serial: Option<String>,
+            /// Its colour stream, `[width, height]`.
+            #[serde(default)]
+            stream: Option<[u32; 2]>,
         }
         if let Some(m) = self.base_from_color {
             return Ok(m);
@@ -296,6 +302,32 @@ impl RealSenseConfig {
         let c: Calibration = serde_json::from_str(&text)
             .map_err(|e| CaptureError::new(&file, "", Problem::Json(e.to_string())))?;
         validate_rigid(&c.base_from_color, &file, "base_from_color")?;
+        // Swapped files, a replaced camera, another mode: refused, never
+        // used for the wrong camera.
+        if let (Some(want), Some(solved)) = (&self.serial, &c.camera_serial) {
+            if want != solved {
+                return Err(CaptureError::new(
+                    &file,
+                    "camera_serial",
+                    Problem::Invalid(format!(
+                        "solved for camera {solved}, but camera {} is {want}: a swapped file or a replaced camera — calibrate it again",
+                        self.name
+                    )),
+                ));
+            }
+        }
+        if let Some([w, h]) = c.stream.filter(|s| *s != [0, 0]) {
+            if (w, h) != (self.color.width, self.color.height) {
+                return Err(CaptureError::new(
+                    &file,
+                    "stream",
+                    Problem::Invalid(format!(
+                        "solved at {w}x{h}, but camera {} streams colour at {}x{}: calibrate it again in this mode",
+                        self.name, self.color.width, self.color.height
+                    )),
+                ));
+            }
+        }
         Ok(c.base_from_color)
     }
 }
@@ -422,6 +454,64 @@ mod tests {
         assert!(c.base_from_color(&dir).is_err());
         c.calibration = Some("missing.json".into());
         assert!(c.base_from_color(&dir).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[cfg(test)]
+mod calibration_file_tests {
+    use super::*;
+
+    /// A calibration file names the camera and the mode it was solved for:
+    /// another camera's (swapped files, a replaced D415) or another mode's
+    /// is refused, never used.
+    #[test]
+    fn a_calibration_for_another_camera_or_mode_is_refused() {
+        let dir = std::env::temp_dir().join(format!("pleura-calfile-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let m = "[[1,0,0,0.1],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]]";
+        let write = |name: &str, extra: &str| {
+            std::fs::write(
+                dir.join(name),
+                format!(r#"{{"base_from_color": {m}{extra}}}"#),
+            )
+            .expect("write");
+        };
+        let mut cam = RealSenseConfig::playback("cam0", "x.bag");
+        cam.serial = Some("821622000001".into());
+        let (w, h) = (cam.color.width, cam.color.height);
+        write(
+            "ok.json",
+            &format!(r#", "camera_serial": "821622000001", "stream": [{w}, {h}]"#),
+        );
+        write(
+            "other.json",
+            &format!(r#", "camera_serial": "821622000002", "stream": [{w}, {h}]"#),
+        );
+        write(
+            "mode.json",
+            &format!(
+                r#", "camera_serial": "821622000001", "stream": [{}, {h}]"#,
+                w + 1
+            ),
+        );
+        write("old.json", "");
+        for (file, refused) in [
+            ("ok.json", None),
+            ("old.json", None),
+            ("other.json", Some("solved for camera 821622000002")),
+            ("mode.json", Some("calibrate it again in this mode")),
+        ] {
+            cam.calibration = Some(file.into());
+            let r = cam.base_from_color(&dir);
+            match refused {
+                None => assert!((r.expect(file)[0][3] - 0.1).abs() < 1e-12),
+                Some(why) => {
+                    let e = r.expect_err(file).to_string();
+                    assert!(e.contains(why), "{file}: {e}");
+                }
+            }
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -438,6 +438,13 @@ pub struct Report {
     /// Why the calibration is refused (empty: accepted): over `[calibration]
     /// max_reprojection_px` or `max_loo_translation_mm`.
     pub rejected: Vec<String>,
+    /// The camera the images came from (`camera.json`'s serial; the
+    /// daemon refuses the file for another camera) and its colour stream
+    /// (`[width, height]`: refused for another mode).
+    pub camera_serial: Option<String>,
+    pub stream: [u32; 2],
+    /// When it was solved (Unix seconds).
+    pub solved_at_unix_s: u64,
     /// Against truth.json, when the folder has one.
     pub truth_error: Option<serde_json::Value>,
 }
@@ -573,6 +580,9 @@ pub fn solve_detected(
         per_sample,
         warnings,
         rejected: Vec::new(),
+        camera_serial: None,
+        stream: [0, 0],
+        solved_at_unix_s: 0,
         truth_error,
     })
 }
@@ -698,6 +708,11 @@ fn solve(a: &SolveArgs, limits: &pleura::config::CalibrationConfig) -> Result<u8
     let pc = pleura::ingest::camera_from_meta(k);
     let mut report = solve_detected(&d, &pc, &spec, solver, !a.no_refine, truth.as_ref())
         .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", dir.display())))?;
+    report.camera_serial.clone_from(&cam.serial);
+    report.stream = [k.width, k.height];
+    report.solved_at_unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     // A result past the limits is refused: written only as
     // `<out>.rejected.json`, never where a camera's calibration reads it.
     if report.reprojection_px.is_nan() || report.reprojection_px > limits.max_reprojection_px {
