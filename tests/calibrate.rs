@@ -793,3 +793,105 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
         );
     }
 }
+
+/// Samples are written as they are taken: a run stopped mid-way keeps
+/// them, and `--resume` goes on at the next pose to a solved calibration.
+#[test]
+fn an_interrupted_calibration_resumes_where_it_stopped() {
+    use std::io::BufRead;
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo.join("sim-fixtures/torso-01/capture.json")).expect("read"),
+    )
+    .expect("json");
+    let work = tmp("resume");
+    std::fs::create_dir_all(&work).expect("dir");
+    let truth = work.join("truth.json");
+    std::fs::write(
+        &truth,
+        serde_json::json!({
+            "base_from_camera": meta["cameras"][0]["base_from_color"],
+            "gripper_from_tag": [[1.0, 0.0, 0.0, 0.06], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        })
+        .to_string(),
+    )
+    .expect("truth");
+    let out = work.join("run");
+    let cmd = |resume: bool| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
+        c.current_dir(&repo)
+            .env("PLEURA__ROBOT__DRIVER", "sim")
+            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
+            .env("PLEURA__CALIBRATION__SAMPLES", "10")
+            .args([
+                "calibrate",
+                "run",
+                "--no-patient",
+                "--camera",
+                "cam0",
+                "--out",
+            ])
+            .arg(&out)
+            .arg("--render-truth")
+            .arg(&truth);
+        if resume {
+            c.arg("--resume");
+        }
+        c
+    };
+    let mut child = cmd(false)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run");
+    let lines = std::io::BufReader::new(child.stdout.take().expect("stdout")).lines();
+    for l in lines {
+        if l.expect("line").starts_with("pose 2: reached") {
+            break;
+        }
+    }
+    assert!(Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill")
+        .success());
+    let o = child.wait_with_output().expect("wait");
+    assert_eq!(
+        o.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let kept = |f: &str| -> usize {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(f)).expect(f)).expect("json");
+        v["samples"].as_array().expect("samples").len()
+    };
+    let taken = kept("samples.json");
+    assert!((3..10).contains(&taken), "{taken} samples kept");
+    assert!(!out.join("calibration.json").exists());
+    // Without --resume the folder is refused (nothing is overwritten).
+    let o = cmd(false).output().expect("run");
+    assert_eq!(
+        o.status.code(),
+        Some(64),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(kept("samples.json"), taken);
+    // With it, on from the next pose to the end, solved.
+    let o = cmd(true).output().expect("run");
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        text.contains(&format!("resuming at pose {taken} of 10")),
+        "{text}"
+    );
+    assert!(!text.contains("pose 0: reached"), "{text}");
+    assert_eq!(kept("samples.json"), 10);
+    assert!(out.join("calibration.json").is_file());
+}

@@ -99,6 +99,11 @@ pub struct RunArgs {
     /// without it.
     #[arg(long)]
     pub no_patient: bool,
+    /// Go on with an interrupted run in `--out`: the samples it took are
+    /// kept (they are written as they are taken) and the plan continues
+    /// at the next pose.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(clap::Args)]
@@ -310,6 +315,15 @@ pub fn render_samples(
         ));
     }
     Ok(out)
+}
+
+/// Write through a temporary file and a rename: a crash leaves the old
+/// file or the new, never half of one.
+fn write_json_atomic(path: &Path, v: &impl serde::Serialize) -> Result<(), Failure> {
+    let tmp = path.with_extension("json.tmp");
+    write_json(&tmp, v)?;
+    std::fs::rename(&tmp, path)
+        .map_err(|e| Failure::other(anyhow::anyhow!("{}: {e}", path.display())))
 }
 
 fn write_json(path: &Path, v: &impl serde::Serialize) -> Result<(), Failure> {
@@ -1589,12 +1603,31 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
             "calibrate run moves the tag through the space a patient lies in: clear the stretcher and the arm's way, then confirm with --no-patient"
         )));
     }
-    if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
-        return Err(Failure::config(anyhow::anyhow!(
-            "{} exists and is not empty",
-            a.out.display()
-        )));
-    }
+    // What an interrupted run already took (`--resume`), else a fresh folder.
+    let done: Vec<SampleEntry> = if a.resume {
+        let file = a.out.join("samples.json");
+        let taken = pleura::calib::folder::parse_samples(&read_text(&file)?)
+            .map_err(|e| Failure::data(anyhow::anyhow!("--resume: {e}")))?
+            .samples;
+        for e in &taken {
+            if !a.out.join(&e.image).is_file() {
+                return Err(Failure::data(anyhow::anyhow!(
+                    "--resume: {} lists {}, which is not there",
+                    file.display(),
+                    e.image
+                )));
+            }
+        }
+        taken
+    } else {
+        if a.out.exists() && std::fs::read_dir(&a.out).map_or(true, |mut d| d.next().is_some()) {
+            return Err(Failure::config(anyhow::anyhow!(
+                "{} exists and is not empty (--resume goes on with an interrupted run)",
+                a.out.display()
+            )));
+        }
+        Vec::new()
+    };
     let plan = match &a.plan {
         Some(p) => serde_json::from_str::<serde_json::Value>(&read_text_any(p)?)
             .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", p.display())))?,
@@ -1662,8 +1695,22 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         )));
     }
     std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
-    let mut entries = Vec::new();
-    for (i, p) in poses.iter().enumerate() {
+    if done.len() > poses.len() {
+        return Err(Failure::data(anyhow::anyhow!(
+            "--resume: {} samples taken, the plan has {} poses",
+            done.len(),
+            poses.len()
+        )));
+    }
+    if !done.is_empty() {
+        println!(
+            "calibrate run: resuming at pose {} of {}",
+            done.len(),
+            poses.len()
+        );
+    }
+    let mut entries = done;
+    for (i, p) in poses.iter().enumerate().skip(entries.len()) {
         let m: [[f64; 4]; 4] = serde_json::from_value(p["base_from_gripper"].clone())
             .map_err(|e| Failure::data(anyhow::anyhow!("plan pose {i}: {e}")))?;
         let g = handeye::isometry(&m);
@@ -1703,6 +1750,13 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
             image: name,
             base_from_gripper: rows(&actual),
         });
+        // Written as taken (a stop at pose 27 of 30 keeps 27: `--resume`).
+        write_json_atomic(
+            &a.out.join("samples.json"),
+            &SamplesFile {
+                samples: entries.clone(),
+            },
+        )?;
         println!(
             "pose {i}: reached ({:+.3}, {:+.3}, {:+.3}) m",
             at.position_in_base.x, at.position_in_base.y, at.position_in_base.z
