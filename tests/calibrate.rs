@@ -689,6 +689,48 @@ fn a_calibration_run_needs_the_confirmation_and_stays_above_the_floor() {
     assert!(!out.exists(), "nothing is written");
 }
 
+/// The simulated cell's truth for cam0 (the project capture's camera, the
+/// nominal tag mount), written to `work/truth.json`.
+fn cam0_truth(work: &Path) -> PathBuf {
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo.join("sim-fixtures/torso-01/capture.json")).expect("read"),
+    )
+    .expect("json");
+    let truth = work.join("truth.json");
+    std::fs::write(
+        &truth,
+        serde_json::json!({
+            "base_from_camera": meta["cameras"][0]["base_from_color"],
+            "gripper_from_tag": [[1.0, 0.0, 0.0, 0.06], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        })
+        .to_string(),
+    )
+    .expect("truth");
+    truth
+}
+
+/// `calibrate run` on the simulated arm through `truth`, into `out`, its
+/// STOP on an ephemeral port.
+fn sim_run(out: &Path, truth: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env("PLEURA__ROBOT__DRIVER", "sim")
+        .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
+        .args([
+            "calibrate",
+            "run",
+            "--no-patient",
+            "--camera",
+            "cam0",
+            "--out",
+        ])
+        .arg(out)
+        .arg("--render-truth")
+        .arg(truth);
+    c
+}
+
 /// Ctrl-C (SIGINT), SIGTERM or the operator's STOP from another terminal
 /// (`pleura ctl stop` on the address the run prints) during `calibrate
 /// run` stops the arm before the process ends: the run says so and exits
@@ -696,43 +738,18 @@ fn a_calibration_run_needs_the_confirmation_and_stays_above_the_floor() {
 #[test]
 fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
     use std::io::BufRead;
-    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let meta: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(repo.join("sim-fixtures/torso-01/capture.json")).expect("read"),
-    )
-    .expect("json");
     let work = tmp("interrupt");
     std::fs::create_dir_all(&work).expect("dir");
+    let truth = cam0_truth(&work);
     for signal in ["-INT", "-TERM", "ctl stop"] {
-        let truth = work.join("truth.json");
-        std::fs::write(
+        let mut child = sim_run(
+            &work.join(format!("run{}", signal.replace(' ', "-"))),
             &truth,
-            serde_json::json!({
-                "base_from_camera": meta["cameras"][0]["base_from_color"],
-                "gripper_from_tag": [[1.0, 0.0, 0.0, 0.06], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
-            })
-            .to_string(),
         )
-        .expect("truth");
-        let mut child = Command::new(env!("CARGO_BIN_EXE_pleura"))
-            .current_dir(&repo)
-            .env("PLEURA__ROBOT__DRIVER", "sim")
-            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
-            .args([
-                "calibrate",
-                "run",
-                "--no-patient",
-                "--camera",
-                "cam0",
-                "--out",
-            ])
-            .arg(work.join(format!("run{}", signal.replace(' ', "-"))))
-            .arg("--render-truth")
-            .arg(&truth)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .expect("run");
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run");
         // Mid-run: the second pose reached, the third under way.
         let mut lines = std::io::BufReader::new(child.stdout.take().expect("stdout")).lines();
         let mut seen = Vec::new();
@@ -799,41 +816,13 @@ fn an_interrupted_calibration_stops_the_arm_before_it_exits() {
 #[test]
 fn an_interrupted_calibration_resumes_where_it_stopped() {
     use std::io::BufRead;
-    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let meta: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(repo.join("sim-fixtures/torso-01/capture.json")).expect("read"),
-    )
-    .expect("json");
     let work = tmp("resume");
     std::fs::create_dir_all(&work).expect("dir");
-    let truth = work.join("truth.json");
-    std::fs::write(
-        &truth,
-        serde_json::json!({
-            "base_from_camera": meta["cameras"][0]["base_from_color"],
-            "gripper_from_tag": [[1.0, 0.0, 0.0, 0.06], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
-        })
-        .to_string(),
-    )
-    .expect("truth");
+    let truth = cam0_truth(&work);
     let out = work.join("run");
     let cmd = |resume: bool| {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_pleura"));
-        c.current_dir(&repo)
-            .env("PLEURA__ROBOT__DRIVER", "sim")
-            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
-            .env("PLEURA__CALIBRATION__SAMPLES", "10")
-            .args([
-                "calibrate",
-                "run",
-                "--no-patient",
-                "--camera",
-                "cam0",
-                "--out",
-            ])
-            .arg(&out)
-            .arg("--render-truth")
-            .arg(&truth);
+        let mut c = sim_run(&out, &truth);
+        c.env("PLEURA__CALIBRATION__SAMPLES", "10");
         if resume {
             c.arg("--resume");
         }

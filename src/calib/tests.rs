@@ -231,15 +231,20 @@ fn a_rendered_tag_shows_its_cells_where_the_corners_put_them() {
     }
 }
 
-#[test]
-fn a_plan_is_reachable_in_view_spread_and_solvable() {
-    use super::plan::{in_view, plan, PlanSpec};
+/// The planning tests' cell: the default envelope, a D415-like colour
+/// camera, the reference-like truth, the 72 mm tagStandard41h12 and the
+/// simulator's start pose.
+fn reference_planning() -> (
+    pleura_envelope::Envelope,
+    crate::geometry::camera::PinholeCamera,
+    Truth,
+    super::tag::TagSpec,
+    Isometry3<f64>,
+) {
     use super::tag::{Family, TagSpec};
-    use crate::geometry::camera::PinholeCamera;
-    use pleura_envelope::{Envelope, EnvelopeConfig};
-    let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
-    let cam = PinholeCamera::ideal(640, 480, 613.2, 612.1, 318.2, 235.9);
-    let t = Truth::reference_like();
+    let env = pleura_envelope::Envelope::new(pleura_envelope::EnvelopeConfig::default())
+        .expect("envelope");
+    let cam = crate::geometry::camera::PinholeCamera::ideal(640, 480, 613.2, 612.1, 318.2, 235.9);
     let tag = TagSpec {
         family: Family::TagStandard41h12,
         id: 0,
@@ -249,6 +254,13 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
         Translation3::new(0.3, 0.0, 0.3),
         UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
     );
+    (env, cam, Truth::reference_like(), tag, start)
+}
+
+#[test]
+fn a_plan_is_reachable_in_view_spread_and_solvable() {
+    use super::plan::{in_view, plan, PlanSpec};
+    let (env, cam, t, tag, start) = reference_planning();
     let p = plan(
         &env,
         &cam,
@@ -315,22 +327,9 @@ fn a_plan_is_reachable_in_view_spread_and_solvable() {
 #[test]
 fn every_leg_between_planned_poses_passes_the_envelope_and_the_floor() {
     use super::plan::{plan, PlanSpec};
-    use super::tag::{Family, TagSpec};
-    use crate::geometry::camera::PinholeCamera;
     use crate::motion::plan::{plan_park, ApproachConfig};
-    use pleura_envelope::{Envelope, EnvelopeConfig, ToolPose};
-    let env = Envelope::new(EnvelopeConfig::default()).expect("envelope");
-    let cam = PinholeCamera::ideal(640, 480, 613.2, 612.1, 318.2, 235.9);
-    let t = Truth::reference_like();
-    let tag = TagSpec {
-        family: Family::TagStandard41h12,
-        id: 0,
-        size_m: 0.072,
-    };
-    let start = Isometry3::from_parts(
-        Translation3::new(0.3, 0.0, 0.3),
-        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
-    );
+    use pleura_envelope::ToolPose;
+    let (env, cam, t, tag, start) = reference_planning();
     let tool = |g: &Isometry3<f64>| ToolPose {
         position_in_base: nalgebra::Point3::from(g.translation.vector),
         base_from_tool: g.rotation.to_rotation_matrix().into_inner(),
