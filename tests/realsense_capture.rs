@@ -310,10 +310,19 @@ mod calibrate_live {
         let mut p = read(&plan);
         p["poses"].as_array_mut().expect("poses").truncate(3);
         std::fs::write(&plan, p.to_string()).expect("write");
-        let y = [
+        // The nominal mount ([calibration] gripper_from_tag) and the true
+        // one, 3° and a few mm off it: what a calibration solves for.
+        let nominal = [
             [1.0, 0.0, 0.0, 0.06],
             [0.0, 1.0, 0.0, 0.0],
             [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let (c, s) = (3f64.to_radians().cos(), 3f64.to_radians().sin());
+        let y = [
+            [c, -s, 0.0, 0.064],
+            [s, c, 0.0, -0.004],
+            [0.0, 0.0, 1.0, 0.003],
             [0.0, 0.0, 0.0, 1.0],
         ];
         let truth = dir.join("truth.json");
@@ -357,11 +366,20 @@ mod calibrate_live {
         .expect("copy");
         let rec = recordings::make("calib-tag", &cap, &["--frames", "10"]).expect("recordings");
         let (serial, file) = &rec.cameras["cam0"];
+        // The camera's calibration file, as `solve --out` writes it: the
+        // solved mount beside base_from_color; the configuration keeps the
+        // nominal one.
+        let solved = dir.join("cam0-calibration.json");
+        std::fs::write(
+            &solved,
+            serde_json::json!({"base_from_color": bfc, "base_from_camera": bfc, "gripper_from_tag": y, "camera_serial": serial}).to_string(),
+        )
+        .expect("calibration");
         let camera = format!(
-            "[calibration]\ngripper_from_tag = {}\n\n[[cameras]]\nname = \"cam0\"\nserial = \"{serial}\"\nplayback = \"{}\"\nloop_playback = true\nsettle_frames = 2\nframe_timeout_ms = 2000\nbase_from_color = {}\n",
-            matrix(&y),
+            "[calibration]\ngripper_from_tag = {}\n\n[[cameras]]\nname = \"cam0\"\nserial = \"{serial}\"\nplayback = \"{}\"\nloop_playback = true\nsettle_frames = 2\nframe_timeout_ms = 2000\ncalibration = \"{}\"\n",
+            matrix(&nominal),
             file.display(),
-            matrix(&bfc)
+            solved.display()
         );
         // The arm held where the tag was rendered: the live check sees the
         // corners where the calibration puts them.

@@ -972,7 +972,8 @@ fn check_folder(dir: &Path, a: &CheckArgs) -> Result<CheckSet, Failure> {
 }
 
 /// The calibration to check a capture or the live cell against: the file,
-/// or the camera's own with the configured tag mounting.
+/// or the camera's own with the configured tag mounting (the live cell
+/// then takes the solved mount from its camera's calibration file).
 #[cfg(feature = "apriltag")]
 fn calibration_or(
     a: &CheckArgs,
@@ -1058,7 +1059,26 @@ fn check_live(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<Check
             "the arm moved {moved_mm:.1} mm while the view was taken: hold it still"
         )));
     }
-    let (x, y) = calibration_or(a, cfg, &f.view.meta.base_from_color)?;
+    let (x, mut y) = calibration_or(a, cfg, &f.view.meta.base_from_color)?;
+    // The camera's own calibration file carries the solved tag mount:
+    // checked against the nominal one, the live cell would raise a false
+    // drift alarm of however far the bracket sits from nominal.
+    let own_file = cfg
+        .cameras
+        .iter()
+        .find(|c| &c.name == name)
+        .and_then(|c| c.calibration.clone());
+    if let (None, Some(file)) = (&a.calibration, own_file) {
+        let file = Path::new(".").join(file);
+        let v: serde_json::Value = serde_json::from_str(&read_text(&file)?)
+            .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", file.display())))?;
+        if let Ok(m) = serde_json::from_value::<[[f64; 4]; 4]>(v["gripper_from_tag"].clone()) {
+            pleura_camera::format::validate_rigid(&m, &file, "gripper_from_tag")
+                .map_err(Failure::data)?;
+            y = handeye::isometry(&m);
+            println!("check: the tag mount solved in {}", file.display());
+        }
+    }
     Ok(CheckSet {
         images: vec![CheckImage {
             name: name.clone(),
