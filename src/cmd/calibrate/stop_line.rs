@@ -33,16 +33,14 @@ pub fn listen(
         .spawn(move || {
             for s in l.incoming().flatten() {
                 let (stop, clients) = (stop.clone(), clients.clone());
-                if clients.fetch_add(1, Ordering::SeqCst) >= MAX_CLIENTS {
-                    // Past the limit: its first line is still read for a STOP.
-                    serve(s, &*stop, true);
-                    clients.fetch_sub(1, Ordering::SeqCst);
-                    continue;
-                }
+                // Past the limit a client still gets its first line read for
+                // a STOP, on a thread of its own with a short timeout: the
+                // accept loop never waits on a client.
+                let past_limit = clients.fetch_add(1, Ordering::SeqCst) >= MAX_CLIENTS;
                 let _ = std::thread::Builder::new()
                     .name("calibrate-stop-client".into())
                     .spawn(move || {
-                        serve(s, &*stop, false);
+                        serve(s, &*stop, past_limit);
                         clients.fetch_sub(1, Ordering::SeqCst);
                     });
             }
@@ -55,7 +53,11 @@ fn serve(s: TcpStream, stop: &(dyn Fn(&str) + Send + Sync), first_line_only: boo
     let peer = s
         .peer_addr()
         .map_or_else(|_| "?".to_owned(), |a| a.to_string());
-    let _ = s.set_read_timeout(Some(std::time::Duration::from_secs(300)));
+    let _ = s.set_read_timeout(Some(std::time::Duration::from_secs(if first_line_only {
+        2
+    } else {
+        300
+    })));
     let Ok(mut w) = s.try_clone() else { return };
     let mut r = BufReader::new(s);
     loop {
@@ -145,5 +147,30 @@ mod tests {
             (serde_json::json!(true), serde_json::json!("p"))
         );
         assert_eq!(seen.lock().expect("lock").len(), 2);
+    }
+
+    /// Clients that connect and say nothing — the limit's worth and more —
+    /// do not keep a STOP out.
+    #[test]
+    fn idle_clients_past_the_limit_do_not_block_a_stop() {
+        let seen = Arc::new(Mutex::new(0usize));
+        let s2 = seen.clone();
+        let addr = listen("127.0.0.1:0", move |_| {
+            *s2.lock().expect("lock") += 1;
+        })
+        .expect("listens");
+        let idle: Vec<TcpStream> = (0..MAX_CLIENTS + 4)
+            .map(|_| TcpStream::connect(addr).expect("connect"))
+            .collect();
+        let t = std::time::Instant::now();
+        let r = ask(addr, "STOP").expect("reply");
+        assert_eq!(r["ok"], true);
+        assert!(
+            t.elapsed() < std::time::Duration::from_secs(1),
+            "{:?}",
+            t.elapsed()
+        );
+        assert_eq!(*seen.lock().expect("lock"), 1);
+        drop(idle);
     }
 }
