@@ -15,6 +15,18 @@ use pleura_robot::fake_ur::wire::{read_package, write_package, DataType, Value};
 use pleura_robot::fake_ur::{FakeUr, FakeUrConfig};
 use pleura_robot::sim::FaultPlan;
 
+/// The descriptor count is the whole process's: the test that counts it
+/// runs alone (write), the others beside each other (read). Counted beside
+/// them it saw 21 descriptors before and 41 after — theirs (a flake in a
+/// full run, 2026-12-22).
+static ALONE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn beside() -> std::sync::RwLockReadGuard<'static, ()> {
+    ALONE
+        .read()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn fake(faults: FaultPlan) -> FakeUr {
     FakeUr::start(&FakeUrConfig {
         dashboard_port: 0,
@@ -38,6 +50,7 @@ fn ask(s: &mut TcpStream, kind: u8, payload: &[u8]) -> (u8, Vec<u8>) {
 
 #[test]
 fn rtde_negotiates_streams_and_executes_a_move_through_the_registers() {
+    let _beside = beside();
     let f = fake(FaultPlan::default());
     let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
     s.set_read_timeout(Some(Duration::from_secs(5)))
@@ -135,6 +148,7 @@ fn rtde_negotiates_streams_and_executes_a_move_through_the_registers() {
 
 #[test]
 fn the_dashboard_answers_what_ur_rtde_asks() {
+    let _beside = beside();
     let f = fake(FaultPlan::default());
     let s = TcpStream::connect(f.dashboard_addr).expect("connect");
     let mut w = s.try_clone().expect("clone");
@@ -161,6 +175,7 @@ fn the_dashboard_answers_what_ur_rtde_asks() {
 
 #[test]
 fn a_dropped_connection_from_the_fault_plan_closes_the_stream() {
+    let _beside = beside();
     let f = fake(FaultPlan {
         disconnect_at_s: Some(0.3),
         ..FaultPlan::default()
@@ -186,6 +201,7 @@ fn a_dropped_connection_from_the_fault_plan_closes_the_stream() {
 
 #[test]
 fn streamed_joint_angles_are_the_ur3e_solution_of_the_streamed_pose() {
+    let _beside = beside();
     let f = fake(FaultPlan::default());
     let mut s = TcpStream::connect(f.rtde_addr).expect("connect");
     s.set_read_timeout(Some(Duration::from_secs(5)))
@@ -221,6 +237,7 @@ fn streamed_joint_angles_are_the_ur3e_solution_of_the_streamed_pose() {
 
 #[test]
 fn an_output_frequency_the_controller_cannot_stream_at_is_refused_not_a_panic() {
+    let _beside = beside();
     // Regression: NaN went through `clamp` into `Duration::from_secs_f64`
     // and panicked the connection's thread.
     let f = fake(FaultPlan::default());
@@ -261,6 +278,9 @@ fn wait_closed(f: &FakeUr) {
 
 #[test]
 fn ten_thousand_connections_leave_no_descriptor_behind() {
+    let _alone = ALONE
+        .write()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let f = fake(FaultPlan::default());
     // Warm up (threads, lazy statics), then count.
     drop(TcpStream::connect(f.dashboard_addr).expect("connect"));
@@ -309,6 +329,7 @@ fn ten_thousand_connections_leave_no_descriptor_behind() {
 #[test]
 fn oversized_input_and_protocol_errors_close_the_connection() {
     use std::io::Read;
+    let _beside = beside();
     let f = fake(FaultPlan::default());
     // A dashboard line without end.
     let mut s = TcpStream::connect(f.dashboard_addr).expect("connect");
@@ -365,6 +386,7 @@ fn oversized_input_and_protocol_errors_close_the_connection() {
 
 #[test]
 fn a_client_that_pauses_its_stream_and_leaves_is_closed_and_its_thread_ends() {
+    let _beside = beside();
     // Regression (fuzz harness): the stream thread of a paused connection
     // looped for ever, and the handler waiting for it kept the connection
     // (and its descriptors) open.
