@@ -22,6 +22,9 @@ command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
 # driven through chromedriver (tests/daemon.rs).
 command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 command -v chromedriver >/dev/null 2>&1 || need_apt+=(chromium-driver)
+# The Debian package (scripts/package.sh) points the binary's RUNPATH at
+# its own lib directory with patchelf.
+command -v patchelf >/dev/null 2>&1 || need_apt+=(patchelf)
 # The ur_rtde driver embeds CPython (pyo3): it links the interpreter's
 # shared library (Debian: python3-dev).
 python3 - <<'PY' >/dev/null 2>&1 || need_apt+=(python3-dev)
@@ -55,3 +58,6 @@ cargo build --release --locked --features ur-rtde,realsense
 ./target/release/pleura --config config/pleura.toml localize sim-fixtures/torso-01 --overlay target/overlay
 # The main job: the daemon on the replay cell through one full cycle.
 ./scripts/replay_cycle.sh
+# The bedside package (docs/install.md): target/debian/pleura_*.deb, which
+# the tests install and run as the pleura user under CI (tests/package.rs).
+./scripts/package.sh

@@ -588,6 +588,19 @@ pub struct CalibrationConfig {
     /// noise; a tag size off by 1.2× gives 8.8 px, by 1.8× 25 px.
     pub max_reprojection_px: f64,
     pub max_loo_translation_mm: f64,
+    /// A detection below this AprilTag decision margin is refused (glare,
+    /// blur, a tag at the edge of view): skipped, named. Rendered tags
+    /// score 195–210.
+    pub min_decision_margin: f64,
+    /// A detection whose code needed more corrected bits than this is
+    /// refused (0: only exact codes).
+    pub max_bits_corrected: u32,
+    /// The tag's size checked against depth: the median over the samples
+    /// of (the tag's distance by its pose from the corners) / (its
+    /// distance in the depth image at its centre) must be within this of
+    /// 1 — a size off by 1.8× (a tagStandard41h12's printed edge measured
+    /// for its border square) cannot pass.
+    pub max_tag_depth_error: f64,
 }
 
 impl Default for CalibrationConfig {
@@ -609,6 +622,9 @@ impl Default for CalibrationConfig {
             floor_z_m: -0.10,
             max_reprojection_px: 1.5,
             max_loo_translation_mm: 5.0,
+            min_decision_margin: 50.0,
+            max_bits_corrected: 0,
+            max_tag_depth_error: 0.10,
         }
     }
 }
@@ -646,11 +662,19 @@ impl CalibrationConfig {
                 0.05,
                 100.0,
             ),
+            ("min_decision_margin", self.min_decision_margin, 0.0, 1000.0),
+            ("max_tag_depth_error", self.max_tag_depth_error, 0.01, 0.5),
         ];
         for (key, v, lo, hi) in ranges {
             if !(lo..=hi).contains(&v) {
                 return Err(format!("{key} = {v} not in [{lo}, {hi}]"));
             }
+        }
+        if self.max_bits_corrected > 1 {
+            return Err(format!(
+                "max_bits_corrected = {} not in 0..=1 (the detector corrects at most 1)",
+                self.max_bits_corrected
+            ));
         }
         if self.max_distance_m <= self.min_distance_m {
             return Err("max_distance_m must exceed min_distance_m".into());

@@ -207,6 +207,16 @@ fn degenerate_folders_are_refused_or_warned_never_silently_solved() {
                 && v["warnings"].to_string().contains("check the tag's size"),
             "{size}: {v}"
         );
+        // ... and named for what it is, by the depth at the tag: the
+        // poses from the corners scale with the size, the depth does not.
+        let ratio = v["tag_depth_ratio"]
+            .as_f64()
+            .expect("checked against depth");
+        assert!((ratio - size / 0.072).abs() < 0.02, "{size}: ratio {ratio}");
+        assert!(
+            v["rejected"].to_string().contains("max_tag_depth_error"),
+            "{size}: {v}"
+        );
         assert!(
             !file.exists(),
             "{size}: a refused calibration leaves no calibration.json"
@@ -238,6 +248,85 @@ fn degenerate_folders_are_refused_or_warned_never_silently_solved() {
         String::from_utf8_lossy(&out.stderr).contains("degenerate"),
         "{}",
         String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The folder's `samples.json`, edited by `f`.
+fn edit_samples(dir: &Path, f: impl FnOnce(&mut Vec<serde_json::Value>)) {
+    let p = dir.join("samples.json");
+    let mut s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
+    f(s["samples"].as_array_mut().expect("array"));
+    std::fs::write(&p, s.to_string()).expect("write");
+}
+
+fn skipped_for(v: &serde_json::Value, image: &str) -> String {
+    v["skipped"]
+        .as_array()
+        .expect("skipped")
+        .iter()
+        .find(|s| s[0] == image)
+        .map(|s| s[1].as_str().expect("why").to_owned())
+        .unwrap_or_default()
+}
+
+/// A planted bad detection does not get in: a washed-out image (glare:
+/// the tag still decodes, with a low decision margin) is refused by the
+/// margin gate, and a sample whose gripper pose is 15 mm off (a pose read
+/// while the arm moved, a false corner) is dropped as an outlier and the
+/// rest re-solved — the result still within 0.2 mm of the truth by the
+/// test's own arithmetic.
+#[test]
+fn a_planted_bad_detection_is_refused_and_an_outlier_dropped() {
+    let dir = tmp("planted");
+    synth(&dir, &["--samples", "20"]);
+    let p = dir.join("007.png");
+    let mut img = image::open(&p).expect("png").to_rgb8();
+    for px in img.pixels_mut() {
+        for c in &mut px.0 {
+            *c = (128.0 + (f64::from(*c) - 128.0) * 0.15) as u8;
+        }
+    }
+    img.save(&p).expect("save");
+    edit_samples(&dir, |s| {
+        let x = s[4]["base_from_gripper"][0][3].as_f64().expect("x");
+        s[4]["base_from_gripper"][0][3] = (x + 0.015).into();
+    });
+    let (out, v) = solve(&dir, &[]);
+    assert!(
+        out.status.success(),
+        "{}\n{v}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        skipped_for(&v, "007.png").contains("decision margin"),
+        "{}",
+        v["skipped"]
+    );
+    assert!(
+        skipped_for(&v, "004.png").contains("outlier"),
+        "{}",
+        v["skipped"]
+    );
+    let truth = rendered_truth(&dir);
+    let (mm, deg) = error_against(&truth["base_from_camera"], &v["base_from_camera"]);
+    assert!(mm < 0.2 && deg < 0.02, "{mm} mm {deg}°");
+    assert!((v["tag_depth_ratio"].as_f64().expect("ratio") - 1.0).abs() < 0.01);
+    // Without depth the size cannot be checked, and the report says so.
+    edit_samples(&dir, |s| {
+        for e in s {
+            e.as_object_mut().expect("entry").remove("tag_depth_m");
+        }
+    });
+    let (out, v) = solve(&dir, &[]);
+    assert!(out.status.success());
+    assert!(v["tag_depth_ratio"].is_null(), "{v}");
+    assert!(
+        v["warnings"]
+            .to_string()
+            .contains("not checked against depth"),
+        "{}",
+        v["warnings"]
     );
 }
 

@@ -27,7 +27,7 @@ fn unit() -> String {
     std::fs::read_to_string(root.join("systemd/pleura.service"))
         .expect("unit")
         .replace(
-            "/usr/local/bin/pleura --config /etc/pleura/pleura.toml",
+            "/usr/bin/pleura --config /etc/pleura/pleura.toml",
             &format!(
                 "{} --config {}",
                 env!("CARGO_BIN_EXE_pleura"),

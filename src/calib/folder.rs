@@ -4,7 +4,7 @@
 //! ```text
 //! DIR/camera.json   {"serial": "...", "intrinsics": <as in pleura-capture/1>}
 //! DIR/tag.json      {"family": "tag36h11" | "tagStandard41h12", "id": 0, "size_m": 0.072}
-//! DIR/samples.json  {"samples": [{"image": "000.png", "base_from_gripper": [[4x4 row-major]]}, ...]}
+//! DIR/samples.json  {"samples": [{"image": "000.png", "base_from_gripper": [[4x4 row-major]], "tag_depth_m": 0.52}, ...]}
 //! DIR/000.png ...   colour images (PNG or JPEG)
 //! DIR/truth.json    optional: {"base_from_camera": [[4x4]], "gripper_from_tag": [[4x4]]}
 //! ```
@@ -33,6 +33,12 @@ pub struct SampleEntry {
     /// The image file, relative to the folder.
     pub image: String,
     pub base_from_gripper: [[f64; 4]; 4],
+    /// The tag centre's distance along the camera's optical axis in the
+    /// depth image (m): `calibrate run` measures it (the median of the
+    /// depth registered to colour inside the tag's inner half), `calibrate
+    /// synth` writes the truth's. Checks the tag's size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tag_depth_m: Option<f64>,
 }
 
 /// `samples.json`.
@@ -89,6 +95,13 @@ pub fn parse_samples(text: &str) -> Result<SamplesFile, String> {
             &format!("samples[{i}].base_from_gripper"),
         )
         .map_err(|e| e.to_string())?;
+        if let Some(z) = e.tag_depth_m {
+            if !(0.05..=10.0).contains(&z) {
+                return Err(format!(
+                    "samples.json: samples[{i}].tag_depth_m = {z}: not a distance in [0.05, 10] m"
+                ));
+            }
+        }
     }
     Ok(s)
 }

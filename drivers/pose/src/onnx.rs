@@ -91,12 +91,16 @@ pub fn init_runtime(library: &Path) -> Result<String, PoseError> {
 }
 
 /// The model directory when none is configured: `$PLEURA_MODEL_DIR`, else
-/// `$XDG_CACHE_HOME/pleura/models`, else `~/.cache/pleura/models` (where
-/// `scripts/setup_models.sh` builds them).
+/// the installed package's (`<prefix>/lib/pleura/models` beside a binary in
+/// `<prefix>/bin`, scripts/package.sh), else `$XDG_CACHE_HOME/pleura/models`,
+/// else `~/.cache/pleura/models` (where `scripts/setup_models.sh` builds them).
 #[must_use]
 pub fn default_model_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("PLEURA_MODEL_DIR").filter(|d| !d.is_empty()) {
         return PathBuf::from(d);
+    }
+    if let Some(d) = installed("models") {
+        return d;
     }
     std::env::var_os("XDG_CACHE_HOME")
         .filter(|d| !d.is_empty())
@@ -107,7 +111,22 @@ pub fn default_model_dir() -> PathBuf {
         .join("models")
 }
 
-/// The ONNX Runtime library named by `<dir>/manifest.json`.
+/// `<prefix>/lib/pleura/<name>` when the running binary is
+/// `<prefix>/bin/pleura` and that directory exists: the Debian package's
+/// layout (scripts/package.sh).
+#[must_use]
+pub fn installed(name: &str) -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let bin = exe.parent()?;
+    if bin.file_name()? != "bin" {
+        return None;
+    }
+    let d = bin.parent()?.join("lib/pleura").join(name);
+    d.is_dir().then_some(d)
+}
+
+/// The ONNX Runtime library named by `<dir>/manifest.json` (a relative
+/// name is relative to `dir`, as the package writes it).
 pub fn library_from_manifest(dir: &Path) -> Result<PathBuf, PoseError> {
     let manifest = dir.join("manifest.json");
     let err = |reason: String| PoseError::Runtime {
@@ -123,7 +142,7 @@ pub fn library_from_manifest(dir: &Path) -> Result<PathBuf, PoseError> {
         serde_json::from_str(&text).map_err(|e| err(format!("not JSON: {e}")))?;
     v["onnxruntime_library"]
         .as_str()
-        .map(PathBuf::from)
+        .map(|p| dir.join(p))
         .ok_or_else(|| err("no onnxruntime_library entry".into()))
 }
 

@@ -73,12 +73,22 @@ pub use ur_config::UrRtdeConfig;
 use serde::{Deserialize, Serialize};
 
 /// The venv holding ur_rtde (scripts/setup_ur.sh): `$PLEURA_UR_VENV`, else
+/// the installed package's (`<prefix>/lib/pleura/ur-venv` beside a binary in
+/// `<prefix>/bin`, scripts/package.sh), else
 /// `${XDG_CACHE_HOME:-~/.cache}/pleura/ur-venv`.
 #[must_use]
 pub fn default_ur_venv() -> std::path::PathBuf {
     use std::path::PathBuf;
     if let Some(v) = std::env::var_os("PLEURA_UR_VENV").filter(|v| !v.is_empty()) {
         return PathBuf::from(v);
+    }
+    let installed = std::env::current_exe().ok().and_then(|exe| {
+        let bin = exe.parent()?;
+        let d = bin.parent()?.join("lib/pleura/ur-venv");
+        (bin.file_name()? == "bin" && d.is_dir()).then_some(d)
+    });
+    if let Some(d) = installed {
+        return d;
     }
     std::env::var_os("XDG_CACHE_HOME")
         .filter(|d| !d.is_empty())

@@ -87,3 +87,78 @@ fn not_live(name: &str) -> Failure {
         "camera {name} is not a [[cameras]] entry (a replay capture's camera cannot see the arm move): configure it (docs/cameras.md), or give --render-truth to calibrate a simulated cell"
     ))
 }
+
+/// The tag centre's distance along the colour camera's optical axis in the
+/// view's depth image (m): the tag found in the colour image, the depth
+/// registered to the colour grid (unless the device already aligned it),
+/// the median over the tag's inner half (its corners pulled halfway to its
+/// centre: clear of the edges, where depth mixes tag and background).
+/// `None` when the tag is not found, the depth → colour extrinsic is
+/// unknown, or fewer than 20 depth pixels fall inside.
+#[cfg(feature = "apriltag")]
+pub fn tag_depth_m(view: &View, spec: &pleura::calib::tag::TagSpec) -> Option<f64> {
+    use nalgebra::Point2;
+    let color = view.color.as_ref()?;
+    let (w, h) = (color.width as usize, color.height as usize);
+    let mut det = super::detect::TagDetector::new(spec.family).ok()?;
+    let found = det.find(&super::grey_of(color), w, h, spec).ok()??;
+    let m = &view.meta;
+    let depth_m: Vec<f32> = if m.depth_registered_to_color {
+        if (view.depth.width as usize, view.depth.height as usize) != (w, h) {
+            return None;
+        }
+        view.depth
+            .raw
+            .iter()
+            .map(|&r| (f64::from(r) * view.depth.scale_m) as f32)
+            .collect()
+    } else {
+        let e = m.color_from_depth?;
+        let c_from_d = nalgebra::Matrix4::from_fn(|i, j| e[i][j]);
+        pleura::geometry::registration::register_depth_to_color(
+            &view.depth.raw,
+            view.depth.scale_m,
+            &pleura::ingest::camera_from_meta(&m.depth_intrinsics),
+            &pleura::ingest::camera_from_meta(&m.color_intrinsics),
+            &c_from_d,
+        )
+    };
+    let c = found
+        .corners
+        .iter()
+        .fold(Point2::origin(), |a, p| a + p.coords / 4.0);
+    let q: Vec<Point2<f64>> = found.corners.iter().map(|p| c + (p - c) * 0.5).collect();
+    let inside = |x: f64, y: f64| {
+        let s: Vec<f64> = (0..4)
+            .map(|i| {
+                let (a, b) = (q[i], q[(i + 1) % 4]);
+                (b.x - a.x) * (y - a.y) - (b.y - a.y) * (x - a.x)
+            })
+            .collect();
+        s.iter().all(|v| *v >= 0.0) || s.iter().all(|v| *v <= 0.0)
+    };
+    let (x0, x1) = q
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.x), hi.max(p.x))
+        });
+    let (y0, y1) = q
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            (lo.min(p.y), hi.max(p.y))
+        });
+    let mut z = Vec::new();
+    for y in (y0.floor().max(0.0) as usize)..=(y1.ceil() as usize).min(h - 1) {
+        for x in (x0.floor().max(0.0) as usize)..=(x1.ceil() as usize).min(w - 1) {
+            let d = depth_m[y * w + x];
+            if d > 0.0 && inside(x as f64, y as f64) {
+                z.push(f64::from(d));
+            }
+        }
+    }
+    if z.len() < 20 {
+        return None;
+    }
+    z.sort_by(f64::total_cmp);
+    Some(z[z.len() / 2])
+}

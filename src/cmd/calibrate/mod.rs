@@ -385,9 +385,12 @@ fn synth(a: &SynthArgs) -> Result<u8, Failure> {
         let img = image::RgbImage::from_raw(k.width, k.height, rgb)
             .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?;
         img.save(a.out.join(&name)).map_err(Failure::other)?;
+        let camera_from_tag =
+            truth.base_from_camera.inverse() * r.base_from_gripper * truth.gripper_from_tag;
         entries.push(SampleEntry {
             image: name,
             base_from_gripper: rows(&r.base_from_gripper),
+            tag_depth_m: Some(camera_from_tag.translation.z),
         });
     }
     write_json(
@@ -459,6 +462,9 @@ pub struct Report {
     pub stream: [u32; 2],
     /// When it was solved (Unix seconds).
     pub solved_at_unix_s: u64,
+    /// The tag's distance by its poses over its distance by depth (median;
+    /// `None`: no depth in samples.json).
+    pub tag_depth_ratio: Option<f64>,
     /// Against truth.json, when the folder has one.
     pub truth_error: Option<serde_json::Value>,
 }
@@ -472,7 +478,61 @@ pub struct Detected {
     pub pnp_px: Vec<f64>,
     /// The detector's decision margin and corrected bits per sample.
     pub detection: Vec<(f32, usize)>,
+    /// Per sample: the tag centre's distance along the optical axis by its
+    /// pose from the corners, and by the depth image (when measured), m.
+    pub tag_z_m: Vec<(f64, Option<f64>)>,
     pub skipped: Vec<(String, String)>,
+}
+
+#[cfg(feature = "apriltag")]
+/// One image to detect in: its name, grey pixels, the gripper's pose and
+/// the tag's measured depth (m).
+pub struct Shot {
+    pub name: String,
+    pub grey: Vec<u8>,
+    pub base_from_gripper: Isometry3<f64>,
+    pub tag_depth_m: Option<f64>,
+}
+
+#[cfg(feature = "apriltag")]
+/// Which detections are trusted (`[calibration]`).
+#[derive(Debug, Clone, Copy)]
+pub struct Gates {
+    pub min_decision_margin: f64,
+    pub max_bits_corrected: u32,
+}
+
+#[cfg(feature = "apriltag")]
+impl Gates {
+    #[must_use]
+    pub fn of(c: &pleura::config::CalibrationConfig) -> Self {
+        Self {
+            min_decision_margin: c.min_decision_margin,
+            max_bits_corrected: c.max_bits_corrected,
+        }
+    }
+}
+
+#[cfg(feature = "apriltag")]
+impl Detected {
+    /// The samples but those at `drop` (indices into the samples), each
+    /// added to `skipped` with `why(index)`.
+    fn without(&self, drop: &[usize], why: impl Fn(usize) -> String) -> Self {
+        let keep = |i: &usize| !drop.contains(i);
+        let pick = |n: usize| (0..n).filter(keep);
+        let n = self.samples.len();
+        let mut skipped = self.skipped.clone();
+        skipped.extend(drop.iter().map(|&i| (self.names[i].clone(), why(i))));
+        Self {
+            samples: pick(n).map(|i| self.samples[i]).collect(),
+            observations: pick(n).map(|i| self.observations[i]).collect(),
+            names: pick(n).map(|i| self.names[i].clone()).collect(),
+            pnp_px: pick(n).map(|i| self.pnp_px[i]).collect(),
+            detection: pick(n).map(|i| self.detection[i]).collect(),
+            tag_z_m: pick(n).map(|i| self.tag_z_m[i]).collect(),
+            skipped,
+        }
+    }
 }
 
 #[cfg(feature = "apriltag")]
@@ -597,6 +657,7 @@ pub fn solve_detected(
         camera_serial: None,
         stream: [0, 0],
         solved_at_unix_s: 0,
+        tag_depth_ratio: None,
         truth_error,
     })
 }
@@ -630,9 +691,10 @@ fn bench(_: &BenchArgs) -> Result<u8, Failure> {
 /// Detect and pose the tag in grey images.
 #[cfg(feature = "apriltag")]
 pub fn detect_all(
-    images: &[(String, Vec<u8>, Isometry3<f64>)],
+    images: &[Shot],
     k: &IntrinsicsMeta,
     spec: &TagSpec,
+    gates: Gates,
 ) -> Result<Detected, String> {
     let cam = pleura::ingest::camera_from_meta(k);
     let mut det = detect::TagDetector::new(spec.family)?;
@@ -642,36 +704,116 @@ pub fn detect_all(
         names: Vec::new(),
         pnp_px: Vec::new(),
         detection: Vec::new(),
+        tag_z_m: Vec::new(),
         skipped: Vec::new(),
     };
     let obj = spec.corners();
-    for (name, grey, g) in images {
-        match det.find(grey, k.width as usize, k.height as usize, spec)? {
-            None => d.skipped.push((
+    for shot in images {
+        let name = &shot.name;
+        let Some(f) = det.find(&shot.grey, k.width as usize, k.height as usize, spec)? else {
+            d.skipped.push((
                 name.clone(),
                 format!("tag {} id {} not found", spec.family.name(), spec.id),
-            )),
-            Some(f) => match pleura::calib::pnp::square_pose(&cam, &obj, &f.corners) {
-                None => d
-                    .skipped
-                    .push((name.clone(), "no pose from the corners".into())),
-                Some(p) => {
-                    d.samples.push(Sample {
-                        base_from_gripper: *g,
-                        camera_from_tag: p.camera_from_tag,
-                    });
-                    d.observations.push(pleura::calib::refine::Observation {
-                        base_from_gripper: *g,
-                        corners_px: f.corners,
-                    });
-                    d.names.push(name.clone());
-                    d.pnp_px.push(p.rms_px);
-                    d.detection.push((f.margin, f.hamming));
-                }
-            },
+            ));
+            continue;
+        };
+        // Glare, blur or a tag at the edge of view: not trusted.
+        if f64::from(f.margin) < gates.min_decision_margin {
+            d.skipped.push((
+                name.clone(),
+                format!(
+                    "decision margin {:.0} below the {:.0} limit ([calibration] min_decision_margin): glare, blur or too oblique",
+                    f.margin, gates.min_decision_margin
+                ),
+            ));
+            continue;
         }
+        if f.hamming > gates.max_bits_corrected as usize {
+            d.skipped.push((
+                name.clone(),
+                format!(
+                    "{} corrected bit(s), over the {} allowed ([calibration] max_bits_corrected)",
+                    f.hamming, gates.max_bits_corrected
+                ),
+            ));
+            continue;
+        }
+        let Some(p) = pleura::calib::pnp::square_pose(&cam, &obj, &f.corners) else {
+            d.skipped
+                .push((name.clone(), "no pose from the corners".into()));
+            continue;
+        };
+        d.samples.push(Sample {
+            base_from_gripper: shot.base_from_gripper,
+            camera_from_tag: p.camera_from_tag,
+        });
+        d.observations.push(pleura::calib::refine::Observation {
+            base_from_gripper: shot.base_from_gripper,
+            corners_px: f.corners,
+        });
+        d.names.push(name.clone());
+        d.pnp_px.push(p.rms_px);
+        d.detection.push((f.margin, f.hamming));
+        d.tag_z_m
+            .push((p.camera_from_tag.translation.z, shot.tag_depth_m));
     }
     Ok(d)
+}
+
+#[cfg(feature = "apriltag")]
+/// The tag's size against depth: the median of (distance by the pose from
+/// the corners) / (distance in the depth image) over the samples that have
+/// a depth, and how many had one; `None` when none had.
+pub fn tag_depth_ratio(d: &Detected) -> Option<(f64, usize)> {
+    let mut r: Vec<f64> = d
+        .tag_z_m
+        .iter()
+        .filter_map(|&(z, depth)| depth.filter(|m| *m > 0.0).map(|m| z / m))
+        .filter(|r| r.is_finite())
+        .collect();
+    if r.is_empty() {
+        return None;
+    }
+    r.sort_by(f64::total_cmp);
+    let n = r.len();
+    let med = if n % 2 == 1 {
+        r[n / 2]
+    } else {
+        0.5 * (r[n / 2 - 1] + r[n / 2])
+    };
+    Some((med, n))
+}
+
+#[cfg(feature = "apriltag")]
+/// The samples a robust re-solve drops: reprojection over
+/// `OUTLIER_FACTOR` × the median and over `OUTLIER_FLOOR_PX`, as long as
+/// they are at most `MAX_OUTLIER_FRACTION` of the samples (more is not a
+/// few bad samples but a bad set, which the limits refuse whole).
+fn outliers(report: &Report) -> Vec<(usize, f64, f64)> {
+    const OUTLIER_FACTOR: f64 = 4.0;
+    const OUTLIER_FLOOR_PX: f64 = 1.0;
+    const MAX_OUTLIER_FRACTION: f64 = 0.2;
+    let px: Vec<f64> = report
+        .per_sample
+        .iter()
+        .map(|s| s["reprojection_px"].as_f64().unwrap_or(f64::INFINITY))
+        .collect();
+    let mut sorted = px.clone();
+    sorted.sort_by(f64::total_cmp);
+    let Some(&median) = sorted.get(sorted.len() / 2) else {
+        return Vec::new();
+    };
+    let bound = (OUTLIER_FACTOR * median).max(OUTLIER_FLOOR_PX);
+    let out: Vec<(usize, f64, f64)> = px
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.is_nan() || **p > bound)
+        .map(|(i, p)| (i, *p, median))
+        .collect();
+    if out.len() as f64 > MAX_OUTLIER_FRACTION * px.len() as f64 {
+        return Vec::new();
+    }
+    out
 }
 
 #[cfg(feature = "apriltag")]
@@ -712,16 +854,56 @@ fn solve(a: &SolveArgs, limits: &pleura::config::CalibrationConfig) -> Result<u8
     for e in &samples.samples {
         let img = pleura_camera::replay::read_color(&dir.join(&e.image), k.width, k.height)
             .map_err(Failure::data)?;
-        images.push((
-            e.image.clone(),
-            grey_of(&img),
-            handeye::isometry(&e.base_from_gripper),
+        images.push(Shot {
+            name: e.image.clone(),
+            grey: grey_of(&img),
+            base_from_gripper: handeye::isometry(&e.base_from_gripper),
+            tag_depth_m: e.tag_depth_m,
+        });
+    }
+    let mut d = detect_all(&images, k, &spec, Gates::of(limits))
+        .map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
+    let pc = pleura::ingest::camera_from_meta(k);
+    let solve_once = |d: &Detected| {
+        solve_detected(d, &pc, &spec, solver, !a.no_refine, truth.as_ref())
+            .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", dir.display())))
+    };
+    let mut report = solve_once(&d)?;
+    // Robust: a few samples far off the rest (a bad detection, a pose read
+    // while the arm moved) are dropped, named, and the rest re-solved.
+    let drop = outliers(&report);
+    if !drop.is_empty() && d.samples.len() - drop.len() >= 3 {
+        let idx: Vec<usize> = drop.iter().map(|o| o.0).collect();
+        d = d.without(&idx, |i| {
+            let (_, px, med) = drop.iter().find(|o| o.0 == i).copied().unwrap_or_default();
+            format!("outlier: reprojection {px:.2} px against the samples' median {med:.2} px; dropped and the rest re-solved")
+        });
+        report = solve_once(&d)?;
+        report.warnings.push(format!(
+            "{} outlier sample(s) dropped and the rest re-solved (see skipped)",
+            idx.len()
         ));
     }
-    let d = detect_all(&images, k, &spec).map_err(|e| Failure::data(anyhow::anyhow!(e)))?;
-    let pc = pleura::ingest::camera_from_meta(k);
-    let mut report = solve_detected(&d, &pc, &spec, solver, !a.no_refine, truth.as_ref())
-        .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", dir.display())))?;
+    // The tag's size against the depth at the tag: the poses from the
+    // corners scale with the size, the depth does not.
+    match tag_depth_ratio(&d) {
+        Some((ratio, n)) => {
+            report.tag_depth_ratio = Some(ratio);
+            if !((1.0 - limits.max_tag_depth_error)..=(1.0 + limits.max_tag_depth_error))
+                .contains(&ratio)
+            {
+                report.rejected.push(format!(
+                    "tag size: the poses from the corners put the tag {ratio:.2}x as far as the depth image does (median of {n}), outside 1 ± {:.2} ([calibration] max_tag_depth_error): size_m {} m is wrong, about {:.4} m by the depth (a tagStandard41h12's size is its border square, 5/9 of the printed edge)",
+                    limits.max_tag_depth_error,
+                    spec.size_m,
+                    spec.size_m / ratio
+                ));
+            }
+        }
+        None => report.warnings.push(
+            "the tag's size is not checked against depth: samples.json has no tag_depth_m".into(),
+        ),
+    }
     report.camera_serial.clone_from(&cam.serial);
     report.stream = [k.width, k.height];
     report.solved_at_unix_s = std::time::SystemTime::now()
@@ -834,12 +1016,19 @@ fn bench(a: &BenchArgs) -> Result<u8, Failure> {
             a.seed,
         )
         .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
-        let images: Vec<(String, Vec<u8>, Isometry3<f64>)> = r
+        let images: Vec<Shot> = r
             .into_iter()
             .enumerate()
-            .map(|(i, s)| (format!("{i:03}"), s.grey, s.base_from_gripper))
+            .map(|(i, s)| Shot {
+                name: format!("{i:03}"),
+                grey: s.grey,
+                base_from_gripper: s.base_from_gripper,
+                tag_depth_m: None,
+            })
             .collect();
-        let d = detect_all(&images, &k, &spec).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+        let gates = Gates::of(&pleura::config::CalibrationConfig::default());
+        let d = detect_all(&images, &k, &spec, gates)
+            .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
         for solver in Solver::ALL {
             let rep = solve_detected(&d, &pc, &spec, solver, true, Some(&tf))
                 .map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
@@ -1415,7 +1604,7 @@ impl Eye {
         k: &IntrinsicsMeta,
         spec: &TagSpec,
         seed: u64,
-    ) -> Result<pleura_camera::ColorImage, Failure> {
+    ) -> Result<(pleura_camera::ColorImage, Option<f64>), Failure> {
         match self {
             Self::Rendered { x, y, bitmap, .. } => {
                 let cam = pleura::ingest::camera_from_meta(k);
@@ -1441,11 +1630,15 @@ impl Eye {
                     None
                 }
                 .unwrap_or_else(|| vec![110; (k.width * k.height) as usize]);
-                Ok(pleura_camera::ColorImage {
-                    width: k.width,
-                    height: k.height,
-                    rgb: grey.iter().flat_map(|&v| [v, v, v]).collect(),
-                })
+                // The simulated depth camera sees the tag where it is.
+                Ok((
+                    pleura_camera::ColorImage {
+                        width: k.width,
+                        height: k.height,
+                        rgb: grey.iter().flat_map(|&v| [v, v, v]).collect(),
+                    },
+                    Some(c.translation.z),
+                ))
             }
             Self::Live {
                 camera,
@@ -1467,7 +1660,12 @@ impl Eye {
                     }
                     Some(_) => {}
                 }
-                f.view.color_image().cloned().map_err(Failure::data)
+                #[cfg(feature = "apriltag")]
+                let depth = live::tag_depth_m(&f.view, spec);
+                #[cfg(not(feature = "apriltag"))]
+                let depth = None;
+                let img = f.view.color_image().cloned().map_err(Failure::data)?;
+                Ok((img, depth))
             }
         }
     }
@@ -1755,7 +1953,7 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         let (img, moved_mm) =
             hold_while(driver.robot(), &s, || eye.image(&actual, &k, &spec, seed))
                 .map_err(|e| Failure::other(anyhow::anyhow!("pose {i}: {e}")))?;
-        let img = img?;
+        let (img, tag_depth_m) = img?;
         if moved_mm > 0.5 {
             return Err(Failure::other(anyhow::anyhow!(
                 "pose {i}: the arm moved {moved_mm:.1} mm while the image was taken"
@@ -1769,6 +1967,7 @@ fn run_cell(a: &RunArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failu
         entries.push(SampleEntry {
             image: name,
             base_from_gripper: rows(&actual),
+            tag_depth_m,
         });
         // Written as taken (a stop at pose 27 of 30 keeps 27: `--resume`).
         write_json_atomic(
