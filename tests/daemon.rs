@@ -1285,6 +1285,16 @@ mod playback {
 
     /// A daemon whose [[cameras]] play `rec`; `cam1` as `cam1_extra` says.
     fn start(name: &str, rec: &recordings::Recordings, cam1_extra: &str) -> Daemon {
+        start_env(name, rec, cam1_extra, &[])
+    }
+
+    /// [`start`] with more environment.
+    fn start_env(
+        name: &str,
+        rec: &recordings::Recordings,
+        cam1_extra: &str,
+        env: &[(&str, &str)],
+    ) -> Daemon {
         use std::fmt::Write as _;
         let dir = std::env::temp_dir().join(format!("pleura-daemon-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -1306,7 +1316,135 @@ mod playback {
             );
         }
         std::fs::write(dir.join("cell.toml"), text).expect("config");
-        Daemon::spawn(dir)
+        Daemon::spawn_env(dir, env)
+    }
+
+    /// A librealsense call past `call_timeout_ms` is reported as it
+    /// overruns — a camera fault naming the call and the bound, the camera
+    /// recovering — not when (if ever) the call returns.
+    #[test]
+    fn a_blocked_librealsense_call_is_a_camera_fault_reported_at_its_bound() {
+        let Some(rec) = recordings::make("daemon-bound", &recordings::torso(), &["--frames", "20"])
+        else {
+            return;
+        };
+        let d = start(
+            "rs-bound",
+            &rec,
+            "loop_playback = true\ncall_timeout_ms = 800\nfault_open_delay_ms = 3000",
+        );
+        let mut c = d.client();
+        let cam1 = |e: &Value, says: &str| {
+            e["event"] == "component"
+                && e["component"] == "camera cam1"
+                && e["state"] == "recovering"
+                && e["error"].as_str().is_some_and(|m| m.contains(says))
+        };
+        // Every open blocks 3 s: reported at 0.8 s by the ticker, while
+        // the call still runs ...
+        let e = c.until(20.0, |e| cam1(e, "open has blocked"));
+        let seen = Instant::now();
+        let m = e["error"].as_str().expect("error");
+        assert!(m.contains("call_timeout") && m.contains("800 ms"), "{e}");
+        // ... which ends 2.2 s later, the worker then reopening the camera.
+        c.until(10.0, |e| cam1(e, "open ran past"));
+        assert!(
+            seen.elapsed() > Duration::from_millis(1500),
+            "reported {:?} before the call ended: not while it blocked",
+            seen.elapsed()
+        );
+        let s = c.ask(json!({"cmd": "status"}));
+        assert_eq!(component(&s, "camera cam0")["state"], "active", "{s}");
+    }
+
+    /// A camera whose reopen blocks for seconds (as after a USB reset)
+    /// does not get the daemon killed: the camera's heartbeat comes from a
+    /// ticker of its own and a recovering camera is degraded, not hung, so
+    /// `WATCHDOG=1` keeps coming through the whole reopen — before, the
+    /// camera's beat stopped for the 4 s open and the pings with it after
+    /// the 2 s freshness bound — and `STATUS=` says the camera is degraded.
+    #[test]
+    fn a_camera_whose_reopen_blocks_for_seconds_does_not_starve_the_watchdog() {
+        use std::os::unix::net::UnixDatagram;
+        use std::sync::{Arc, Mutex};
+        let Some(rec) = recordings::make("daemon-slow", &recordings::torso(), &["--frames", "30"])
+        else {
+            return;
+        };
+        let dir = std::env::temp_dir().join(format!("pleura-notify-slow-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let sock_path = dir.join("notify.sock");
+        let _ = std::fs::remove_file(&sock_path);
+        let sock = UnixDatagram::bind(&sock_path).expect("bind");
+        sock.set_read_timeout(Some(Duration::from_millis(100)))
+            .expect("timeout");
+        let got: Arc<Mutex<Vec<(Instant, String)>>> = Arc::default();
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let reader = {
+            let (got, stop) = (got.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut buf = [0u8; 4096];
+                while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                    if let Ok(n) = sock.recv(&mut buf) {
+                        let m = String::from_utf8_lossy(&buf[..n]).into_owned();
+                        got.lock().expect("lock").push((Instant::now(), m));
+                    }
+                }
+            })
+        };
+        let path = sock_path.to_string_lossy().into_owned();
+        let d = start_env(
+            "rs-slow",
+            &rec,
+            "loop_playback = false\nframe_timeout_ms = 400\nfault_open_delay_ms = 4000",
+            &[("NOTIFY_SOCKET", &path), ("WATCHDOG_USEC", "1000000")],
+        );
+        let mut c = d.client();
+        // cam1's 30 frames end about a second after it streams: a fault,
+        // then a reopen that blocks for 4 s.
+        c.until(40.0, |e| {
+            e["event"] == "component" && e["component"] == "camera cam1" && e["state"] == "active"
+        });
+        c.until(20.0, |e| {
+            e["event"] == "component"
+                && e["component"] == "camera cam1"
+                && e["state"] == "recovering"
+        });
+        let from = Instant::now();
+        c.until(30.0, |e| {
+            e["event"] == "component" && e["component"] == "camera cam1" && e["state"] == "active"
+        });
+        let to = Instant::now();
+        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        reader.join().expect("reader");
+        assert!(
+            to - from > Duration::from_secs(3),
+            "the reopen did not block"
+        );
+        let got = got.lock().expect("lock");
+        let pings: Vec<Instant> = got
+            .iter()
+            .filter(|(t, m)| m.starts_with("WATCHDOG=1") && *t >= from && *t <= to)
+            .map(|(t, _)| *t)
+            .collect();
+        let mut gaps: Vec<Duration> = pings.windows(2).map(|w| w[1] - w[0]).collect();
+        gaps.push(pings.first().map_or(to - from, |p| *p - from));
+        gaps.push(pings.last().map_or(to - from, |p| to - *p));
+        let worst = gaps.iter().max().copied().unwrap_or_default();
+        // Pings every 0.5 s (half the 1 s period): none missed for a whole
+        // period while the camera reopened.
+        assert!(
+            worst < Duration::from_millis(1000),
+            "a {worst:?} gap in WATCHDOG=1 over the {:?} reopen ({} pings)",
+            to - from,
+            pings.len()
+        );
+        assert!(
+            got.iter()
+                .any(|(_, m)| m.contains("STATUS=") && m.contains("camera cam1")),
+            "STATUS= never named the recovering camera: {:?}",
+            got.iter().map(|(_, m)| m).collect::<Vec<_>>()
+        );
     }
 
     #[test]

@@ -117,6 +117,16 @@ pub struct RealSenseConfig {
     /// Depth frames combined by the per-pixel temporal median (1 = off).
     #[serde(default = "default_median")]
     pub median_frames: u32,
+    /// The bound on one blocking librealsense call (open, start, a frame
+    /// wait, stop): past it the camera is reported faulted at once (its
+    /// heartbeat comes from a ticker of its own, so the daemon's watchdog
+    /// never waits on librealsense) and reopened when the call returns.
+    #[serde(default = "default_call_timeout")]
+    pub call_timeout_ms: u64,
+    /// Fault injection for tests: every open waits this long inside the
+    /// bounded call first, as an open after a USB reset can (0: none).
+    #[serde(default)]
+    pub fault_open_delay_ms: u64,
 }
 
 fn default_depth() -> StreamMode {
@@ -139,6 +149,9 @@ fn default_frame_timeout() -> u64 {
     5000
 }
 fn default_reset_timeout() -> u64 {
+    10_000
+}
+fn default_call_timeout() -> u64 {
     10_000
 }
 fn default_median() -> u32 {
@@ -166,6 +179,8 @@ impl RealSenseConfig {
             reset_timeout_ms: default_reset_timeout(),
             inter_cam_sync_mode: 0,
             median_frames: default_median(),
+            call_timeout_ms: default_call_timeout(),
+            fault_open_delay_ms: 0,
         }
     }
 
@@ -240,6 +255,25 @@ impl RealSenseConfig {
                     self.name, m.fps
                 ));
             }
+        }
+        // Hardware sync pairs frames one for one: both streams at one rate.
+        if self.depth.fps != self.color.fps {
+            return Err(format!(
+                "camera {}: depth at {} fps and colour at {} fps: give both streams the same rate (views pair frame by frame)",
+                self.name, self.depth.fps, self.color.fps
+            ));
+        }
+        if !(500..=120_000).contains(&self.call_timeout_ms) {
+            return Err(format!(
+                "camera {}: call_timeout_ms {} not in 500..=120000",
+                self.name, self.call_timeout_ms
+            ));
+        }
+        if self.fault_open_delay_ms > 600_000 {
+            return Err(format!(
+                "camera {}: fault_open_delay_ms {} > 600000",
+                self.name, self.fault_open_delay_ms
+            ));
         }
         if self.settle_frames > 300 {
             return Err(format!(
@@ -354,6 +388,25 @@ pub fn validate_cameras(cams: &[RealSenseConfig]) -> Result<(), String> {
             }
         }
     }
+    // Hardware sync: one master drives every slave's trigger. Slaves with
+    // no master wait for a trigger that never comes; two masters fight.
+    let masters: Vec<&str> = cams
+        .iter()
+        .filter(|c| c.inter_cam_sync_mode == 1)
+        .map(|c| c.name.as_str())
+        .collect();
+    let slaves = cams.iter().filter(|c| c.inter_cam_sync_mode == 2).count();
+    if masters.len() > 1 {
+        return Err(format!(
+            "cameras {} are all sync masters (inter_cam_sync_mode = 1): exactly one may be",
+            masters.join(", ")
+        ));
+    }
+    if slaves > 0 && masters.is_empty() {
+        return Err(
+            "a camera is a sync slave (inter_cam_sync_mode = 2) but none is the master (1)".into(),
+        );
+    }
     Ok(())
 }
 
@@ -419,6 +472,28 @@ mod tests {
         bad(&|c| c.frame_timeout_ms = 10, "frame_timeout_ms");
         bad(&|c| c.depth.fps = 0, "fps");
         bad(&|c| c.name = "cam 0".into(), "camera name");
+        bad(&|c| c.color.fps = 15, "the same rate");
+        bad(&|c| c.call_timeout_ms = 100, "call_timeout_ms");
+        let sync = |modes: &[u8]| {
+            let cams: Vec<RealSenseConfig> = modes
+                .iter()
+                .enumerate()
+                .map(|(i, &m)| {
+                    let mut c = cam(&format!("cam{i}"), &format!("{}", 100 + i));
+                    c.inter_cam_sync_mode = m;
+                    c
+                })
+                .collect();
+            validate_cameras(&cams)
+        };
+        assert!(sync(&[1, 2]).is_ok());
+        assert!(sync(&[0, 0]).is_ok());
+        assert!(sync(&[1, 1])
+            .expect_err("two masters")
+            .contains("exactly one"));
+        assert!(sync(&[2, 2])
+            .expect_err("no master")
+            .contains("none is the master"));
         assert!(validate_cameras(&[cam("a", "1"), cam("a", "2")]).is_err());
         assert!(validate_cameras(&[cam("a", "1"), cam("b", "1")]).is_err());
         assert!(validate_cameras(&[cam("a", "1"), cam("b", "2")]).is_ok());

@@ -70,6 +70,8 @@ pub enum CameraFault {
     Skew,
     /// The camera's task is not running (stopped, or busy with another capture).
     Unavailable,
+    /// A librealsense call blocked past `[[cameras]] call_timeout_ms`.
+    CallTimeout,
 }
 
 impl std::fmt::Display for CameraFault {
@@ -84,6 +86,7 @@ impl std::fmt::Display for CameraFault {
             Self::BadFrame => "bad_frame",
             Self::Skew => "skew",
             Self::Unavailable => "unavailable",
+            Self::CallTimeout => "call_timeout",
         })
     }
 }

@@ -6,6 +6,7 @@
 //! It depends on `image`, `serde`, `nalgebra` and `thiserror` only, so it
 //! builds on a machine without librealsense. See `README.md` in this folder.
 
+pub mod call_watch;
 pub mod config;
 pub mod error;
 pub mod format;

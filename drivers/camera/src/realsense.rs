@@ -43,6 +43,7 @@ use realsense_rust::pipeline::{ActivePipeline, InactivePipeline};
 use realsense_rust::processing_blocks::align::Align;
 use realsense_rust::stream_profile::StreamProfile;
 
+use crate::call_watch::CallWatch;
 use crate::config::RealSenseConfig;
 use crate::error::{CameraFault, CaptureError, Problem};
 use crate::format::{
@@ -1009,6 +1010,8 @@ pub struct CameraWorker {
     quit: Arc<AtomicBool>,
     health: Arc<Mutex<Health>>,
     join: Option<JoinHandle<()>>,
+    /// The ticker: the camera's heartbeat and the watch on its calls.
+    ticker: Option<JoinHandle<()>>,
     frame_timeout: Duration,
     median_frames: u32,
     fps: u32,
@@ -1028,27 +1031,59 @@ impl CameraWorker {
         let quit = Arc::new(AtomicBool::new(false));
         let health = Arc::new(Mutex::new(Health::Starting));
         let (q, h) = (quit.clone(), health.clone());
+        let tick_hook = hook.clone();
         let frame_timeout = Duration::from_millis(cfg.frame_timeout_ms);
         let median_frames = cfg.median_frames;
         let fps = cfg.depth.fps.min(cfg.color.fps);
         let origin = cfg.origin();
+        let watch = Arc::new(CallWatch::new(Duration::from_millis(cfg.call_timeout_ms)));
+        let w = watch.clone();
+        let alive = Arc::new(AtomicBool::new(true));
+        let guard = Alive(alive.clone());
         let join = std::thread::Builder::new()
             .name(format!("pleura-rs-{name}"))
-            .spawn(move || worker(&cfg, base_from_color, backoff, &rx, &q, &h, hook.as_ref()))
+            .spawn(move || {
+                let _alive = guard;
+                worker(
+                    &cfg,
+                    base_from_color,
+                    backoff,
+                    &rx,
+                    &q,
+                    &h,
+                    hook.as_ref(),
+                    &w,
+                );
+            })
             .map_err(|e| {
                 CaptureError::camera(
-                    origin,
+                    origin.clone(),
                     &name,
                     CameraFault::Unavailable,
                     format!("no thread: {e}"),
                 )
             })?;
+        let ticker = {
+            let (h, n, o) = (health.clone(), name.clone(), origin.clone());
+            std::thread::Builder::new()
+                .name(format!("pleura-rs-{name}-tick"))
+                .spawn(move || ticker(&n, &o, &alive, &h, tick_hook.as_ref(), &watch))
+                .map_err(|e| {
+                    CaptureError::camera(
+                        origin,
+                        &name,
+                        CameraFault::Unavailable,
+                        format!("no thread: {e}"),
+                    )
+                })?
+        };
         Ok(Self {
             name,
             requests: tx,
             quit,
             health,
             join: Some(join),
+            ticker: Some(ticker),
             frame_timeout,
             median_frames,
             fps,
@@ -1131,6 +1166,9 @@ impl CameraWorker {
         if let Some(j) = self.join.take() {
             let _ = j.join();
         }
+        if let Some(t) = self.ticker.take() {
+            let _ = t.join();
+        }
     }
 }
 
@@ -1176,6 +1214,60 @@ fn wait_answering(
     }
 }
 
+/// Cleared when the worker's thread ends, however it ends (a panic
+/// included): the ticker beats only for a live worker.
+struct Alive(Arc<AtomicBool>);
+
+impl Drop for Alive {
+    fn drop(&mut self) {
+        self.0.store(false, Ordering::SeqCst);
+    }
+}
+
+/// The camera's heartbeat every 100 ms from a thread that never calls
+/// librealsense, and the watch on the worker's blocking calls: one past
+/// its bound is a camera fault reported now (the daemon sees the camera
+/// recovering, degraded; its watchdog is not held up), the worker reopening
+/// the camera once the call returns. Ends with the worker.
+fn ticker(
+    name: &str,
+    origin: &Path,
+    alive: &AtomicBool,
+    health: &Mutex<Health>,
+    hook: Option<&HealthHook>,
+    watch: &CallWatch,
+) {
+    loop {
+        if !alive.load(Ordering::SeqCst) {
+            return;
+        }
+        if let Some(h) = hook {
+            h(name, Report::Beat);
+        }
+        if let Some((call, ran)) = watch.overdue() {
+            set_health(
+                health,
+                hook,
+                name,
+                Health::Fault {
+                    error: CaptureError::camera(
+                        origin.to_path_buf(),
+                        name,
+                        CameraFault::CallTimeout,
+                        format!(
+                            "camera {name}: librealsense's {call} has blocked for {:.1} s, past call_timeout_ms = {} ms; the camera is reopened when it returns",
+                            ran.as_secs_f64(),
+                            watch.bound().as_millis()
+                        ),
+                    ),
+                    retry_in: Duration::ZERO,
+                },
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 fn worker(
     cfg: &RealSenseConfig,
     base_from_color: [[f64; 4]; 4],
@@ -1184,9 +1276,22 @@ fn worker(
     quit: &AtomicBool,
     health: &Mutex<Health>,
     hook: Option<&HealthHook>,
+    watch: &CallWatch,
 ) {
     let name = cfg.name.as_str();
     let frame_timeout = Duration::from_millis(cfg.frame_timeout_ms);
+    let overran = |o: crate::call_watch::Overran| {
+        CaptureError::camera(
+            cfg.origin(),
+            name,
+            CameraFault::CallTimeout,
+            format!(
+                "camera {name}: librealsense's {} ran past call_timeout_ms = {} ms; reopening the camera",
+                o.call,
+                o.bound.as_millis()
+            ),
+        )
+    };
     let mut wait = backoff.initial;
     'life: while !quit.load(Ordering::SeqCst) {
         set_health(health, hook, name, Health::Starting);
@@ -1196,7 +1301,18 @@ fn worker(
             let (h, n) = (h.clone(), cfg.name.clone());
             cam.beat = Some(Box::new(move || h(&n, Report::Beat)));
         }
-        let opened = cam.connect().and_then(|()| cam.activate(quit));
+        let (opened, late) = watch.during("open", || {
+            // Fault injection (tests): an open as slow as one after a reset.
+            let end = Instant::now() + Duration::from_millis(cfg.fault_open_delay_ms);
+            while Instant::now() < end && !quit.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            cam.connect().and_then(|()| cam.activate(quit))
+        });
+        let opened = match late {
+            Some(o) if opened.is_ok() => Err(overran(o)),
+            _ => opened,
+        };
         let fault = if let Err(e) = opened {
             e
         } else {
@@ -1222,15 +1338,20 @@ fn worker(
                     break 'life;
                 }
                 match rx.try_recv() {
-                    Ok(reply) => match cam.grab(quit) {
-                        Ok(f) => {
+                    Ok(reply) => match watch.during("frame wait", || cam.grab(quit)) {
+                        (_, Some(o)) => {
+                            let e = overran(o);
+                            let _ = reply.try_send(Err(e.clone()));
+                            break e;
+                        }
+                        (Ok(f), None) => {
                             last_frame = Instant::now();
                             let _ = reply.try_send(Ok(f));
                             if let Some(h) = hook {
                                 h(name, Report::Delivered);
                             }
                         }
-                        Err(e) => {
+                        (Err(e), None) => {
                             let _ = reply.try_send(Err(e.clone()));
                             if quit.load(Ordering::SeqCst) {
                                 break 'life;
@@ -1239,19 +1360,24 @@ fn worker(
                         }
                     },
                     Err(TryRecvError::Disconnected) => break 'life,
-                    Err(TryRecvError::Empty) => match cam.idle(Duration::from_millis(50)) {
-                        Ok(true) => last_frame = Instant::now(),
-                        Ok(false) if last_frame.elapsed() >= frame_timeout => {
-                            break cam.timeout_fault(0);
+                    Err(TryRecvError::Empty) => {
+                        match watch.during("frame wait", || cam.idle(Duration::from_millis(50))) {
+                            (_, Some(o)) => break overran(o),
+                            (Ok(true), None) => last_frame = Instant::now(),
+                            (Ok(false), None) if last_frame.elapsed() >= frame_timeout => {
+                                break cam.timeout_fault(0);
+                            }
+                            (Ok(false), None) => {}
+                            (Err(e), None) => break e,
                         }
-                        Ok(false) => {}
-                        Err(e) => break e,
-                    },
+                    }
                 }
             }
         };
-        cam.shutdown();
-        drop(cam);
+        let ((), _) = watch.during("stop", || {
+            cam.shutdown();
+            drop(cam);
+        });
         if quit.load(Ordering::SeqCst) {
             break;
         }

@@ -224,13 +224,17 @@ impl Registry {
             .collect()
     }
 
-    /// Every component's loop ran within `within` (finalized ones excepted).
+    /// Every running component's loop ran within `within`. A finalized
+    /// one is excepted, and so is one starting (`Unconfigured`) or
+    /// recovering: those are degraded — reported in `STATUS=`, `status` and
+    /// the page — not hung, and a camera opening for seconds after a USB
+    /// reset must not get the daemon killed with the probe on the patient.
     pub fn heartbeats_fresh(&self, within: Duration) -> Result<(), String> {
         let stale: Vec<String> = self
             .snapshots()
             .into_iter()
             .filter(|s| {
-                s.state != Lifecycle::Finalized
+                matches!(s.state, Lifecycle::Active | Lifecycle::Inactive)
                     && Duration::from_millis(s.heartbeat_age_ms) > within
             })
             .map(|s| format!("{} ({} ms)", s.name, s.heartbeat_age_ms))
@@ -303,6 +307,7 @@ mod tests {
         let r = Registry::default();
         let s = Arc::new(Status::new("pose", tx, Arc::new(AtomicU64::new(0))));
         r.add(s.clone());
+        s.set(Lifecycle::Active, None, None);
         s.beat();
         assert!(r.heartbeats_fresh(Duration::from_secs(5)).is_ok());
         std::thread::sleep(Duration::from_millis(30));
@@ -310,6 +315,13 @@ mod tests {
             .heartbeats_fresh(Duration::from_millis(10))
             .expect_err("stale");
         assert!(e.starts_with("pose ("), "{e}");
+        // Starting or recovering: degraded, not hung.
+        for state in [Lifecycle::Unconfigured, Lifecycle::Recovering] {
+            s.set(state, None, None);
+            assert!(r.heartbeats_fresh(Duration::from_millis(10)).is_ok());
+        }
+        s.set(Lifecycle::Active, None, None);
+        assert!(r.heartbeats_fresh(Duration::from_millis(10)).is_err());
         s.set(Lifecycle::Finalized, None, None);
         assert!(r.heartbeats_fresh(Duration::from_millis(10)).is_ok());
         assert_eq!(r.degraded(), ["pose finalized"]);

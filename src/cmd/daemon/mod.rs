@@ -251,10 +251,8 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
         tracing::info!(%at, "the operator's page is served");
     }
     tracing::info!(%local, "pleura daemon ready");
-    notifier.send(&format!(
-        "READY=1\nSTATUS={}",
-        readiness(&cfg, &local, arm, &registry)
-    ));
+    let mut last_status = readiness(&cfg, &local, arm, &registry);
+    notifier.send(&format!("READY=1\nSTATUS={last_status}"));
     // WATCHDOG=1 at half the period, and only while every component's
     // heartbeat is fresh: the motion loop has cycled since the last ping,
     // the journal's writer runs, every camera task and the pose worker's
@@ -292,7 +290,14 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
                 let journal = hub.journal().progress();
                 let writing = journal_writing(hub.journal().alive(), journal, last_journal);
                 if cycles > last_cycles && writing && fresh.is_ok() {
-                    notifier.send("WATCHDOG=1");
+                    // What runs degraded, said as it changes.
+                    let status = readiness(&cfg, &local, arm, &registry);
+                    if status == last_status {
+                        notifier.send("WATCHDOG=1");
+                    } else {
+                        notifier.send(&format!("WATCHDOG=1\nSTATUS={status}"));
+                        last_status = status;
+                    }
                 } else {
                     tracing::error!(cycles, ?journal, writing, stale = ?fresh.err(), "a component's heartbeat is stale: the service watchdog is not fed");
                 }
