@@ -1434,7 +1434,7 @@ mod playback {
         // Pings every 0.5 s (half the 1 s period): none missed for a whole
         // period while the camera reopened.
         assert!(
-            worst < Duration::from_millis(1000),
+            worst < Duration::from_secs(1),
             "a {worst:?} gap in WATCHDOG=1 over the {:?} reopen ({} pings)",
             to - from,
             pings.len()

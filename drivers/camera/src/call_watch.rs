@@ -126,7 +126,7 @@ mod tests {
         assert!(seen[0].1 > Duration::from_millis(50));
         // A call within its bound is not late, and nothing is overdue
         // between calls.
-        let (_, late) = w.during("grab", || ());
+        let ((), late) = w.during("grab", || ());
         assert_eq!(late, None);
         assert_eq!(w.overdue(), None);
         assert_eq!(w.in_call(), None);
