@@ -531,8 +531,31 @@ pub struct JournalConfig {
     pub write_captures: bool,
     /// The database may grow to this size (MiB); past it every write fails
     /// and the daemon stops the arm and refuses requests (frames, written
-    /// beside it, are not counted).
+    /// beside it, are not counted). Retention keeps it well below.
     pub max_size_mb: f64,
+    /// Retention (docs/session.md "Retention"): whole sessions, records and
+    /// frames, older than this (days since they ended) are pruned.
+    pub keep_sessions_days: f64,
+    /// Localizations' frames older than this (days) are deleted, their
+    /// records kept.
+    pub keep_frames_days: f64,
+    /// The frames beside the database are kept under this (MiB): the
+    /// oldest go first.
+    pub max_frames_mb: f64,
+    /// The database's used pages are kept under this (MiB) by pruning the
+    /// oldest whole sessions; below `max_size_mb`.
+    pub keep_db_mb: f64,
+    /// Prune only sessions that `pleura journal export` has exported.
+    pub export_before_prune: bool,
+    /// Pruning runs at start and then this often (s).
+    pub prune_every_s: f64,
+    /// Free space on the journal's file system below this (MiB): a warning
+    /// in `STATUS=`, `status` and the page.
+    pub warn_free_mb: f64,
+    /// ... below this (MiB): every request but STOP and HALT refused
+    /// (`disk_low`) until pruning or the site frees space — long before
+    /// a full disk would fail a write and stop the arm.
+    pub min_free_mb: f64,
 }
 
 impl Default for JournalConfig {
@@ -541,6 +564,14 @@ impl Default for JournalConfig {
             path: "pleura-journal.sqlite3".into(),
             write_captures: true,
             max_size_mb: 4096.0,
+            keep_sessions_days: 365.0,
+            keep_frames_days: 90.0,
+            max_frames_mb: 20480.0,
+            keep_db_mb: 2048.0,
+            export_before_prune: false,
+            prune_every_s: 3600.0,
+            warn_free_mb: 4096.0,
+            min_free_mb: 1024.0,
         }
     }
 }
@@ -554,6 +585,32 @@ impl JournalConfig {
             return Err(format!(
                 "max_size_mb = {} not in [0.01, 1048576]",
                 self.max_size_mb
+            ));
+        }
+        let ranges = [
+            ("keep_sessions_days", self.keep_sessions_days, 0.0, 36_500.0),
+            ("keep_frames_days", self.keep_frames_days, 0.0, 36_500.0),
+            ("max_frames_mb", self.max_frames_mb, 0.0, 16_777_216.0),
+            ("keep_db_mb", self.keep_db_mb, 0.0, 1_048_576.0),
+            ("prune_every_s", self.prune_every_s, 1.0, 604_800.0),
+            ("warn_free_mb", self.warn_free_mb, 0.0, 16_777_216.0),
+            ("min_free_mb", self.min_free_mb, 0.0, 16_777_216.0),
+        ];
+        for (key, v, lo, hi) in ranges {
+            if !(lo..=hi).contains(&v) {
+                return Err(format!("{key} = {v} not in [{lo}, {hi}]"));
+            }
+        }
+        if self.keep_db_mb >= self.max_size_mb {
+            return Err(format!(
+                "keep_db_mb = {} must be below max_size_mb = {} (pruning keeps the database under the hard limit)",
+                self.keep_db_mb, self.max_size_mb
+            ));
+        }
+        if self.min_free_mb > self.warn_free_mb {
+            return Err(format!(
+                "min_free_mb = {} above warn_free_mb = {}: the warning comes first",
+                self.min_free_mb, self.warn_free_mb
             ));
         }
         Ok(())

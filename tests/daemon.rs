@@ -1194,7 +1194,10 @@ fn a_failed_camera_task_is_restarted_with_backoff_reported_and_recovers() {
 #[test]
 fn a_journal_that_cannot_be_written_stops_the_arm_and_refuses_all_but_stop() {
     // A journal bounded to a few pages fills within a cycle or two.
-    let d = Daemon::start("journal-full", &[("journal", "max_size_mb = 0.06")]);
+    let d = Daemon::start(
+        "journal-full",
+        &[("journal", "max_size_mb = 0.06\nkeep_db_mb = 0.0")],
+    );
     let mut c = d.client();
     let is_fault = |e: &Value| {
         e["event"] == "fault"
@@ -1301,7 +1304,7 @@ mod playback {
         std::fs::create_dir_all(&dir).expect("dir");
         let fixture = pleura_camera::read_capture(&recordings::torso()).expect("fixture");
         let mut text = format!(
-            "[server]\nlisten = \"127.0.0.1:0\"\nhttp_listen = \"127.0.0.1:0\"\n[daemon]\nkeypoints = \"file\"\nmax_camera_skew_ms = 200.0\nrestart_backoff_s = 0.2\nrestart_backoff_max_s = 1.0\ncapture_timeout_s = 5.0\n[journal]\npath = {:?}\n[motion.approach]\nhold_s = 0.3\n",
+            "[server]\nlisten = \"127.0.0.1:0\"\nhttp_listen = \"127.0.0.1:0\"\n[daemon]\nkeypoints = \"file\"\nmax_camera_skew_ms = 200.0\nrestart_backoff_s = 0.2\nrestart_backoff_max_s = 1.0\ncapture_timeout_s = 5.0\n[journal]\npath = {:?}\nwarn_free_mb = 0.0\nmin_free_mb = 0.0\n[motion.approach]\nhold_s = 0.3\n",
             dir.join("journal.sqlite3").to_string_lossy()
         );
         for v in &fixture.views {
@@ -1614,4 +1617,150 @@ fn a_calibration_is_refused_while_the_daemon_holds_the_arm() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!err.contains("is in use by"), "{err}");
     let _ = std::fs::remove_dir_all(&locks);
+}
+
+/// The frames folder's total size (bytes) and folder count.
+fn frames_on_disk(captures: &std::path::Path) -> (u64, usize) {
+    let Ok(dir) = std::fs::read_dir(captures) else {
+        return (0, 0);
+    };
+    let mut bytes = 0;
+    let mut n = 0;
+    for e in dir.filter_map(Result::ok) {
+        n += 1;
+        for f in std::fs::read_dir(e.path())
+            .into_iter()
+            .flatten()
+            .filter_map(Result::ok)
+        {
+            bytes += f.metadata().map_or(0, |m| m.len());
+        }
+    }
+    (bytes, n)
+}
+
+/// The localization ids the journal holds for `session`.
+fn journaled_localizations(d: &Daemon, session: &str) -> std::collections::BTreeSet<String> {
+    d.journal(&["show", session, "--kind", "localization"])
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|r| r["body"]["localization_id"].as_str().map(str::to_owned))
+        .collect()
+}
+
+/// A journal keeps running for months: through a thousand localizations
+/// with a small retention (frames kept under 1 MiB, pruned every second)
+/// the frames on disk stay bounded — without it they would be about
+/// 0.3 MiB each, some 290 MiB — and every acknowledged localization's
+/// record is there; at the next start the previous whole session goes
+/// (the database kept under a tiny `keep_db_mb`), the running one never.
+#[test]
+fn retention_keeps_the_journal_bounded_through_a_thousand_localizations() {
+    const N: usize = 1000;
+    let retention = "warn_free_mb = 0.0\nmin_free_mb = 0.0\nmax_frames_mb = 1.0\nprune_every_s = 1.0\nkeep_db_mb = 0.01";
+    let d = Daemon::start("retention", &[("journal", retention)]);
+    let captures = d.dir.join("journal.sqlite3.captures");
+    let mut c = d.client();
+    let mut acked = std::collections::BTreeSet::new();
+    let (mut worst_bytes, mut worst_n) = (0, 0);
+    for i in 0..N {
+        let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+        assert_eq!(r["ok"], true, "localization {i}: {r}");
+        acked.insert(r["localization_id"].as_str().expect("id").to_owned());
+        if i % 10 == 0 {
+            let (b, n) = frames_on_disk(&captures);
+            worst_bytes = worst_bytes.max(b);
+            worst_n = worst_n.max(n);
+        }
+    }
+    // Pruned every second: at most a second's localizations over the
+    // 1 MiB (a few at this pace), never the hundreds made.
+    assert!(
+        worst_bytes < 8 * 1_048_576 && worst_n < 30,
+        "frames grew to {worst_bytes} bytes in {worst_n} folders"
+    );
+    let journaled = journaled_localizations(&d, "1");
+    assert_eq!(journaled.len(), N, "records lost");
+    assert_eq!(journaled, acked);
+    let pruned = d.journal(&["show", "1", "--kind", "retention"]);
+    assert!(
+        pruned.lines().count() > 3,
+        "retention did not run on its schedule: {pruned}"
+    );
+    assert_eq!(c.ask(json!({"cmd": "shutdown"}))["ok"], true);
+    let mut d = d;
+    d.child.wait().expect("reaped");
+    // The next start prunes the closed session 1 (over keep_db_mb), its
+    // frames with it; the new session runs.
+    let dir = d.dir.clone();
+    drop(d);
+    let d = Daemon::spawn(dir);
+    let mut c = d.client();
+    let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+    assert_eq!(r["ok"], true, "{r}");
+    let list = d.journal(&["list"]);
+    let sessions: Vec<i64> = list
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|s| s["session"].as_i64())
+        .collect();
+    assert_eq!(sessions, [2], "{list}");
+    let start = d.journal(&["show", "2", "--kind", "retention"]);
+    let first: Value =
+        serde_json::from_str(start.lines().next().expect("a retention record")).expect("json");
+    assert_eq!(first["body"]["sessions"], json!([1]), "{first}");
+    let (_, n) = frames_on_disk(&captures);
+    assert!(n <= 2, "session 1's frames stayed: {n} folders");
+}
+
+/// Below the journal's free-space floor every request but STOP and HALT
+/// is refused, typed (`disk_low`), and `status` and the page's event say
+/// why; between the warning and the floor it is a warning only. (The
+/// floors set past any disk's size, so the test does not depend on the
+/// host's free space.)
+#[test]
+fn below_the_free_space_floor_requests_are_refused_and_the_warning_shown() {
+    let d = Daemon::start(
+        "disk-low",
+        &[("journal", "warn_free_mb = 16000000.0\nmin_free_mb = 0.0")],
+    );
+    let mut c = d.client();
+    let s = c.ask(json!({"cmd": "status"}));
+    assert_eq!(s["journal"]["level"], "low", "{s}");
+    assert!(
+        s["journal"]["warning"]
+            .as_str()
+            .is_some_and(|w| w.contains("warn_free_mb")),
+        "{s}"
+    );
+    let r = c.ask(json!({"cmd": "localize", "posture": "front"}));
+    assert_eq!(r["ok"], true, "a warning refuses nothing: {r}");
+    drop(c);
+    drop(d);
+    let d = Daemon::start(
+        "disk-critical",
+        &[(
+            "journal",
+            "warn_free_mb = 16000000.0\nmin_free_mb = 16000000.0",
+        )],
+    );
+    let mut c = d.client();
+    let s = c.ask(json!({"cmd": "status"}));
+    assert_eq!(s["journal"]["level"], "critical", "{s}");
+    for cmd in [
+        json!({"cmd": "localize", "posture": "front"}),
+        json!({"cmd": "move", "target": "T1", "localization_id": "last"}),
+    ] {
+        let r = c.ask(cmd.clone());
+        assert_eq!(r["error"]["kind"], "disk_low", "{cmd}: {r}");
+        assert!(
+            r["error"]["message"]
+                .as_str()
+                .is_some_and(|m| m.contains("min_free_mb")),
+            "{r}"
+        );
+    }
+    assert_eq!(c.ask(json!({"cmd": "stop"}))["ok"], true);
+    let disk = d.journal(&["show", "1", "--kind", "disk"]);
+    assert!(disk.contains("critical"), "{disk}");
 }

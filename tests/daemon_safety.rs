@@ -322,7 +322,7 @@ fn a_real_arm_is_refused_with_replayed_cameras() {
     std::fs::write(
         &cfg,
         format!(
-            "[server]\nlisten = \"127.0.0.1:0\"\nhttp_listen = \"\"\n[robot]\ndriver = \"ur-rtde\"\n[robot.ur_rtde]\nhost = \"192.0.2.7\"\n[journal]\npath = {:?}\n",
+            "[server]\nlisten = \"127.0.0.1:0\"\nhttp_listen = \"\"\n[robot]\ndriver = \"ur-rtde\"\n[robot.ur_rtde]\nhost = \"192.0.2.7\"\n[journal]\npath = {:?}\nwarn_free_mb = 0.0\nmin_free_mb = 0.0\n",
             dir.join("j.sqlite3").to_string_lossy()
         ),
     )

@@ -58,6 +58,10 @@ pub enum JournalState {
     Backlogged,
     /// A write failed: nothing can be recorded.
     Failed(String),
+    /// The journal's file system is below its free-space floor: every
+    /// request but STOP and HALT is refused (`disk_low`) before a full disk
+    /// could fail a write; what runs goes on and is recorded.
+    DiskLow(String),
 }
 
 /// The blocking work the hub asks for; its result comes back as
@@ -524,16 +528,18 @@ impl<P: Ports> Hub<P> {
             let state = p.journal_state();
             let why = match &state {
                 JournalState::Ok => None,
-                JournalState::Failed(e) => Some(format!(
+                JournalState::Failed(e) => Some(("journal_unavailable", format!(
                     "the journal cannot be written ({e}): nothing is done that could not be recorded"
-                )),
-                JournalState::Backlogged => Some(
+                ))),
+                JournalState::Backlogged => Some((
+                    "journal_unavailable",
                     "the journal is not keeping up: nothing is done that could not be recorded"
                         .to_owned(),
-                ),
+                )),
+                JournalState::DiskLow(e) => Some(("disk_low", e.clone())),
             };
-            if let Some(why) = why {
-                p.reply_now(slot.reply, error("journal_unavailable", &why));
+            if let Some((kind, why)) = why {
+                p.reply_now(slot.reply, error(kind, &why));
                 return;
             }
         }
@@ -871,7 +877,7 @@ impl<P: Ports> Hub<P> {
                     "stop_epoch": self.epoch,
                 });
                 match p.journal_state() {
-                    JournalState::Ok | JournalState::Backlogged => {
+                    JournalState::Ok | JournalState::Backlogged | JournalState::DiskLow(_) => {
                         p.journal("approach", body, Then::Commit(Commit::Plan { approach }));
                     }
                     JournalState::Failed(e) => {

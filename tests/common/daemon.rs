@@ -54,8 +54,10 @@ impl Daemon {
             ),
             (
                 "journal".into(),
+                // The disk floor off: a test's outcome must not depend on
+                // the host's free space (the floor's own test sets it).
                 format!(
-                    "path = {:?}\n",
+                    "path = {:?}\nwarn_free_mb = 0.0\nmin_free_mb = 0.0\n",
                     dir.join("journal.sqlite3").to_string_lossy()
                 ),
             ),

@@ -73,6 +73,10 @@ pub struct Shell {
     ports: DaemonPorts,
     /// The highest halt epoch seen on the signal.
     halt_seen: u64,
+    /// When retention last ran and the free space was last read (s);
+    /// retention ran in the journal's open.
+    pruned_s: f64,
+    checked_disk_s: f64,
 }
 
 impl DaemonPorts {
@@ -126,6 +130,8 @@ impl Ports for DaemonPorts {
     fn journal_state(&self) -> JournalState {
         if let Some(e) = self.journal.failed() {
             JournalState::Failed(e)
+        } else if let Some(e) = self.journal.disk_critical() {
+            JournalState::DiskLow(e)
         } else if self.journal.has_room() {
             JournalState::Ok
         } else {
@@ -246,6 +252,7 @@ impl Ports for DaemonPorts {
         let cycles = v["motion_cycles"].as_u64().unwrap_or(0);
         v["motion_cycles"] = json!(cycles.max(self.motion.cycles()));
         v["components"] = json!(self.registry.snapshots());
+        v["journal"] = self.journal.disk_status();
         v["pages"] = json!(self.pages_open.load(std::sync::atomic::Ordering::SeqCst));
     }
 }
@@ -328,6 +335,8 @@ impl Shell {
                 done: None,
             },
             halt_seen: 0,
+            pruned_s: now_s(),
+            checked_disk_s: f64::NEG_INFINITY,
         }
     }
 
@@ -445,6 +454,33 @@ impl Shell {
         });
         self.ports.journal("component", v.clone(), Then::Nothing);
         self.ports.broadcast(&v);
+    }
+
+    /// The journal's housekeeping, from the health tick: retention every
+    /// `every_s` (at once when the disk falls below its floor), the free
+    /// space read every second — a change of level is an event, journaled
+    /// and shown.
+    pub fn housekeeping(&mut self, every_s: f64) {
+        let now = now_s();
+        if now - self.checked_disk_s >= 1.0 {
+            self.checked_disk_s = now;
+            if let Some((level, v)) = self.ports.journal.check_disk() {
+                match level {
+                    super::journal::DiskLevel::Ok => tracing::info!("journal disk: {v}"),
+                    super::journal::DiskLevel::Low => tracing::warn!("journal disk: {v}"),
+                    super::journal::DiskLevel::Critical => {
+                        tracing::error!("journal disk: {v}");
+                        self.pruned_s = f64::NEG_INFINITY;
+                    }
+                }
+                self.ports.journal("disk", v.clone(), Then::Nothing);
+                self.ports.broadcast(&v);
+            }
+        }
+        if now - self.pruned_s >= every_s {
+            self.pruned_s = now;
+            self.ports.journal.prune(now);
+        }
     }
 
     /// A request from outside the protocol (a signal's shutdown).

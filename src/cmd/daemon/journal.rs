@@ -18,6 +18,7 @@ use rusqlite::{params, Connection};
 use serde_json::Value;
 
 use super::hub::Reply;
+use super::retention::{self, Policy, Pruned};
 
 /// A record whose commit the session task waits for, and how it went.
 pub type Committed = (Commit, Result<(), String>);
@@ -37,7 +38,8 @@ CREATE TABLE IF NOT EXISTS sessions (
     ended_at REAL,
     status TEXT NOT NULL CHECK (status IN ('open', 'closed', 'interrupted')),
     pid INTEGER NOT NULL,
-    version TEXT NOT NULL
+    version TEXT NOT NULL,
+    exported_at REAL
 );
 CREATE TABLE IF NOT EXISTS records (
     id INTEGER PRIMARY KEY,
@@ -57,6 +59,8 @@ enum Job {
         then: Then<Reply>,
     },
     Close(f64),
+    /// Retention at this time (the writer owns the database).
+    Prune(f64),
 }
 
 /// Handle to the writer.
@@ -75,6 +79,29 @@ pub struct Journal {
     /// Transactions committed so far: the writer's progress (the service
     /// watchdog needs it to move while records wait).
     commits: Arc<AtomicUsize>,
+    /// What the start's retention removed.
+    pub pruned_at_start: Pruned,
+    /// Free space on the journal's file system, and its floors.
+    disk: Mutex<Disk>,
+    floors: (f64, f64),
+    dir: PathBuf,
+}
+
+/// How much room the journal's file system has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DiskLevel {
+    Ok,
+    /// Below `warn_free_mb`: said, nothing refused.
+    Low,
+    /// Below `min_free_mb`: every request but STOP and HALT refused.
+    Critical,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Disk {
+    level: DiskLevel,
+    free_mb: f64,
 }
 
 /// Open (or create) the database and its schema, in WAL mode with full
@@ -96,6 +123,19 @@ pub fn connect(path: &Path) -> Result<Connection, String> {
     c.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")
         .and_then(|()| c.execute_batch(SCHEMA))
         .map_err(|e| format!("{}: {e}", path.display()))?;
+    // Journals from before retention: when a session was exported.
+    let has_exported: bool = c
+        .query_row(
+            "SELECT COUNT(*) FROM pragma_table_info('sessions') WHERE name = 'exported_at'",
+            [],
+            |r| r.get::<_, i64>(0),
+        )
+        .map_err(|e| format!("{}: {e}", path.display()))?
+        > 0;
+    if !has_exported {
+        c.execute_batch("ALTER TABLE sessions ADD COLUMN exported_at REAL")
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
     c.busy_timeout(std::time::Duration::from_secs(2))
         .map_err(|e| e.to_string())?;
     Ok(c)
@@ -107,9 +147,10 @@ impl Journal {
     pub fn open(
         path: &Path,
         now_s: f64,
-        max_size_mb: f64,
+        cfg: &pleura::config::JournalConfig,
         committed: tokio::sync::mpsc::Sender<Committed>,
     ) -> Result<Self, String> {
+        let max_size_mb = cfg.max_size_mb;
         let mut c = connect(path)?;
         // Bounded: past this size every write fails (SQLITE_FULL), which the
         // daemon treats as a journal failure.
@@ -143,6 +184,15 @@ impl Journal {
         .map_err(|e| e.to_string())?;
         let session = tx_.last_insert_rowid();
         tx_.commit().map_err(|e| e.to_string())?;
+        let mut captures = path.as_os_str().to_owned();
+        captures.push(".captures");
+        let captures = PathBuf::from(captures);
+        // Retention first: a journal that filled its disk while the daemon
+        // was down makes room before anything is asked of it.
+        let policy = Policy::of(cfg);
+        let pruned_at_start =
+            retention::prune(&mut c, &captures, &policy, now_s, Some(session), false)
+                .map_err(|e| format!("{}: retention: {e}", path.display()))?;
         let (tx, rx) = sync_channel(QUEUE);
         let waiting = Arc::new(AtomicUsize::new(0));
         let w2 = waiting.clone();
@@ -152,32 +202,139 @@ impl Journal {
         let c2 = commits.clone();
         let join = std::thread::Builder::new()
             .name("pleura-journal".into())
-            .spawn(move || {
-                write(
-                    c,
-                    session,
-                    &rx,
-                    &Progress {
-                        waiting: &w2,
-                        failed: &f2,
-                        commits: &c2,
-                        committed: &committed,
-                    },
-                );
+            .spawn({
+                let captures = captures.clone();
+                move || {
+                    write(
+                        c,
+                        session,
+                        &rx,
+                        &Progress {
+                            waiting: &w2,
+                            failed: &f2,
+                            commits: &c2,
+                            committed: &committed,
+                        },
+                        &captures,
+                        &policy,
+                    );
+                }
             })
             .map_err(|e| format!("cannot start the journal thread: {e}"))?;
-        let mut captures = path.as_os_str().to_owned();
-        captures.push(".captures");
-        Ok(Self {
+        let dir = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
+        let j = Self {
             tx,
             waiting,
             join: Some(join),
             session,
             interrupted,
-            captures: PathBuf::from(captures),
+            captures,
             failed,
             commits,
+            pruned_at_start,
+            disk: Mutex::new(Disk {
+                level: DiskLevel::Ok,
+                free_mb: f64::INFINITY,
+            }),
+            floors: (cfg.warn_free_mb, cfg.min_free_mb),
+            dir,
+        };
+        Ok(j)
+    }
+
+    /// Run retention now, on the writer (its result journaled as a
+    /// `retention` record). Never blocks; a full queue skips this round.
+    pub fn prune(&self, now_s: f64) {
+        if self.push(Job::Prune(now_s)).is_err() {
+            tracing::warn!("journal queue full: retention skipped this round");
+        }
+    }
+
+    /// Read the free space again; the new level and its event when it
+    /// changed. An unreadable file system counts as critical.
+    pub fn check_disk(&self) -> Option<(DiskLevel, Value)> {
+        let (warn, min) = self.floors;
+        let (free_mb, why) = match retention::free_bytes(&self.dir) {
+            Ok(b) => (b as f64 / 1_048_576.0, None),
+            Err(e) => (0.0, Some(e)),
+        };
+        let level = if free_mb < min || why.is_some() {
+            DiskLevel::Critical
+        } else if free_mb < warn {
+            DiskLevel::Low
+        } else {
+            DiskLevel::Ok
+        };
+        let mut d = self
+            .disk
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let changed = d.level != level;
+        *d = Disk { level, free_mb };
+        drop(d);
+        changed.then(|| {
+            (
+                level,
+                serde_json::json!({
+                    "event": "disk",
+                    "level": level,
+                    "free_mb": free_mb.floor(),
+                    "warning": self.disk_warning(),
+                    "error": why,
+                }),
+            )
         })
+    }
+
+    /// The free-space warning, when below a floor.
+    pub fn disk_warning(&self) -> Option<String> {
+        let d = *self
+            .disk
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let (warn, min) = self.floors;
+        match d.level {
+            DiskLevel::Ok => None,
+            DiskLevel::Low => Some(format!(
+                "journal disk low: {:.0} MiB free, below warn_free_mb = {warn:.0}; at {min:.0} MiB every request but STOP is refused (pleura journal prune; export and free space)",
+                d.free_mb
+            )),
+            DiskLevel::Critical => Some(format!(
+                "journal disk critical: {:.0} MiB free, below min_free_mb = {min:.0}: every request but STOP and HALT is refused until space is freed",
+                d.free_mb
+            )),
+        }
+    }
+
+    /// The free space and its level, for `status`.
+    pub fn disk_status(&self) -> Value {
+        let d = *self
+            .disk
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        serde_json::json!({
+            "level": d.level,
+            "free_mb": if d.free_mb.is_finite() { Some(d.free_mb.floor()) } else { None },
+            "warning": self.disk_warning(),
+        })
+    }
+
+    /// Below the hard floor: why requests are refused.
+    pub fn disk_critical(&self) -> Option<String> {
+        let critical = self
+            .disk
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .level
+            == DiskLevel::Critical;
+        if critical {
+            self.disk_warning()
+        } else {
+            None
+        }
     }
 
     /// The writer's progress: transactions committed, records waiting.
@@ -271,7 +428,14 @@ struct Progress<'a> {
     committed: &'a tokio::sync::mpsc::Sender<Committed>,
 }
 
-fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, p: &Progress<'_>) {
+fn write(
+    mut c: Connection,
+    session: i64,
+    rx: &Receiver<Job>,
+    p: &Progress<'_>,
+    captures: &Path,
+    policy: &Policy,
+) {
     let mut closed = None;
     while closed.is_none() {
         let Ok(first) = rx.recv() else { break };
@@ -296,6 +460,25 @@ fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, p: &Progress<'_>) 
                 }
             }
         }
+        // Retention first, in its own transaction (a failure is logged and
+        // journaled, never the records' failure).
+        let mut pruned = Vec::new();
+        for job in &batch {
+            if let Job::Prune(at) = job {
+                let r = retention::prune(&mut c, captures, policy, *at, Some(session), false);
+                match &r {
+                    Ok(x) if !x.sessions.is_empty() || !x.frames.is_empty() => tracing::info!(
+                        sessions = x.sessions.len(),
+                        frames = x.frames.len(),
+                        freed_mib = x.frames_bytes_freed / 1_048_576,
+                        "journal retention pruned"
+                    ),
+                    Ok(_) => {}
+                    Err(e) => tracing::error!("journal retention failed: {e}"),
+                }
+                pruned.push((*at, r));
+            }
+        }
         let r = (|| -> rusqlite::Result<()> {
             let t = c.transaction()?;
             {
@@ -310,7 +493,15 @@ fn write(mut c: Connection, session: i64, rx: &Receiver<Job>, p: &Progress<'_>) 
                             ins.execute(params![session, at_s, kind, body])?;
                         }
                         Job::Close(at) => closed = Some(*at),
+                        Job::Prune(_) => {}
                     }
+                }
+                for (at, r) in &pruned {
+                    let body = match r {
+                        Ok(x) => serde_json::to_value(x).unwrap_or_default(),
+                        Err(e) => serde_json::json!({"error": e}),
+                    };
+                    ins.execute(params![session, at, "retention", body.to_string()])?;
                 }
             }
             if let Some(at) = closed {
@@ -376,11 +567,19 @@ pub enum What {
         #[arg(long)]
         kind: Option<String>,
     },
-    /// A session as one JSON document.
+    /// A session as one JSON document (and marked exported: with
+    /// `[journal] export_before_prune` only exported sessions are pruned).
     Export {
         session: i64,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Apply `[journal]` retention now (as the daemon does at start and
+    /// every `prune_every_s`): never a session still open. `--dry-run`
+    /// says what would go and changes nothing. Prints one JSON object.
+    Prune {
+        #[arg(long)]
+        dry_run: bool,
     },
 }
 
@@ -529,6 +728,32 @@ pub fn run(args: &Args, cfg: &pleura::config::PleuraConfig) -> Result<u8, crate:
                 serde_json::to_string_pretty(&doc).map_err(Failure::other)?,
             )
             .map_err(|e| Failure::other(anyhow::anyhow!("{}: {e}", out.display())))?;
+            // Written: the session may now be pruned under
+            // export_before_prune.
+            drop(c);
+            let w = connect(&path).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+            w.execute(
+                "UPDATE sessions SET exported_at = ?1 WHERE id = ?2",
+                params![super::cell::now_s(), session],
+            )
+            .map_err(db)?;
+            Ok(0)
+        }
+        What::Prune { dry_run } => {
+            drop(c);
+            let mut w = connect(&path).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
+            let mut captures = path.as_os_str().to_owned();
+            captures.push(".captures");
+            let p = retention::prune(
+                &mut w,
+                Path::new(&captures),
+                &Policy::of(&cfg.journal),
+                super::cell::now_s(),
+                None,
+                *dry_run,
+            )
+            .map_err(|e| Failure::other(anyhow::anyhow!("{}: {e}", path.display())))?;
+            println!("{}", serde_json::to_string(&p).map_err(Failure::other)?);
             Ok(0)
         }
     }

@@ -20,6 +20,7 @@ pub(crate) mod motion;
 mod notify;
 #[cfg_attr(not(feature = "onnx"), allow(dead_code))]
 mod pose;
+mod retention;
 mod server;
 mod web;
 
@@ -150,10 +151,27 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
     let journal = journal::Journal::open(
         std::path::Path::new(&cfg.journal.path),
         cell::now_s(),
-        cfg.journal.max_size_mb,
+        &cfg.journal,
         commit_tx,
     )
     .map_err(|e| Failure::config(anyhow::anyhow!("[journal] {e}")))?;
+    if !journal.pruned_at_start.sessions.is_empty() || !journal.pruned_at_start.frames.is_empty() {
+        tracing::info!(
+            sessions = journal.pruned_at_start.sessions.len(),
+            frames = journal.pruned_at_start.frames.len(),
+            "journal retention at start pruned"
+        );
+    }
+    journal.record(
+        cell::now_s(),
+        "retention",
+        &serde_json::to_value(&journal.pruned_at_start).unwrap_or_default(),
+    );
+    // The free-space floor from the first request on.
+    if let Some((_, v)) = journal.check_disk() {
+        tracing::warn!("journal disk: {v}");
+        journal.record(cell::now_s(), "disk", &v);
+    }
     for s in &journal.interrupted {
         tracing::warn!(
             session = s,
@@ -251,7 +269,13 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
         tracing::info!(%at, "the operator's page is served");
     }
     tracing::info!(%local, "pleura daemon ready");
-    let mut last_status = readiness(&cfg, &local, arm, &registry);
+    let mut last_status = readiness(
+        &cfg,
+        &local,
+        arm,
+        &registry,
+        hub.journal().disk_warning().as_deref(),
+    );
     notifier.send(&format!("READY=1\nSTATUS={last_status}"));
     // WATCHDOG=1 at half the period, and only while every component's
     // heartbeat is fresh: the motion loop has cycled since the last ping,
@@ -283,6 +307,7 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
                     p.check();
                 }
                 hub.tick();
+                hub.housekeeping(cfg.journal.prune_every_s);
             }
             _ = ping.tick(), if notifier.watchdog.is_some() => {
                 let cycles = hub.motion().cycles();
@@ -291,7 +316,14 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
                 let writing = journal_writing(hub.journal().alive(), journal, last_journal);
                 if cycles > last_cycles && writing && fresh.is_ok() {
                     // What runs degraded, said as it changes.
-                    let status = readiness(&cfg, &local, arm, &registry);
+                    let status =
+                        readiness(
+                        &cfg,
+                        &local,
+                        arm,
+                        &registry,
+                        hub.journal().disk_warning().as_deref(),
+                    );
                     if status == last_status {
                         notifier.send("WATCHDOG=1");
                     } else {
@@ -403,9 +435,13 @@ fn readiness(
     local: &std::net::SocketAddr,
     arm: &str,
     registry: &components::Registry,
+    disk: Option<&str>,
 ) -> String {
     let not_up = registry.degraded();
     let mut degraded: Vec<&str> = not_up.iter().map(String::as_str).collect();
+    if let Some(d) = disk {
+        degraded.push(d);
+    }
     if cfg.daemon.replay_front.is_empty() {
         degraded.push("no camera source for the front posture");
     }

@@ -274,11 +274,25 @@ function showTcp(v) {
   $("tcp").textContent = text;
 }
 
+// The journal's free space: a warning below [journal] warn_free_mb, and
+// below min_free_mb why everything but STOP is refused.
+function setDisk(level, warning) {
+  const d = $("disk");
+  d.dataset.level = level || "ok";
+  d.textContent = warning || "";
+  d.hidden = !warning;
+}
+
 function handle(v) {
   switch (v.event) {
     case "status":
       setState(v);
       if (v.motion_phase) $("phase").textContent = v.motion_phase;
+      if (v.journal) setDisk(v.journal.level, v.journal.warning);
+      break;
+    case "disk":
+      setDisk(v.level, v.warning);
+      log("journal disk " + v.level + (v.warning ? " — " + v.warning : ""));
       break;
     case "state":
       setState(v);
