@@ -127,14 +127,42 @@ pub struct RealSenseConfig {
     /// bounded call first, as an open after a USB reset can (0: none).
     #[serde(default)]
     pub fault_open_delay_ms: u64,
+    /// The depth module's IR projector (`RS2_OPTION_EMITTER_ENABLED`): on,
+    /// the D415's pattern gives texture to skin and drapes.
+    #[serde(default = "default_true")]
+    pub emitter_enabled: bool,
+    /// Its power, mW (`RS2_OPTION_LASER_POWER`, 0–360; the D415's default
+    /// 150).
+    #[serde(default = "default_laser_power")]
+    pub laser_power_mw: f32,
+    /// The colour sensor lowers its frame rate to expose longer in dim
+    /// light when on (`RS2_OPTION_AUTO_EXPOSURE_PRIORITY`): off keeps the
+    /// colour and depth rates equal, as pairing needs.
+    #[serde(default)]
+    pub auto_exposure_priority: bool,
+    /// Anti-flicker for the room's lights (`RS2_OPTION_POWER_LINE_FREQUENCY`,
+    /// librealsense's values): 0 off, 1 50 Hz, 2 60 Hz, 3 auto.
+    #[serde(default = "default_power_line")]
+    pub power_line_frequency: u8,
 }
 
+/// A D415 streams depth best at 1280 × 720 (its full depth resolution);
+/// the colour stream at the same mode keeps one grid for both.
 fn default_depth() -> StreamMode {
     StreamMode {
-        width: 640,
-        height: 480,
+        width: 1280,
+        height: 720,
         fps: 30,
     }
+}
+fn default_true() -> bool {
+    true
+}
+fn default_laser_power() -> f32 {
+    150.0
+}
+fn default_power_line() -> u8 {
+    3
 }
 fn default_color() -> StreamMode {
     default_depth()
@@ -181,6 +209,10 @@ impl RealSenseConfig {
             median_frames: default_median(),
             call_timeout_ms: default_call_timeout(),
             fault_open_delay_ms: 0,
+            emitter_enabled: true,
+            laser_power_mw: default_laser_power(),
+            auto_exposure_priority: false,
+            power_line_frequency: default_power_line(),
         }
     }
 
@@ -293,6 +325,18 @@ impl RealSenseConfig {
                 self.name, self.reset_timeout_ms
             ));
         }
+        if !(0.0..=360.0).contains(&self.laser_power_mw) {
+            return Err(format!(
+                "camera {}: laser_power_mw {} not in 0..=360",
+                self.name, self.laser_power_mw
+            ));
+        }
+        if self.power_line_frequency > 3 {
+            return Err(format!(
+                "camera {}: power_line_frequency {} (0 off, 1 50 Hz, 2 60 Hz, 3 auto)",
+                self.name, self.power_line_frequency
+            ));
+        }
         if self.inter_cam_sync_mode > 2 {
             return Err(format!(
                 "camera {}: inter_cam_sync_mode {} (0 none, 1 master, 2 slave)",
@@ -350,7 +394,9 @@ impl RealSenseConfig {
                 ));
             }
         }
-        if let Some([w, h]) = c.stream.filter(|s| *s != [0, 0]) {
+        // (A recording streams the mode it was recorded in, whatever the
+        // entry says: the mode is a live device's.)
+        if let Some([w, h]) = c.stream.filter(|s| *s != [0, 0] && self.playback.is_none()) {
             if (w, h) != (self.color.width, self.color.height) {
                 return Err(CaptureError::new(
                     &file,
@@ -440,11 +486,13 @@ mod tests {
         assert_eq!(
             c.depth,
             StreamMode {
-                width: 640,
-                height: 480,
+                width: 1280,
+                height: 720,
                 fps: 30
             }
         );
+        assert_eq!(c.color, c.depth);
+        assert!(c.emitter_enabled && !c.auto_exposure_priority);
         c.validate().expect("valid");
         let bad = |f: &dyn Fn(&mut RealSenseConfig), want: &str| {
             let mut c = cam("cam0", "821622000000");
@@ -474,6 +522,8 @@ mod tests {
         bad(&|c| c.name = "cam 0".into(), "camera name");
         bad(&|c| c.color.fps = 15, "the same rate");
         bad(&|c| c.call_timeout_ms = 100, "call_timeout_ms");
+        bad(&|c| c.laser_power_mw = 400.0, "laser_power_mw");
+        bad(&|c| c.power_line_frequency = 4, "power_line_frequency");
         let sync = |modes: &[u8]| {
             let cams: Vec<RealSenseConfig> = modes
                 .iter()
@@ -552,7 +602,9 @@ mod calibration_file_tests {
             )
             .expect("write");
         };
+        // A live device (a recording streams its own mode).
         let mut cam = RealSenseConfig::playback("cam0", "x.bag");
+        cam.playback = None;
         cam.serial = Some("821622000001".into());
         let (w, h) = (cam.color.width, cam.color.height);
         write(
@@ -587,6 +639,10 @@ mod calibration_file_tests {
                 }
             }
         }
+        // A recording plays its own mode: the file's mode is not checked.
+        cam.playback = Some("x.bag".into());
+        cam.calibration = Some("mode.json".into());
+        assert!(cam.base_from_color(&dir).is_ok());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

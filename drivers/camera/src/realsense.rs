@@ -414,6 +414,35 @@ impl RealSenseCamera {
                     })?;
                 sync_set = true;
             }
+            // The site's settings, where the sensor has them (the depth
+            // module: emitter, laser; the colour sensor: exposure priority,
+            // anti-flicker). Each refused by the device is a warning.
+            let emitter = f32::from(u8::from(self.cfg.emitter_enabled));
+            let power_line = f32::from(self.cfg.power_line_frequency);
+            let exposure_priority = f32::from(u8::from(self.cfg.auto_exposure_priority));
+            for (opt, value, what) in [
+                (Rs2Option::EmitterEnabled, emitter, "emitter_enabled"),
+                (Rs2Option::LaserPower, self.cfg.laser_power_mw, "laser_power_mw"),
+                (
+                    Rs2Option::AutoExposurePriority,
+                    exposure_priority,
+                    "auto_exposure_priority",
+                ),
+                (Rs2Option::PowerLineFrequency, power_line, "power_line_frequency"),
+            ] {
+                // The laser's power means nothing with the emitter off.
+                if opt == Rs2Option::LaserPower && !self.cfg.emitter_enabled {
+                    continue;
+                }
+                if sensor.supports_option(opt) && !sensor.is_option_read_only(opt) {
+                    if let Err(e) = sensor.set_option(opt, value) {
+                        self.warnings.push(format!(
+                            "camera {}: {what} = {value} refused by the device: {e}",
+                            self.cfg.name
+                        ));
+                    }
+                }
+            }
         }
         if !sync_set {
             return Err(self.fault(
@@ -629,10 +658,19 @@ impl RealSenseCamera {
             .map_err(|e| self.fault(CameraFault::Mismatch, format!("depth intrinsics: {e}")))?;
         let ci = intrinsics_meta(color)
             .map_err(|e| self.fault(CameraFault::Mismatch, format!("colour intrinsics: {e}")))?;
-        let color_from_depth = depth
-            .extrinsics(color)
-            .ok()
-            .map(|e| extrinsic_rows(e.rotation(), e.translation()));
+        // Without the extrinsic, fusion would take the sensors as
+        // co-located (about 15 mm off on a D415): a fault, unless the
+        // align block puts depth on the colour grid itself.
+        let color_from_depth = match depth.extrinsics(color) {
+            Ok(e) => Some(extrinsic_rows(e.rotation(), e.translation())),
+            Err(_) if self.cfg.align_depth_to_color => None,
+            Err(e) => {
+                return Err(self.fault(
+                    CameraFault::Mismatch,
+                    format!("the depth → colour extrinsic cannot be read: {e}"),
+                ))
+            }
+        };
         Ok(Streams {
             color: ci,
             depth: di,

@@ -1399,8 +1399,10 @@ pub fn placement(
     if let Some(c) = cfg.cameras.iter().find(|c| c.name == name) {
         let m = c.base_from_color(Path::new(".")).map_err(Failure::config)?;
         let (w, h) = (c.color.width, c.color.height);
-        // A D415's colour camera in a 4:3 mode: fx ≈ fy ≈ 0.958 × width.
-        let f = 0.958 * f64::from(w);
+        // A D415's colour camera sees 42.5° vertically in its 16:9 and
+        // its 4:3 modes alike: fx ≈ fy ≈ (h/2) / tan(21.25°) ≈ 1.28 × h
+        // (922 px at 1280 × 720, 614 px at 640 × 480).
+        let f = 1.28 * f64::from(h);
         let k = IntrinsicsMeta {
             width: w,
             height: h,
