@@ -383,6 +383,43 @@ fn check_draws_the_corners_and_catches_a_drifted_calibration() {
         String::from_utf8_lossy(&out.stdout)
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("drifted"));
+    // Each check of a calibration is kept beside it: cal.json checked
+    // once (good), drifted.json once (drifted); `--history` lists them.
+    let history = |cal: &Path| {
+        let out = pleura(&[
+            "calibrate".as_ref(),
+            "check".as_ref(),
+            "--calibration".as_ref(),
+            cal.as_os_str(),
+            "--history".as_ref(),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let good = history(&cal);
+    let rows: Vec<&str> = good.lines().skip(1).collect();
+    assert_eq!(rows.len(), 1, "{good}");
+    assert!(
+        rows[0].ends_with(" ok") && rows[0].contains(" 15 "),
+        "{good}"
+    );
+    let bad_rows = history(&bad);
+    let rows: Vec<&str> = bad_rows.lines().skip(1).collect();
+    assert_eq!(rows.len(), 1, "{bad_rows}");
+    assert!(rows[0].ends_with(" drifted"), "{bad_rows}");
+    let line: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(dir.join("drifted.json.history.jsonl"))
+            .expect("history file")
+            .lines()
+            .next()
+            .expect("a line"),
+    )
+    .expect("json");
+    assert!(line["mean_px"].as_f64().expect("gap") > 2.0, "{line}");
 }
 
 /// `calibrate run` on the simulated cell: the in-process arm driven

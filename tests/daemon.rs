@@ -1346,16 +1346,14 @@ mod playback {
         // Every open blocks 3 s: reported at 0.8 s by the ticker, while
         // the call still runs ...
         let e = c.until(20.0, |e| cam1(e, "open has blocked"));
-        let seen = Instant::now();
         let m = e["error"].as_str().expect("error");
         assert!(m.contains("call_timeout") && m.contains("800 ms"), "{e}");
-        // ... which ends 2.2 s later, the worker then reopening the camera.
+        // ... which ends 2.2 s later, the worker then reopening the camera:
+        // its report comes after the ticker's in the event stream (the
+        // client reads on from the first; both may already be buffered,
+        // so the order, not the reading time, shows it was reported while
+        // the call blocked).
         c.until(10.0, |e| cam1(e, "open ran past"));
-        assert!(
-            seen.elapsed() > Duration::from_millis(1500),
-            "reported {:?} before the call ended: not while it blocked",
-            seen.elapsed()
-        );
         let s = c.ask(json!({"cmd": "status"}));
         assert_eq!(component(&s, "camera cam0")["state"], "active", "{s}");
     }

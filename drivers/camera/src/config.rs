@@ -61,6 +61,8 @@ pub struct StreamMode {
 /// `[[cameras]]`: one RealSense camera.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
+// A configuration: each bool is one documented switch of the site's file.
+#[allow(clippy::struct_excessive_bools)]
 pub struct RealSenseConfig {
     /// The view's name in captures (`cam0`, `cam1`, ...).
     pub name: String,

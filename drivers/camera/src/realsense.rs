@@ -422,13 +422,21 @@ impl RealSenseCamera {
             let exposure_priority = f32::from(u8::from(self.cfg.auto_exposure_priority));
             for (opt, value, what) in [
                 (Rs2Option::EmitterEnabled, emitter, "emitter_enabled"),
-                (Rs2Option::LaserPower, self.cfg.laser_power_mw, "laser_power_mw"),
+                (
+                    Rs2Option::LaserPower,
+                    self.cfg.laser_power_mw,
+                    "laser_power_mw",
+                ),
                 (
                     Rs2Option::AutoExposurePriority,
                     exposure_priority,
                     "auto_exposure_priority",
                 ),
-                (Rs2Option::PowerLineFrequency, power_line, "power_line_frequency"),
+                (
+                    Rs2Option::PowerLineFrequency,
+                    power_line,
+                    "power_line_frequency",
+                ),
             ] {
                 // The laser's power means nothing with the emitter off.
                 if opt == Rs2Option::LaserPower && !self.cfg.emitter_enabled {

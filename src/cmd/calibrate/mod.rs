@@ -126,11 +126,17 @@ pub struct CheckArgs {
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, num_args = 1)]
     pub tcp_pose: Option<Vec<f64>>,
     /// Where the overlay PNGs go.
-    #[arg(long)]
-    pub out: PathBuf,
+    #[arg(long, required_unless_present = "history")]
+    pub out: Option<PathBuf>,
     /// Exit 3 when the mean corner gap exceeds this (px).
     #[arg(long, default_value_t = 2.0)]
     pub max_px: f64,
+    /// Print the checks made so far of this calibration (every check
+    /// appends one line to `<calibration file>.history.jsonl`: the
+    /// `--calibration` file, else the `--camera`'s `[[cameras]]`
+    /// calibration file) instead of checking.
+    #[arg(long)]
+    pub history: bool,
 }
 
 #[derive(clap::Args)]
@@ -1282,7 +1288,104 @@ fn check_live(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<Check
 }
 
 #[cfg(feature = "apriltag")]
+/// Where the checks of a calibration are kept: beside its file.
+fn history_file(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Option<PathBuf> {
+    let file = a.calibration.clone().or_else(|| {
+        let name = a.camera.as_deref()?;
+        cfg.cameras
+            .iter()
+            .find(|c| c.name == name)?
+            .calibration
+            .clone()
+    })?;
+    let mut p = file.into_os_string();
+    p.push(".history.jsonl");
+    Some(PathBuf::from(p))
+}
+
+/// One line per check, appended; the file kept to its last 1000 lines.
+fn append_history(path: &Path, line: &serde_json::Value) -> Result<(), String> {
+    const KEEP: usize = 1000;
+    let old = match crate::cmd::read_text_file(path, "check history") {
+        Ok(t) => t,
+        Err(_) if !path.exists() => String::new(),
+        Err(e) => return Err(format!("{e:#}")),
+    };
+    let mut lines: Vec<&str> = old.lines().filter(|l| !l.trim().is_empty()).collect();
+    let new = line.to_string();
+    lines.push(&new);
+    let from = lines.len().saturating_sub(KEEP);
+    let text = lines[from..].join("\n") + "\n";
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, text)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn print_history(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
+    let Some(path) = history_file(a, cfg) else {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--history: name the calibration (--calibration FILE, or --camera NAME with a [[cameras]] calibration file)"
+        )));
+    };
+    if !path.exists() {
+        println!("no checks of this calibration yet ({})", path.display());
+        return Ok(0);
+    }
+    let text = crate::cmd::read_text_file(&path, "check history").map_err(Failure::data)?;
+    println!(
+        "{:<20} {:>10} {:>7} {:>8}  verdict",
+        "checked (UTC)", "camera", "images", "gap px"
+    );
+    for l in text.lines().filter(|l| !l.trim().is_empty()) {
+        let v: serde_json::Value = serde_json::from_str(l)
+            .map_err(|e| Failure::data(anyhow::anyhow!("{}: {e}", path.display())))?;
+        let at = v["at_unix_s"].as_u64().unwrap_or(0);
+        println!(
+            "{:<20} {:>10} {:>7} {:>8.2}  {}",
+            utc(at),
+            v["camera"].as_str().unwrap_or("-"),
+            v["images"].as_u64().unwrap_or(0),
+            v["mean_px"].as_f64().unwrap_or(f64::NAN),
+            if v["drifted"] == true {
+                "drifted"
+            } else {
+                "ok"
+            }
+        );
+    }
+    Ok(0)
+}
+
+/// `YYYY-MM-DD HH:MM:SS` of Unix seconds (UTC; civil from days, Howard
+/// Hinnant's algorithm).
+fn utc(t: u64) -> String {
+    let days = (t / 86_400) as i64;
+    let secs = t % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02}",
+        secs / 3600,
+        secs % 3600 / 60,
+        secs % 60
+    )
+}
+
 fn check(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failure> {
+    if a.history {
+        return print_history(a, cfg);
+    }
+    let Some(out_dir) = a.out.clone() else {
+        return Err(Failure::config(anyhow::anyhow!("--out is needed to check")));
+    };
     let set = match &a.dir {
         Some(d) if d.join("samples.json").exists() => check_folder(d, a)?,
         Some(d) if d.join("capture.json").exists() => check_capture(d, a, cfg)?,
@@ -1304,7 +1407,7 @@ fn check(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failur
     let pc = pleura::ingest::camera_from_meta(&k);
     let mut det =
         detect::TagDetector::new(spec.family).map_err(|e| Failure::other(anyhow::anyhow!(e)))?;
-    std::fs::create_dir_all(&a.out).map_err(Failure::other)?;
+    std::fs::create_dir_all(&out_dir).map_err(Failure::other)?;
     let obj = spec.corners();
     let (mut sum, mut n) = (0.0, 0usize);
     for CheckImage {
@@ -1358,7 +1461,7 @@ fn check(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failur
             }
         }
         let stem = name.rsplit_once('.').map_or(name.as_str(), |(s, _)| s);
-        let out = a.out.join(format!("{stem}_check.png"));
+        let out = out_dir.join(format!("{stem}_check.png"));
         let png = image::RgbImage::from_raw(image.width, image.height, image.rgb)
             .ok_or_else(|| Failure::other(anyhow::anyhow!("image size")))?;
         png.save(&out).map_err(Failure::other)?;
@@ -1370,16 +1473,37 @@ fn check(a: &CheckArgs, cfg: &pleura::config::PleuraConfig) -> Result<u8, Failur
     if n == 0 {
         return Err(Failure::data(anyhow::anyhow!(
             "the tag was not seen in any image (overlays of where the calibration puts it in {})",
-            a.out.display()
+            out_dir.display()
         )));
     }
     let mean = sum / n as f64;
     println!(
         "mean corner gap {mean:.2} px over {n} image{}; overlays in {}",
         if n == 1 { "" } else { "s" },
-        a.out.display()
+        out_dir.display()
     );
-    if mean > a.max_px {
+    let drifted = mean > a.max_px;
+    if let Some(h) = history_file(a, cfg) {
+        let line = serde_json::json!({
+            "at_unix_s": std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+            "camera": a.camera,
+            "from": a.dir.as_ref().map_or_else(|| "live".to_owned(), |d| d.display().to_string()),
+            "images": n,
+            "mean_px": mean,
+            "max_px": a.max_px,
+            "drifted": drifted,
+        });
+        match append_history(&h, &line) {
+            Ok(()) => println!(
+                "recorded in {} (pleura calibrate check --history)",
+                h.display()
+            ),
+            Err(e) => eprintln!("warning: the check's history was not written: {e}"),
+        }
+    }
+    if drifted {
         println!(
             "the calibration has drifted: mean gap {mean:.2} px > {} px",
             a.max_px
