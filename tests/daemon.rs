@@ -1761,4 +1761,10 @@ fn below_the_free_space_floor_requests_are_refused_and_the_warning_shown() {
     assert_eq!(c.ask(json!({"cmd": "stop"}))["ok"], true);
     let disk = d.journal(&["show", "1", "--kind", "disk"]);
     assert!(disk.contains("critical"), "{disk}");
+    // `pleura journal prune --dry-run` beside the running daemon: its
+    // session is open, so nothing of it would go, and nothing changes.
+    let dry: Value = serde_json::from_str(&d.journal(&["prune", "--dry-run"])).expect("json");
+    assert_eq!(dry["dry_run"], true, "{dry}");
+    assert_eq!(dry["sessions"], json!([]), "{dry}");
+    assert!(d.journal(&["list"]).contains("\"status\":\"open\""));
 }
