@@ -489,3 +489,44 @@ attack();
     let s = c.ask(json!({"cmd": "status"}));
     assert_eq!(s["pages"], 1, "{s}");
 }
+
+/// The journal's free-space warning is on the page, in its header, where
+/// the operator sees it before the floor refuses work (the floors set past
+/// any disk's size, so the test does not depend on the host's free space).
+#[test]
+fn the_page_shows_the_journals_disk_warning() {
+    let Some((driver, chromium)) = webdriver::find() else {
+        return;
+    };
+    let d = Daemon::start(
+        "page-disk",
+        &[("journal", "warn_free_mb = 16000000.0\nmin_free_mb = 0.0")],
+    );
+    let b = webdriver::Browser::start(&driver, &chromium, 1280, 900);
+    b.open(&d.page);
+    b.wait(
+        20.0,
+        "const d = document.getElementById('disk'); \
+         return !d.hidden && d.textContent.includes('warn_free_mb') && d.dataset.level === 'low'",
+        "const d = document.getElementById('disk'); \
+         return [d.hidden, d.dataset.level, d.textContent].join(' | ')",
+    );
+    let shots = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/test-artefacts/page");
+    std::fs::create_dir_all(&shots).expect("artefact folder");
+    std::fs::write(shots.join("disk-low.png"), b.screenshot()).expect("screenshot");
+    // With room on the disk, no banner.
+    drop(b);
+    drop(d);
+    let d = Daemon::start("page-disk-ok", &[]);
+    let b = webdriver::Browser::start(&driver, &chromium, 1280, 900);
+    b.open(&d.page);
+    b.wait(
+        20.0,
+        "return document.getElementById('link').textContent === 'live'",
+        "return document.getElementById('link').textContent",
+    );
+    assert_eq!(
+        b.eval("return document.getElementById('disk').hidden"),
+        json!(true)
+    );
+}
