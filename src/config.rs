@@ -552,7 +552,7 @@ pub struct JournalConfig {
     /// Free space on the journal's file system below this (MiB): a warning
     /// in `STATUS=`, `status` and the page.
     pub warn_free_mb: f64,
-    /// ... below this (MiB): every request but STOP and HALT refused
+    /// ... below this (MiB): every request but STOP, HALT and retract refused
     /// (`disk_low`) until pruning or the site frees space — long before
     /// a full disk would fail a write and stop the arm.
     pub min_free_mb: f64,

@@ -1758,6 +1758,10 @@ fn below_the_free_space_floor_requests_are_refused_and_the_warning_shown() {
             "{r}"
         );
     }
+    // A retract takes the probe off the patient: not held back by the
+    // floor (with nothing to retract, the session's own answer).
+    let r = c.ask(json!({"cmd": "retract"}));
+    assert_eq!(r["error"]["kind"], "nothing_to_retract", "{r}");
     assert_eq!(c.ask(json!({"cmd": "stop"}))["ok"], true);
     let disk = d.journal(&["show", "1", "--kind", "disk"]);
     assert!(disk.contains("critical"), "{disk}");

@@ -59,8 +59,8 @@ pub enum JournalState {
     /// A write failed: nothing can be recorded.
     Failed(String),
     /// The journal's file system is below its free-space floor: every
-    /// request but STOP and HALT is refused (`disk_low`) before a full disk
-    /// could fail a write; what runs goes on and is recorded.
+    /// request but STOP, HALT and a retract is refused (`disk_low`) before a
+    /// full disk could fail a write; what runs goes on and is recorded.
     DiskLow(String),
 }
 
@@ -536,6 +536,9 @@ impl<P: Ports> Hub<P> {
                     "the journal is not keeping up: nothing is done that could not be recorded"
                         .to_owned(),
                 )),
+                // The journal still writes: what takes the probe off the
+                // patient goes on; new work waits for room.
+                JournalState::DiskLow(_) if matches!(req, Request::Retract) => None,
                 JournalState::DiskLow(e) => Some(("disk_low", e.clone())),
             };
             if let Some((kind, why)) = why {

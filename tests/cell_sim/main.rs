@@ -171,6 +171,8 @@ struct Seen {
     contacts: usize,
     outcomes: [usize; 6],
     stops_acked: usize,
+    /// Requests refused `disk_low` (the journal's disk below its floor).
+    disk_low_refused: usize,
     shutdowns: usize,
     cycles: u64,
 }
@@ -183,6 +185,7 @@ impl Seen {
             self.outcomes[i] += o.outcomes[i];
         }
         self.stops_acked += o.stops_acked;
+        self.disk_low_refused += o.disk_low_refused;
         self.shutdowns += o.shutdowns;
         self.cycles += o.cycles;
     }
@@ -193,6 +196,7 @@ impl Seen {
             cycles: w.cycles,
             shutdowns: usize::from(w.motion_ended),
             stops_acked: o.stops_acked(),
+            disk_low_refused: o.disk_low_refused,
             ..Seen::default()
         };
         for c in &w.arm.robot.sent {
@@ -290,6 +294,14 @@ fn run(seed: u64, mode: Loop, keep_trace: bool) -> Result<Seen, Failure> {
             faults.push((rng.uniform(0.2, input_s), kind));
         }
     }
+    // The journal's disk below its free-space floor for a while (drawn
+    // from a stream of its own: the other draws, and so every seed's
+    // schedule before this fault existed, stay as they were).
+    let mut side = Rng::new(&[0xd15c, seed]);
+    let disk_low = side.chance(0.15).then(|| {
+        let from = side.uniform(0.2, input_s);
+        (from, from + side.uniform(0.5, 5.0))
+    });
     let shutdown_at_end = rng.chance(0.5);
     let mut asked_shutdown = false;
     let mut quiet_since: Option<u64> = None;
@@ -299,6 +311,22 @@ fn run(seed: u64, mode: Loop, keep_trace: bool) -> Result<Seen, Failure> {
         // (Once the motion thread has ended the daemon exits: no input
         // reaches it.)
         let inputs = now < input_s && !w.motion_ended;
+        if let Some((from, to)) = disk_low {
+            let low = (from..to).contains(&now);
+            if low != w.ports.disk_low {
+                w.ports.disk_low = low;
+                if keep_trace {
+                    trace.push(format!(
+                        "{now:8.3} s fault: the journal's disk {}",
+                        if low {
+                            "falls below its floor"
+                        } else {
+                            "has room again"
+                        }
+                    ));
+                }
+            }
+        }
         // Faults whose time has come.
         faults.retain(|&(at, kind)| {
             if at > now {
@@ -686,6 +714,7 @@ fn the_cell_keeps_its_invariants_under_thousands_of_seeded_interleavings() {
                 && aborted > 10
                 && faulted > 20
                 && seen.stops_acked > seeds.len()
+                && seen.disk_low_refused > 20
                 && seen.shutdowns > seeds.len() / 4,
             "the seeds do not exercise the cell: {seen:?}"
         );

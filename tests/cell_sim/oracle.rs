@@ -18,7 +18,10 @@
 //! - (e) the force the tool feels never passes the hard limit;
 //! - (f) once quiet, the session's state and the motion loop agree, every
 //!   request has its reply, and a fault latched on the arm is the
-//!   session's.
+//!   session's;
+//! - (g) while the journal's disk is below its floor, nothing but STOP,
+//!   halt, a retract and `status` is accepted (the rest refused
+//!   `disk_low`).
 
 use pleura::config::PleuraConfig;
 use pleura::motion::envelope::{EnvelopeConfig, MoveKind};
@@ -54,6 +57,8 @@ pub struct Oracle {
     /// mutation test looks for the lost STOP there).
     pub skip_plans: bool,
     pub requests: Vec<Sent>,
+    /// Replies refused `disk_low`.
+    pub disk_low_refused: usize,
     /// (press step, ack step) of every acknowledged STOP.
     acked_stops: Vec<(u64, u64)>,
     delivered_seen: usize,
@@ -149,11 +154,28 @@ impl Oracle {
             let kind = d.value["error"]["kind"].as_str().unwrap_or("");
             let exempt = r.name == "status"
                 || kind == "journal_unavailable"
+                || kind == "disk_low"
                 || (r.asked == Asked::Stop
                     && (d.value["note"].is_string() || w.ports.journal_failed.is_some()));
             if !d.journaled && !exempt {
                 return Err(format!(
                     "(c) {} was answered without its record committed: {}",
+                    r.name, d.value
+                ));
+            }
+            if kind == "disk_low" {
+                self.disk_low_refused += 1;
+            }
+            // (g) below the disk's floor, only what stops is taken.
+            let low = w
+                .ports
+                .disk_low_at
+                .get(&d.request)
+                .copied()
+                .unwrap_or(false);
+            if low && ok && r.asked != Asked::Stop && !["status", "retract"].contains(&r.name) {
+                return Err(format!(
+                    "(g) {} was accepted while the journal's disk was below its floor: {}",
                     r.name, d.value
                 ));
             }

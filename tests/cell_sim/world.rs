@@ -236,6 +236,10 @@ pub struct SimPorts {
     /// The writer fails every batch from now on (a full disk).
     pub journal_broken: bool,
     pub journal_failed: Option<String>,
+    /// The journal's file system is below its free-space floor.
+    pub disk_low: bool,
+    /// Whether it was when the hub handled each request.
+    pub disk_low_at: std::collections::HashMap<ReplyTo, bool>,
     /// Committed `approach` records: (approach, the commands' poses).
     pub plans: Vec<(u64, Vec<[f64; 6]>, u64)>,
     pub delivered: Vec<Delivered>,
@@ -260,6 +264,7 @@ impl Ports for SimPorts {
     fn journal_state(&self) -> JournalState {
         match &self.journal_failed {
             Some(e) => JournalState::Failed(e.clone()),
+            None if self.disk_low => JournalState::DiskLow("below min_free_mb (injected)".into()),
             None if self.journal_q.len() >= JOURNAL_HIGH_WATER => JournalState::Backlogged,
             None => JournalState::Ok,
         }
@@ -575,6 +580,7 @@ impl World {
                     self.note(|| {
                         format!("hub <- request #{reply} {command:?} epoch {stop_epoch:?}")
                     });
+                    self.ports.disk_low_at.insert(reply, self.ports.disk_low);
                     self.hub
                         .request(&mut self.ports, &command, reply, stop_epoch, now);
                 }

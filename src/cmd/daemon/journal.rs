@@ -94,7 +94,7 @@ pub enum DiskLevel {
     Ok,
     /// Below `warn_free_mb`: said, nothing refused.
     Low,
-    /// Below `min_free_mb`: every request but STOP and HALT refused.
+    /// Below `min_free_mb`: every request but STOP, HALT and retract refused.
     Critical,
 }
 
@@ -299,11 +299,11 @@ impl Journal {
         match d.level {
             DiskLevel::Ok => None,
             DiskLevel::Low => Some(format!(
-                "journal disk low: {:.0} MiB free, below warn_free_mb = {warn:.0}; at {min:.0} MiB every request but STOP is refused (pleura journal prune; export and free space)",
+                "journal disk low: {:.0} MiB free, below warn_free_mb = {warn:.0}; at {min:.0} MiB every request but STOP, halt and retract is refused (pleura journal prune; export and free space)",
                 d.free_mb
             )),
             DiskLevel::Critical => Some(format!(
-                "journal disk critical: {:.0} MiB free, below min_free_mb = {min:.0}: every request but STOP and HALT is refused until space is freed",
+                "journal disk critical: {:.0} MiB free, below min_free_mb = {min:.0}: every request but STOP, halt and retract is refused until space is freed",
                 d.free_mb
             )),
         }

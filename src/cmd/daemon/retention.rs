@@ -18,7 +18,7 @@
 //! go and changes nothing (the deletions run in a transaction rolled back).
 //! Free space on the journal's file system is read with statvfs(2):
 //! below `warn_free_mb` a warning, below `min_free_mb` every request but
-//! STOP and HALT refused.
+//! STOP, HALT and retract refused.
 
 use std::path::Path;
 

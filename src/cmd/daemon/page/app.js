@@ -275,7 +275,7 @@ function showTcp(v) {
 }
 
 // The journal's free space: a warning below [journal] warn_free_mb, and
-// below min_free_mb why everything but STOP is refused.
+// below min_free_mb why everything but STOP, halt and retract is refused.
 function setDisk(level, warning) {
   const d = $("disk");
   d.dataset.level = level || "ok";
