@@ -162,3 +162,71 @@ pub fn tag_depth_m(view: &View, spec: &pleura::calib::tag::TagSpec) -> Option<f6
     z.sort_by(f64::total_cmp);
     Some(z[z.len() / 2])
 }
+
+#[cfg(all(test, feature = "apriltag"))]
+mod tests {
+    use nalgebra::Point2;
+    use pleura::calib::render::{render, Look};
+    use pleura::calib::tag::{bitmap, Family, TagSpec};
+
+    /// The project's capture's first view, its colour a tag 120 px wide
+    /// at the centre and its depth a plane `raw` units away.
+    fn view(raw: u16) -> (pleura_camera::View, TagSpec) {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("sim-fixtures/torso-01");
+        let mut v = pleura_camera::read_capture(&dir)
+            .expect("fixture")
+            .views
+            .remove(0);
+        let spec = TagSpec {
+            family: Family::TagStandard41h12,
+            id: 0,
+            size_m: 0.072,
+        };
+        let (w, h) = (
+            v.meta.color_intrinsics.width,
+            v.meta.color_intrinsics.height,
+        );
+        let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+        let c = [(-60.0, 60.0), (60.0, 60.0), (60.0, -60.0), (-60.0, -60.0)]
+            .map(|(x, y)| Point2::new(cx + x, cy + y));
+        let grey = render(
+            w,
+            h,
+            &spec,
+            &bitmap(spec.family, spec.id).expect("bitmap"),
+            &c,
+            &Look::default(),
+        )
+        .expect("rendered");
+        v.color = Some(pleura_camera::ColorImage {
+            width: w,
+            height: h,
+            rgb: grey.iter().flat_map(|&g| [g, g, g]).collect(),
+        });
+        v.depth.raw = vec![raw; v.depth.raw.len()];
+        (v, spec)
+    }
+
+    /// The depth at the tag is the plane's distance in the colour frame:
+    /// registered through the fixture's extrinsic (a 15 mm baseline along
+    /// x, which leaves z), or read as it is when the device aligned it; no
+    /// extrinsic and no alignment, or no tag, gives none.
+    #[test]
+    fn the_tag_depth_is_the_depth_inside_the_tag() {
+        let (v, spec) = view(500);
+        let z = super::tag_depth_m(&v, &spec).expect("a depth");
+        assert!((z - 0.5).abs() < 1e-6, "{z}");
+        let (mut v, spec) = view(730);
+        v.meta.color_from_depth = None;
+        assert_eq!(super::tag_depth_m(&v, &spec), None);
+        v.meta.depth_registered_to_color = true;
+        let z = super::tag_depth_m(&v, &spec).expect("a depth");
+        assert!((z - 0.73).abs() < 1e-6, "{z}");
+        let (mut v, spec) = view(500);
+        v.color = v.color.map(|mut c| {
+            c.rgb.fill(120);
+            c
+        });
+        assert_eq!(super::tag_depth_m(&v, &spec), None);
+    }
+}
