@@ -429,6 +429,9 @@ fn check_draws_the_corners_and_catches_a_drifted_calibration() {
 /// same targets as the true one.
 #[test]
 fn calibrate_run_on_the_simulated_cell_gives_a_calibration_that_places_the_same_targets() {
+    let _turn = FAKE_UR
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let torso = repo.join("sim-fixtures/torso-01");
     let meta: serde_json::Value =
@@ -1009,4 +1012,126 @@ fn an_interrupted_calibration_resumes_where_it_stopped() {
     assert!(!text.contains("pose 0: reached"), "{text}");
     assert_eq!(kept("samples.json"), 10);
     assert!(out.join("calibration.json").is_file());
+}
+
+/// The fake UR controller's ports are fixed: its runs in this binary take
+/// turns.
+static FAKE_UR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// A calibration leg that meets something (a body below a plane the first
+/// descending leg crosses, 2 N/mm) is stopped by the controller's own
+/// contact detection at its 10 N, well before the host's 30 N force limit,
+/// on the in-process simulator and through the real `ur_rtde` on the fake
+/// UR controller: the run fails at that pose, saying who detected it, and
+/// reaches no pose after.
+#[test]
+fn a_calibration_leg_that_meets_something_is_stopped_by_the_controller() {
+    let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let work = tmp("contact");
+    std::fs::create_dir_all(&work).expect("dir");
+    let truth = cam0_truth(&work);
+    let o = Command::new(env!("CARGO_BIN_EXE_pleura"))
+        .current_dir(&repo)
+        .args(["calibrate", "plan", "--camera", "cam0"])
+        .output()
+        .expect("plan");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let plan: serde_json::Value = serde_json::from_slice(&o.stdout).expect("plan json");
+    let z: Vec<f64> = plan["poses"]
+        .as_array()
+        .expect("poses")
+        .iter()
+        .map(|p| p["base_from_gripper"][2][3].as_f64().expect("z"))
+        .collect();
+    // The simulated arm starts at z = 0.3 m; the legs run at the higher of
+    // two poses' heights. The first pose well below everything before it
+    // is the first whose descent crosses a plane 15 mm above it.
+    let mut above = 0.3_f64;
+    let (hit, plane) = z
+        .iter()
+        .enumerate()
+        .find_map(|(i, &zi)| {
+            let found = zi + 0.03 < above;
+            above = above.min(zi);
+            found.then_some((i, zi + 0.015))
+        })
+        .expect("a descending pose");
+    let cfg = work.join("pleura.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[robot.sim.faults.contact]\nsurface_point = [0.3, 0.0, {plane}]\nnormal = [0.0, 0.0, 1.0]\nstiffness_n_per_m = 2000.0\n"
+        ),
+    )
+    .expect("config");
+    let drivers: &[&str] = if cfg!(feature = "ur-rtde") {
+        &["sim", "fake-ur"]
+    } else {
+        &["sim"]
+    };
+    for driver in drivers {
+        let _turn = (*driver == "fake-ur").then(|| {
+            FAKE_UR
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+        });
+        let out = work.join(driver);
+        let o = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .current_dir(&repo)
+            .arg("--config")
+            .arg(&cfg)
+            .env("PLEURA__ROBOT__DRIVER", driver)
+            .env("PLEURA__ROBOT__UR_RTDE__WATCHDOG_HZ", "2.0")
+            .env("PLEURA__SERVER__LISTEN", "127.0.0.1:0")
+            .args([
+                "calibrate",
+                "run",
+                "--no-patient",
+                "--camera",
+                "cam0",
+                "--out",
+            ])
+            .arg(&out)
+            .arg("--render-truth")
+            .arg(&truth)
+            .output()
+            .expect("run");
+        let (stdout, err) = (
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr),
+        );
+        assert!(!o.status.success(), "{driver}: {stdout}\n{err}");
+        let line = err
+            .lines()
+            .find(|l| {
+                l.contains(&format!(
+                    "pose {hit}: contact detected by the controller at "
+                ))
+            })
+            .unwrap_or_else(|| panic!("{driver}: no controller contact at pose {hit}:\n{err}"));
+        let force: f64 = line
+            .split("controller at ")
+            .nth(1)
+            .and_then(|s| s.split(" N").next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("{driver}: no force in {line}"));
+        // The peak the host read along the leg: something was met, and
+        // the controller stopped it near its 10 N, before the host's 30 N
+        // limit (the host samples the 500 Hz stream, so the peak it saw
+        // may be a little under the controller's threshold).
+        assert!(
+            force > 1.0 && force < 30.0,
+            "{driver}: {force} N: the controller's 10 N, not the host's 30 N limit"
+        );
+        // Nothing after the pose it met something on.
+        for l in stdout.lines() {
+            if let Some(n) = l
+                .strip_prefix("pose ")
+                .and_then(|r| r.split(':').next())
+                .and_then(|n| n.parse::<usize>().ok())
+            {
+                assert!(n < hit, "{driver}: {l} after the contact at pose {hit}");
+            }
+        }
+    }
 }

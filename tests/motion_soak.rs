@@ -240,6 +240,21 @@ impl<R: Robot> Oracle<R> {
             self.violations.push(format!("{what} accel {accel}"));
         }
     }
+    fn check_linear(&mut self, m: &ValidatedMove) {
+        let limit = match m.kind() {
+            pleura::motion::envelope::MoveKind::Transit => self.cfg.transit_speed_mps,
+            pleura::motion::envelope::MoveKind::Approach => self.cfg.approach_speed_mps,
+            pleura::motion::envelope::MoveKind::Retract => self.cfg.retract_speed_mps,
+        };
+        self.check(
+            "moveL",
+            &m.from_pose6(),
+            &m.target_pose6(),
+            m.speed_mps(),
+            limit,
+            m.accel_mps2(),
+        );
+    }
 }
 
 impl<R: Robot> Robot for Oracle<R> {
@@ -275,20 +290,12 @@ impl<R: Robot> Robot for Oracle<R> {
         Ok(s)
     }
     fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
-        let limit = match m.kind() {
-            pleura::motion::envelope::MoveKind::Transit => self.cfg.transit_speed_mps,
-            pleura::motion::envelope::MoveKind::Approach => self.cfg.approach_speed_mps,
-            pleura::motion::envelope::MoveKind::Retract => self.cfg.retract_speed_mps,
-        };
-        self.check(
-            "moveL",
-            &m.from_pose6(),
-            &m.target_pose6(),
-            m.speed_mps(),
-            limit,
-            m.accel_mps2(),
-        );
+        self.check_linear(m);
         self.inner.start_linear(m)
+    }
+    fn start_guarded_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
+        self.check_linear(m);
+        self.inner.start_guarded_linear(m)
     }
     fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {
         let limit = self.cfg.approach_speed_mps;

@@ -175,6 +175,11 @@ impl Robot for Probe {
         self.log(SentKind::Linear(*m));
         Ok(())
     }
+    fn start_guarded_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
+        self.sim.start_guarded_linear(m)?;
+        self.log(SentKind::Linear(*m));
+        Ok(())
+    }
     fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {
         self.sim.start_contact(c)?;
         self.log(SentKind::Contact(*c));

@@ -12,6 +12,7 @@ pub mod error;
 pub mod format;
 pub mod frame;
 pub mod median;
+pub mod pairing;
 pub mod read;
 pub mod replay;
 pub mod source;

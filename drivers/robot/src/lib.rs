@@ -272,6 +272,14 @@ pub trait Robot: Send {
     /// Start a validated linear move; returns at once. Refused when the
     /// arm is not at the move's validated start.
     fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError>;
+    /// [`Robot::start_linear`] with the controller's own contact detection
+    /// on in every direction (ur_rtde's `startContactDetection` with a null
+    /// direction): the controller stops the arm where it meets something,
+    /// even if this host has frozen, and the move ends
+    /// `Contact { detected_by: Controller }` instead of `Reached`. For moves
+    /// that should touch nothing (calibration); the host's force watch
+    /// stays on top.
+    fn start_guarded_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError>;
     /// Start a validated contact search; returns at once. Refused when the
     /// arm is not at the search's validated start.
     fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError>;

@@ -177,6 +177,9 @@ enum Segment {
         to: Pose6,
         profile: Trapezoid,
         t0: f64,
+        /// The controller's contact detection in every direction: the move
+        /// ends where a force opposing it reaches this (N).
+        guard_n: Option<f64>,
     },
     Contact {
         from: Pose6,
@@ -239,12 +242,24 @@ impl Kinematics {
 
     /// Start a linear move at time `now` (replaces any motion).
     pub fn start_linear(&mut self, m: &LinearPath, now: f64) {
+        self.start_linear_watched(m, None, now);
+    }
+
+    /// Start a linear move that the controller's contact detection watches
+    /// in every direction: a force opposing the motion of `guard_n` or more
+    /// ends it at once, `Contact { detected_by: Controller }`.
+    pub fn start_guarded_linear(&mut self, m: &LinearPath, guard_n: f64, now: f64) {
+        self.start_linear_watched(m, Some(guard_n), now);
+    }
+
+    fn start_linear_watched(&mut self, m: &LinearPath, guard_n: Option<f64>, now: f64) {
         let length = (position(&m.pose) - position(&self.pose)).norm();
         self.segment = Some(Segment::Linear {
             from: self.pose,
             to: m.pose,
             profile: Trapezoid::new(length, m.speed_mps, m.accel_mps2),
             t0: now,
+            guard_n,
         });
         self.status = MotionStatus::Moving;
     }
@@ -312,6 +327,7 @@ impl Kinematics {
                 to,
                 profile,
                 t0,
+                guard_n,
             }) => {
                 let (s, v) = profile.at(now - t0);
                 let f = if profile.length_m > 0.0 {
@@ -323,7 +339,17 @@ impl Kinematics {
                 let q = rotation(&from).slerp(&rotation(&to), f.clamp(0.0, 1.0));
                 self.pose = pose_from(&p, &q);
                 self.speed_mps = v;
-                if now - t0 >= profile.duration_s() {
+                let dir = (position(&to) - position(&from)).try_normalize(1e-12);
+                let opposing = dir.map_or(0.0, |d| -force_at(&p).dot(&d));
+                if guard_n.is_some_and(|g| opposing >= g) {
+                    self.speed_mps = 0.0;
+                    self.segment = None;
+                    self.status = MotionStatus::Contact {
+                        travel_m: s,
+                        force_n: opposing,
+                        detected_by: ContactSource::Controller,
+                    };
+                } else if now - t0 >= profile.duration_s() {
                     self.pose = to;
                     self.speed_mps = 0.0;
                     self.segment = None;

@@ -142,6 +142,9 @@ pub struct SimConfig {
     pub cycle_s: f64,
     /// A silent stream is reported lost after this long (s).
     pub stream_timeout_s: f64,
+    /// The force at which the controller's contact detection (`tool_contact`)
+    /// stops a guarded move (N); the fake UR controller's default.
+    pub tool_contact_n: f64,
     pub faults: FaultPlan,
 }
 
@@ -151,6 +154,7 @@ impl Default for SimConfig {
             start_pose: [0.3, 0.0, 0.3, std::f64::consts::PI, 0.0, 0.0],
             cycle_s: 0.002,
             stream_timeout_s: 0.1,
+            tool_contact_n: 10.0,
             faults: FaultPlan::default(),
         }
     }
@@ -166,6 +170,12 @@ impl SimConfig {
             return Err(format!(
                 "cycle_s = {} must be in [0.0005, 0.1] s",
                 self.cycle_s
+            ));
+        }
+        if !(self.tool_contact_n >= 1.0 && self.tool_contact_n <= 100.0) {
+            return Err(format!(
+                "tool_contact_n = {} must be in [1, 100] N",
+                self.tool_contact_n
             ));
         }
         if !(self.stream_timeout_s >= self.cycle_s && self.stream_timeout_s <= 1.0) {
@@ -333,6 +343,47 @@ impl SimRobot {
         }
     }
 
+    /// A validated linear move, guarded by the controller's contact
+    /// detection at `guard_n` when given.
+    fn linear(&mut self, m: &ValidatedMove, guard_n: Option<f64>) -> Result<(), RobotError> {
+        self.active()?;
+        self.checks.check_start(&self.kin.pose(), &m.from_pose6())?;
+        let pose = m.target_pose6();
+        self.log.push(format!(
+            "t={:.3} moveL {pose:?} v={} a={}{}",
+            self.now_s,
+            m.speed_mps(),
+            m.accel_mps2(),
+            guard_n.map_or(String::new(), |g| format!(" contact detection {g} N"))
+        ));
+        let path = LinearPath {
+            pose,
+            speed_mps: m.speed_mps(),
+            accel_mps2: m.accel_mps2(),
+        };
+        self.executed.push(crate::motion::Executed {
+            at_s: self.now_s,
+            from: self.kin.pose(),
+            to: path.pose,
+            speed_mps: path.speed_mps,
+            accel_mps2: path.accel_mps2,
+            contact: guard_n.map(|g| crate::motion::ContactWatch {
+                force_limit_n: g,
+                along: None,
+            }),
+            by_controller: false,
+        });
+        match guard_n {
+            Some(g) => self.kin.start_guarded_linear(&path, g, self.now_s),
+            None => self.kin.start_linear(&path, self.now_s),
+        }
+        self.command = Command::Linear {
+            target: pose,
+            sent_s: self.now_s,
+        };
+        Ok(())
+    }
+
     fn status(&mut self) -> Result<MotionStatus, RobotError> {
         let k = self.kin.status();
         match (self.command, k) {
@@ -465,35 +516,11 @@ impl Robot for SimRobot {
     }
 
     fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
-        self.active()?;
-        self.checks.check_start(&self.kin.pose(), &m.from_pose6())?;
-        let pose = m.target_pose6();
-        self.log.push(format!(
-            "t={:.3} moveL {pose:?} v={} a={}",
-            self.now_s,
-            m.speed_mps(),
-            m.accel_mps2()
-        ));
-        let path = LinearPath {
-            pose,
-            speed_mps: m.speed_mps(),
-            accel_mps2: m.accel_mps2(),
-        };
-        self.executed.push(crate::motion::Executed {
-            at_s: self.now_s,
-            from: self.kin.pose(),
-            to: path.pose,
-            speed_mps: path.speed_mps,
-            accel_mps2: path.accel_mps2,
-            contact: None,
-            by_controller: false,
-        });
-        self.kin.start_linear(&path, self.now_s);
-        self.command = Command::Linear {
-            target: pose,
-            sent_s: self.now_s,
-        };
-        Ok(())
+        self.linear(m, None)
+    }
+
+    fn start_guarded_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
+        self.linear(m, Some(self.cfg.tool_contact_n))
     }
 
     fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {

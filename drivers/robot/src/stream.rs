@@ -151,6 +151,9 @@ impl<R: Robot> Robot for Streaming<R> {
     fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
         self.inner.start_linear(m)
     }
+    fn start_guarded_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
+        self.inner.start_guarded_linear(m)
+    }
     fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {
         self.inner.start_contact(c)
     }

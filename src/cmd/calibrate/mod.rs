@@ -1649,8 +1649,11 @@ fn move_to(
         pleura::motion::plan::plan_park(&from, to, env, approach).map_err(|e| e.to_string())?;
     let period = std::time::Duration::from_secs_f64(robot.cycle_s());
     for leg in legs {
+        // The controller's contact detection watches every leg (it stops
+        // the arm where the tag meets something even if this process
+        // freezes); the host's force limit below stays on top.
         robot
-            .start_linear(&leg)
+            .start_guarded_linear(&leg)
             .map_err(|e| format!("the move was refused: {e}"))?;
         let budget = leg.length_m() / leg.speed_mps()
             + leg.speed_mps() / leg.accel_mps2()
@@ -1691,6 +1694,21 @@ fn move_to(
             }
             match s.motion {
                 MotionStatus::Reached => break,
+                MotionStatus::Contact {
+                    travel_m,
+                    force_n,
+                    detected_by,
+                } => {
+                    let _ = robot.stop();
+                    return Err(format!(
+                        "contact detected by the {} at {force_n:.1} N after {:.0} mm of the leg: the arm met something; stopped",
+                        match detected_by {
+                            pleura_robot::ContactSource::Controller => "controller",
+                            pleura_robot::ContactSource::Host => "host",
+                        },
+                        travel_m * 1e3
+                    ));
+                }
                 MotionStatus::Moving if std::time::Instant::now() <= deadline => {}
                 other => {
                     let _ = robot.stop();

@@ -5,14 +5,19 @@
 //! mirrored into the camera's component status (lifecycle, last error,
 //! retry, heartbeat, delivered). A capture asks every camera at once for a
 //! view from frames arriving after the request; views further apart than
-//! `[daemon] max_camera_skew_ms` are taken again, three tries.
+//! `[daemon] max_camera_skew_ms` are taken again, three tries; under
+//! hardware sync (a camera with `inter_cam_sync_mode` 1) the views must
+//! also be one exposure by their frame counters (pleura-camera's
+//! `pairing`), or they are taken again.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use pleura::config::{KeypointSourceConfig, PleuraConfig};
 use pleura::session::Posture;
+use pleura_camera::pairing::{Candidate, CounterPairing};
 use pleura_camera::realsense::{Backoff, CameraWorker, Health, HealthHook, Report};
 use pleura_camera::{Capture, CaptureMeta, FORMAT_V1};
 
@@ -22,18 +27,24 @@ use super::components::{Lifecycle, Registry, Status};
 pub struct Live {
     workers: Mutex<Vec<CameraWorker>>,
     statuses: Vec<Arc<Status>>,
+    /// Per camera: how many times its stream started (its frame counter
+    /// begins again each time).
+    epochs: Vec<Arc<AtomicU64>>,
+    /// Hardware sync configured: views paired by frame counter too.
+    pairing: Option<Mutex<CounterPairing>>,
     max_skew_ms: f64,
     /// `keypoints = "file"` with playback cameras: the recordings' folder,
     /// whose keypoints.json belongs to their images.
     keypoints_dir: Option<PathBuf>,
 }
 
-fn hook(status: Arc<Status>) -> HealthHook {
+fn hook(status: Arc<Status>, epoch: Arc<AtomicU64>) -> HealthHook {
     Arc::new(move |name, r| match r {
         Report::Beat => status.beat(),
         Report::Delivered => status.delivered(),
         Report::Health(Health::Starting) => status.set(Lifecycle::Unconfigured, None, None),
         Report::Health(Health::Streaming { device, warnings }) => {
+            epoch.fetch_add(1, Ordering::SeqCst);
             tracing::info!(
                 camera = name,
                 serial = %device.serial,
@@ -91,6 +102,7 @@ impl Live {
         };
         let mut workers = Vec::with_capacity(cfg.cameras.len());
         let mut statuses = Vec::with_capacity(cfg.cameras.len());
+        let mut epochs = Vec::with_capacity(cfg.cameras.len());
         for c in &cfg.cameras {
             let bfc = c
                 .base_from_color(Path::new("."))
@@ -101,10 +113,17 @@ impl Live {
                 lost.clone(),
             ));
             registry.add(status.clone());
-            let w = CameraWorker::spawn(c.clone(), bfc, backoff, Some(hook(status.clone())))
-                .map_err(|e| e.to_string())?;
+            let epoch = Arc::new(AtomicU64::new(0));
+            let w = CameraWorker::spawn(
+                c.clone(),
+                bfc,
+                backoff,
+                Some(hook(status.clone(), epoch.clone())),
+            )
+            .map_err(|e| e.to_string())?;
             workers.push(w);
             statuses.push(status);
+            epochs.push(epoch);
         }
         let keypoints_dir = (cfg.daemon.keypoints == KeypointSourceConfig::File)
             .then(|| {
@@ -118,6 +137,12 @@ impl Live {
         Ok(Self {
             workers: Mutex::new(workers),
             statuses,
+            epochs,
+            pairing: cfg
+                .cameras
+                .iter()
+                .find(|c| c.inter_cam_sync_mode == 1)
+                .map(|c| Mutex::new(CounterPairing::new(f64::from(c.depth.fps)))),
             max_skew_ms: cfg.daemon.max_camera_skew_ms,
             keypoints_dir,
         })
@@ -139,6 +164,7 @@ impl Live {
             return Err("no camera task runs".into());
         }
         let mut spread = 0.0;
+        let mut unpaired = None;
         for _ in 0..3 {
             let mut pending = Vec::with_capacity(workers.len());
             for w in workers.iter() {
@@ -146,7 +172,8 @@ impl Live {
             }
             let mut views = Vec::with_capacity(pending.len());
             let mut stamps = Vec::with_capacity(pending.len());
-            for (name, rx) in pending {
+            let mut set = Vec::with_capacity(pending.len());
+            for (i, (name, rx)) in pending.into_iter().enumerate() {
                 let left = deadline.saturating_duration_since(Instant::now());
                 let f = rx
                     .recv_timeout(left)
@@ -158,6 +185,11 @@ impl Live {
                     })?
                     .map_err(|e| e.to_string())?;
                 stamps.push(f.host_s);
+                set.push(Candidate {
+                    epoch: self.epochs[i].load(Ordering::SeqCst),
+                    counter: f.view.meta.device.as_ref().map_or(0, |d| d.depth.number),
+                    host_s: f.host_s,
+                });
                 views.push(f.view);
             }
             let lo = stamps.iter().copied().fold(f64::INFINITY, f64::min);
@@ -165,6 +197,17 @@ impl Live {
             spread = (hi - lo) * 1e3;
             if spread > self.max_skew_ms {
                 continue;
+            }
+            if let Some(p) = &self.pairing {
+                let judged = p
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .judge(&set);
+                if let Err(e) = judged {
+                    tracing::debug!("views not one exposure: {e}");
+                    unpaired = Some(e);
+                    continue;
+                }
             }
             let names: Vec<String> = views.iter().map(|v| v.meta.name.clone()).collect();
             let keypoints = match &self.keypoints_dir {
@@ -195,6 +238,11 @@ impl Live {
                 truth: None,
             };
             return Ok((capture, lo, spread));
+        }
+        if let Some(e) = unpaired.filter(|_| spread <= self.max_skew_ms) {
+            return Err(format!(
+                "the cameras' views are not one exposure under hardware sync (3 tries): {e}"
+            ));
         }
         Err(format!(
             "the cameras' views arrived {spread:.1} ms apart (3 tries), more than [daemon] max_camera_skew_ms = {}",

@@ -278,6 +278,48 @@ impl UrRtdeRobot {
     }
 }
 
+impl UrRtdeRobot {
+    /// A validated `moveL`; `guarded`: the control script's contact
+    /// detection on in every direction first (it stops the arm where the
+    /// tool meets something, whatever this host does).
+    fn linear(&mut self, m: &ValidatedMove, guarded: bool) -> Result<(), RobotError> {
+        let raw = self.read_for_command()?;
+        self.checks.check_start(&raw.pose, &m.from_pose6())?;
+        self.ensure_contact_detection_off()?;
+        if guarded {
+            self.call(
+                Call::StartContactDetection([0.0; 3]),
+                Priority::Normal,
+                self.cfg.call_timeout_s,
+                "startContactDetection",
+            )?;
+            self.contact_detection = true;
+        }
+        let target = m.target_pose6();
+        self.call(
+            Call::MoveL {
+                pose: target,
+                speed: m.speed_mps(),
+                accel: m.accel_mps2(),
+            },
+            Priority::Normal,
+            self.cfg.call_timeout_s,
+            "moveL",
+        )?;
+        self.pending = Pending::Linear {
+            target,
+            guard: guarded.then_some(status::Guard {
+                from: raw.pose,
+                peak_n: 0.0,
+            }),
+            op_before: raw.op.map_or(-1, |o| o.id),
+            sent_s: raw.timestamp_s,
+        };
+        self.status = MotionStatus::Moving;
+        Ok(())
+    }
+}
+
 impl Robot for UrRtdeRobot {
     fn name(&self) -> &'static str {
         "ur_rtde"
@@ -412,27 +454,11 @@ impl Robot for UrRtdeRobot {
     }
 
     fn start_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
-        let raw = self.read_for_command()?;
-        self.checks.check_start(&raw.pose, &m.from_pose6())?;
-        self.ensure_contact_detection_off()?;
-        let target = m.target_pose6();
-        self.call(
-            Call::MoveL {
-                pose: target,
-                speed: m.speed_mps(),
-                accel: m.accel_mps2(),
-            },
-            Priority::Normal,
-            self.cfg.call_timeout_s,
-            "moveL",
-        )?;
-        self.pending = Pending::Linear {
-            target,
-            op_before: raw.op.map_or(-1, |o| o.id),
-            sent_s: raw.timestamp_s,
-        };
-        self.status = MotionStatus::Moving;
-        Ok(())
+        self.linear(m, false)
+    }
+
+    fn start_guarded_linear(&mut self, m: &ValidatedMove) -> Result<(), RobotError> {
+        self.linear(m, true)
     }
 
     fn start_contact(&mut self, c: &ValidatedContact) -> Result<(), RobotError> {

@@ -23,12 +23,23 @@ pub(super) struct ContactRun {
     pub(super) sent_s: f64,
 }
 
+/// A guarded move's record: where it began and the largest force read
+/// along it (the controller steps back after a detected contact, so the
+/// force at rest says nothing of what it met).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Guard {
+    pub(super) from: Pose6,
+    pub(super) peak_n: f64,
+}
+
 /// The command the driver is following.
 #[derive(Debug, Clone, Copy)]
 pub(super) enum Pending {
     None,
     Linear {
         target: Pose6,
+        /// A guarded move (the controller's contact detection on).
+        guard: Option<Guard>,
         op_before: i32,
         sent_s: f64,
     },
@@ -44,11 +55,25 @@ impl UrRtdeRobot {
             Pending::None => {}
             Pending::Linear {
                 target,
+                guard,
                 op_before,
                 sent_s,
             } => {
                 let (begun, running) =
                     op.map_or((false, false), |o| (o.id != op_before, o.running));
+                if let Some(mut g) = guard {
+                    let f = (0..3).map(|i| raw.force[i].powi(2)).sum::<f64>().sqrt();
+                    g.peak_n = g.peak_n.max(f);
+                    self.pending = Pending::Linear {
+                        target,
+                        guard: Some(g),
+                        op_before,
+                        sent_s,
+                    };
+                    if self.guarded_contact(raw, speed, &target, &g, begun && !running)? {
+                        return Ok(());
+                    }
+                }
                 let o = MoveObservation {
                     pose: raw.pose,
                     speed_mps: speed,
@@ -81,6 +106,49 @@ impl UrRtdeRobot {
             }
         }
         Ok(())
+    }
+
+    /// A guarded move that ended at rest short of its target: asks the
+    /// controller whether its contact detection stopped it (then the move
+    /// is over, `Contact { detected_by: Controller }` with the peak force
+    /// read along the move, and `true`).
+    fn guarded_contact(
+        &mut self,
+        raw: &Raw,
+        speed: f64,
+        target: &Pose6,
+        guard: &Guard,
+        ended: bool,
+    ) -> Result<bool, RobotError> {
+        if !ended
+            || speed >= self.checks.at_rest_mps
+            || self.checks.arrival_tolerance.holds(&raw.pose, target)
+        {
+            return Ok(false);
+        }
+        let detected = matches!(
+            self.call(
+                Call::ReadContactDetection,
+                Priority::Normal,
+                self.cfg.call_timeout_s,
+                "readContactDetection",
+            )?,
+            Answer::Flag(true)
+        );
+        if !detected {
+            return Ok(false);
+        }
+        let travel = (0..3)
+            .map(|i| (raw.pose[i] - guard.from[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        self.pending = Pending::None;
+        self.status = MotionStatus::Contact {
+            travel_m: travel,
+            force_n: guard.peak_n,
+            detected_by: ContactSource::Controller,
+        };
+        Ok(true)
     }
 
     fn contact_status(&mut self, raw: &Raw, speed: f64, run: ContactRun) -> Result<(), RobotError> {
