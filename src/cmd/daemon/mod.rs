@@ -8,6 +8,7 @@
 //! command: motion is refused from then on, the arm is stopped and brought
 //! to rest, and the process exits within `[daemon] shutdown_grace_s`.
 
+#[cfg(feature = "ur-rtde")]
 pub(crate) mod arm_lock;
 mod cameras;
 mod cell;
