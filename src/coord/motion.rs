@@ -22,6 +22,7 @@ use crate::motion::envelope::{ToolPose, ValidatedMove};
 use crate::motion::events::{Command, Event, MotionError, Observation, OperatorInput, Phase, Step};
 use crate::motion::executor::Executor;
 use crate::motion::plan::{plan_park, ApproachPlan, ParkConfig, TargetFix};
+use crate::motion::resume::{resume, LastApproach, Resume};
 use crate::motion::runner::apply;
 
 /// Stop the arm outside a run (the parking's end), reported like every
@@ -250,6 +251,13 @@ enum Shutdown {
     Done,
 }
 
+/// An arm a start could not explain, and the journal's last approach it
+/// is judged against again.
+#[derive(Debug, Clone)]
+struct Unexplained {
+    last: Option<LastApproach>,
+}
+
 /// The motion loop.
 pub struct MotionLoop {
     exec: Executor,
@@ -268,6 +276,9 @@ pub struct MotionLoop {
     read_failures: u32,
     last_report_s: f64,
     last_s: f64,
+    /// The start found the arm where nothing explains it: judged again
+    /// (against the journal's last approach) at `clear_fault`.
+    unexplained: Option<Unexplained>,
 }
 
 impl MotionLoop {
@@ -287,6 +298,7 @@ impl MotionLoop {
             read_failures: 0,
             last_report_s: f64::NEG_INFINITY,
             last_s: f64::NAN,
+            unexplained: None,
         }
     }
 
@@ -341,10 +353,7 @@ impl MotionLoop {
     /// each stand-off, before each contact search). A failure is a fault
     /// to report.
     pub fn armed(&mut self, arm: &mut dyn Arm, out: &mut Vec<MotionMsg>) {
-        if let Err(e) = arm.robot().set_payload(&self.payload) {
-            out.push(MotionMsg::Fault(format!(
-                "the controller refused the payload: {e}"
-            )));
+        if !self.payload_set(arm, out) {
             return;
         }
         match arm.robot().zero_ft_sensor() {
@@ -357,6 +366,102 @@ impl MotionLoop {
                 "the force sensor could not be zeroed: {e}"
             ))),
         }
+    }
+
+    /// The payload given to the controller (`false`: refused, reported).
+    fn payload_set(&mut self, arm: &mut dyn Arm, out: &mut Vec<MotionMsg>) -> bool {
+        if let Err(e) = arm.robot().set_payload(&self.payload) {
+            out.push(MotionMsg::Fault(format!(
+                "the controller refused the payload: {e}"
+            )));
+            return false;
+        }
+        true
+    }
+
+    /// The start, before anything is commanded and instead of [`armed`]:
+    /// the arm's first reading against the journal's last approach
+    /// ([`crate::motion::resume`]). Clear: armed as usual. The probe below
+    /// that approach's stand-off (a crash, a kill, a power cut mid-scan):
+    /// the payload only — the sensor is not zeroed while pressed on the
+    /// patient — and the fault `interrupted_in_contact`, whose
+    /// `clear_fault` retracts along the normal before anything else.
+    /// Unexplained: the fault `arm_unexplained`, and pleura does not move
+    /// it.
+    ///
+    /// [`armed`]: MotionLoop::armed
+    pub fn start(
+        &mut self,
+        arm: &mut dyn Arm,
+        last: Option<LastApproach>,
+        out: &mut Vec<MotionMsg>,
+    ) {
+        let s = match arm.robot().read_state() {
+            Ok(s) => s,
+            Err(e) => {
+                self.unexplained = Some(Unexplained { last });
+                return out.push(MotionMsg::Fault(format!(
+                    "arm_unexplained: the arm cannot be read at start ({e}): nothing moves until it is, and clear_fault"
+                )));
+            }
+        };
+        match self.judge(last.as_ref(), &s) {
+            Resume::Clear => self.armed(arm, out),
+            Resume::InContact {
+                plan,
+                below_m,
+                force_n,
+            } => {
+                let target = plan.target.clone();
+                self.exec.resume_interrupted(*plan);
+                self.payload_set(arm, out);
+                out.push(MotionMsg::Fault(format!(
+                    "interrupted_in_contact: the probe is {:.0} mm below {target}'s stand-off ({force_n:.1} N) as the daemon starts: clear_fault retracts it along the normal to the stand-off before anything else",
+                    below_m * 1e3
+                )));
+            }
+            Resume::Unexplained(why) => {
+                self.unexplained = Some(Unexplained { last });
+                self.payload_set(arm, out);
+                out.push(MotionMsg::Fault(format!(
+                    "arm_unexplained: {why}: pleura will not move it; free it on the teach pendant, then clear_fault"
+                )));
+            }
+        }
+    }
+
+    fn judge(&self, last: Option<&LastApproach>, s: &RobotState) -> Resume {
+        resume(
+            last,
+            &ToolPose::from_pose6(&s.tcp_pose),
+            s.force_n(),
+            self.exec.envelope(),
+            self.exec.config(),
+        )
+    }
+
+    /// `clear_fault` after an unexplained start: the arm judged again
+    /// (freed on the pendant: clear; now on the approach's axis: its
+    /// retract planned; still unexplained: refused).
+    fn judged_again(&mut self, arm: &mut dyn Arm) -> Result<(), String> {
+        let Some(Unexplained { last }) = self.unexplained.clone() else {
+            return Ok(());
+        };
+        let s = arm
+            .robot()
+            .read_state()
+            .map_err(|e| format!("the arm cannot be read: {e}"))?;
+        match self.judge(last.as_ref(), &s) {
+            Resume::Clear => {}
+            Resume::InContact { plan, .. } => self.exec.resume_interrupted(*plan),
+            Resume::Unexplained(why) => {
+                return Err(format!(
+                    "{why}: pleura will not move it; free it on the teach pendant first"
+                ))
+            }
+        }
+        self.unexplained = None;
+        Ok(())
     }
 
     /// The stop epoch is `epoch` and the halt epoch `halt` (both only ever
@@ -462,10 +567,21 @@ impl MotionLoop {
             }
             MotionCmd::Recover { approach, .. } => self.recover(arm, approach, out),
             MotionCmd::ClearFault { approach } => {
-                let r = self.clear_fault(arm).map(|()| {
-                    self.armed(arm, out);
-                    self.back_out(arm, approach, out)
-                });
+                let r = self
+                    .judged_again(arm)
+                    .and_then(|()| self.clear_fault(arm))
+                    .map(|()| {
+                        // Below a stand-off it backs out first, the sensor
+                        // not zeroed while pressed on the patient (it is
+                        // at the next stand-off, before the next search).
+                        if self.below_standoff(arm) {
+                            self.payload_set(arm, out);
+                            self.back_out(arm, approach, out)
+                        } else {
+                            self.armed(arm, out);
+                            false
+                        }
+                    });
                 out.push(MotionMsg::FaultCleared(r));
             }
             MotionCmd::Shutdown => {
@@ -614,6 +730,14 @@ impl MotionLoop {
             }
             Err(e) => Self::refuse(out, approach, &e),
         }
+    }
+
+    /// The tool is below the last approach's stand-off (by more than a
+    /// retract's minimum).
+    fn below_standoff(&mut self, arm: &mut dyn Arm) -> bool {
+        arm.robot().read_state().is_ok_and(|s| {
+            self.exec.below_standoff_m(&s).unwrap_or(0.0) >= crate::motion::plan::RETRACT_MIN_M
+        })
     }
 
     /// Re-armed with the probe below its stand-off (a halt on the skin, a
@@ -956,5 +1080,177 @@ impl MotionLoop {
                 self.finish_shutdown(arm);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod resume_tests {
+    use super::*;
+    use crate::motion::envelope::Envelope;
+    use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
+    use pleura_robot::sim::{SimConfig, SimRobot};
+
+    struct Sim(SimRobot);
+    impl Arm for Sim {
+        fn robot(&mut self) -> &mut dyn Robot {
+            &mut self.0
+        }
+        fn place_patient(&mut self, _: &TargetFix) -> Result<(), String> {
+            Ok(())
+        }
+    }
+
+    /// The journal's last approach (T2, its normal 20° off vertical) and a
+    /// simulated arm that comes up `pressed_m` below the target along the
+    /// normal (a crash mid-hold; negative: above it).
+    fn cell(pressed_m: f64) -> (MotionLoop, Sim, LastApproach) {
+        let cfg = crate::config::PleuraConfig::default();
+        let n = Vector3::new(20f64.to_radians().sin(), 0.0, 20f64.to_radians().cos());
+        let z = -n;
+        let x = Vector3::y().cross(&z).normalize();
+        let r = Matrix3::from_columns(&[x, z.cross(&x), z]);
+        let last = LastApproach {
+            target: "T2".into(),
+            position_in_base: Point3::new(0.35, 0.05, 0.0),
+            normal_in_base: n,
+            base_from_tool: r,
+        };
+        let p = last.position_in_base - n * pressed_m;
+        let rv = Rotation3::from_matrix_unchecked(r).scaled_axis();
+        let mut sim = SimRobot::new(
+            SimConfig {
+                start_pose: [p.x, p.y, p.z, rv.x, rv.y, rv.z],
+                ..SimConfig::default()
+            },
+            cfg.robot.checks,
+        )
+        .expect("sim");
+        sim.connect().expect("connect");
+        sim.activate().expect("activate");
+        let env = Envelope::new(cfg.motion.envelope).expect("envelope");
+        let exec = Executor::new(env, cfg.motion.approach, cfg.robot.checks.stop_decel_mps2)
+            .expect("executor");
+        (
+            MotionLoop::new(exec, cfg.motion.park, cfg.robot.payload),
+            Sim(sim),
+            last,
+        )
+    }
+
+    fn faults(out: &[MotionMsg]) -> Vec<String> {
+        out.iter()
+            .filter_map(|m| match m {
+                MotionMsg::Fault(f) => Some(f.clone()),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn zeroed(out: &[MotionMsg]) -> bool {
+        out.iter().any(|m| {
+            matches!(m, MotionMsg::Commanded { record, .. } if format!("{record:?}").contains("zero_ft_sensor"))
+        })
+    }
+
+    /// A start that finds the probe pressed 3 mm into the last target's
+    /// skin comes up faulted `interrupted_in_contact`, moves nothing and
+    /// does not zero the sensor on the patient; the operator's `clear_fault`
+    /// then retracts along the normal to the stand-off (by the test's own
+    /// arithmetic on the path the simulated arm executed), before any
+    /// zeroing.
+    #[test]
+    fn a_start_pressed_on_the_patient_is_faulted_and_clear_fault_retracts_along_the_normal() {
+        let (mut core, mut arm, last) = cell(0.003);
+        let mut out = Vec::new();
+        core.start(&mut arm, Some(last.clone()), &mut out);
+        let f = faults(&out);
+        let standoff = crate::motion::plan::ApproachConfig::default().standoff_m;
+        let below = format!(
+            "interrupted_in_contact: the probe is {:.0} mm below T2's stand-off",
+            (standoff + 0.003) * 1e3
+        );
+        assert!(f.len() == 1 && f[0].starts_with(&below), "{f:?}");
+        assert!(!zeroed(&out), "the sensor zeroed on the patient");
+        for _ in 0..200 {
+            core.cycle(&mut arm, &mut out);
+        }
+        assert!(
+            arm.0.executed.paths.is_empty(),
+            "it moved before the operator's word"
+        );
+        let from = arm.0.tcp_pose();
+        out.clear();
+        core.command(&mut arm, MotionCmd::ClearFault { approach: 7 }, 0, &mut out);
+        assert!(
+            out.iter()
+                .any(|m| matches!(m, MotionMsg::FaultCleared(Ok(true)))),
+            "{out:?}"
+        );
+        assert!(!zeroed(&out), "the sensor zeroed before backing out");
+        for _ in 0..5000 {
+            core.cycle(&mut arm, &mut out);
+            if core.running().is_none() {
+                break;
+            }
+        }
+        assert!(core.running().is_none(), "the retract did not end");
+        let paths = &arm.0.executed.paths;
+        assert_eq!(paths.len(), 1, "{paths:?}");
+        let a = Vector3::new(from[0], from[1], from[2]);
+        let b = Vector3::new(paths[0].to[0], paths[0].to[1], paths[0].to[2]);
+        let n = last.normal_in_base;
+        // Out along the normal by the stand-off and the 3 mm pressed in.
+        assert!(
+            ((b - a) - n * (standoff + 0.003)).norm() < 1e-9,
+            "{a} → {b}"
+        );
+        let at = arm.0.tcp_pose();
+        let end = Vector3::new(at[0], at[1], at[2]);
+        assert!((end - b).norm() < 1e-3, "the arm rests at {end}, not {b}");
+    }
+
+    /// A start at the stand-off or clear of it starts as usual (armed, the
+    /// sensor zeroed); one below the plane but off the axis is faulted
+    /// `arm_unexplained` and `clear_fault` is refused until the arm is freed.
+    #[test]
+    fn a_start_clear_is_armed_and_an_unexplained_one_refuses_to_move() {
+        let standoff = crate::motion::plan::ApproachConfig::default().standoff_m;
+        let (mut core, mut arm, last) = cell(-(standoff + 0.05));
+        let mut out = Vec::new();
+        core.start(&mut arm, Some(last), &mut out);
+        assert!(faults(&out).is_empty() && zeroed(&out), "{out:?}");
+
+        let (mut core, arm, last) = cell(0.003);
+        let p = arm.0.tcp_pose();
+        let mut sim = SimRobot::new(
+            SimConfig {
+                start_pose: [p[0], p[1] + 0.05, p[2], p[3], p[4], p[5]],
+                ..SimConfig::default()
+            },
+            crate::config::PleuraConfig::default().robot.checks,
+        )
+        .expect("sim");
+        sim.connect().expect("connect");
+        sim.activate().expect("activate");
+        let mut arm = Sim(sim);
+        let mut out = Vec::new();
+        core.start(&mut arm, Some(last), &mut out);
+        let f = faults(&out);
+        assert!(
+            f.len() == 1 && f[0].starts_with("arm_unexplained:") && f[0].contains("off its axis"),
+            "{f:?}"
+        );
+        out.clear();
+        core.command(&mut arm, MotionCmd::ClearFault { approach: 1 }, 0, &mut out);
+        assert!(
+            out.iter().any(
+                |m| matches!(m, MotionMsg::FaultCleared(Err(e)) if e.contains("teach pendant"))
+            ),
+            "{out:?}"
+        );
+        for _ in 0..100 {
+            core.cycle(&mut arm, &mut out);
+        }
+        assert!(arm.0.executed.paths.is_empty(), "an unexplained arm moved");
     }
 }

@@ -152,6 +152,13 @@ impl Executor {
         self.last_plan.as_ref()
     }
 
+    /// A start found the probe below `plan`'s stand-off (the journal's last
+    /// approach, [`crate::motion::resume`]): that is the plan a retract
+    /// backs out along from now on, as if it had just run.
+    pub fn resume_interrupted(&mut self, plan: ApproachPlan) {
+        self.last_plan = Some(plan);
+    }
+
     /// How far the tool at `s` is below the last approach's stand-off (m;
     /// `None` without one, ≤ 0 at or above it).
     #[must_use]

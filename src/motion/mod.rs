@@ -11,6 +11,7 @@ pub use pleura_envelope as envelope;
 pub mod events;
 pub mod executor;
 pub mod plan;
+pub mod resume;
 pub mod runner;
 
 #[cfg(test)]

@@ -141,6 +141,54 @@ pub fn connect(path: &Path) -> Result<Connection, String> {
     Ok(c)
 }
 
+/// The last approach the journal holds a plan record of (`approach`,
+/// written before its first command reached the arm), whichever session
+/// wrote it: what a start judges the arm's pose against
+/// ([`pleura::motion::resume`]). `None` for a journal without one, or
+/// whose last record has no target geometry; an unreadable one is an
+/// error (a start must not guess that the arm is clear).
+pub fn last_approach(path: &Path) -> Result<Option<pleura::motion::resume::LastApproach>, String> {
+    use nalgebra::{Matrix3, Point3, Vector3};
+    let c = connect(path)?;
+    let body: Option<String> = c
+        .query_row(
+            "SELECT body FROM records WHERE kind = 'approach' ORDER BY id DESC LIMIT 1",
+            [],
+            |r| r.get(0),
+        )
+        .map(Some)
+        .or_else(|e| match e {
+            rusqlite::Error::QueryReturnedNoRows => Ok(None),
+            e => Err(e),
+        })
+        .map_err(|e| format!("{}: the last approach: {e}", path.display()))?;
+    let Some(body) = body else {
+        return Ok(None);
+    };
+    let v: Value = serde_json::from_str(&body)
+        .map_err(|e| format!("{}: the last approach record: {e}", path.display()))?;
+    let nums = |key: &str, n: usize| -> Option<Vec<f64>> {
+        let a = v[key].as_array()?;
+        let xs: Vec<f64> = a.iter().filter_map(Value::as_f64).collect();
+        (xs.len() == n && a.len() == n).then_some(xs)
+    };
+    let (Some(p), Some(n), Some(r), Some(target)) = (
+        nums("position_in_base", 3),
+        nums("normal_in_base", 3),
+        nums("base_from_tool", 9),
+        v["target"].as_str(),
+    ) else {
+        return Ok(None);
+    };
+    Ok(Some(pleura::motion::resume::LastApproach {
+        target: target.to_owned(),
+        position_in_base: Point3::new(p[0], p[1], p[2]),
+        normal_in_base: Vector3::new(n[0], n[1], n[2]),
+        // nalgebra's storage (as the record was written): column-major.
+        base_from_tool: Matrix3::from_column_slice(&r),
+    }))
+}
+
 impl Journal {
     /// Open the journal at `path`, mark sessions left open as interrupted,
     /// and begin a new session.

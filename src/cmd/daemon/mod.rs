@@ -122,8 +122,12 @@ async fn main(cfg: PleuraConfig, opts: &pleura::method::LocalizeOptions) -> Resu
         motion::driver(&cfg).map_err(|e| Failure::config(anyhow::anyhow!("robot: {e}")))?;
     let arm = driver.describe();
     let (motion_tx, mut motion_rx) = mpsc::channel(MOTION_QUEUE);
-    let motion =
-        motion::spawn(&cfg, driver, motion_tx).map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
+    // Where the last approach left the probe: judged against the arm's
+    // first reading before anything is commanded (a crash mid-scan).
+    let last = journal::last_approach(std::path::Path::new(&cfg.journal.path))
+        .map_err(|e| Failure::config(anyhow::anyhow!("[journal] {e}")))?;
+    let motion = motion::spawn(&cfg, driver, last, motion_tx)
+        .map_err(|e| Failure::config(anyhow::anyhow!(e)))?;
     let listener = tokio::net::TcpListener::bind(addr)
         .await
         .map_err(|e| Failure::config(anyhow::anyhow!("cannot listen on {addr}: {e}")))?;

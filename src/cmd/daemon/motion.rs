@@ -310,6 +310,7 @@ fn ur(
 pub fn spawn(
     cfg: &PleuraConfig,
     driver: Driver,
+    last: Option<pleura::motion::resume::LastApproach>,
     events: mpsc::Sender<MotionMsg>,
 ) -> Result<MotionHandle, String> {
     let envelope = Envelope::new(cfg.motion.envelope).map_err(|e| e.to_string())?;
@@ -333,7 +334,7 @@ pub fn spawn(
                 signal: s2,
                 out: Vec::new(),
             };
-            t.run(&rx, &c2);
+            t.run(last, &rx, &c2);
         })
         .map_err(|e| format!("cannot start the motion thread: {e}"))?;
     let _ = signal.thread.set(join.thread().clone());
@@ -380,8 +381,13 @@ impl Thread {
         self.core.signal(&mut self.driver, e, h, &mut self.out);
     }
 
-    fn run(&mut self, rx: &Receiver<MotionCmd>, cycles: &AtomicU64) {
-        self.core.armed(&mut self.driver, &mut self.out);
+    fn run(
+        &mut self,
+        last: Option<pleura::motion::resume::LastApproach>,
+        rx: &Receiver<MotionCmd>,
+        cycles: &AtomicU64,
+    ) {
+        self.core.start(&mut self.driver, last, &mut self.out);
         let period = Duration::from_secs_f64(self.driver.robot().cycle_s());
         let mut next = Instant::now() + period;
         loop {
