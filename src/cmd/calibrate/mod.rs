@@ -2171,45 +2171,57 @@ mod tests {
     use pleura_robot::sim::{SimConfig, SimRobot};
     use pleura_robot::Robot;
 
-    /// A calibration move that meets something is stopped on the force
-    /// (before, `move_to` watched safety and program state only: a tag
-    /// pressed into whatever lay in its way went on to its pose).
+    /// A calibration move that meets something is stopped: by the
+    /// controller's contact detection at its `tool_contact` force, and,
+    /// were that to miss it (its threshold set above the host's), by the
+    /// host's force limit (before, `move_to` watched safety and program
+    /// state only: a tag pressed into whatever lay in its way went on to
+    /// its pose).
     #[test]
     fn a_calibration_move_that_meets_something_is_stopped_on_the_force() {
-        let mut r = SimRobot::new(
-            SimConfig::default(),
-            pleura_robot::checks::MotionChecks::default(),
-        )
-        .expect("sim");
-        r.connect().expect("connect");
-        r.activate().expect("activate");
-        // Something 5 cm under the start pose, in the way down.
-        r.set_patient(Some(ContactModel {
-            surface_point: [0.3, 0.0, 0.25],
-            normal: [0.0, 0.0, 1.0],
-            stiffness_n_per_m: 25_000.0,
-        }))
-        .expect("patient");
-        let env = pleura_envelope::Envelope::new(pleura_envelope::EnvelopeConfig::default())
-            .expect("envelope");
-        let here = pleura_envelope::ToolPose::from_pose6(&r.read_state().expect("read").tcp_pose);
-        let to = pleura_envelope::ToolPose {
-            position_in_base: nalgebra::Point3::new(0.3, 0.0, 0.15),
-            ..here
-        };
-        let e = super::move_to(
-            &mut r,
-            &env,
-            &pleura::motion::plan::ApproachConfig::default(),
-            &to,
-        )
-        .expect_err("stopped");
-        assert!(e.contains("over the 30.0 N limit"), "{e}");
-        let s = r.read_state().expect("read");
-        assert!(
-            s.tcp_pose[2] > 0.245,
-            "stopped at the obstacle: {:?}",
-            s.tcp_pose
-        );
+        for (tool_contact_n, want) in [
+            (10.0, "contact detected by the controller at "),
+            (100.0, "over the 30.0 N limit"),
+        ] {
+            let mut r = SimRobot::new(
+                SimConfig {
+                    tool_contact_n,
+                    ..SimConfig::default()
+                },
+                pleura_robot::checks::MotionChecks::default(),
+            )
+            .expect("sim");
+            r.connect().expect("connect");
+            r.activate().expect("activate");
+            // Something 5 cm under the start pose, in the way down.
+            r.set_patient(Some(ContactModel {
+                surface_point: [0.3, 0.0, 0.25],
+                normal: [0.0, 0.0, 1.0],
+                stiffness_n_per_m: 25_000.0,
+            }))
+            .expect("patient");
+            let env = pleura_envelope::Envelope::new(pleura_envelope::EnvelopeConfig::default())
+                .expect("envelope");
+            let here =
+                pleura_envelope::ToolPose::from_pose6(&r.read_state().expect("read").tcp_pose);
+            let to = pleura_envelope::ToolPose {
+                position_in_base: nalgebra::Point3::new(0.3, 0.0, 0.15),
+                ..here
+            };
+            let e = super::move_to(
+                &mut r,
+                &env,
+                &pleura::motion::plan::ApproachConfig::default(),
+                &to,
+            )
+            .expect_err("stopped");
+            assert!(e.contains(want), "{tool_contact_n} N: {e}");
+            let s = r.read_state().expect("read");
+            assert!(
+                s.tcp_pose[2] > 0.245,
+                "stopped at the obstacle: {:?}",
+                s.tcp_pose
+            );
+        }
     }
 }

@@ -108,6 +108,20 @@ impl UrRtdeRobot {
         Ok(())
     }
 
+    /// Whether the control script's contact detection fired (ur_rtde's
+    /// `readContactDetection`).
+    fn contact_detected(&mut self) -> Result<bool, RobotError> {
+        Ok(matches!(
+            self.call(
+                Call::ReadContactDetection,
+                Priority::Normal,
+                self.cfg.call_timeout_s,
+                "readContactDetection",
+            )?,
+            Answer::Flag(true)
+        ))
+    }
+
     /// A guarded move that ended at rest short of its target: asks the
     /// controller whether its contact detection stopped it (then the move
     /// is over, `Contact { detected_by: Controller }` with the peak force
@@ -126,15 +140,7 @@ impl UrRtdeRobot {
         {
             return Ok(false);
         }
-        let detected = matches!(
-            self.call(
-                Call::ReadContactDetection,
-                Priority::Normal,
-                self.cfg.call_timeout_s,
-                "readContactDetection",
-            )?,
-            Answer::Flag(true)
-        );
+        let detected = self.contact_detected()?;
         if !detected {
             return Ok(false);
         }
@@ -190,15 +196,7 @@ impl UrRtdeRobot {
         // The move ended and the host did not stop it: the controller's
         // contact detection did, or the search reached its deepest pose.
         self.pending = Pending::None;
-        let detected = matches!(
-            self.call(
-                Call::ReadContactDetection,
-                Priority::Normal,
-                self.cfg.call_timeout_s,
-                "readContactDetection",
-            )?,
-            Answer::Flag(true)
-        );
+        let detected = self.contact_detected()?;
         self.status = if detected {
             MotionStatus::Contact {
                 travel_m: travel,
