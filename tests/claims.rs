@@ -726,7 +726,11 @@ fn every_safety_case_row_names_a_test_that_exists() {
     };
     let mut problems = Vec::new();
     for (table, row, proof) in &rows {
-        let issue = if table.contains("issue 29") { 29 } else { 10 };
+        let issue = table
+            .split("issue ")
+            .nth(1)
+            .and_then(|r| r.split(|c: char| !c.is_ascii_digit()).next())
+            .unwrap_or("?");
         let named = named_tests(proof);
         let missing: Vec<&String> = named.iter().filter(|n| !exists(n) && !is_file(n)).collect();
         if !missing.is_empty() {
