@@ -174,6 +174,28 @@ fn a_daemon_killed_mid_hold_comes_back_faulted_and_retracts_only_on_clear_fault(
         reason.starts_with("interrupted_in_contact") && reason.contains("T1"),
         "{f}"
     );
+    // The killed session is marked interrupted and names the last record
+    // it holds (the journal's own listing against its records).
+    let journal = |args: &[&str]| -> String {
+        let o = Command::new(env!("CARGO_BIN_EXE_pleura"))
+            .arg("journal")
+            .arg("--journal")
+            .arg(d.dir.join("journal.sqlite3"))
+            .args(args)
+            .output()
+            .expect("journal");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let first: Value =
+        serde_json::from_str(journal(&["list"]).lines().next().expect("a session")).expect("json");
+    assert_eq!(first["status"], "interrupted", "{first}");
+    let last_held = journal(&["show", "1"])
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).expect("json")["record"].clone())
+        .next_back()
+        .expect("records");
+    assert_eq!(first["last_record"]["record"], last_held, "{first}");
     // Nothing moves without the operator, and nothing else is taken:
     // a move is refused while faulted.
     std::thread::sleep(Duration::from_secs(1));

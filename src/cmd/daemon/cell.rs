@@ -158,6 +158,12 @@ impl Cell {
                     pleura_camera::PngCompression::Fast,
                 )
                 .map_err(|e| format!("journal: writing the frames: {e}"))?;
+                durable(&dir).map_err(|e| {
+                    format!(
+                        "journal: making the frames durable ({}): {e}",
+                        dir.display()
+                    )
+                })?;
                 Some(dir.to_string_lossy().into_owned())
             }
         };
@@ -234,4 +240,22 @@ fn keypoints_file(scene: &Scene) -> pleura_camera::KeypointsFile {
             })
             .collect(),
     }
+}
+
+/// fsync a capture folder written for the journal: each file, the folder
+/// (its entries) and its parent (the folder's own entry). The frames of a
+/// localization are then as durable as its record before its reply: a
+/// power cut after the reply loses neither.
+fn durable(dir: &std::path::Path) -> std::io::Result<()> {
+    for e in std::fs::read_dir(dir)? {
+        let p = e?.path();
+        if p.is_file() {
+            std::fs::File::open(&p)?.sync_all()?;
+        }
+    }
+    std::fs::File::open(dir)?.sync_all()?;
+    if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::File::open(parent)?.sync_all()?;
+    }
+    Ok(())
 }

@@ -673,7 +673,33 @@ fn session_row(c: &Connection, id: i64) -> rusqlite::Result<Option<Value>> {
             "records": r.get::<_, i64>(6)?,
         }))
     })?;
-    rows.next().transpose()
+    let Some(mut row) = rows.next().transpose()? else {
+        return Ok(None);
+    };
+    // The last record it holds: for a session a crash interrupted, where
+    // its record ends (what was queued after it at the crash is missing,
+    // recognisably: nothing acknowledged comes after an acknowledged
+    // record).
+    row["last_record"] = c
+        .query_row(
+            "SELECT id, kind, at_s FROM records WHERE session = ?1 ORDER BY id DESC LIMIT 1",
+            params![id],
+            |r| {
+                Ok(serde_json::json!({
+                    "record": r.get::<_, i64>(0)?,
+                    "kind": r.get::<_, String>(1)?,
+                    "at_s": r.get::<_, f64>(2)?,
+                }))
+            },
+        )
+        .map_or_else(
+            |e| match e {
+                rusqlite::Error::QueryReturnedNoRows => Ok(Value::Null),
+                e => Err(e),
+            },
+            Ok,
+        )?;
+    Ok(Some(row))
 }
 
 /// The last `sessions` sessions (newest first), each with its last
