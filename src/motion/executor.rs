@@ -239,7 +239,10 @@ impl Executor {
         )?)
     }
 
-    /// Whether an approach may begin from the arm's state `s`.
+    /// Whether an approach may begin from the arm's state `s`: never from
+    /// below the last approach's stand-off (its transit would rise
+    /// vertically off the skin; leaving the skin is the retract's, along
+    /// the normal).
     fn ready(&self, s: &RobotState) -> Result<(), MotionError> {
         if let Some(f) = &self.fault {
             return Err(MotionError::Faulted(f.clone()));
@@ -247,7 +250,17 @@ impl Executor {
         if self.run.is_some() {
             return Err(MotionError::Busy);
         }
-        arm_can_move(s)
+        arm_can_move(s)?;
+        if let (Some(below), Some(p)) = (self.below_standoff_m(s), &self.last_plan) {
+            if below >= crate::motion::resume::AT_STANDOFF_M {
+                return Err(MotionError::NotReady(format!(
+                    "the probe is {:.0} mm below {}'s stand-off: retract first (a probe leaves the skin along the normal, never by a transit's rise)",
+                    below * 1e3,
+                    p.target
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// Begin a planned approach from the arm's state `s` (the arm must

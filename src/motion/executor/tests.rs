@@ -590,3 +590,39 @@ fn the_operators_retract_backs_out_of_a_faulted_stop() {
         Err(MotionError::NothingToRetract(_))
     ));
 }
+
+/// An approach is refused while the probe is below the last approach's
+/// stand-off (a halt on the skin cleared without backing out): its transit
+/// would rise vertically off the skin. At the stand-off (within an
+/// arrival's tolerance) it is planned; the retract is what leaves the
+/// skin (before, the plan began with a vertical rise from the chest).
+#[test]
+fn no_approach_begins_below_the_last_standoff() {
+    let mut ex = holding();
+    ex.step(&Observation::NoRead, OperatorInput::Halt);
+    let rest = state(3.6, 0.05, MotionStatus::Stopped);
+    ex.step(&Observation::State(rest), OperatorInput::None);
+    assert!(ex.clear_fault());
+    let t2 = TargetFix {
+        name: "T2".into(),
+        position_in_base: Point3::new(0.25, -0.05, 0.04),
+        normal_in_base: Vector3::z(),
+        base_from_tool: down(),
+        captured_at_s: NOW - 1.0,
+        single_view_inputs: Vec::new(),
+    };
+    let e = ex.plan(&t2, &rest, NOW).expect_err("from the skin");
+    assert!(
+        matches!(&e, MotionError::NotReady(m) if m.contains("50 mm below T1's stand-off")),
+        "{e:?}"
+    );
+    // The retract is allowed, and from the stand-off the approach is.
+    assert!(ex.begin_retract(&rest).is_ok());
+    let mut ex = holding();
+    ex.step(&Observation::NoRead, OperatorInput::Halt);
+    let standoff = ApproachConfig::default().standoff_m;
+    let at = state(3.6, 0.05 + standoff - 0.001, MotionStatus::Stopped);
+    ex.step(&Observation::State(at), OperatorInput::None);
+    assert!(ex.clear_fault());
+    assert!(ex.plan(&t2, &at, NOW).is_ok());
+}
