@@ -119,12 +119,21 @@ pub fn resume(
     let plan = match recovery_plan(last, env, cfg) {
         Ok(p) => p,
         Err(e) => {
-            let below = (last.position_in_base + last.normal_in_base * cfg.standoff_m - at)
-                .dot(&last.normal_in_base);
-            return if below >= AT_STANDOFF_M {
+            // Near the approach's axis and below its stand-off, yet the
+            // retract cannot be planned: not moved. Anywhere else the
+            // record explains nothing about the arm (a stale record must
+            // not lock the cell out).
+            let near = last.normal_in_base.try_normalize(1e-9).is_some_and(|n| {
+                let rel = at - last.position_in_base;
+                let below = cfg.standoff_m - rel.dot(&n);
+                let off_axis = (rel - n * rel.dot(&n)).norm();
+                below >= AT_STANDOFF_M
+                    && below <= cfg.standoff_m + cfg.max_depth_m + AXIS_RADIUS_M
+                    && off_axis <= 3.0 * AXIS_RADIUS_M
+            });
+            return if near {
                 Resume::Unexplained(format!(
-                    "the tool is {:.0} mm below {}'s stand-off and {e}",
-                    below * 1e3,
+                    "the tool is below {}'s stand-off and {e}",
                     last.target
                 ))
             } else {
@@ -264,6 +273,21 @@ mod tests {
             let r = resume(last, &at(&setup().2, park), 40.0, &env, &cfg);
             assert_eq!(r, Resume::Clear);
         }
+        // A record whose retract the envelope refuses now (its target
+        // outside the workspace): not moved on its axis, clear elsewhere.
+        let mut refused = last.clone();
+        refused.position_in_base = Point3::new(5.0, 0.0, 0.0);
+        let under = refused.position_in_base;
+        assert!(
+            matches!(resume(Some(&refused), &at(&last, under), 0.0, &env, &cfg),
+                Resume::Unexplained(w) if w.contains("below T2's stand-off")),
+            "a target outside the envelope, the tool on it"
+        );
+        assert_eq!(
+            resume(Some(&refused), &at(&last, park), 0.0, &env, &cfg),
+            Resume::Clear,
+            "a record that explains nothing about the arm does not lock it"
+        );
         // A reading that is not a number.
         let r = resume(
             Some(&last),
